@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# Sets up everything cp3er needs on Debian 12, idempotently: system packages, the Python venv
+# (.venv, pinned by env-server/requirements.txt), the Python packages in editable mode, the Node
+# client's packages, and the Rust workspace in release mode. A second run with nothing changed
+# downloads and rebuilds nothing (stamps under .cache/setup record what was installed).
+set -euo pipefail
+ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$ROOT"
+stamps=.cache/setup
+mkdir -p "$stamps"
+say() { printf '[setup] %s\n' "$*"; }
+fingerprint() { cat "$@" 2>/dev/null | sha256sum | cut -d' ' -f1; }
+
+# 1. System packages (Mesa EGL/OSMesa for headless MuJoCo rendering, fonts for plots).
+mapfile -t wanted < <(grep -v -E '^\s*(#|$)' scripts/apt-packages.txt)
+missing=()
+for p in "${wanted[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  sudo=""; [ "$(id -u)" -eq 0 ] || sudo="sudo"
+  say "installing system packages: ${missing[*]}"
+  $sudo apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+fi
+
+# 2. Python venv with pinned dependencies, and our packages in editable mode.
+if [ ! -x .venv/bin/python ]; then
+  say "creating .venv"
+  python3 -m venv .venv
+fi
+pyprojects=(env-server/pyproject.toml)
+[ -f clients/python/pyproject.toml ] && pyprojects+=(clients/python/pyproject.toml)
+want=$(fingerprint env-server/requirements.txt "${pyprojects[@]}")
+if [ "$(cat "$stamps/python" 2>/dev/null)" != "$want" ]; then
+  say "installing Python packages (torch is ~4.7 GB the first time; pip caches it)"
+  .venv/bin/python -m pip install -q --upgrade pip
+  .venv/bin/python -m pip install -q -r env-server/requirements.txt
+  editable=(-e env-server)
+  [ -f clients/python/pyproject.toml ] && editable+=(-e clients/python)
+  .venv/bin/python -m pip install -q --no-deps --no-build-isolation "${editable[@]}"
+  echo "$want" > "$stamps/python"
+fi
+
+# 3. Node client (npm ci only when the lock file changed).
+if [ -f clients/node/package-lock.json ]; then
+  want=$(fingerprint clients/node/package-lock.json)
+  if [ ! -d clients/node/node_modules ] || [ "$(cat "$stamps/node" 2>/dev/null)" != "$want" ]; then
+    say "installing Node packages"
+    (cd clients/node && npm ci --silent --no-audit --no-fund)
+    echo "$want" > "$stamps/node"
+  fi
+fi
+
+# 4. Rust workspace, release mode; torch-sys links the venv's torch.
+export LIBTORCH_USE_PYTORCH=1 PATH="$ROOT/.venv/bin:$PATH"
+cargo build --release --workspace --quiet
+say "ready: target/release/cp3er ($(target/release/cp3er --version))"
