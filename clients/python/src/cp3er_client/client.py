@@ -1,0 +1,264 @@
+"""A thin typed client for ``cp3er.env.v1.EnvService``: channels, timeouts, errors, decoding.
+
+``RemoteEnv`` and ``RemoteVectorEnv`` are built on it; use it directly to drive sessions without
+Gymnasium's API.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import grpc
+import numpy as np
+
+from . import _proto
+from .errors import ProtocolError, from_rpc_error
+
+pb, pb_grpc = _proto.load()
+
+#: Seconds each call may take before it fails with DEADLINE_EXCEEDED, unless told otherwise.
+DEFAULT_TIMEOUT_S = 60.0
+#: Largest message the client sends or accepts (gRPC's default of 4 MiB is one 64-env batch).
+DEFAULT_MAX_MESSAGE_BYTES = 512 * 1024 * 1024
+#: Environment variable read when no address is given.
+ADDRESS_ENV_VAR = "CP3ER_ENV_ADDRESS"
+
+_OBSERVATION_KINDS = {
+    "pixels": pb.OBSERVATION_KIND_PIXELS,
+    "state": pb.OBSERVATION_KIND_STATE,
+    "pixels_and_state": pb.OBSERVATION_KIND_PIXELS_AND_STATE,
+}
+
+
+def observation_kind(value: str | int) -> int:
+    """``"pixels"``, ``"state"`` or ``"pixels_and_state"`` (or the enum value) as the enum."""
+    if isinstance(value, str):
+        try:
+            return _OBSERVATION_KINDS[value.lower()]
+        except KeyError:
+            raise ValueError(
+                f"observations must be one of {sorted(_OBSERVATION_KINDS)}, got {value!r}"
+            ) from None
+    if value not in _OBSERVATION_KINDS.values():
+        raise ValueError(f"unknown ObservationKind {value}")
+    return int(value)
+
+
+def resolve_address(address: str | None) -> str:
+    """The address given, else ``$CP3ER_ENV_ADDRESS``."""
+    if address:
+        return address
+    env = os.environ.get(ADDRESS_ENV_VAR)
+    if env:
+        return env
+    raise ValueError(f"no server address: pass address='host:port' or set ${ADDRESS_ENV_VAR}")
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One env's decoded observation: pixels [3*frame_stack, H, W] uint8 and/or state float32."""
+
+    pixels: np.ndarray | None
+    state: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class Timestep:
+    """One env's decoded timestep (see ``Timestep`` in the proto)."""
+
+    env_id: int
+    first: bool
+    observation: Observation
+    reward: float
+    discount: float
+    terminated: bool
+    truncated: bool
+    info: dict[str, float]
+    reset_observation: Observation | None
+    episode_step: int
+    truncation_reason: str
+
+
+class EnvClient:
+    """A connection to one environment server.
+
+    Every call has a deadline (``timeout`` seconds, :data:`DEFAULT_TIMEOUT_S` by default) and
+    fails with a :class:`~cp3er_client.errors.RemoteError` subclass carrying the server's
+    status code and message.
+    """
+
+    def __init__(
+        self,
+        address: str | None = None,
+        *,
+        timeout: float = DEFAULT_TIMEOUT_S,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    ) -> None:
+        if not timeout > 0:
+            raise ValueError(f"timeout must be positive, got {timeout}")
+        self.address = resolve_address(address)
+        self.timeout = float(timeout)
+        self._channel = grpc.insecure_channel(
+            self.address,
+            options=[
+                ("grpc.max_send_message_length", max_message_bytes),
+                ("grpc.max_receive_message_length", max_message_bytes),
+            ],
+        )
+        self._stub = pb_grpc.EnvServiceStub(self._channel)
+        self.closed = False
+
+    def call(self, method: str, request: Any, timeout: float | None = None) -> Any:
+        """Calls the unary RPC ``method`` with a deadline, turning failures into RemoteError."""
+        if self.closed:
+            raise RuntimeError(f"{method}: the client for {self.address} is closed")
+        try:
+            return getattr(self._stub, method)(request, timeout=timeout or self.timeout)
+        except grpc.RpcError as e:
+            raise from_rpc_error(e, method) from None
+
+    def list_tasks(self, prefix: str = "") -> list[Any]:
+        """The server's tasks (``TaskInfo`` messages) whose names start with ``prefix``."""
+        return list(self.call("ListTasks", pb.ListTasksRequest(prefix=prefix)).tasks)
+
+    def open_session(
+        self,
+        task: str,
+        *,
+        num_envs: int = 1,
+        seed: int | None = None,
+        frame_stack: int = 0,
+        action_repeat: int = 0,
+        image_size: int = 0,
+        camera: str = "",
+        observations: str | int = "pixels",
+    ) -> Session:
+        """Opens a session; 0 or "" for an option means the server's default."""
+        request = pb.OpenSessionRequest(
+            task=task,
+            num_envs=num_envs,
+            frame_stack=frame_stack,
+            action_repeat=action_repeat,
+            image_size=image_size,
+            camera=camera,
+            observations=observation_kind(observations),
+        )
+        if seed is not None:
+            request.seed = _seed(seed)
+        return Session(self, self.call("OpenSession", request))
+
+    def close(self) -> None:
+        """Closes the channel (sessions left open are closed by the server's own cleanup only)."""
+        if not self.closed:
+            self.closed = True
+            self._channel.close()
+
+    def __enter__(self) -> EnvClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class Session:
+    """An open session: ``num_envs`` envs of one task, stepped together."""
+
+    def __init__(self, client: EnvClient, response: Any) -> None:
+        self.client = client
+        self.response = response
+        self.id: str = response.session_id
+        self.num_envs: int = response.num_envs
+        self.task = response.task
+        self.action_spec = response.action_spec
+        self.specs = {spec.name: spec for spec in response.observation_specs}
+        self.action_dim = int(np.prod(self.action_spec.shape, dtype=np.int64))
+        self._pixels_shape = tuple(self.specs["pixels"].shape) if "pixels" in self.specs else None
+        self._state_shape = tuple(self.specs["state"].shape) if "state" in self.specs else None
+        self.closed = False
+
+    @property
+    def max_episode_steps(self) -> int:
+        return int(self.response.max_episode_steps)
+
+    def reset(self, env_ids: Sequence[int] = (), seeds: Sequence[int] = ()) -> list[Timestep]:
+        """Resets the chosen envs (all when empty), with one seed each or none."""
+        request = pb.ResetRequest(
+            session_id=self.id, env_ids=list(env_ids), seeds=[_seed(s) for s in seeds]
+        )
+        response = self.client.call("Reset", request)
+        return self._decode(response.timesteps, len(env_ids) or self.num_envs, "Reset")
+
+    def step(self, actions: np.ndarray, env_ids: Sequence[int] = ()) -> list[Timestep]:
+        """Steps the chosen envs (all when empty) with row-major actions [len(env_ids), dim]."""
+        flat = np.asarray(actions, dtype=np.float32).reshape(-1)
+        request = pb.StepRequest(session_id=self.id, env_ids=list(env_ids), actions=flat.tolist())
+        response = self.client.call("Step", request)
+        return self._decode(response.timesteps, len(env_ids) or self.num_envs, "Step")
+
+    def close(self) -> None:
+        """Closes the session on the server; closing twice, or after the server lost it, is a
+        no-op."""
+        if self.closed:
+            return
+        self.closed = True
+        if self.client.closed:
+            return
+        # Already gone (NOT_FOUND) or the server is down (UNAVAILABLE): nothing left to close.
+        with contextlib.suppress(LookupError, ConnectionError):
+            self.client.call("CloseSession", pb.CloseSessionRequest(session_id=self.id))
+
+    def _decode(self, timesteps: Any, expected: int, method: str) -> list[Timestep]:
+        if len(timesteps) != expected:
+            raise ProtocolError(f"{method}: expected {expected} timesteps, got {len(timesteps)}")
+        out = []
+        for ts in timesteps:
+            ended = ts.step_type == pb.STEP_TYPE_LAST
+            out.append(
+                Timestep(
+                    env_id=ts.env_id,
+                    first=ts.step_type == pb.STEP_TYPE_FIRST,
+                    observation=self._observation(ts.observation),
+                    reward=float(ts.reward),
+                    discount=float(ts.discount),
+                    terminated=bool(ts.terminated),
+                    truncated=bool(ts.truncated),
+                    info={key: float(value) for key, value in ts.info.items()},
+                    reset_observation=self._observation(ts.reset_observation) if ended else None,
+                    episode_step=int(ts.episode_step),
+                    truncation_reason=ts.truncation_reason,
+                )
+            )
+        return out
+
+    def _observation(self, message: Any) -> Observation:
+        pixels = state = None
+        if self._pixels_shape is not None:
+            size = int(np.prod(self._pixels_shape))
+            if len(message.pixels) != size:
+                raise ProtocolError(
+                    f"pixels of {len(message.pixels)} bytes, expected {size} for shape "
+                    f"{list(self._pixels_shape)}"
+                )
+            # A copy, so callers get a writable array of their own.
+            pixels = (
+                np.frombuffer(message.pixels, dtype=np.uint8).reshape(self._pixels_shape).copy()
+            )
+        if self._state_shape is not None:
+            state = np.asarray(message.state, dtype=np.float32)
+            if state.size != int(np.prod(self._state_shape)):
+                raise ProtocolError(
+                    f"state of {state.size} elements, expected shape {list(self._state_shape)}"
+                )
+            state = state.reshape(self._state_shape)
+        return Observation(pixels=pixels, state=state)
+
+
+def _seed(seed: int) -> int:
+    seed = int(seed)
+    if not 0 <= seed < 2**64:
+        raise ValueError(f"seeds are uint64 (0 <= seed < 2**64), got {seed}")
+    return seed

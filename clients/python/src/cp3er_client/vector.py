@@ -1,0 +1,186 @@
+"""``RemoteVectorEnv``: the ``num_envs`` envs of one server session, as a Gymnasium VectorEnv."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from . import spaces as _spaces
+from .client import DEFAULT_TIMEOUT_S, EnvClient, Observation, Session, Timestep
+from .env import DEFAULT_RENDER_FPS, latest_frame, observation_names, session_kind, to_info, to_obs
+
+
+class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
+    """``num_envs`` environments of one task in one server session, stepped in one call.
+
+    Autoreset is ``AutoresetMode.SAME_STEP`` (declared in ``metadata["autoreset_mode"]``), the
+    server's rule: on the step that ends an env's episode, the returned observation for that env
+    is already the first one of its next episode, and ``info["final_obs"][i]`` /
+    ``info["final_info"]`` (with masks ``info["_final_obs"]``, ``info["_final_info"]``) hold the
+    ended episode's last observation and info, exactly as Gymnasium's ``SyncVectorEnv`` in that
+    mode. No step is spent on the reset and no action is ignored.
+
+    Arguments are those of :class:`~cp3er_client.RemoteEnv`, plus ``num_envs`` (1..256). Env
+    ``i`` of a session opened with ``seed`` is seeded ``seed + i``.
+    """
+
+    metadata: dict[str, Any] = {
+        "render_modes": ["rgb_array"],
+        "render_fps": DEFAULT_RENDER_FPS,
+        "autoreset_mode": AutoresetMode.SAME_STEP,
+    }
+
+    def __init__(
+        self,
+        address: str | None = None,
+        task: str = "",
+        num_envs: int = 1,
+        *,
+        render_mode: str | None = None,
+        observations: str = "pixels",
+        frame_stack: int = 0,
+        action_repeat: int = 0,
+        image_size: int = 0,
+        camera: str = "",
+        seed: int | None = None,
+        timeout: float = DEFAULT_TIMEOUT_S,
+        render_fps: float | None = None,
+    ) -> None:
+        if not task:
+            raise ValueError("RemoteVectorEnv needs a task, e.g. task='dmc/cheetah_run'")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        self.metadata = {**type(self).metadata, "render_fps": render_fps or DEFAULT_RENDER_FPS}
+        self._names = observation_names(observations)
+        self._client = EnvClient(address, timeout=timeout)
+        try:
+            self.session: Session = self._client.open_session(
+                task,
+                num_envs=num_envs,
+                seed=seed,
+                frame_stack=frame_stack,
+                action_repeat=action_repeat,
+                image_size=image_size,
+                camera=camera,
+                observations=session_kind(self._names, render_mode),
+            )
+        except BaseException:
+            self._client.close()
+            raise
+        self.num_envs = self.session.num_envs
+        self.task: str = self.session.task.name
+        self.task_info = self.session.task
+        self.max_episode_steps: int = self.session.max_episode_steps
+        self.single_observation_space = _spaces.observation_space(self.session.specs, self._names)
+        self.single_action_space = _spaces.box(self.session.action_spec)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._last: list[Observation | None] = [None] * self.num_envs
+
+    def reset(
+        self,
+        *,
+        seed: int | Sequence[int | None] | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> tuple[Any, dict[str, Any]]:
+        """Resets all envs, or those of ``options["reset_mask"]`` (a bool array).
+
+        ``seed``: None (each env draws from its seed stream), an int (env i gets seed + i), or
+        one seed or None per env. Envs left out by the mask keep their last observation.
+        """
+        options = dict(options or {})
+        mask = options.pop("reset_mask", None)
+        if options:
+            raise ValueError(
+                f"RemoteVectorEnv.reset takes only 'reset_mask', got {sorted(options)}"
+            )
+        if isinstance(seed, int) or seed is None:
+            super().reset(seed=seed)
+        if seed is None:
+            seeds: list[int | None] = [None] * self.num_envs
+        elif isinstance(seed, (int, np.integer)):
+            seeds = [int(seed) + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"expected {self.num_envs} seeds, got {len(seeds)}")
+        if mask is None:
+            chosen = list(range(self.num_envs))
+        else:
+            mask = np.asarray(mask)
+            if mask.shape != (self.num_envs,) or mask.dtype != np.bool_:
+                raise ValueError(f"reset_mask must be a bool array of shape ({self.num_envs},)")
+            chosen = [int(i) for i in np.flatnonzero(mask)]
+            if not chosen:
+                raise ValueError("reset_mask must have at least one True value")
+        seeded = [i for i in chosen if seeds[i] is not None]
+        unseeded = [i for i in chosen if seeds[i] is None]
+        timesteps: list[Timestep] = []
+        if seeded:
+            timesteps += self.session.reset(self._ids(seeded), [seeds[i] for i in seeded])  # type: ignore[misc]
+        if unseeded:
+            timesteps += self.session.reset(self._ids(unseeded))
+        infos: dict[str, Any] = {}
+        for ts in sorted(timesteps, key=lambda t: t.env_id):
+            self._last[ts.env_id] = ts.observation
+            infos = self._add_info(infos, to_info(ts), ts.env_id)
+        return self._batch(), infos
+
+    def step(self, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        actions = np.asarray(actions, dtype=np.float32)
+        if actions.shape[:1] != (self.num_envs,):
+            raise ValueError(
+                f"actions must have shape ({self.num_envs}, ...) (one row per env), "
+                f"got {actions.shape}"
+            )
+        rewards = np.zeros(self.num_envs, dtype=np.float64)
+        terminations = np.zeros(self.num_envs, dtype=np.bool_)
+        truncations = np.zeros(self.num_envs, dtype=np.bool_)
+        infos: dict[str, Any] = {}
+        for ts in self.session.step(actions):
+            i = ts.env_id
+            rewards[i], terminations[i], truncations[i] = ts.reward, ts.terminated, ts.truncated
+            info = to_info(ts)
+            if ts.reset_observation is not None:
+                final = {"final_obs": to_obs(ts.observation, self._names), "final_info": info}
+                infos = self._add_info(infos, final, i)
+                self._last[i] = ts.reset_observation
+            else:
+                self._last[i] = ts.observation
+                infos = self._add_info(infos, info, i)
+        return self._batch(), rewards, terminations, truncations, infos
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        """The newest frame of each env (H x W x 3 uint8) with render_mode "rgb_array"."""
+        if self.render_mode != "rgb_array":
+            return None
+        if any(obs is None for obs in self._last):
+            return None
+        return tuple(latest_frame(obs) for obs in self._last)  # type: ignore[misc]
+
+    def close_extras(self, **kwargs: Any) -> None:
+        session = getattr(self, "session", None)
+        if session is not None:
+            session.close()
+        client = getattr(self, "_client", None)
+        if client is not None:
+            client.close()
+
+    def _ids(self, ids: list[int]) -> list[int]:
+        # An empty env_ids list means "all envs" on the wire, so send it only for all of them.
+        return [] if ids == list(range(self.num_envs)) else ids
+
+    def _batch(self) -> Any:
+        if any(obs is None for obs in self._last):
+            raise gym.error.ResetNeeded("reset the vector env before stepping it")
+        observations: list[Observation] = self._last  # type: ignore[assignment]
+        batched = {
+            name: np.stack([getattr(obs, name) for obs in observations]) for name in self._names
+        }
+        return batched[self._names[0]] if len(self._names) == 1 else batched
