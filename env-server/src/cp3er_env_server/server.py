@@ -1,0 +1,640 @@
+"""The gRPC server: `cp3er-env-server --help`.
+
+Contract: proto/cp3er/env/v1/env.proto. Handler threads validate requests (status codes as the
+proto lists them) and hand the work to the session's own worker thread (see session.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hmac
+import ipaddress
+import logging
+import os
+import queue
+import secrets
+import signal
+import sys
+import threading
+import time
+from concurrent import futures
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("cp3er_env_server")
+
+SERVICE = "cp3er.env.v1.EnvService"
+LIMITS = {
+    "num_envs": (1, 256),
+    "frame_stack": (1, 16),
+    "action_repeat": (1, 16),
+    "image_size": (16, 512),
+}
+DEFAULTS = {"num_envs": 1, "frame_stack": 3, "action_repeat": 2, "image_size": 84}
+# Bytes of protobuf framing per Timestep beyond its payloads (generous upper bound).
+_TIMESTEP_OVERHEAD = 512
+
+
+def _is_loopback(host: str) -> bool:
+    if host in ("localhost", "ip6-localhost"):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+class Servicer:
+    """Implements cp3er.env.v1.EnvService."""
+
+    def __init__(self, args: argparse.Namespace, pb2, registry, render_ok: bool) -> None:
+        import grpc
+
+        from .session import SessionError
+
+        self._grpc = grpc
+        self._SessionError = SessionError
+        self.args = args
+        self.pb2 = pb2
+        self.registry = registry
+        self.render_ok = render_ok
+        self.sessions: dict = {}
+        self.reserved = 0
+        self.lock = threading.Lock()
+        self.stats = {"opened": 0, "closed_idle": 0, "closed_cancel": 0}
+        self._stop = threading.Event()
+        if args.idle_timeout > 0:
+            threading.Thread(target=self._reaper, name="idle-reaper", daemon=True).start()
+
+    # -- helpers ---------------------------------------------------------------------------
+
+    def _abort(self, context, code: str, message: str):
+        context.abort(getattr(self._grpc.StatusCode, code), message)
+
+    def _call(self, context, fn):
+        """Runs fn(); maps SessionError/TaskError to their status, anything else to INTERNAL."""
+        from .tasks import TaskError
+
+        try:
+            return fn()
+        except (self._SessionError, TaskError) as e:
+            self._abort(context, e.code, e.message)
+        except Exception as e:
+            if isinstance(e, self._grpc.RpcError) or type(e).__name__ == "_AbortError":
+                raise
+            log.exception("internal error")
+            self._abort(context, "INTERNAL", f"internal error: {type(e).__name__}: {e}")
+
+    def _handle(self, session_id: str):
+        with self.lock:
+            h = self.sessions.get(session_id)
+        if h is None or h.closed:
+            raise self._SessionError(
+                "NOT_FOUND", f"session_id: unknown or closed session {session_id!r}"
+            )
+        return h
+
+    def _task_info(self, spec):
+        pb2 = self.pb2
+        n = len(spec.action_low)
+        return pb2.TaskInfo(
+            name=spec.name,
+            suite=spec.suite,
+            action=pb2.TensorSpec(
+                name="action",
+                shape=[n],
+                dtype=pb2.DTYPE_FLOAT32,
+                minimum=spec.action_low,
+                maximum=spec.action_high,
+            ),
+            state=pb2.TensorSpec(name="state", shape=[spec.state_dim], dtype=pb2.DTYPE_FLOAT32),
+            max_episode_env_steps=spec.max_episode_env_steps,
+            default_camera=spec.default_camera,
+            info_keys=spec.info_keys,
+        )
+
+    @staticmethod
+    def _env_ids(req_ids, n: int) -> list[int]:
+        from .session import SessionError
+
+        if not req_ids:
+            return list(range(n))
+        ids = list(req_ids)
+        for i in ids:
+            if i >= n:
+                raise SessionError(
+                    "INVALID_ARGUMENT", f"env_ids: {i} out of range; allowed 0..{n - 1}"
+                )
+        if len(set(ids)) != len(ids):
+            raise SessionError("INVALID_ARGUMENT", f"env_ids: repeated id in {ids}")
+        return ids
+
+    def _check_actions(self, h, env_ids: list[int], raw) -> np.ndarray:
+        session_error = self._SessionError
+        dim = len(h.action_low)
+        n = len(env_ids)
+        if len(raw) != n * dim:
+            raise session_error(
+                "INVALID_ARGUMENT",
+                f"actions: got {len(raw)} values, expected shape [{n}, {dim}] "
+                f"(len(env_ids)={n} x action_dim={dim} = {n * dim} float32 values)",
+            )
+        a = np.asarray(raw, dtype=np.float32).reshape(n, dim)
+        bad = ~np.isfinite(a)
+        if bad.any():
+            r, c = np.argwhere(bad)[0]
+            raise session_error(
+                "INVALID_ARGUMENT",
+                f"actions: element [{r}, {c}] is {a[r, c]}; actions must be finite",
+            )
+        a64 = a.astype(np.float64)
+        out = (a64 < h.action_low) | (a64 > h.action_high)
+        if out.any():
+            r, c = np.argwhere(out)[0]
+            raise session_error(
+                "INVALID_ARGUMENT",
+                f"actions: element [{r}, {c}] = {a[r, c]} is outside the bounds "
+                f"[{h.action_low[c]}, {h.action_high[c]}]",
+            )
+        if h.spec.discrete and not np.all(a == np.round(a)):
+            raise session_error("INVALID_ARGUMENT", "actions: a discrete action must be an integer")
+        return a
+
+    # -- RPCs ------------------------------------------------------------------------------
+
+    def ListTasks(self, request, context):
+        def run():
+            names = [n for n in self.registry.names() if n.startswith(request.prefix)]
+            return self.pb2.ListTasksResponse(
+                tasks=[self._task_info(self.registry.spec(n)) for n in names]
+            )
+
+        return self._call(context, run)
+
+    def OpenSession(self, request, context):
+        return self._call(context, lambda: self._open(request))
+
+    def _open(self, request):
+        from .session import Options, Session, SessionHandle, Worker
+
+        session_error = self._SessionError
+        pb2 = self.pb2
+        entry = self.registry.entry(request.task)
+        vals = {}
+        for f, (lo, hi) in LIMITS.items():
+            v = getattr(request, f) or DEFAULTS[f]
+            if not lo <= v <= hi:
+                raise session_error(
+                    "INVALID_ARGUMENT",
+                    f"{f}: {v} is out of range; allowed {lo}..{hi} (0 means {DEFAULTS[f]})",
+                )
+            vals[f] = v
+        kind = request.observations or pb2.OBSERVATION_KIND_PIXELS
+        if kind not in (
+            pb2.OBSERVATION_KIND_PIXELS,
+            pb2.OBSERVATION_KIND_STATE,
+            pb2.OBSERVATION_KIND_PIXELS_AND_STATE,
+        ):
+            raise session_error(
+                "INVALID_ARGUMENT",
+                f"observations: unknown value {kind}; allowed PIXELS (1), STATE (2), "
+                "PIXELS_AND_STATE (3)",
+            )
+        pixels = kind != pb2.OBSERVATION_KIND_STATE
+        if pixels and not self.render_ok:
+            raise session_error(
+                "FAILED_PRECONDITION",
+                "observations: this server has no working render backend (egl, osmesa); "
+                "open the session with observations=STATE",
+            )
+        seed = request.seed if request.HasField("seed") else secrets.randbits(63)
+        opts = Options(
+            num_envs=vals["num_envs"],
+            seed=seed,
+            frame_stack=vals["frame_stack"],
+            action_repeat=vals["action_repeat"],
+            image_size=vals["image_size"],
+            camera=request.camera,
+            pixels=pixels,
+            state=kind != pb2.OBSERVATION_KIND_PIXELS,
+        )
+        # The largest possible Step response: every env ends an episode (two observations).
+        size = vals["image_size"]
+        pix_bytes = 3 * vals["frame_stack"] * size * size if pixels else 0
+        known = self.registry.known_spec(request.task)
+        state_bytes = 5 * (known.state_dim if known else 512) if opts.state else 0
+        worst = opts.num_envs * (2 * (pix_bytes + state_bytes) + _TIMESTEP_OVERHEAD)
+        if worst > self.args.max_message_bytes:
+            raise session_error(
+                "RESOURCE_EXHAUSTED",
+                f"num_envs: a Step response of {opts.num_envs} envs could reach {worst} bytes, "
+                f"over the server's --max-message-bytes {self.args.max_message_bytes}; "
+                "use fewer envs per session or a smaller image_size",
+            )
+        with self.lock:
+            if len(self.sessions) + self.reserved >= self.args.max_sessions:
+                raise session_error(
+                    "RESOURCE_EXHAUSTED",
+                    f"session: the server already holds {self.args.max_sessions} sessions "
+                    "(--max-sessions); close one first",
+                )
+            self.reserved += 1
+        sid = secrets.token_hex(12)
+        worker = Worker(f"session-{sid[:8]}")
+        handle = SessionHandle(sid, opts, worker)
+        try:
+
+            def build():
+                s = Session(sid, entry, opts, pb2)
+                s.build()
+                return s
+
+            session = worker.submit(build).result()
+        except BaseException:
+            worker.stop()
+            with self.lock:
+                self.reserved -= 1
+            raise
+        handle.session = session
+        spec = session.spec
+        self.registry.remember(spec)
+        handle.spec = spec
+        handle.action_low = np.asarray(spec.action_low, dtype=np.float64)
+        handle.action_high = np.asarray(spec.action_high, dtype=np.float64)
+        with self.lock:
+            self.reserved -= 1
+            self.sessions[sid] = handle
+            self.stats["opened"] += 1
+        log.info(
+            "opened session %s: %s x%d (seed %d, stack %d, repeat %d, size %d, camera %r, "
+            "pixels %s, state %s) on thread %s",
+            sid, spec.name, opts.num_envs, opts.seed, opts.frame_stack, opts.action_repeat,
+            opts.image_size, opts.camera or spec.default_camera, opts.pixels, opts.state,
+            worker.ident,
+        )
+        obs_specs = []
+        if pixels:
+            obs_specs.append(
+                pb2.TensorSpec(
+                    name="pixels",
+                    shape=[3 * opts.frame_stack, size, size],
+                    dtype=pb2.DTYPE_UINT8,
+                    minimum=[],
+                    maximum=[],
+                )
+            )
+        if opts.state:
+            obs_specs.append(
+                pb2.TensorSpec(name="state", shape=[spec.state_dim], dtype=pb2.DTYPE_FLOAT32)
+            )
+        info = self._task_info(spec)
+        limit = spec.max_episode_env_steps
+        return pb2.OpenSessionResponse(
+            session_id=sid,
+            num_envs=opts.num_envs,
+            observation_specs=obs_specs,
+            action_spec=info.action,
+            max_episode_steps=-(-limit // opts.action_repeat) if limit else 0,
+            task=info,
+            frame_stack=opts.frame_stack,
+            action_repeat=opts.action_repeat,
+            image_size=opts.image_size,
+            camera=opts.camera or spec.default_camera,
+            observations=kind,
+        )
+
+    def close_session(self, sid: str, why: str) -> bool:
+        with self.lock:
+            h = self.sessions.pop(sid, None)
+        if h is None:
+            return False
+        h.closed = True
+
+        def close():
+            if h.session is not None:
+                h.session.close()
+                h.session = None
+
+        fut = h.worker.submit(close)
+        h.worker.stop()
+        try:
+            fut.result(timeout=30)
+        except Exception as e:
+            log.warning("closing session %s: %s", sid, e)
+        log.info("closed session %s (%s)", sid, why)
+        return True
+
+    def CloseSession(self, request, context):
+        def run():
+            if not self.close_session(request.session_id, "CloseSession"):
+                raise self._SessionError(
+                    "NOT_FOUND", f"session_id: unknown or closed session {request.session_id!r}"
+                )
+            return self.pb2.CloseSessionResponse()
+
+        return self._call(context, run)
+
+    def Reset(self, request, context):
+        def run():
+            h = self._handle(request.session_id)
+            ids = self._env_ids(request.env_ids, h.opts.num_envs)
+            seeds = list(request.seeds)
+            if seeds and len(seeds) != len(ids):
+                raise self._SessionError(
+                    "INVALID_ARGUMENT",
+                    f"seeds: got {len(seeds)} seeds for {len(ids)} envs; "
+                    "give none or one per env reset",
+                )
+            ts = h.run(lambda s: s.reset(ids, seeds)).result()
+            return self.pb2.ResetResponse(timesteps=ts)
+
+        return self._call(context, run)
+
+    def _submit_step(self, request, stream_failed: threading.Event | None = None):
+        h = self._handle(request.session_id)
+        ids = self._env_ids(request.env_ids, h.opts.num_envs)
+        actions = self._check_actions(h, ids, request.actions)
+
+        def job(s):
+            if stream_failed is not None and stream_failed.is_set():
+                raise self._SessionError("ABORTED", "an earlier request of this stream failed")
+            try:
+                return self.pb2.StepResponse(timesteps=s.step(ids, actions))
+            except BaseException:
+                if stream_failed is not None:
+                    stream_failed.set()
+                raise
+
+        return h, h.run(job)
+
+    def Step(self, request, context):
+        return self._call(context, lambda: self._submit_step(request)[1].result())
+
+    def StepStream(self, request_iterator, context):
+        failed = threading.Event()
+        pending: queue.Queue = queue.Queue(maxsize=16)
+        used: set[str] = set()
+        done = {"clean": False}
+
+        def reader():
+            try:
+                for req in request_iterator:
+                    try:
+                        h, fut = self._submit_step(req, failed)
+                        used.add(h.id)
+                    except BaseException as e:
+                        failed.set()
+                        fut = futures.Future()
+                        fut.set_exception(e)
+                        pending.put(fut)
+                        return
+                    pending.put(fut)
+            except Exception:
+                pass  # the client went away; on_done below handles it
+            finally:
+                pending.put(None)
+
+        def on_done():
+            if done["clean"] or self.args.keep_sessions_on_cancel or self._stop.is_set():
+                return
+            for sid in list(used):
+                if self.close_session(sid, "its StepStream was cancelled by the client"):
+                    with self.lock:
+                        self.stats["closed_cancel"] += 1
+
+        context.add_callback(on_done)
+        threading.Thread(target=reader, name="stream-reader", daemon=True).start()
+        while True:
+            fut = pending.get()
+            if fut is None:
+                done["clean"] = True
+                return
+            try:
+                resp = self._call(context, fut.result)
+            except BaseException:
+                done["clean"] = True  # ended by an error status, not by a disconnect
+                raise
+            yield resp
+
+    # -- idle sessions -----------------------------------------------------------------------
+
+    def _reaper(self) -> None:
+        period = max(0.1, min(5.0, self.args.idle_timeout / 4))
+        while not self._stop.wait(period):
+            now = time.monotonic()
+            with self.lock:
+                idle = [
+                    sid
+                    for sid, h in self.sessions.items()
+                    if now - h.last_used > self.args.idle_timeout and h.session is not None
+                ]
+            for sid in idle:
+                if self.close_session(sid, f"idle for over {self.args.idle_timeout} s"):
+                    with self.lock:
+                        self.stats["closed_idle"] += 1
+
+    def shutdown(self) -> None:
+        self._stop.set()
+        with self.lock:
+            ids = list(self.sessions)
+        for sid in ids:
+            self.close_session(sid, "server shutdown")
+
+
+def _auth_interceptor(token: str):
+    import grpc
+
+    expected = f"Bearer {token}".encode()
+
+    def deny(request, context):
+        context.abort(
+            grpc.StatusCode.UNAUTHENTICATED,
+            "authorization: missing or wrong token; send metadata 'authorization: Bearer <token>'",
+        )
+
+    def deny_stream(request_iterator, context):
+        deny(None, context)
+        yield  # pragma: no cover
+
+    class Interceptor(grpc.ServerInterceptor):
+        def intercept_service(self, continuation, details):
+            got = ""
+            for k, v in details.invocation_metadata or ():
+                if k == "authorization":
+                    got = v if isinstance(v, str) else v.decode(errors="replace")
+            if hmac.compare_digest(got.encode(), expected):
+                return continuation(details)
+            handler = continuation(details)
+            if handler is None:
+                return grpc.unary_unary_rpc_method_handler(deny)
+            if handler.request_streaming and handler.response_streaming:
+                return grpc.stream_stream_rpc_method_handler(deny_stream)
+            if handler.request_streaming:
+                return grpc.stream_unary_rpc_method_handler(lambda it, c: deny(None, c))
+            if handler.response_streaming:
+                return grpc.unary_stream_rpc_method_handler(deny_stream)
+            return grpc.unary_unary_rpc_method_handler(deny)
+
+    return Interceptor()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="cp3er-env-server",
+        description="gRPC environment server (cp3er.env.v1.EnvService): DeepMind Control, "
+        "Meta-World v3 and Gymnasium tasks with frame stacking and action repeat.",
+    )
+    p.add_argument("--listen", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1, loopback only). Any other "
+                   "address needs --tls-cert/--tls-key with --token, or --insecure")
+    p.add_argument("--port", type=int, default=50051, help="TCP port; 0 picks a free one")
+    p.add_argument("--port-file", type=Path,
+                   help="write the bound port (one line) to this file once serving")
+    p.add_argument("--max-sessions", type=int, default=64,
+                   help="sessions held at once; more get RESOURCE_EXHAUSTED")
+    p.add_argument("--render-backend", choices=("auto", "egl", "osmesa"), default="auto",
+                   help="MuJoCo GL backend; auto tries egl then osmesa and logs the choice")
+    p.add_argument("--idle-timeout", type=float, default=600.0,
+                   help="seconds without a call after which a session is closed (0: never)")
+    p.add_argument("--max-message-bytes", type=int, default=64 << 20,
+                   help="largest request or response message (default 64 MiB)")
+    p.add_argument("--log-level", default="INFO",
+                   choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p.add_argument("--gym-ids", default="HalfCheetah-v5,Hopper-v5,Walker2d-v5",
+        help="comma-separated Gymnasium ids ListTasks advertises (any registered id opens)")
+    p.add_argument("--tls-cert", type=Path, help="PEM certificate chain for TLS")
+    p.add_argument("--tls-key", type=Path, help="PEM private key for TLS")
+    p.add_argument("--token-file", type=Path,
+                   help="file holding the shared token (or set CP3ER_ENV_TOKEN); checked on "
+                   "every call as metadata 'authorization: Bearer <token>'")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow a non-loopback address without TLS and token (logs a warning)")
+    p.add_argument("--drain-seconds", type=float, default=10.0,
+                   help="on SIGTERM/SIGINT, how long in-flight calls may finish")
+    p.add_argument("--workers", type=int, default=0,
+                   help="gRPC handler threads (0: 2 x max-sessions + 8)")
+    p.add_argument("--keep-sessions-on-cancel", action="store_true",
+                   help="do not close the sessions of a StepStream the client cancels")
+    p.add_argument("--test-tasks", action="store_true", help=argparse.SUPPRESS)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    token = os.environ.get("CP3ER_ENV_TOKEN", "")
+    if args.token_file:
+        token = args.token_file.read_text().strip()
+    tls = args.tls_cert is not None or args.tls_key is not None
+    if tls and (args.tls_cert is None or args.tls_key is None):
+        log.error("--tls-cert and --tls-key go together")
+        return 2
+    if tls and not token:
+        log.error("TLS needs a shared token: --token-file or CP3ER_ENV_TOKEN")
+        return 2
+    if not _is_loopback(args.listen):
+        if not (tls and token) and not args.insecure:
+            log.error(
+                "refusing to listen on non-loopback address %s without TLS and a token; give "
+                "--tls-cert, --tls-key and --token-file, or --insecure", args.listen)
+            return 2
+        if not (tls and token):
+            log.warning(
+                "INSECURE: listening on %s with no TLS and no token; anyone who reaches this "
+                "port can drive the server", args.listen)
+    if token and not tls:
+        log.warning("a token without TLS travels in clear text; give --tls-cert/--tls-key")
+
+    from .render import configure_backend
+
+    backend, how = configure_backend(args.render_backend)
+    if backend is None:
+        log.warning("render backend: %s", how)
+    else:
+        log.info("render backend: %s", how)
+
+    import grpc
+    from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+    from grpc_reflection.v1alpha import reflection
+
+    from .proto import load
+    from .tasks import Registry
+
+    pb2, pb2_grpc = load()
+    registry = Registry(tuple(x for x in args.gym_ids.split(",") if x), args.test_tasks)
+    servicer = Servicer(args, pb2, registry, backend is not None)
+    workers = args.workers or 2 * args.max_sessions + 8
+    interceptors = [_auth_interceptor(token)] if token else []
+    server = grpc.server(
+        futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="grpc"),
+        interceptors=interceptors,
+        options=[
+            ("grpc.max_receive_message_length", args.max_message_bytes),
+            ("grpc.max_send_message_length", args.max_message_bytes),
+            ("grpc.so_reuseport", 0),
+        ],
+        maximum_concurrent_rpcs=workers,
+    )
+    pb2_grpc.add_EnvServiceServicer_to_server(servicer, server)
+    health_servicer = health.HealthServicer(experimental_non_blocking=True)
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    reflection.enable_server_reflection(
+        (SERVICE, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
+         reflection.SERVICE_NAME),
+        server,
+    )
+    host = args.listen
+    addr = f"[{host}]:{args.port}" if ":" in host and not host.startswith("[") else \
+        f"{host}:{args.port}"
+    try:
+        if tls:
+            creds = grpc.ssl_server_credentials(
+                [(args.tls_key.read_bytes(), args.tls_cert.read_bytes())]
+            )
+            port = server.add_secure_port(addr, creds)
+        else:
+            port = server.add_insecure_port(addr)
+    except RuntimeError as e:
+        log.error("cannot listen on %s: %s", addr, e)
+        return 2
+    if port == 0:
+        log.error("cannot listen on %s", addr)
+        return 2
+    server.start()
+    for name in ("", SERVICE):
+        health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
+    shown = addr.rsplit(":", 1)[0]
+    print(f"listening on {shown}:{port}", flush=True)
+    log.info(
+        "listening on %s:%d (%s; max sessions %d, idle timeout %s s, max message %d bytes)",
+        shown, port, "TLS + token" if tls else ("token" if token else "no auth"),
+        args.max_sessions, args.idle_timeout, args.max_message_bytes)
+    if args.port_file:
+        tmp = args.port_file.with_name(args.port_file.name + ".tmp")
+        tmp.write_text(f"{port}\n")
+        os.replace(tmp, args.port_file)
+
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        log.info("got %s: draining", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    while not stop.wait(1.0):
+        pass
+    health_servicer.enter_graceful_shutdown()
+    server.stop(args.drain_seconds).wait()
+    servicer.shutdown()
+    log.info("stopped")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

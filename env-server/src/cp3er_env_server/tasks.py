@@ -1,0 +1,519 @@
+"""The tasks the server can open and one adapter per simulator family.
+
+Every adapter has the same small interface (`EnvAdapter`): seedable `reset`, one simulator
+`step`, the proprioceptive `state`, and `render` into a frame owned by the session's GL context.
+Frame stacking, action repeat, time limits and autoreset live above it, in `session.py`, so they
+are the same for every task.
+
+Import this module only after `render.configure_backend()` has set MUJOCO_GL.
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+import logging
+import os
+import threading
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .render import MjRenderer, ThreadGLContext, resolve_camera
+
+log = logging.getLogger(__name__)
+
+# The camera position the authors' Meta-World release gives `corner2` (model.cam_pos).
+METAWORLD_CORNER2_POS = (0.75, 0.075, 0.7)
+# Environment steps per Meta-World episode (the benchmark's max_path_length).
+METAWORLD_EPISODE_ENV_STEPS = 500
+# Gymnasium ids advertised by ListTasks by default (the paper's state-based comparison).
+DEFAULT_GYM_IDS = ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5")
+
+
+class TaskError(Exception):
+    """A task cannot be opened as asked; `code` is a grpc.StatusCode name."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+@dataclass
+class StepResult:
+    reward: float
+    discount: float
+    terminated: bool
+    truncated: bool
+    info: dict[str, float] = field(default_factory=dict)
+    # Set when the simulator failed; the env must be reset before it is stepped again.
+    failure: str | None = None
+
+
+@dataclass
+class TaskSpec:
+    """What ListTasks reports about a task (computed once from a real env, then cached)."""
+
+    name: str
+    suite: str
+    action_low: list[float]
+    action_high: list[float]
+    state_dim: int
+    max_episode_env_steps: int
+    default_camera: str
+    info_keys: list[str]
+    # Discrete Gymnasium action spaces: actions are one float holding an integer index.
+    discrete: bool = False
+
+
+class EnvAdapter:
+    """One simulator instance. All methods run on the owning session's worker thread."""
+
+    spec: TaskSpec
+
+    def reset(self, seed: int) -> None:
+        raise NotImplementedError
+
+    def step(self, action: np.ndarray) -> StepResult:
+        raise NotImplementedError
+
+    def state(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def setup_render(self, gl: ThreadGLContext | None, size: int, camera: str) -> None:
+        raise NotImplementedError
+
+    def render(self) -> np.ndarray:
+        """The current frame, [3, size, size] uint8."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+    uses_gl_context = True
+
+
+def _resize_nearest(img: np.ndarray, size: int) -> np.ndarray:
+    h, w = img.shape[:2]
+    if (h, w) == (size, size):
+        return img
+    rows = (np.arange(size) * h // size).clip(0, h - 1)
+    cols = (np.arange(size) * w // size).clip(0, w - 1)
+    return img[rows][:, cols]
+
+
+# ----------------------------------------------------------------------------------------------
+# DeepMind Control
+
+
+class DmcEnv(EnvAdapter):
+    def __init__(
+        self, domain: str, task: str, fail_at_env_step: int | None = None, name: str = ""
+    ) -> None:
+        from dm_control import suite
+        from dm_control.rl import control
+
+        self._physics_error = control.PhysicsError
+        self._env = suite.load(domain, task, task_kwargs={"random": 0})
+        aspec = self._env.action_spec()
+        obs_spec = self._env.observation_spec()
+        state_dim = int(sum(int(np.prod(s.shape)) for s in obs_spec.values()))
+        name = name or f"dmc/{domain}_{task}"
+        self.spec = TaskSpec(
+            name=name,
+            suite="dmc",
+            action_low=np.broadcast_to(aspec.minimum, aspec.shape).astype(float).tolist(),
+            action_high=np.broadcast_to(aspec.maximum, aspec.shape).astype(float).tolist(),
+            state_dim=state_dim,
+            max_episode_env_steps=round(self._env._step_limit),
+            default_camera="2" if domain == "quadruped" else "0",
+            info_keys=[],
+        )
+        self._ts = None
+        self._renderer: MjRenderer | None = None
+        self._fail_at = fail_at_env_step
+        self._inject = False
+        self._t = 0
+
+    def reset(self, seed: int) -> None:
+        self._env.task._random = np.random.RandomState(np.random.MT19937(seed))
+        self._ts = self._env.reset()
+        self._t = 0
+        # Test task only: episodes with an odd seed blow up at env step `fail_at`.
+        self._inject = self._fail_at is not None and seed % 2 == 1
+
+    def step(self, action: np.ndarray) -> StepResult:
+        self._t += 1
+        if self._inject and self._t == self._fail_at:
+            self._env.physics.data.qpos[:] = np.nan
+        try:
+            ts = self._env.step(action)
+        except self._physics_error as e:
+            return StepResult(0.0, 1.0, False, True, failure=f"physics: {e}")
+        self._ts = ts
+        reward = float(ts.reward or 0.0)
+        discount = float(ts.discount if ts.discount is not None else 1.0)
+        terminated = bool(ts.last() and discount == 0.0)
+        truncated = bool(ts.last() and not terminated)
+        return StepResult(reward, discount, terminated, truncated)
+
+    def state(self) -> np.ndarray:
+        obs = self._ts.observation
+        return np.concatenate([np.asarray(v, dtype=np.float32).ravel() for v in obs.values()])
+
+    def setup_render(self, gl, size, camera):
+        physics = self._env.physics
+        cam = resolve_camera(physics.model.ptr, camera)
+        self._renderer = MjRenderer(gl, physics.model.ptr, size, cam)
+
+    def render(self) -> np.ndarray:
+        return self._renderer.render(self._env.physics.data.ptr)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.free()
+            self._renderer = None
+
+
+# ----------------------------------------------------------------------------------------------
+# Meta-World v3 (MT1 task, goal observable, positions re-drawn from the env's seeded RNG)
+
+_MW_TASKS: dict[str, object] = {}
+_MW_LOCK = threading.Lock()
+
+
+def _metaworld_task(name: str):
+    import metaworld
+
+    with _MW_LOCK:
+        if name not in _MW_TASKS:
+            _MW_TASKS[name] = metaworld.MT1(name, seed=0).train_tasks[0]
+        return _MW_TASKS[name]
+
+
+class MetaWorldEnv(EnvAdapter):
+    def __init__(self, name: str) -> None:
+        import mujoco
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+        self._mj = mujoco
+        env = ALL_V3_ENVIRONMENTS[name]()
+        env.set_task(_metaworld_task(name))
+        # As the authors' release: a fresh object/goal position at every reset. Drawn from the
+        # env's own seeded np_random (not the global one, Meta-World issues 437 and 555).
+        env._freeze_rand_vec = False
+        env.seeded_rand_vec = True
+        env.max_path_length = METAWORLD_EPISODE_ENV_STEPS
+        cam = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_CAMERA, "corner2")
+        env.model.cam_pos[cam] = METAWORLD_CORNER2_POS
+        self._env = env
+        self._obs: np.ndarray | None = None
+        self._renderer: MjRenderer | None = None
+        self.spec = TaskSpec(
+            name=f"metaworld/{name}",
+            suite="metaworld",
+            action_low=env.action_space.low.astype(float).tolist(),
+            action_high=env.action_space.high.astype(float).tolist(),
+            state_dim=int(np.prod(env.observation_space.shape)),
+            max_episode_env_steps=METAWORLD_EPISODE_ENV_STEPS,
+            default_camera="corner2",
+            info_keys=[
+                "success",
+                "near_object",
+                "grasp_success",
+                "grasp_reward",
+                "in_place_reward",
+                "obj_to_target",
+                "unscaled_reward",
+            ],
+        )
+
+    def reset(self, seed: int) -> None:
+        self._env.seed(seed)
+        self._obs, _ = self._env.reset()
+
+    def step(self, action: np.ndarray) -> StepResult:
+        try:
+            obs, reward, terminated, truncated, info = self._env.step(action)
+        except Exception as e:  # the simulator raised: end the episode, keep serving
+            return StepResult(0.0, 1.0, False, True, failure=f"physics: {e}")
+        if getattr(self._env, "_did_see_sim_exception", False):
+            return StepResult(0.0, 1.0, False, True, failure="physics: simulation unstable")
+        self._obs = obs
+        out = {}
+        for k in self.spec.info_keys:
+            v = info.get(k)
+            if v is not None:
+                out[k] = float(v)
+        return StepResult(float(reward), 1.0, bool(terminated), bool(truncated), out)
+
+    def state(self) -> np.ndarray:
+        return np.asarray(self._obs, dtype=np.float32).ravel()
+
+    def setup_render(self, gl, size, camera):
+        cam = resolve_camera(self._env.model, camera)
+        self._renderer = MjRenderer(gl, self._env.model, size, cam)
+
+    def render(self) -> np.ndarray:
+        return self._renderer.render(self._env.data)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.free()
+            self._renderer = None
+        self._env.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# Gymnasium (any registered id; pixels from its own rgb_array render)
+
+
+class GymEnv(EnvAdapter):
+    uses_gl_context = False
+
+    def __init__(self, env_id: str, render_size: int | None = None, camera: str = "") -> None:
+        import gymnasium as gym
+
+        self._gym = gym
+        kwargs: dict[str, object] = {}
+        if render_size is not None:
+            kwargs["render_mode"] = "rgb_array"
+        self._size = render_size
+        self._env = None
+        if render_size is not None:
+            extra: dict[str, object] = {"width": render_size, "height": render_size}
+            if camera:
+                try:
+                    extra["camera_id"] = int(camera)
+                except ValueError:
+                    extra["camera_name"] = camera
+            try:
+                self._env = gym.make(env_id, disable_env_checker=True, **kwargs, **extra)
+            except TypeError:
+                if camera:
+                    raise TaskError(
+                        "INVALID_ARGUMENT",
+                        f"camera: gym/{env_id} takes no camera option; leave camera empty",
+                    ) from None
+            except ValueError as e:
+                raise TaskError("INVALID_ARGUMENT", f"camera: {e}") from None
+        if self._env is None:
+            self._env = gym.make(env_id, disable_env_checker=True, **kwargs)
+        env = self._env
+        aspace = env.action_space
+        if isinstance(aspace, gym.spaces.Box):
+            low = np.broadcast_to(aspace.low, aspace.shape).astype(float).ravel().tolist()
+            high = np.broadcast_to(aspace.high, aspace.shape).astype(float).ravel().tolist()
+            discrete = False
+        elif isinstance(aspace, gym.spaces.Discrete):
+            low, high, discrete = [float(aspace.start)], [float(aspace.start + aspace.n - 1)], True
+        else:
+            raise TaskError(
+                "INVALID_ARGUMENT",
+                f"task: gym/{env_id} has a {type(aspace).__name__} action space; "
+                "supported: Box, Discrete",
+            )
+        self._action_shape = aspace.shape
+        try:
+            state_dim = int(gym.spaces.flatdim(env.observation_space))
+        except Exception as e:
+            raise TaskError(
+                "INVALID_ARGUMENT", f"task: gym/{env_id} observation space is not flat: {e}"
+            ) from None
+        limit = env.spec.max_episode_steps if env.spec is not None else None
+        self.spec = TaskSpec(
+            name=f"gym/{env_id}",
+            suite="gym",
+            action_low=low,
+            action_high=high,
+            state_dim=state_dim,
+            max_episode_env_steps=int(limit or 0),
+            default_camera="",
+            info_keys=[],
+            discrete=discrete,
+        )
+        self._obs = None
+
+    def reset(self, seed: int) -> None:
+        self._obs, _ = self._env.reset(seed=seed)
+
+    def step(self, action: np.ndarray) -> StepResult:
+        a = round(float(action[0])) if self.spec.discrete else action.reshape(
+            self._action_shape
+        )
+        try:
+            obs, reward, terminated, truncated, info = self._env.step(a)
+        except Exception as e:
+            return StepResult(0.0, 1.0, False, True, failure=f"physics: {e}")
+        self._obs = obs
+        out = {}
+        for k, v in info.items():
+            if isinstance(v, (bool, int, float, np.bool_, np.integer, np.floating)):
+                out[str(k)] = float(v)
+        return StepResult(
+            float(reward), 0.0 if terminated else 1.0, bool(terminated), bool(truncated), out
+        )
+
+    def state(self) -> np.ndarray:
+        flat = self._gym.spaces.flatten(self._env.observation_space, self._obs)
+        return np.asarray(flat, dtype=np.float32).ravel()
+
+    def setup_render(self, gl, size, camera):
+        self._size = size
+
+    def render(self) -> np.ndarray:
+        # Gymnasium's MuJoCo renderer makes its context current only at creation; make it
+        # current before every frame so envs of one thread never draw into each other's buffers.
+        renderer = getattr(self._env.unwrapped, "mujoco_renderer", None)
+        viewer = getattr(renderer, "viewer", None)
+        if viewer is not None:
+            viewer.make_context_current()
+        img = np.asarray(self._env.render())
+        if img.ndim != 3 or img.shape[2] < 3:
+            raise RuntimeError(f"render returned shape {img.shape}, expected HxWx3")
+        img = _resize_nearest(img[:, :, :3].astype(np.uint8, copy=False), self._size)
+        return np.ascontiguousarray(img.transpose(2, 0, 1))
+
+    def close(self) -> None:
+        self._env.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# The registry
+
+
+@dataclass
+class TaskEntry:
+    name: str
+    suite: str
+    # (render_size or None, camera) -> adapter
+    factory: Callable[[int | None, str], EnvAdapter]
+
+
+class Registry:
+    """Knows every task name; builds envs; caches task specs in memory and on disk."""
+
+    def __init__(self, gym_ids: tuple[str, ...] = DEFAULT_GYM_IDS, test_tasks: bool = False):
+        from dm_control import suite
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+        self._entries: dict[str, TaskEntry] = {}
+        for domain, task in suite.BENCHMARKING:
+            self._add(f"dmc/{domain}_{task}", "dmc", self._dmc(domain, task))
+        for name in sorted(ALL_V3_ENVIRONMENTS):
+            self._add(f"metaworld/{name}", "metaworld", self._mw(name))
+        self._gym_ids = tuple(gym_ids)
+        for gid in self._gym_ids:
+            self._add(f"gym/{gid}", "gym", self._gym(gid))
+        if test_tasks:
+            self._add(
+                "test/unstable",
+                "dmc",
+                lambda size, cam: DmcEnv("cartpole", "balance", 5, "test/unstable"),
+            )
+        self._specs: dict[str, TaskSpec] = {}
+        self._lock = threading.Lock()
+        self._cache_path = _spec_cache_path()
+        self._load_cache()
+
+    @staticmethod
+    def _dmc(domain, task):
+        return lambda size, cam: DmcEnv(domain, task)
+
+    @staticmethod
+    def _mw(name):
+        return lambda size, cam: MetaWorldEnv(name)
+
+    @staticmethod
+    def _gym(gid):
+        return lambda size, cam: GymEnv(gid, size, cam)
+
+    def _add(self, name: str, suite: str, factory) -> None:
+        self._entries[name] = TaskEntry(name, suite, factory)
+
+    def names(self) -> list[str]:
+        return sorted(self._entries)
+
+    def entry(self, name: str) -> TaskEntry:
+        """Returns the task, or raises TaskError(NOT_FOUND) naming close matches."""
+        if name in self._entries:
+            return self._entries[name]
+        if name.startswith("gym/") and len(name) > 4:
+            gid = name[4:]
+            import gymnasium as gym
+
+            if gid in gym.registry:
+                entry = TaskEntry(name, "gym", self._gym(gid))
+                return entry
+            close = difflib.get_close_matches(gid, list(gym.registry), n=3, cutoff=0.6)
+            close = [f"gym/{c}" for c in close]
+        else:
+            close = difflib.get_close_matches(name, self.names(), n=3, cutoff=0.5)
+        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        raise TaskError(
+            "NOT_FOUND",
+            f"task: unknown task {name!r}{hint} (ListTasks lists them: dmc/<domain>_<task>, "
+            "metaworld/<name>-v3, gym/<registered Gymnasium id>)",
+        )
+
+    def spec(self, name: str) -> TaskSpec:
+        with self._lock:
+            if name in self._specs:
+                return self._specs[name]
+        env = self.entry(name).factory(None, "")
+        try:
+            spec = env.spec
+        finally:
+            env.close()
+        with self._lock:
+            self._specs[name] = spec
+            self._save_cache()
+        return spec
+
+    def known_spec(self, name: str) -> TaskSpec | None:
+        """The spec if already known (no env is built)."""
+        with self._lock:
+            return self._specs.get(name)
+
+    def remember(self, spec: TaskSpec) -> None:
+        with self._lock:
+            if spec.name not in self._specs:
+                self._specs[spec.name] = spec
+                self._save_cache()
+
+    def _load_cache(self) -> None:
+        if self._cache_path is None or not self._cache_path.is_file():
+            return
+        try:
+            data = json.loads(self._cache_path.read_text())
+            self._specs = {k: TaskSpec(**v) for k, v in data.items()}
+        except (OSError, ValueError, TypeError):
+            self._specs = {}
+
+    def _save_cache(self) -> None:
+        if self._cache_path is None:
+            return
+        try:
+            self._cache_path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = self._cache_path.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(json.dumps({k: asdict(v) for k, v in self._specs.items()}))
+            os.replace(tmp, self._cache_path)
+        except OSError:
+            pass
+
+
+def _spec_cache_path() -> Path | None:
+    """A per-version cache file of task specs (building 80 envs to list them is slow)."""
+    if os.environ.get("CP3ER_SPEC_CACHE") == "0":
+        return None
+    try:
+        from importlib.metadata import version
+
+        tag = "-".join(version(p) for p in ("dm-control", "metaworld", "gymnasium", "mujoco"))
+    except Exception:
+        return None
+    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+    return cache / "cp3er-env-server" / f"task-specs-{tag}-v1.json"
