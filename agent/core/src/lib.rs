@@ -1,2 +1,88 @@
 //! CP3ER (NeurIPS 2024): a consistency policy for visual RL, regularized by prioritized
 //! proximal experience. One module per concept of the paper.
+//!
+//! - [`config`]: every hyperparameter, presets, ablation switches.
+//! - [`encoder`]: the DrQ-v2 conv encoder. [`augment`]: random shift.
+//! - [`consistency`]: Karras noise levels, boundary scalings, denoiser, sampling, eq. 7.
+//! - [`critic`]: the mixture-of-Gaussians critic, eq. 9.
+//! - [`replay`]: multi-stream n-step replay with PPE sampling, eq. 8.
+//! - [`agent`]: the update (Algorithms 2 and 3). [`dormant`]: section 3.3.
+//! - [`checkpoint`]: exact, atomic, checksummed checkpoints. [`adam`]: Adam with saveable state.
+pub mod adam;
+pub mod agent;
+pub mod augment;
+pub mod checkpoint;
+pub mod config;
+pub mod consistency;
+pub mod critic;
+pub mod dormant;
+pub mod encoder;
+pub mod noise;
+pub mod replay;
+
+pub use agent::{Agent, UpdateMetrics};
+pub use config::{ActorInput, Config, ConsistencyTarget, Proxy};
+pub use replay::{Batch, ObsRef, Replay, Sampler};
+
+use std::path::{Path, PathBuf};
+
+/// What the agent observes. Pixel mode uses the conv encoder; state mode feeds the vector
+/// straight to the same actor and critic. If both are given, the agent uses the pixels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct ObsSpec {
+    /// Stacked pixels (channels, height, width), e.g. (9, 84, 84) for 3 RGB frames.
+    pub pixels: Option<(usize, usize, usize)>,
+    /// Length of a proprioceptive state vector.
+    pub state_dim: Option<usize>,
+}
+
+impl ObsSpec {
+    /// Pixel observations of shape (channels, height, width).
+    pub fn pixels(c: usize, h: usize, w: usize) -> ObsSpec {
+        ObsSpec {
+            pixels: Some((c, h, w)),
+            state_dim: None,
+        }
+    }
+    /// State-vector observations of length `d`.
+    pub fn state(d: usize) -> ObsSpec {
+        ObsSpec {
+            pixels: None,
+            state_dim: Some(d),
+        }
+    }
+}
+
+/// Errors of the agent library.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("unknown preset {0:?} (known: dmc-medium, dmc-hard, metaworld, tiny)")]
+    UnknownPreset(String),
+    #[error("invalid config: {0}")]
+    Config(String),
+    #[error("invalid observation spec: {0}")]
+    ObsSpec(String),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("checkpoint {path}: {msg}")]
+    Checkpoint { path: PathBuf, msg: String },
+    #[error("replay: {0}")]
+    Replay(String),
+    #[error("torch: {0}")]
+    Torch(#[from] tch::TchError),
+}
+
+impl Error {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Error {
+        Error::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+}
+
+/// Result with the library's [`Error`].
+pub type Result<T, E = Error> = std::result::Result<T, E>;

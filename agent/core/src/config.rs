@@ -1,0 +1,307 @@
+//! Every hyperparameter of the paper's table (appendix, "Hyperparameters"), the loop settings, and
+//! the switches for the variants the paper ablates (section 6). Loaded from and saved to TOML.
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+use crate::Error;
+
+/// Proxy distribution `pi_beta` of the consistency loss L_c (eq. 7), the ablation of section 6.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Proxy {
+    /// Replay actions drawn with prioritized proximal experience weights (eq. 8): the method.
+    Ppe,
+    /// Replay actions drawn uniformly from the buffer ("URB" in the ablation).
+    UniformReplay,
+    /// Actions uniform over the action box [-1, 1]^d (the maximum-entropy proxy).
+    UniformAction,
+    /// No regularization, eta = 0 (Consistency-AC).
+    None,
+}
+
+/// What the consistency policy is conditioned on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActorInput {
+    /// DrQ-v2's actor trunk: Linear(repr -> feature_dim) + LayerNorm + Tanh on the encoder output.
+    Trunk,
+    /// The raw encoder output (the authors' release; 39200 inputs to the first policy layer).
+    Raw,
+}
+
+/// The network that gives the stop-gradient target of L_c (eq. 7).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ConsistencyTarget {
+    /// The online policy under no-grad (the authors' release).
+    Online,
+    /// An EMA copy pi_theta-bar soft-updated with `tau` (the paper's eq. 7 and Algorithm 3).
+    Ema,
+}
+
+/// The whole configuration of an agent and its training loop. Defaults are `dmc-medium`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// Name of the preset this config started from (informational).
+    pub name: String,
+
+    // ---- Optimization (paper table) ----
+    /// Adam learning rate for encoder, critic and actor (1e-4; 8e-5 on DMC hard).
+    pub lr: f64,
+    /// Adam beta1 (torch default).
+    pub adam_beta1: f64,
+    /// Adam beta2 (torch default).
+    pub adam_beta2: f64,
+    /// Adam epsilon (torch default).
+    pub adam_eps: f64,
+    /// Mini-batch size.
+    pub batch_size: usize,
+    /// Soft update rate of the target critic (and of the EMA policy when `consistency_target = ema`).
+    pub tau: f64,
+
+    // ---- Networks ----
+    /// Feature dimension of the critic (and actor) trunk (50; 100 on DMC hard).
+    pub feature_dim: usize,
+    /// Hidden width of the critic and policy MLPs.
+    pub hidden_dim: usize,
+    /// Conv channels of the DrQ-v2 encoder.
+    pub encoder_channels: usize,
+    /// Actor input: `trunk` (default, DrQ-v2's actor, which the paper says CP3ER is built on and
+    /// whose MLP is the one the dormant ratio counts) or `raw` (the release).
+    pub actor_input: ActorInput,
+
+    // ---- Mixture-of-Gaussians critic (eq. 9) ----
+    /// Number of Gaussian mixtures K.
+    pub num_mixtures: usize,
+    /// Number of target samples M per transition.
+    pub num_target_samples: usize,
+    /// Initial scale of the mixture standard deviations.
+    pub critic_init_scale: f64,
+
+    // ---- Consistency policy (eq. 1, 7) ----
+    /// Number of noise levels N.
+    pub num_noise_levels: usize,
+    /// Smallest noise level sigma_min (epsilon in the paper).
+    pub sigma_min: f64,
+    /// Largest noise level sigma_max (K in the paper).
+    pub sigma_max: f64,
+    /// Karras schedule exponent rho.
+    pub rho: f64,
+    /// Data standard deviation sigma_data of the boundary scalings.
+    pub sigma_data: f64,
+    /// Width of the sinusoidal time embedding.
+    pub time_embed_dim: usize,
+    /// Weight eta of the consistency loss in the actor loss (eq. 6); ignored when proxy = none.
+    pub eta: f64,
+    /// Proxy distribution of the consistency loss: `ppe` (default, the method), `uniform-replay`,
+    /// `uniform-action`, `none` (Consistency-AC, eta = 0).
+    pub proxy: Proxy,
+    /// Consistency target: `ema` (default, the paper's pi_theta-bar) or `online` (the release).
+    pub consistency_target: ConsistencyTarget,
+
+    // ---- Replay and returns ----
+    /// Replay capacity |B| in transitions.
+    pub replay_capacity: usize,
+    /// n of the n-step return.
+    pub nstep: usize,
+    /// Discount gamma.
+    pub gamma: f64,
+    /// PPE sharpness alpha (eq. 8).
+    pub ppe_alpha: f64,
+
+    // ---- Augmentation ----
+    /// Replicate padding of the random shift, in pixels (shifts are in [-pad, pad]).
+    pub shift_pad: i64,
+
+    // ---- Diagnostics ----
+    /// Dormant threshold tau of section 3.3.
+    pub dormant_tau: f64,
+    /// Compute the policy's dormant ratio every this many updates (0 = never).
+    pub dormant_every: u64,
+
+    // ---- Loop (read by the cp3er binary) ----
+    /// Environment frames collected before the first update.
+    pub seed_frames: u64,
+    /// Environment frames during which actions are uniform in the action box.
+    pub exploration_frames: u64,
+    /// One update every this many agent steps.
+    pub update_every_steps: u64,
+    /// Evaluate every this many environment frames.
+    pub eval_every_frames: u64,
+    /// Episodes per evaluation.
+    pub eval_episodes: u64,
+    /// Write a checkpoint every this many environment frames.
+    pub checkpoint_every_frames: u64,
+    /// Environment steps per agent step (rewards summed, discounts multiplied).
+    pub action_repeat: u64,
+    /// Number of stacked RGB frames of an observation.
+    pub frame_stack: usize,
+    /// Training budget in environment frames.
+    pub num_train_frames: u64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            name: "dmc-medium".into(),
+            lr: 1e-4,
+            adam_beta1: 0.9,
+            adam_beta2: 0.999,
+            adam_eps: 1e-8,
+            batch_size: 256,
+            tau: 0.01,
+            feature_dim: 50,
+            hidden_dim: 1024,
+            encoder_channels: 32,
+            actor_input: ActorInput::Trunk,
+            num_mixtures: 3,
+            num_target_samples: 20,
+            critic_init_scale: 1e-3,
+            num_noise_levels: 40,
+            sigma_min: 0.002,
+            sigma_max: 80.0,
+            rho: 7.0,
+            sigma_data: 0.5,
+            time_embed_dim: 16,
+            eta: 0.05,
+            proxy: Proxy::Ppe,
+            consistency_target: ConsistencyTarget::Ema,
+            replay_capacity: 1_000_000,
+            nstep: 3,
+            gamma: 0.99,
+            ppe_alpha: 2.0,
+            shift_pad: 4,
+            dormant_tau: 0.025,
+            dormant_every: 1000,
+            seed_frames: 4000,
+            exploration_frames: 10_000,
+            update_every_steps: 2,
+            eval_every_frames: 10_000,
+            eval_episodes: 10,
+            checkpoint_every_frames: 100_000,
+            action_repeat: 2,
+            frame_stack: 3,
+            num_train_frames: 2_000_000,
+        }
+    }
+}
+
+impl Config {
+    /// Names accepted by [`Config::preset`].
+    pub const PRESETS: [&'static str; 4] = ["dmc-medium", "dmc-hard", "metaworld", "tiny"];
+
+    /// A named preset: `dmc-medium`, `dmc-hard`, `metaworld` (the paper's table), or `tiny`
+    /// (small nets and buffer, for tests and smoke runs).
+    pub fn preset(name: &str) -> Result<Config, Error> {
+        let base = Config::default();
+        let c = match name {
+            "dmc-medium" => base,
+            "dmc-hard" => Config {
+                name: name.into(),
+                lr: 8e-5,
+                feature_dim: 100,
+                num_train_frames: 5_000_000,
+                ..base
+            },
+            "metaworld" => Config {
+                name: name.into(),
+                num_train_frames: 2_000_000,
+                ..base
+            },
+            "tiny" => Config {
+                name: name.into(),
+                batch_size: 8,
+                feature_dim: 8,
+                hidden_dim: 32,
+                encoder_channels: 4,
+                replay_capacity: 10_000,
+                seed_frames: 200,
+                exploration_frames: 400,
+                eval_every_frames: 1000,
+                eval_episodes: 1,
+                checkpoint_every_frames: 1000,
+                num_train_frames: 2000,
+                ..base
+            },
+            other => return Err(Error::UnknownPreset(other.into())),
+        };
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// Reads a TOML config; missing fields take the `dmc-medium` defaults.
+    pub fn from_file(path: impl AsRef<Path>) -> Result<Config, Error> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Config::from_toml(&text)
+    }
+
+    /// Parses a TOML config; missing fields take the `dmc-medium` defaults.
+    pub fn from_toml(text: &str) -> Result<Config, Error> {
+        let c: Config = toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// The config as TOML text.
+    pub fn to_toml(&self) -> String {
+        // Serializing plain fields and unit enums cannot fail.
+        toml::to_string(self).unwrap_or_default()
+    }
+
+    /// Writes the config as TOML.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<(), Error> {
+        let path = path.as_ref();
+        std::fs::write(path, self.to_toml()).map_err(|e| Error::io(path, e))
+    }
+
+    /// The effective weight of L_c in eq. 6: `eta`, or 0 for Consistency-AC.
+    pub fn effective_eta(&self) -> f64 {
+        if self.proxy == Proxy::None {
+            0.0
+        } else {
+            self.eta
+        }
+    }
+
+    /// The replay sampler this config trains with: PPE for `proxy = ppe`, else uniform.
+    pub fn sampler(&self) -> crate::replay::Sampler {
+        match self.proxy {
+            Proxy::Ppe => crate::replay::Sampler::Ppe {
+                alpha: self.ppe_alpha,
+            },
+            _ => crate::replay::Sampler::Uniform,
+        }
+    }
+
+    /// Checks ranges that would otherwise fail deep inside the update.
+    pub fn validate(&self) -> Result<(), Error> {
+        let bad = |m: &str| Err(Error::Config(m.into()));
+        if self.batch_size == 0 {
+            return bad("batch_size must be > 0");
+        }
+        if self.num_noise_levels < 2 {
+            return bad("num_noise_levels must be >= 2");
+        }
+        if !(self.sigma_min > 0.0 && self.sigma_max > self.sigma_min) {
+            return bad("need 0 < sigma_min < sigma_max");
+        }
+        if self.num_mixtures == 0 || self.num_target_samples == 0 {
+            return bad("num_mixtures and num_target_samples must be > 0");
+        }
+        if self.nstep == 0 || self.frame_stack == 0 || self.replay_capacity == 0 {
+            return bad("nstep, frame_stack and replay_capacity must be > 0");
+        }
+        if self.time_embed_dim < 4 || self.time_embed_dim % 2 != 0 {
+            return bad("time_embed_dim must be even and >= 4");
+        }
+        if !(0.0..=1.0).contains(&self.tau) || !(0.0..=1.0).contains(&self.gamma) {
+            return bad("tau and gamma must be in [0, 1]");
+        }
+        if self.shift_pad < 0 {
+            return bad("shift_pad must be >= 0");
+        }
+        Ok(())
+    }
+}

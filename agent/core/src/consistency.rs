@@ -1,0 +1,221 @@
+//! The consistency policy (eq. 1; Song et al. 2023, Karras et al. 2022): noise levels, boundary
+//! scalings, the denoiser D, one-step sampling, and the consistency loss L_c (eq. 7).
+use tch::{nn, Tensor};
+
+use crate::config::{ActorInput, Config};
+
+/// Karras noise levels s_k = (smax^(1/rho) + k/(N-1) (smin^(1/rho) - smax^(1/rho)))^rho,
+/// k = 0..N-1: s_0 = sigma_max down to s_{N-1} = sigma_min.
+pub fn karras_sigmas(n: usize, sigma_min: f64, sigma_max: f64, rho: f64) -> Vec<f64> {
+    let (a, b) = (sigma_max.powf(1.0 / rho), sigma_min.powf(1.0 / rho));
+    (0..n)
+        .map(|k| (a + k as f64 / (n - 1) as f64 * (b - a)).powf(rho))
+        .collect()
+}
+
+/// Boundary scaling c_skip(s) = sd^2 / ((s - smin)^2 + sd^2); c_skip(smin) = 1.
+pub fn c_skip(s: f64, sigma_min: f64, sd: f64) -> f64 {
+    sd * sd / ((s - sigma_min).powi(2) + sd * sd)
+}
+
+/// Boundary scaling c_out(s) = (s - smin) sd / sqrt(s^2 + sd^2); c_out(smin) = 0.
+pub fn c_out(s: f64, sigma_min: f64, sd: f64) -> f64 {
+    (s - sigma_min) * sd / (s * s + sd * sd).sqrt()
+}
+
+/// Input scaling c_in(s) = 1 / sqrt(s^2 + sd^2).
+pub fn c_in(s: f64, sd: f64) -> f64 {
+    1.0 / (s * s + sd * sd).sqrt()
+}
+
+/// The "karras" loss weight w(s) = 1/s^2 + 1/sd^2 of eq. 7.
+pub fn loss_weight(s: f64, sd: f64) -> f64 {
+    1.0 / (s * s) + 1.0 / (sd * sd)
+}
+
+/// The network's time input t(s) = 250 ln(s + 1e-44).
+pub fn time_of(s: f64) -> f64 {
+    250.0 * (s + 1e-44).ln()
+}
+
+/// A Linear layer with DrQ-v2's init.
+pub(crate) fn ortho_linear(p: nn::Path, i: i64, o: i64) -> nn::Linear {
+    // DrQ-v2's weight_init: orthogonal weights, zero biases.
+    let c = nn::LinearConfig {
+        ws_init: nn::Init::Orthogonal { gain: 1.0 },
+        bs_init: Some(nn::Init::Const(0.0)),
+        bias: true,
+    };
+    nn::linear(p, i, o, c)
+}
+
+/// The noise schedule and scalings, with per-sample tensors built from noise-level values.
+#[derive(Clone, Debug)]
+pub struct Schedule {
+    /// s_0 = sigma_max ... s_{N-1} = sigma_min.
+    pub sigmas: Vec<f64>,
+    pub sigma_min: f64,
+    pub sigma_max: f64,
+    pub sigma_data: f64,
+}
+
+impl Schedule {
+    pub fn new(cfg: &Config) -> Schedule {
+        Schedule {
+            sigmas: karras_sigmas(cfg.num_noise_levels, cfg.sigma_min, cfg.sigma_max, cfg.rho),
+            sigma_min: cfg.sigma_min,
+            sigma_max: cfg.sigma_max,
+            sigma_data: cfg.sigma_data,
+        }
+    }
+}
+
+/// The consistency policy pi_theta: optional DrQ-v2 trunk, time MLP, and the MLP F.
+#[derive(Debug)]
+pub struct ConsistencyPolicy {
+    trunk: Option<(nn::Linear, nn::LayerNorm)>,
+    time1: nn::Linear,
+    time2: nn::Linear,
+    hidden: Vec<nn::Linear>,
+    out: nn::Linear,
+    time_dim: i64,
+    sigma_min: f64,
+    sigma_max: f64,
+    sigma_data: f64,
+}
+
+impl ConsistencyPolicy {
+    /// A policy on an encoder output (or state) of `repr_dim` for `action_dim` actions.
+    pub fn new(p: &nn::Path, cfg: &Config, repr_dim: i64, action_dim: i64) -> ConsistencyPolicy {
+        let hid = cfg.hidden_dim as i64;
+        let td = cfg.time_embed_dim as i64;
+        let (trunk, cond_dim) = match cfg.actor_input {
+            ActorInput::Trunk => {
+                let f = cfg.feature_dim as i64;
+                let lin = ortho_linear(p / "trunk", repr_dim, f);
+                let ln = nn::layer_norm(p / "trunk_ln", vec![f], Default::default());
+                (Some((lin, ln)), f)
+            }
+            ActorInput::Raw => (None, repr_dim),
+        };
+        let time1 = ortho_linear(p / "time1", td, 2 * td);
+        let time2 = ortho_linear(p / "time2", 2 * td, td);
+        let mut hidden = Vec::new();
+        let mut inp = action_dim + td + cond_dim;
+        for i in 0..3 {
+            hidden.push(ortho_linear(p / format!("hidden{i}"), inp, hid));
+            inp = hid;
+        }
+        let out = ortho_linear(p / "out", hid, action_dim);
+        ConsistencyPolicy {
+            trunk,
+            time1,
+            time2,
+            hidden,
+            out,
+            time_dim: td,
+            sigma_min: cfg.sigma_min,
+            sigma_max: cfg.sigma_max,
+            sigma_data: cfg.sigma_data,
+        }
+    }
+
+    /// The state h the policy is conditioned on: trunk(h) = tanh(LN(W h)) or h itself.
+    pub fn condition(&self, h: &Tensor) -> Tensor {
+        match &self.trunk {
+            Some((lin, ln)) => h.apply(lin).apply(ln).tanh(),
+            None => h.shallow_clone(),
+        }
+    }
+
+    /// Sinusoidal embedding of t [B, 1]: [sin(t f_j), cos(t f_j)], f_j = 10000^(-j/(half-1)).
+    fn time_embedding(&self, t: &Tensor) -> Tensor {
+        let half = self.time_dim / 2;
+        let scale = (10000f64).ln() / (half - 1) as f64;
+        let freqs = (Tensor::arange(half, (t.kind(), t.device())) * (-scale)).exp();
+        let arg = t * freqs.view([1, half]);
+        Tensor::cat(&[arg.sin(), arg.cos()], 1)
+    }
+
+    /// D(x, s | cond) = clamp(c_out F(c_in x, t(s), cond) + c_skip x, -1, 1), with `sigma` [B, 1].
+    /// Also returns the activations of the three hidden layers (for the dormant ratio).
+    pub fn denoise_with_hidden(
+        &self,
+        cond: &Tensor,
+        x: &Tensor,
+        sigma: &Tensor,
+    ) -> (Tensor, Vec<Tensor>) {
+        let sd2 = self.sigma_data * self.sigma_data;
+        let s_rel = sigma - self.sigma_min;
+        let c_skip = (s_rel.square() + sd2).reciprocal() * sd2;
+        let c_out = &s_rel * self.sigma_data * (sigma.square() + sd2).rsqrt();
+        let c_in = (sigma.square() + sd2).rsqrt();
+        let t = (sigma + 1e-44).log() * 250.0;
+        let temb = self
+            .time_embedding(&t)
+            .apply(&self.time1)
+            .mish()
+            .apply(&self.time2);
+        let mut y = Tensor::cat(&[x * &c_in, temb, cond.shallow_clone()], 1);
+        let mut acts = Vec::with_capacity(self.hidden.len());
+        for l in &self.hidden {
+            y = y.apply(l).mish();
+            acts.push(y.shallow_clone());
+        }
+        let f = y.apply(&self.out);
+        ((c_out * f + c_skip * x).clamp(-1.0, 1.0), acts)
+    }
+
+    /// The denoiser D(x, s | cond) with `sigma` [B, 1].
+    pub fn denoise(&self, cond: &Tensor, x: &Tensor, sigma: &Tensor) -> Tensor {
+        self.denoise_with_hidden(cond, x, sigma).0
+    }
+
+    /// One-step sampling: x_T = sigma_max z, action = D(x_T, sigma_max | cond). `z` ~ N(0, I).
+    pub fn sample_with_hidden(&self, cond: &Tensor, z: &Tensor) -> (Tensor, Vec<Tensor>) {
+        let b = z.size()[0];
+        let sigma = Tensor::full([b, 1], self.sigma_max, (z.kind(), z.device()));
+        self.denoise_with_hidden(cond, &(z * self.sigma_max), &sigma)
+    }
+
+    /// One-step sampling (see [`ConsistencyPolicy::sample_with_hidden`]).
+    pub fn sample(&self, cond: &Tensor, z: &Tensor) -> Tensor {
+        self.sample_with_hidden(cond, z).0
+    }
+}
+
+/// The consistency loss L_c of eq. 7 for proxy actions `a` [B, A], levels `k` [B] (i64 in
+/// 0..N-2) and noise `z` [B, A]: x_k = a + s_k z, x_{k+1} by one Euler step of the PF-ODE,
+/// L_c = mean_b w(s_k) mean_a (D_theta(x_k, s_k) - sg(D_target(x_{k+1}, s_{k+1})))^2.
+/// `cond` is the online conditioning; `target` and `target_cond` give the stop-gradient target.
+pub fn consistency_loss(
+    policy: &ConsistencyPolicy,
+    cond: &Tensor,
+    target: &ConsistencyPolicy,
+    target_cond: &Tensor,
+    sched: &Schedule,
+    a: &Tensor,
+    k: &[i64],
+    z: &Tensor,
+) -> Tensor {
+    let (kind, dev) = (a.kind(), a.device());
+    let b = k.len() as i64;
+    let col = |v: Vec<f64>| {
+        Tensor::from_slice(&v)
+            .view([b, 1])
+            .to_kind(kind)
+            .to_device(dev)
+    };
+    let s_k = col(k.iter().map(|&i| sched.sigmas[i as usize]).collect());
+    let s_k1 = col(k.iter().map(|&i| sched.sigmas[i as usize + 1]).collect());
+    let w = col(k
+        .iter()
+        .map(|&i| loss_weight(sched.sigmas[i as usize], sched.sigma_data))
+        .collect());
+    let x_k = a + &s_k * z;
+    let x_k1 = &x_k + (&x_k - a) / &s_k * (&s_k1 - &s_k);
+    let d_target = tch::no_grad(|| target.denoise(target_cond, &x_k1, &s_k1));
+    let d = policy.denoise(cond, &x_k, &s_k);
+    let per_sample = (d - d_target).square().mean_dim(1, true, kind);
+    (w * per_sample).mean(kind)
+}

@@ -1,0 +1,111 @@
+//! The mixture-of-Gaussians critic Z_phi(s, a) and its loss, eq. 9 (one network, no twin Q).
+use tch::{nn, Kind, Tensor};
+
+use crate::config::Config;
+use crate::consistency::ortho_linear;
+
+/// A batch of K-component Gaussian mixtures over the value: each of shape [B, K].
+#[derive(Debug)]
+pub struct Mog {
+    /// Component means mu_k.
+    pub mu: Tensor,
+    /// Component standard deviations sigma_k.
+    pub sigma: Tensor,
+    /// Mixture log-weights log softmax(logits)_k.
+    pub log_w: Tensor,
+}
+
+impl Mog {
+    /// The Q value: the mixture mean sum_k w_k mu_k, [B, 1].
+    pub fn mean(&self) -> Tensor {
+        (self.log_w.exp() * &self.mu).sum_dim_intlist(1, true, self.mu.kind())
+    }
+
+    /// log p(y) = logsumexp_k (log w_k + log N(y; mu_k, sigma_k)) for `y` [B, M], giving [B, M].
+    pub fn log_prob(&self, y: &Tensor) -> Tensor {
+        let y = y.unsqueeze(2);
+        let mu = self.mu.unsqueeze(1);
+        let sigma = self.sigma.unsqueeze(1);
+        let log_n = ((y - mu) / &sigma).square() * (-0.5)
+            - sigma.log()
+            - 0.5 * (2.0 * std::f64::consts::PI).ln();
+        (log_n + self.log_w.unsqueeze(1)).logsumexp([2], false)
+    }
+
+    /// Draws M samples per mixture by inverse CDF: component = #{k : cdf_k < u}, value
+    /// mu_c + sigma_c eps. `u` [B, M] uniform in [0, 1), `eps` [B, M] standard normal.
+    pub fn sample(&self, u: &Tensor, eps: &Tensor) -> Tensor {
+        let k = self.mu.size()[1];
+        let cdf = self.log_w.exp().cumsum(1, self.mu.kind());
+        let comp =
+            cdf.unsqueeze(1)
+                .lt_tensor(&u.unsqueeze(2))
+                .sum_dim_intlist(2, false, Kind::Int64);
+        let comp = comp.clamp_max(k - 1);
+        self.mu.gather(1, &comp, false) + self.sigma.gather(1, &comp, false) * eps
+    }
+}
+
+/// The critic: trunk Linear + LayerNorm, then two Linear + LayerNorm + ReLU on [feature, action],
+/// then heads for means, scales and logits.
+#[derive(Debug)]
+pub struct MogCritic {
+    trunk: nn::Linear,
+    trunk_ln: nn::LayerNorm,
+    l1: nn::Linear,
+    ln1: nn::LayerNorm,
+    l2: nn::Linear,
+    ln2: nn::LayerNorm,
+    mu: nn::Linear,
+    scale: nn::Linear,
+    logits: nn::Linear,
+    init_scale: f64,
+}
+
+impl MogCritic {
+    pub fn new(p: &nn::Path, cfg: &Config, repr_dim: i64, action_dim: i64) -> MogCritic {
+        let f = cfg.feature_dim as i64;
+        let h = cfg.hidden_dim as i64;
+        let k = cfg.num_mixtures as i64;
+        let ln = |name: &str, d: i64| nn::layer_norm(p / name, vec![d], Default::default());
+        MogCritic {
+            trunk: ortho_linear(p / "trunk", repr_dim, f),
+            trunk_ln: ln("trunk_ln", f),
+            l1: ortho_linear(p / "l1", f + action_dim, h),
+            ln1: ln("ln1", h),
+            l2: ortho_linear(p / "l2", h, h),
+            ln2: ln("ln2", h),
+            mu: ortho_linear(p / "mu", h, k),
+            scale: ortho_linear(p / "scale", h, k),
+            logits: ortho_linear(p / "logits", h, k),
+            init_scale: cfg.critic_init_scale,
+        }
+    }
+
+    /// Z_phi(h, a): sigma_k = init_scale * softplus(s_k) / softplus(0) + 1e-4.
+    pub fn forward(&self, h: &Tensor, a: &Tensor) -> Mog {
+        let f = h.apply(&self.trunk).apply(&self.trunk_ln);
+        let x = Tensor::cat(&[f, a.shallow_clone()], 1);
+        let x = x.apply(&self.l1).apply(&self.ln1).relu();
+        let x = x.apply(&self.l2).apply(&self.ln2).relu();
+        let softplus0 = std::f64::consts::LN_2;
+        let sigma = x.apply(&self.scale).softplus() * (self.init_scale / softplus0) + 1e-4;
+        Mog {
+            mu: x.apply(&self.mu),
+            sigma,
+            log_w: x.apply(&self.logits).log_softmax(1, x.kind()),
+        }
+    }
+}
+
+/// The critic loss of eq. 9: -mean_{b,i} log Z_online(y_i | h, a), y_i = r + discount z'_i.
+/// `reward`, `discount` [B, 1]; `target_samples` z' [B, M] (no gradient).
+pub fn critic_loss(
+    online: &Mog,
+    reward: &Tensor,
+    discount: &Tensor,
+    target_samples: &Tensor,
+) -> Tensor {
+    let y = (reward + discount * target_samples).detach();
+    -online.log_prob(&y).mean(y.kind())
+}
