@@ -26,6 +26,8 @@ DEFAULT_TIMEOUT_S = 60.0
 DEFAULT_MAX_MESSAGE_BYTES = 512 * 1024 * 1024
 #: Environment variable read when no address is given.
 ADDRESS_ENV_VAR = "CP3ER_ENV_ADDRESS"
+#: Environment variable read when no token is given (the server's ``CP3ER_ENV_TOKEN``).
+TOKEN_ENV_VAR = "CP3ER_ENV_TOKEN"
 
 _OBSERVATION_KINDS = {
     "pixels": pb.OBSERVATION_KIND_PIXELS,
@@ -89,6 +91,10 @@ class EnvClient:
     Every call has a deadline (``timeout`` seconds, :data:`DEFAULT_TIMEOUT_S` by default) and
     fails with a :class:`~cp3er_client.errors.RemoteError` subclass carrying the server's
     status code and message.
+
+    ``token`` (default ``$CP3ER_ENV_TOKEN``) is sent as ``authorization: Bearer <token>`` on
+    every call. ``tls=True`` (implied by ``root_certificates``, PEM bytes or a file path) uses
+    a TLS channel.
     """
 
     def __init__(
@@ -97,18 +103,28 @@ class EnvClient:
         *,
         timeout: float = DEFAULT_TIMEOUT_S,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        token: str | None = None,
+        tls: bool = False,
+        root_certificates: bytes | str | os.PathLike[str] | None = None,
     ) -> None:
         if not timeout > 0:
             raise ValueError(f"timeout must be positive, got {timeout}")
         self.address = resolve_address(address)
         self.timeout = float(timeout)
-        self._channel = grpc.insecure_channel(
-            self.address,
-            options=[
-                ("grpc.max_send_message_length", max_message_bytes),
-                ("grpc.max_receive_message_length", max_message_bytes),
-            ],
-        )
+        token = token if token is not None else os.environ.get(TOKEN_ENV_VAR, "")
+        self._metadata = (("authorization", f"Bearer {token}"),) if token else None
+        options = [
+            ("grpc.max_send_message_length", max_message_bytes),
+            ("grpc.max_receive_message_length", max_message_bytes),
+        ]
+        if tls or root_certificates is not None:
+            if root_certificates is not None and not isinstance(root_certificates, bytes):
+                with open(root_certificates, "rb") as f:
+                    root_certificates = f.read()
+            credentials = grpc.ssl_channel_credentials(root_certificates=root_certificates)
+            self._channel = grpc.secure_channel(self.address, credentials, options=options)
+        else:
+            self._channel = grpc.insecure_channel(self.address, options=options)
         self._stub = pb_grpc.EnvServiceStub(self._channel)
         self.closed = False
 
@@ -117,7 +133,9 @@ class EnvClient:
         if self.closed:
             raise RuntimeError(f"{method}: the client for {self.address} is closed")
         try:
-            return getattr(self._stub, method)(request, timeout=timeout or self.timeout)
+            return getattr(self._stub, method)(
+                request, timeout=timeout or self.timeout, metadata=self._metadata
+            )
         except grpc.RpcError as e:
             raise from_rpc_error(e, method) from None
 

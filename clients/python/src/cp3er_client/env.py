@@ -76,6 +76,7 @@ class RemoteEnv(gym.Env[Any, np.ndarray]):
             (default: the server draws one).
         timeout: seconds each call may take.
         render_fps: ``metadata["render_fps"]``.
+        token, tls, root_certificates: for a server with a token and TLS (see ``EnvClient``).
 
     Episodes end by the server's rules (its time limit is ``max_episode_steps`` agent steps). The
     server resets an env as its episode ends; a following ``reset()`` without a seed returns that
@@ -100,6 +101,9 @@ class RemoteEnv(gym.Env[Any, np.ndarray]):
         seed: int | None = None,
         timeout: float = DEFAULT_TIMEOUT_S,
         render_fps: float | None = None,
+        token: str | None = None,
+        tls: bool = False,
+        root_certificates: bytes | str | None = None,
     ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
@@ -108,7 +112,9 @@ class RemoteEnv(gym.Env[Any, np.ndarray]):
         self.render_mode = render_mode
         self.metadata = {**type(self).metadata, "render_fps": render_fps or DEFAULT_RENDER_FPS}
         self._names = observation_names(observations)
-        self._client = EnvClient(address, timeout=timeout)
+        self._client = EnvClient(
+            address, timeout=timeout, token=token, tls=tls, root_certificates=root_certificates
+        )
         try:
             self.session: Session = self._client.open_session(
                 task,

@@ -50,6 +50,9 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
         seed: int | None = None,
         timeout: float = DEFAULT_TIMEOUT_S,
         render_fps: float | None = None,
+        token: str | None = None,
+        tls: bool = False,
+        root_certificates: bytes | str | None = None,
     ) -> None:
         if not task:
             raise ValueError("RemoteVectorEnv needs a task, e.g. task='dmc/cheetah_run'")
@@ -58,7 +61,9 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
         self.render_mode = render_mode
         self.metadata = {**type(self).metadata, "render_fps": render_fps or DEFAULT_RENDER_FPS}
         self._names = observation_names(observations)
-        self._client = EnvClient(address, timeout=timeout)
+        self._client = EnvClient(
+            address, timeout=timeout, token=token, tls=tls, root_certificates=root_certificates
+        )
         try:
             self.session: Session = self._client.open_session(
                 task,
@@ -163,6 +168,12 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
         if any(obs is None for obs in self._last):
             return None
         return tuple(latest_frame(obs) for obs in self._last)  # type: ignore[misc]
+
+    def __enter__(self) -> RemoteVectorEnv:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def close_extras(self, **kwargs: Any) -> None:
         session = getattr(self, "session", None)
