@@ -1,0 +1,132 @@
+'use strict';
+// The Node client against a real server: tasks, one episode, pixels, errors and the CLI.
+
+const { after, before, describe, test } = require('node:test');
+const assert = require('node:assert/strict');
+const { execFile } = require('node:child_process');
+const path = require('node:path');
+const { promisify } = require('node:util');
+
+const { EnvClient, RemoteError, randomAction, runEpisode } = require('../src/index.js');
+const { startServer } = require('./server.js');
+
+const CLI = path.join(__dirname, '..', 'bin', 'cp3er-env.js');
+const FAST = { observations: 'OBSERVATION_KIND_STATE', action_repeat: 8 }; // 125 agent steps
+
+describe('cp3er env client', () => {
+  let server;
+  let client;
+
+  before(async () => {
+    server = await startServer();
+    client = new EnvClient(server.address, { timeoutMs: 60_000 });
+  });
+
+  after(async () => {
+    if (client) client.close();
+    if (server) await server.stop();
+  });
+
+  test('lists tasks with their specs', async () => {
+    const tasks = await client.listTasks('dmc/cheetah');
+    assert.deepEqual(tasks.map((t) => t.name), ['dmc/cheetah_run']);
+    const [task] = tasks;
+    assert.equal(task.suite, 'dmc');
+    assert.equal(task.max_episode_env_steps, 1000);
+    assert.deepEqual(task.action.shape.map(Number), [6]);
+    assert.equal(task.action.dtype, 'DTYPE_FLOAT32');
+    assert.deepEqual(await client.listTasks('nope/'), []);
+  });
+
+  test('runs one episode with random actions to the time limit', async () => {
+    const result = await runEpisode(client, 'dmc/cheetah_run', { ...FAST, seed: 3 });
+    assert.equal(result.task, 'dmc/cheetah_run');
+    assert.equal(result.steps, 125);
+    assert.equal(result.truncated, true);
+    assert.equal(result.terminated, false);
+    assert.equal(result.truncationReason, 'time_limit');
+    assert.ok(Number.isFinite(result.return) && result.return >= 0 && result.return <= 1000);
+    // Same seed, same (seeded) random actions: the same return.
+    const again = await runEpisode(client, 'dmc/cheetah_run', { ...FAST, seed: 3 });
+    assert.equal(again.return, result.return);
+    const other = await runEpisode(client, 'dmc/cheetah_run', { ...FAST, seed: 4 });
+    assert.notEqual(other.return, result.return);
+  });
+
+  test('a Meta-World episode reports success', async () => {
+    const session = await client.openSession('metaworld/reach-v3', {
+      observations: 'OBSERVATION_KIND_STATE', seed: 0,
+    });
+    try {
+      await client.reset(session.session_id);
+      const [ts] = await client.step(session.session_id, randomAction(session.action_spec));
+      assert.ok(ts.info.success === 0 || ts.info.success === 1, JSON.stringify(ts.info));
+    } finally {
+      await client.closeSession(session.session_id);
+    }
+  });
+
+  test('pixels are [3 * frame_stack, H, W] uint8 bytes', async () => {
+    const session = await client.openSession('dmc/cheetah_run', { image_size: 16, frame_stack: 2, seed: 1 });
+    try {
+      assert.deepEqual(session.observation_specs.map((s) => s.name), ['pixels']);
+      assert.deepEqual(session.observation_specs[0].shape.map(Number), [6, 16, 16]);
+      const [first] = await client.reset(session.session_id);
+      assert.equal(first.step_type, 'STEP_TYPE_FIRST');
+      assert.ok(Buffer.isBuffer(first.observation.pixels));
+      assert.equal(first.observation.pixels.length, 6 * 16 * 16);
+      const [ts] = await client.step(session.session_id, new Array(6).fill(0));
+      assert.equal(ts.step_type, 'STEP_TYPE_MID');
+      assert.equal(ts.episode_step, 1);
+    } finally {
+      await client.closeSession(session.session_id);
+    }
+  });
+
+  test('server errors carry the status code and message', async () => {
+    await assert.rejects(client.openSession('dmc/cheetah_rn'), (error) => {
+      assert.ok(error instanceof RemoteError);
+      assert.equal(error.codeName, 'NOT_FOUND');
+      assert.equal(error.code, 5);
+      assert.match(error.details, /dmc\/cheetah_run/);
+      return true;
+    });
+    const session = await client.openSession('dmc/cheetah_run', FAST);
+    try {
+      await assert.rejects(client.step(session.session_id, new Array(6).fill(0)), { codeName: 'FAILED_PRECONDITION' });
+      await client.reset(session.session_id);
+      await assert.rejects(client.step(session.session_id, new Array(6).fill(2)), (error) => {
+        assert.equal(error.codeName, 'INVALID_ARGUMENT');
+        assert.match(error.details, /2/);
+        return true;
+      });
+    } finally {
+      await client.closeSession(session.session_id);
+    }
+    await assert.rejects(client.closeSession(session.session_id), { codeName: 'NOT_FOUND' });
+  });
+
+  test('calls have a deadline', async () => {
+    const hasty = new EnvClient(server.address, { timeoutMs: 0 });
+    try {
+      await assert.rejects(hasty.listTasks(), { codeName: 'DEADLINE_EXCEEDED' });
+    } finally {
+      hasty.close();
+    }
+  });
+
+  test('the CLI lists tasks and prints an episode return', async () => {
+    const run = promisify(execFile);
+    const tasks = await run(process.execPath, [CLI, 'tasks', 'dmc/cheetah', '--address', server.address]);
+    assert.match(tasks.stdout, /^dmc\/cheetah_run\taction_dim=6\tmax_episode_env_steps=1000\n$/);
+    const episode = await run(process.execPath, [
+      CLI, 'episode', 'dmc/cheetah_run', '--address', server.address,
+      '--observations', 'state', '--action-repeat', '8', '--seed', '1',
+    ]);
+    assert.match(episode.stdout, /^dmc\/cheetah_run: return \d+\.\d{3} over 125 steps \(truncated: time_limit\)\n$/);
+    await assert.rejects(
+      run(process.execPath, [CLI, 'episode', 'dmc/nope', '--address', server.address]),
+      (error) => { assert.equal(error.code, 1); assert.match(error.stderr, /NOT_FOUND/); return true; },
+    );
+  });
+});
