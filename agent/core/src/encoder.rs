@@ -2,14 +2,18 @@
 //! each, flattened. Its output size is computed from the observation shape.
 use tch::{nn, Tensor};
 
-/// Orthogonal init with ReLU gain for convs and zero biases, as DrQ-v2's `weight_init`.
-pub(crate) fn conv_config(stride: i64) -> nn::ConvConfig {
-    nn::ConvConfig {
+/// A 3x3 conv with DrQ-v2's `weight_init`: orthogonal weights with ReLU gain, zero biases.
+/// (tch's `Init::Orthogonal` as a creation init returns the flattened matrix, so the weight is
+/// re-initialized in place, which keeps its 4-d shape.)
+fn conv3x3(p: nn::Path, i: i64, o: i64, stride: i64) -> nn::Conv2D {
+    let cfg = nn::ConvConfig {
         stride,
-        ws_init: nn::Init::Orthogonal { gain: 2f64.sqrt() },
         bs_init: nn::Init::Const(0.0),
         ..Default::default()
-    }
+    };
+    let mut c = nn::conv2d(p, i, o, 3, cfg);
+    nn::Init::Orthogonal { gain: 2f64.sqrt() }.set(&mut c.ws);
+    c
 }
 
 /// The conv encoder f_xi of the paper.
@@ -29,10 +33,10 @@ impl Encoder {
     /// An encoder for `in_channels` x `height` x `width` inputs with `channels` filters per conv.
     pub fn new(p: &nn::Path, in_channels: i64, height: i64, width: i64, channels: i64) -> Encoder {
         let convs = vec![
-            nn::conv2d(p / "conv0", in_channels, channels, 3, conv_config(2)),
-            nn::conv2d(p / "conv1", channels, channels, 3, conv_config(1)),
-            nn::conv2d(p / "conv2", channels, channels, 3, conv_config(1)),
-            nn::conv2d(p / "conv3", channels, channels, 3, conv_config(1)),
+            conv3x3(p / "conv0", in_channels, channels, 2),
+            conv3x3(p / "conv1", channels, channels, 1),
+            conv3x3(p / "conv2", channels, channels, 1),
+            conv3x3(p / "conv3", channels, channels, 1),
         ];
         let repr_dim = channels * output_side(height) * output_side(width);
         Encoder { convs, repr_dim }
