@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import _compat  # noqa: F401  (NumPy aliases the simulators need)
 from .render import MjRenderer, ThreadGLContext, resolve_camera
 
 log = logging.getLogger(__name__)
@@ -128,7 +129,10 @@ class DmcEnv(EnvAdapter):
             action_low=np.broadcast_to(aspec.minimum, aspec.shape).astype(float).tolist(),
             action_high=np.broadcast_to(aspec.maximum, aspec.shape).astype(float).tolist(),
             state_dim=state_dim,
-            max_episode_env_steps=round(self._env._step_limit),
+            # 0: no limit (the lqr tasks run until their terminal state).
+            max_episode_env_steps=(
+                round(self._env._step_limit) if np.isfinite(self._env._step_limit) else 0
+            ),
             default_camera="2" if domain == "quadruped" else "0",
             info_keys=[],
         )
@@ -401,7 +405,8 @@ class Registry:
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
         self._entries: dict[str, TaskEntry] = {}
-        for domain, task in suite.BENCHMARKING:
+        # The whole suite: the benchmarking set plus the "extra" tasks (dog, quadruped, ...).
+        for domain, task in suite.ALL_TASKS:
             self._add(f"dmc/{domain}_{task}", "dmc", self._dmc(domain, task))
         for name in sorted(ALL_V3_ENVIRONMENTS):
             self._add(f"metaworld/{name}", "metaworld", self._mw(name))
