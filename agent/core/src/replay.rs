@@ -62,8 +62,11 @@ struct Stream {
     stack: VecDeque<u64>,
     /// The last transition of the running episode.
     last: u64,
-    /// Transitions of the running episode whose n-step window is not yet complete.
-    pending: VecDeque<u64>,
+    /// Transitions of the running episode whose n-step window is not yet complete, as
+    /// (sequence number, step index in the episode).
+    pending: VecDeque<(u64, u64)>,
+    /// Transitions pushed in the running episode.
+    steps: u64,
 }
 
 /// Multi-stream n-step replay. See the module doc.
@@ -261,6 +264,7 @@ impl Replay {
             stack,
             last: NONE,
             pending: VecDeque::new(),
+            steps: 0,
         });
         Ok(())
     }
@@ -333,11 +337,12 @@ impl Replay {
         s.last = seq;
         s.stack.pop_front();
         s.stack.push_back(next_frame);
-        s.pending.push_back(seq);
+        s.pending.push_back((seq, s.steps));
+        s.steps += 1;
         let ended = terminated || truncated;
         let mut now_ready = Vec::new();
-        while let Some(&p) = s.pending.front() {
-            if ended || seq + 1 - p >= nstep as u64 {
+        while let Some(&(p, j)) = s.pending.front() {
+            if ended || s.steps - j >= nstep as u64 {
                 now_ready.push(p);
                 s.pending.pop_front();
             } else {

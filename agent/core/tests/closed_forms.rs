@@ -1,0 +1,148 @@
+//! Noise levels, scalings, MoG density, random shift and dormant ratio against closed forms and
+//! hand-computed values.
+use cp3er_agent::augment::random_shift;
+use cp3er_agent::consistency::{c_in, c_out, c_skip, karras_sigmas, loss_weight, time_of, ConsistencyPolicy};
+use cp3er_agent::critic::Mog;
+use cp3er_agent::dormant::dormant_ratio;
+use cp3er_agent::{Agent, Config, ObsSpec};
+use tch::{nn, Device, Kind, Tensor};
+
+fn t2(v: &[f64], r: i64, c: i64) -> Tensor {
+    Tensor::from_slice(v).view([r, c])
+}
+
+#[test]
+fn karras_levels_match_closed_form() {
+    let s = karras_sigmas(40, 0.002, 80.0, 7.0);
+    assert_eq!(s.len(), 40);
+    assert!((s[0] - 80.0).abs() < 1e-12);
+    assert!((s[39] - 0.002).abs() < 1e-15);
+    // k = 20: (80^(1/7) + 20/39 (0.002^(1/7) - 80^(1/7)))^7, by hand: 80^(1/7) = 1.870122,
+    // 0.002^(1/7) = 0.411560, so s_20 = (1.122141)^7 = 2.2404.
+    let a = 80f64.powf(1.0 / 7.0);
+    let b = 0.002f64.powf(1.0 / 7.0);
+    assert!((a - 1.870_122_3).abs() < 1e-6 && (b - 0.411_559_7).abs() < 1e-6, "{a} {b}");
+    let want = (a + 20.0 / 39.0 * (b - a)).powi(7);
+    assert!((s[20] - want).abs() < 1e-12 && (s[20] - 2.240_44).abs() < 1e-4, "{}", s[20]);
+    assert!(s.windows(2).all(|w| w[0] > w[1]), "levels decrease from sigma_max to sigma_min");
+}
+
+#[test]
+fn boundary_scalings() {
+    let (smin, sd) = (0.002, 0.5);
+    assert_eq!(c_skip(smin, smin, sd), 1.0);
+    assert_eq!(c_out(smin, smin, sd), 0.0);
+    // s = smin + 0.5: c_skip = 0.25 / (0.25 + 0.25) = 0.5.
+    assert!((c_skip(0.502, smin, sd) - 0.5).abs() < 1e-15);
+    // c_out(0.502) = 0.5 * 0.5 / sqrt(0.502^2 + 0.25) = 0.25 / 0.708519...
+    assert!((c_out(0.502, smin, sd) - 0.25 / (0.252_004f64 + 0.25).sqrt()).abs() < 1e-15);
+    assert!((c_in(0.0, sd) - 2.0).abs() < 1e-15);
+    assert!((c_in(80.0, sd) - 1.0 / 6400.25f64.sqrt()).abs() < 1e-15);
+    assert!((loss_weight(0.5, sd) - 8.0).abs() < 1e-12);
+    assert!((time_of(1.0)).abs() < 1e-12);
+    assert!((time_of(std::f64::consts::E) - 250.0).abs() < 1e-9);
+}
+
+#[test]
+fn denoiser_is_identity_at_sigma_min() {
+    // c_skip(smin) = 1, c_out(smin) = 0: D(x, smin) = clamp(x, -1, 1) whatever F computes.
+    let cfg = Config::preset("tiny").unwrap();
+    let vs = nn::VarStore::new(Device::Cpu);
+    let pol = ConsistencyPolicy::new(&vs.root(), &cfg, 7, 3);
+    let h = Tensor::randn([5, 7], (Kind::Float, Device::Cpu));
+    let x = Tensor::randn([5, 3], (Kind::Float, Device::Cpu)) * 0.7;
+    let sigma = Tensor::full([5, 1], cfg.sigma_min, (Kind::Float, Device::Cpu));
+    let d = pol.denoise(&pol.condition(&h), &x, &sigma);
+    let diff = (d - x.clamp(-1.0, 1.0)).abs().max().double_value(&[]);
+    assert!(diff < 1e-6, "{diff}");
+    // A one-step sample lies in the action box.
+    let a = pol.sample(&pol.condition(&h), &Tensor::randn([5, 3], (Kind::Float, Device::Cpu)));
+    assert!(a.abs().max().double_value(&[]) <= 1.0);
+}
+
+#[test]
+fn mog_density_mean_and_sampling_by_hand() {
+    // Two components: w = (0.25, 0.75), mu = (0, 2), sigma = (1, 0.5).
+    let m = Mog {
+        mu: t2(&[0.0, 2.0], 1, 2),
+        sigma: t2(&[1.0, 0.5], 1, 2),
+        log_w: t2(&[0.25f64.ln(), 0.75f64.ln()], 1, 2),
+    };
+    assert!((m.mean().double_value(&[0, 0]) - 1.5).abs() < 1e-12);
+    // p(1) = 0.25 N(1; 0, 1) + 0.75 N(1; 2, 0.5)
+    //      = 0.25 * 0.24197072452 + 0.75 * 0.79788456080 * e^-2 = 0.06049268113 + 0.08098644977.
+    let lp = m.log_prob(&t2(&[1.0, 2.0], 1, 2));
+    let p1: f64 = 0.060_492_681_13 + 0.080_986_449_77;
+    assert!((lp.double_value(&[0, 0]) - p1.ln()).abs() < 1e-9, "{}", lp.double_value(&[0, 0]));
+    // p(2) = 0.25 * 0.0539909665 + 0.75 * 0.7978845608.
+    let p2 = 0.25 * 0.053_990_966_513 + 0.75 * 0.797_884_560_803;
+    assert!((lp.double_value(&[0, 1]) - f64::ln(p2)).abs() < 1e-9);
+    // Inverse-CDF sampling: u < 0.25 picks component 0, else 1.
+    let s = m.sample(&t2(&[0.1, 0.3, 0.9, 0.2499], 1, 4), &t2(&[1.0, 0.0, -2.0, 0.5], 1, 4));
+    let got = Vec::<f64>::try_from(s.flatten(0, -1)).unwrap();
+    assert_eq!(got, vec![1.0, 2.0, 1.0, 0.5]);
+}
+
+#[test]
+fn random_shift_is_an_exact_crop_of_the_padded_image() {
+    let (b, c, h, w) = (9i64, 2i64, 6i64, 7i64);
+    let x = Tensor::arange(b * c * h * w, (Kind::Float, Device::Cpu)).view([b, c, h, w]);
+    let shifts: Vec<i64> = (0..b).flat_map(|i| [i - 4, 4 - (i * 3) % 9]).collect();
+    let st = Tensor::from_slice(&shifts).view([b, 2]);
+    let y = random_shift(&x, &st);
+    let pad = 4;
+    let xp = x.pad([pad, pad, pad, pad], "replicate", None);
+    for i in 0..b {
+        let (dy, dx) = (shifts[2 * i as usize], shifts[2 * i as usize + 1]);
+        let crop = xp.get(i).narrow(1, dy + pad, h).narrow(2, dx + pad, w);
+        assert!(crop.equal(&y.get(i)), "sample {i} shift ({dy}, {dx})");
+    }
+}
+
+#[test]
+fn drawn_shifts_cover_minus_four_to_four() {
+    let cfg = Config::preset("tiny").unwrap();
+    let mut agent = Agent::new(&cfg, ObsSpec::pixels(9, 16, 16), 2, Device::Cpu, 1).unwrap();
+    let mut seen = [[0usize; 9]; 2];
+    for _ in 0..50 {
+        let n = agent.draw_noise(32);
+        for s in [n.shift_obs.unwrap(), n.shift_next.unwrap()] {
+            let v = Vec::<i64>::try_from(s.flatten(0, -1)).unwrap();
+            for (j, d) in v.iter().enumerate() {
+                assert!((-4..=4).contains(d));
+                seen[j % 2][(d + 4) as usize] += 1;
+            }
+        }
+    }
+    assert!(seen.iter().all(|axis| axis.iter().all(|&n| n > 0)), "{seen:?}");
+}
+
+#[test]
+fn dormant_ratio_by_hand() {
+    // Layer of 4 neurons with E|h| = (1, 1, 2, 0.05): mean 1.0125, scores (0.99, 0.99, 1.98, 0.049).
+    let a = t2(&[1.0, -1.0, 2.0, 0.05, -1.0, 1.0, -2.0, -0.05], 2, 4);
+    assert_eq!(dormant_ratio(&[a.shallow_clone()], 0.025), 0.0);
+    assert_eq!(dormant_ratio(&[a.shallow_clone()], 0.05), 0.25);
+    // A second layer of 2 neurons with one dead: 2 dormant of 6 at tau 0.05.
+    let l2 = t2(&[0.0, 3.0, 0.0, 1.0], 2, 2);
+    assert!((dormant_ratio(&[a, l2], 0.05) - 2.0 / 6.0).abs() < 1e-12);
+    assert_eq!(dormant_ratio(&[Tensor::zeros([3, 5], (Kind::Float, Device::Cpu))], 0.025), 1.0);
+}
+
+#[test]
+fn presets_round_trip_through_toml() {
+    for name in ["dmc-medium", "dmc-hard", "metaworld", "tiny"] {
+        let c = Config::preset(name).unwrap();
+        assert_eq!(Config::from_toml(&c.to_toml()).unwrap(), c, "{name}");
+    }
+    let hard = Config::preset("dmc-hard").unwrap();
+    assert_eq!((hard.lr, hard.feature_dim), (8e-5, 100));
+    let med = Config::preset("dmc-medium").unwrap();
+    assert_eq!((med.lr, med.feature_dim, med.hidden_dim, med.batch_size), (1e-4, 50, 1024, 256));
+    assert_eq!((med.num_target_samples, med.num_mixtures, med.eta, med.ppe_alpha), (20, 3, 0.05, 2.0));
+    assert!(Config::preset("nope").is_err());
+    let partial = Config::from_toml("lr = 0.001\nproxy = \"uniform-action\"\n").unwrap();
+    assert_eq!(partial.lr, 0.001);
+    assert_eq!(partial.proxy, cp3er_agent::Proxy::UniformAction);
+    assert!(Config::from_toml("bogus = 1\n").is_err());
+}
