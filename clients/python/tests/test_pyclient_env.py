@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.wrappers import RecordEpisodeStatistics
+from pyclient_server import address  # noqa: F401 (pytest fixtures)
 
 import cp3er_client
 from cp3er_client import RemoteEnv, RemoteVectorEnv

@@ -7,6 +7,7 @@ import socket
 import grpc
 import numpy as np
 import pytest
+from pyclient_server import address, make_server  # noqa: F401 (pytest fixtures)
 
 from cp3er_client import (
     DeadlineExceededError,

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from pyclient_server import address  # noqa: F401 (pytest fixtures)
+
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "quickstart.py"
 README = Path(__file__).resolve().parents[2] / "README.md"
 

@@ -7,6 +7,7 @@ import sys
 
 import gymnasium as gym
 import pytest
+from pyclient_server import address  # noqa: F401 (pytest fixtures)
 
 from cp3er_client import EnvClient, _proto, env_id, register_server_tasks
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
+from pyclient_server import address  # noqa: F401 (pytest fixtures)
 
 from cp3er_client import RemoteEnv, RemoteVectorEnv
 
