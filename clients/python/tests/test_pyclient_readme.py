@@ -7,6 +7,7 @@ import re
 from pathlib import Path
 
 from google.protobuf import json_format
+from pyclient_server import address  # noqa: F401 (pytest fixtures)
 
 from cp3er_client.client import pb
 
@@ -32,3 +33,17 @@ def test_grpcurl_requests_parse() -> None:
     step = pb.StepRequest()
     json_format.Parse(calls[3][1].replace('\\"', '"').replace("$SID", "s-1"), step)
     assert len(step.actions) == 6  # cheetah_run's action_dim
+
+
+def test_reflection_lists_the_service(address: str) -> None:
+    """What `grpcurl list` relies on: the server answers reflection for our service."""
+    import grpc
+    from grpc_reflection.v1alpha.proto_reflection_descriptor_database import (
+        ProtoReflectionDescriptorDatabase,
+    )
+
+    with grpc.insecure_channel(address) as channel:
+        database = ProtoReflectionDescriptorDatabase(channel)
+        assert "cp3er.env.v1.EnvService" in database.get_services()
+        service = database.FindFileContainingSymbol("cp3er.env.v1.EnvService")
+        assert service.name == "cp3er/env/v1/env.proto"

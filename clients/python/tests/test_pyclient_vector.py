@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import warnings
+
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
+from gymnasium.wrappers.vector import RecordEpisodeStatistics
 from pyclient_server import address  # noqa: F401 (pytest fixtures)
 
 from cp3er_client import RemoteEnv, RemoteVectorEnv
@@ -112,3 +115,27 @@ def test_render_gives_one_frame_per_env(address: str) -> None:
         frames = env.render()
         assert frames is not None and len(frames) == 2
         np.testing.assert_array_equal(frames[1], obs[1].transpose(1, 2, 0))
+
+
+def test_vector_record_episode_statistics(address: str) -> None:
+    """Gymnasium's vector RecordEpisodeStatistics reads our SAME_STEP mode from the metadata."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # e.g. "missing `autoreset_mode`" would fail here
+        env = RecordEpisodeStatistics(
+            RemoteVectorEnv(address, "dmc/cheetah_run", 2, seed=0, **FAST)
+        )
+    try:
+        env.reset(seed=0)
+        totals = np.zeros(2)
+        for t in range(1, env.unwrapped.max_episode_steps + 1):
+            _, rewards, _, truncations, info = env.step(np.zeros((2, 6), np.float32))
+            totals += rewards
+            assert ("episode" in info) == (t == 63)
+        assert truncations.all()
+        np.testing.assert_allclose(info["episode"]["r"], totals, rtol=1e-6)
+        assert info["episode"]["l"].tolist() == [63, 63]
+        _, rewards, _, _, info = env.step(np.zeros((2, 6), np.float32))
+        assert "episode" not in info
+        assert env.episode_lengths.tolist() == [1, 1]  # counting the new episodes from here
+    finally:
+        env.close()
