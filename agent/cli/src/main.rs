@@ -1,9 +1,219 @@
-fn main() {
+//! `cp3er`: train and evaluate CP3ER agents on env servers over gRPC.
+use anyhow::Result;
+use clap::{Parser, Subcommand, ValueEnum};
+use std::path::PathBuf;
+
+mod eval;
+mod fleet;
+mod local;
+mod plot;
+mod rundir;
+mod train;
+mod video;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "cp3er",
+    version,
+    about = "CP3ER: consistency-policy visual RL, trained on env servers over gRPC"
+)]
+struct Cli {
+    /// Log level (error, warn, info, debug, trace), or a tracing filter.
+    #[arg(long, global = true, default_value = "info")]
+    log: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Train an agent (Algorithm 1 of the paper).
+    Train(Box<TrainArgs>),
+    /// Evaluate a checkpoint: episodes' returns (and success rate), optionally a video.
+    Eval(EvalArgs),
+    /// Plot eval-return curves of one or more run directories into a PNG.
+    Plot(PlotArgs),
+    /// Print the version, the libtorch in use and the device training would use.
+    Info(DeviceArg),
+}
+
+/// Where tensors live.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DeviceChoice {
+    /// CUDA when libtorch sees a GPU, else CPU.
+    Auto,
+    Cpu,
+    Cuda,
+}
+
+/// Which observations the agent learns from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ObsChoice {
+    /// Stacked RGB frames through the conv encoder (the paper).
+    Pixels,
+    /// The proprioceptive state vector (no rendering: fast on CPU).
+    State,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct DeviceArg {
+    /// Device: auto (CUDA if available), cpu or cuda.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub device: DeviceChoice,
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct ServerArgs {
+    /// Env servers, comma-separated host:port; a name resolving to several hosts (a Kubernetes
+    /// headless service) gives one server per host. Empty: start a local cp3er-env-server.
+    #[arg(long, default_value = "")]
+    pub servers: String,
+    /// Shared token for servers that require one (sent as `authorization: Bearer`); also read
+    /// from $CP3ER_TOKEN.
+    #[arg(long, env = "CP3ER_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// Deadline of one step or reset call, in seconds.
+    #[arg(long, default_value_t = 60.0)]
+    pub call_timeout: f64,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    /// Task, as the server names it: dmc/<domain>_<task>, metaworld/<name>-v3, gym/<id>.
+    #[arg(long, default_value = "dmc/cheetah_run")]
+    pub task: String,
+    /// Hyperparameter preset: dmc-medium, dmc-hard, metaworld or tiny. Default: metaworld for
+    /// metaworld/ tasks, dmc-hard for dog and humanoid, else dmc-medium.
+    #[arg(long)]
+    pub preset: Option<String>,
+    /// A TOML config file (fields not in it keep the preset's values).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override one config field, e.g. --set hidden_dim=256 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Training budget in environment frames (agent steps x action repeat); default: the preset's.
+    #[arg(long)]
+    pub frames: Option<u64>,
+    /// Random seed of the agent and the env sessions.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub servers: ServerArgs,
+    /// Environments per server session; each agent step feeds servers x K transitions.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=256))]
+    pub envs_per_server: u32,
+    /// Observations: pixels (the paper) or state (proprioceptive vector, fast on CPU).
+    #[arg(long, value_enum, default_value = "pixels")]
+    pub obs: ObsChoice,
+    /// Rendered image side in pixels (the paper: 84).
+    #[arg(long, default_value_t = 84, value_parser = clap::value_parser!(u32).range(16..=512))]
+    pub image_size: u32,
+    #[command(flatten)]
+    pub device: DeviceArg,
+    /// Run directory; default runs/<task>/<time>.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue the run in this directory from its latest checkpoint (same config and counters).
+    #[arg(long, conflicts_with_all = ["task", "preset", "config", "out"])]
+    pub resume: Option<PathBuf>,
+    /// Give up when no server has answered for this many seconds (a final checkpoint is written).
+    #[arg(long, default_value_t = 300.0)]
+    pub server_timeout: f64,
+    /// Stop after this many consecutive skipped (non-finite) updates, with a checkpoint.
+    #[arg(long, default_value_t = 100)]
+    pub max_bad_updates: u64,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// A checkpoint written by `cp3er train` (RUN_DIR/checkpoints/*.safetensors) or a run dir.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Number of episodes.
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..=1000))]
+    pub episodes: u64,
+    /// Write the first episode as a video: .gif, or .mp4 (needs ffmpeg on PATH).
+    #[arg(long)]
+    pub video: Option<PathBuf>,
+    /// Seed of the evaluation envs.
+    #[arg(long, default_value_t = 100)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub servers: ServerArgs,
+    #[command(flatten)]
+    pub device: DeviceArg,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct PlotArgs {
+    /// Run directories; runs of the same task and label are drawn as one mean curve with its
+    /// min-max spread across seeds.
+    #[arg(required = true)]
+    pub runs: Vec<PathBuf>,
+    /// Output PNG.
+    #[arg(long, default_value = "curves.png")]
+    pub out: PathBuf,
+    /// Plot the success rate instead of the return (Meta-World).
+    #[arg(long)]
+    pub success: bool,
+}
+
+/// The tch device for a choice, with a clear error when CUDA is asked for but absent.
+pub fn device(choice: DeviceChoice) -> Result<tch::Device> {
+    Ok(match choice {
+        DeviceChoice::Cpu => tch::Device::Cpu,
+        DeviceChoice::Auto => tch::Device::cuda_if_available(),
+        DeviceChoice::Cuda => {
+            if !tch::Cuda::is_available() {
+                anyhow::bail!(
+                    "--device cuda: libtorch sees no CUDA device (use --device auto or cpu)"
+                );
+            }
+            tch::Device::Cuda(0)
+        }
+    })
+}
+
+fn info(d: &DeviceArg) -> Result<()> {
     println!("cp3er {}", env!("CARGO_PKG_VERSION"));
-    let device = if tch::Cuda::is_available() {
-        "cuda"
-    } else {
-        "cpu"
+    println!(
+        "libtorch: cuda available = {}, cuda devices = {}, cudnn = {}",
+        tch::Cuda::is_available(),
+        tch::Cuda::device_count(),
+        tch::Cuda::cudnn_is_available()
+    );
+    let dev = device(d.device)?;
+    println!(
+        "device: {}",
+        match dev {
+            tch::Device::Cuda(i) => format!("cuda:{i}"),
+            _ => "cpu".to_string(),
+        }
+    );
+    Ok(())
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_new(&cli.log)
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+    let result = match &cli.command {
+        Command::Train(a) => train::run(a),
+        Command::Eval(a) => eval::run_cmd(a),
+        Command::Plot(a) => plot::run_cmd(a),
+        Command::Info(a) => info(a),
     };
-    println!("device: {device}");
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
 }

@@ -1,0 +1,193 @@
+//! `cp3er plot`: learning curves from runs' metrics.jsonl; runs with the same task and preset are
+//! one curve (mean over seeds, shaded min-max spread).
+use crate::rundir::read_metrics;
+use anyhow::{bail, Context, Result};
+use plotters::prelude::*;
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Fonts tried for axis labels (Debian's fonts-dejavu-core, installed by scripts/setup.sh).
+const FONTS: [&str; 3] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+];
+
+/// One run's eval curve: (frame, value) points.
+pub struct Curve {
+    pub label: String,
+    pub points: Vec<(f64, f64)>,
+}
+
+/// Reads a run's eval rows: `episode_return` (or `success_rate`) against `frame`.
+pub fn eval_curve(run: &Path, success: bool) -> Result<Curve> {
+    let rows = read_metrics(run)?;
+    let key = if success {
+        "success_rate"
+    } else {
+        "episode_return"
+    };
+    let points: Vec<(f64, f64)> = rows
+        .iter()
+        .filter(|r| r.get("kind").and_then(Value::as_str) == Some("eval"))
+        .filter_map(|r| Some((r.get("frame")?.as_f64()?, r.get(key)?.as_f64()?)))
+        .collect();
+    let info = std::fs::read_to_string(run.join("run.json")).ok();
+    let task = info
+        .as_deref()
+        .and_then(|t| serde_json::from_str::<Value>(t).ok())
+        .and_then(|v| {
+            Some(format!(
+                "{} ({})",
+                v.get("task")?.as_str()?,
+                v.get("obs")?.as_str()?
+            ))
+        })
+        .unwrap_or_else(|| run.display().to_string());
+    let preset = cp3er_agent::Config::from_file(run.join("config.toml"))
+        .map(|c| c.name)
+        .unwrap_or_default();
+    Ok(Curve {
+        label: format!("{task} {preset}").trim().to_string(),
+        points,
+    })
+}
+
+/// Mean and min-max over curves of one group, at the frames of the first curve.
+fn aggregate(curves: &[&Curve]) -> Vec<(f64, f64, f64, f64)> {
+    let Some(first) = curves.first() else {
+        return vec![];
+    };
+    first
+        .points
+        .iter()
+        .filter_map(|&(x, _)| {
+            let ys: Vec<f64> = curves
+                .iter()
+                .filter_map(|c| c.points.iter().find(|p| p.0 == x).map(|p| p.1))
+                .collect();
+            if ys.len() < curves.len() {
+                return None;
+            }
+            let mean = ys.iter().sum::<f64>() / ys.len() as f64;
+            let lo = ys.iter().cloned().fold(f64::INFINITY, f64::min);
+            let hi = ys.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            Some((x, mean, lo, hi))
+        })
+        .collect()
+}
+
+fn load_font() -> Result<()> {
+    for f in FONTS {
+        if let Ok(bytes) = std::fs::read(f) {
+            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+            if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
+                return Ok(());
+            }
+        }
+    }
+    bail!("no font for the plot labels: install fonts-dejavu-core (scripts/setup.sh does)")
+}
+
+/// Draws the groups of curves into a PNG.
+pub fn draw(curves: &[Curve], out: &Path, ylabel: &str) -> Result<()> {
+    load_font()?;
+    let mut groups: BTreeMap<&str, Vec<&Curve>> = BTreeMap::new();
+    for c in curves.iter().filter(|c| !c.points.is_empty()) {
+        groups.entry(c.label.as_str()).or_default().push(c);
+    }
+    if groups.is_empty() {
+        bail!("no eval rows in the given runs yet");
+    }
+    let all = curves.iter().flat_map(|c| c.points.iter());
+    let (mut x1, mut y0, mut y1) = (1.0f64, f64::INFINITY, f64::NEG_INFINITY);
+    for &(x, y) in all {
+        x1 = x1.max(x);
+        y0 = y0.min(y);
+        y1 = y1.max(y);
+    }
+    if y1 - y0 < 1e-9 {
+        y1 = y0 + 1.0;
+    }
+    let root = BitMapBackend::new(out, (900, 560)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let mut chart = ChartBuilder::on(&root)
+        .margin(16)
+        .x_label_area_size(44)
+        .y_label_area_size(64)
+        .build_cartesian_2d(
+            0.0..x1 * 1.02,
+            (y0 - 0.05 * (y1 - y0))..(y1 + 0.05 * (y1 - y0)),
+        )?;
+    chart
+        .configure_mesh()
+        .x_desc("environment frames")
+        .y_desc(ylabel)
+        .label_style(("sans-serif", 15))
+        .draw()?;
+    for (i, (label, group)) in groups.iter().enumerate() {
+        let color = Palette99::pick(i).to_rgba();
+        let agg = aggregate(group);
+        if group.len() > 1 {
+            let mut band: Vec<(f64, f64)> = agg.iter().map(|p| (p.0, p.3)).collect();
+            band.extend(agg.iter().rev().map(|p| (p.0, p.2)));
+            chart.draw_series(std::iter::once(Polygon::new(band, color.mix(0.2).filled())))?;
+        }
+        let name = format!("{label} (n={})", group.len());
+        chart
+            .draw_series(LineSeries::new(
+                agg.iter().map(|p| (p.0, p.1)),
+                color.stroke_width(2),
+            ))?
+            .label(name)
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()?;
+    root.present()
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(())
+}
+
+pub fn run_cmd(a: &crate::PlotArgs) -> Result<()> {
+    let curves = a
+        .runs
+        .iter()
+        .map(|r: &PathBuf| eval_curve(r, a.success))
+        .collect::<Result<Vec<_>>>()?;
+    let ylabel = if a.success {
+        "eval success rate"
+    } else {
+        "eval episode return"
+    };
+    draw(&curves, &a.out, ylabel)?;
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mean_and_spread_over_seeds() {
+        let a = Curve {
+            label: "t".into(),
+            points: vec![(0.0, 1.0), (10.0, 3.0)],
+        };
+        let b = Curve {
+            label: "t".into(),
+            points: vec![(0.0, 3.0), (10.0, 7.0)],
+        };
+        let agg = aggregate(&[&a, &b]);
+        assert_eq!(agg, vec![(0.0, 2.0, 1.0, 3.0), (10.0, 5.0, 3.0, 7.0)]);
+    }
+}
