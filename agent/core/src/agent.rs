@@ -391,10 +391,8 @@ impl Agent {
             (Some(target), ConsistencyTarget::Ema) => {
                 let tc = tch::no_grad(|| target.condition(h));
                 consistency_loss(
-                    &self.actor,
-                    cond,
-                    target,
-                    &tc,
+                    (&self.actor, cond),
+                    (target, &tc),
                     &self.sched,
                     &proxy,
                     &noise.k,
@@ -402,10 +400,8 @@ impl Agent {
                 )
             }
             _ => consistency_loss(
-                &self.actor,
-                cond,
-                &self.actor,
-                cond,
+                (&self.actor, cond),
+                (&self.actor, cond),
                 &self.sched,
                 &proxy,
                 &noise.k,
@@ -487,7 +483,7 @@ impl Agent {
         m.actor_q = q.double_value(&[]);
         m.consistency_loss = lc.double_value(&[]);
         let every = self.cfg.dormant_every;
-        if every > 0 && (self.updates + 1) % every == 0 {
+        if every > 0 && (self.updates + 1).is_multiple_of(every) {
             m.dormant_ratio = Some(dormant_ratio(&acts, self.cfg.dormant_tau));
         }
     }

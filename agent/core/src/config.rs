@@ -293,7 +293,7 @@ impl Config {
         if self.nstep == 0 || self.frame_stack == 0 || self.replay_capacity == 0 {
             return bad("nstep, frame_stack and replay_capacity must be > 0");
         }
-        if self.time_embed_dim < 4 || self.time_embed_dim % 2 != 0 {
+        if self.time_embed_dim < 4 || !self.time_embed_dim.is_multiple_of(2) {
             return bad("time_embed_dim must be even and >= 4");
         }
         if !(0.0..=1.0).contains(&self.tau) || !(0.0..=1.0).contains(&self.gamma) {

@@ -187,12 +187,11 @@ impl ConsistencyPolicy {
 /// The consistency loss L_c of eq. 7 for proxy actions `a` [B, A], levels `k` [B] (i64 in
 /// 0..N-2) and noise `z` [B, A]: x_k = a + s_k z, x_{k+1} by one Euler step of the PF-ODE,
 /// L_c = mean_b w(s_k) mean_a (D_theta(x_k, s_k) - sg(D_target(x_{k+1}, s_{k+1})))^2.
-/// `cond` is the online conditioning; `target` and `target_cond` give the stop-gradient target.
+/// `(policy, cond)` is the online network and its conditioning; `(target, target_cond)` gives
+/// the stop-gradient target.
 pub fn consistency_loss(
-    policy: &ConsistencyPolicy,
-    cond: &Tensor,
-    target: &ConsistencyPolicy,
-    target_cond: &Tensor,
+    (policy, cond): (&ConsistencyPolicy, &Tensor),
+    (target, target_cond): (&ConsistencyPolicy, &Tensor),
     sched: &Schedule,
     a: &Tensor,
     k: &[i64],

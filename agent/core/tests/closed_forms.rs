@@ -1,7 +1,9 @@
 //! Noise levels, scalings, MoG density, random shift and dormant ratio against closed forms and
 //! hand-computed values.
 use cp3er_agent::augment::random_shift;
-use cp3er_agent::consistency::{c_in, c_out, c_skip, karras_sigmas, loss_weight, time_of, ConsistencyPolicy};
+use cp3er_agent::consistency::{
+    c_in, c_out, c_skip, karras_sigmas, loss_weight, time_of, ConsistencyPolicy,
+};
 use cp3er_agent::critic::Mog;
 use cp3er_agent::dormant::dormant_ratio;
 use cp3er_agent::{Agent, Config, ObsSpec};
@@ -21,10 +23,20 @@ fn karras_levels_match_closed_form() {
     // 0.002^(1/7) = 0.411560, so s_20 = (1.122141)^7 = 2.2404.
     let a = 80f64.powf(1.0 / 7.0);
     let b = 0.002f64.powf(1.0 / 7.0);
-    assert!((a - 1.870_122_3).abs() < 1e-6 && (b - 0.411_559_7).abs() < 1e-6, "{a} {b}");
+    assert!(
+        (a - 1.870_122_3).abs() < 1e-6 && (b - 0.411_559_7).abs() < 1e-6,
+        "{a} {b}"
+    );
     let want = (a + 20.0 / 39.0 * (b - a)).powi(7);
-    assert!((s[20] - want).abs() < 1e-12 && (s[20] - 2.240_44).abs() < 1e-4, "{}", s[20]);
-    assert!(s.windows(2).all(|w| w[0] > w[1]), "levels decrease from sigma_max to sigma_min");
+    assert!(
+        (s[20] - want).abs() < 1e-12 && (s[20] - 2.240_44).abs() < 1e-4,
+        "{}",
+        s[20]
+    );
+    assert!(
+        s.windows(2).all(|w| w[0] > w[1]),
+        "levels decrease from sigma_max to sigma_min"
+    );
 }
 
 #[test]
@@ -56,7 +68,10 @@ fn denoiser_is_identity_at_sigma_min() {
     let diff = (d - x.clamp(-1.0, 1.0)).abs().max().double_value(&[]);
     assert!(diff < 1e-6, "{diff}");
     // A one-step sample lies in the action box.
-    let a = pol.sample(&pol.condition(&h), &Tensor::randn([5, 3], (Kind::Float, Device::Cpu)));
+    let a = pol.sample(
+        &pol.condition(&h),
+        &Tensor::randn([5, 3], (Kind::Float, Device::Cpu)),
+    );
     assert!(a.abs().max().double_value(&[]) <= 1.0);
 }
 
@@ -73,12 +88,19 @@ fn mog_density_mean_and_sampling_by_hand() {
     //      = 0.25 * 0.24197072452 + 0.75 * 0.79788456080 * e^-2 = 0.06049268113 + 0.08098644977.
     let lp = m.log_prob(&t2(&[1.0, 2.0], 1, 2));
     let p1: f64 = 0.060_492_681_13 + 0.080_986_449_77;
-    assert!((lp.double_value(&[0, 0]) - p1.ln()).abs() < 1e-9, "{}", lp.double_value(&[0, 0]));
+    assert!(
+        (lp.double_value(&[0, 0]) - p1.ln()).abs() < 1e-9,
+        "{}",
+        lp.double_value(&[0, 0])
+    );
     // p(2) = 0.25 * 0.0539909665 + 0.75 * 0.7978845608.
     let p2 = 0.25 * 0.053_990_966_513 + 0.75 * 0.797_884_560_803;
     assert!((lp.double_value(&[0, 1]) - f64::ln(p2)).abs() < 1e-9);
     // Inverse-CDF sampling: u < 0.25 picks component 0, else 1.
-    let s = m.sample(&t2(&[0.1, 0.3, 0.9, 0.2499], 1, 4), &t2(&[1.0, 0.0, -2.0, 0.5], 1, 4));
+    let s = m.sample(
+        &t2(&[0.1, 0.3, 0.9, 0.2499], 1, 4),
+        &t2(&[1.0, 0.0, -2.0, 0.5], 1, 4),
+    );
     let got = Vec::<f64>::try_from(s.flatten(0, -1)).unwrap();
     assert_eq!(got, vec![1.0, 2.0, 1.0, 0.5]);
 }
@@ -114,7 +136,10 @@ fn drawn_shifts_cover_minus_four_to_four() {
             }
         }
     }
-    assert!(seen.iter().all(|axis| axis.iter().all(|&n| n > 0)), "{seen:?}");
+    assert!(
+        seen.iter().all(|axis| axis.iter().all(|&n| n > 0)),
+        "{seen:?}"
+    );
 }
 
 #[test]
@@ -126,7 +151,10 @@ fn dormant_ratio_by_hand() {
     // A second layer of 2 neurons with one dead: 2 dormant of 6 at tau 0.05.
     let l2 = t2(&[0.0, 3.0, 0.0, 1.0], 2, 2);
     assert!((dormant_ratio(&[a, l2], 0.05) - 2.0 / 6.0).abs() < 1e-12);
-    assert_eq!(dormant_ratio(&[Tensor::zeros([3, 5], (Kind::Float, Device::Cpu))], 0.025), 1.0);
+    assert_eq!(
+        dormant_ratio(&[Tensor::zeros([3, 5], (Kind::Float, Device::Cpu))], 0.025),
+        1.0
+    );
 }
 
 #[test]
@@ -138,8 +166,19 @@ fn presets_round_trip_through_toml() {
     let hard = Config::preset("dmc-hard").unwrap();
     assert_eq!((hard.lr, hard.feature_dim), (8e-5, 100));
     let med = Config::preset("dmc-medium").unwrap();
-    assert_eq!((med.lr, med.feature_dim, med.hidden_dim, med.batch_size), (1e-4, 50, 1024, 256));
-    assert_eq!((med.num_target_samples, med.num_mixtures, med.eta, med.ppe_alpha), (20, 3, 0.05, 2.0));
+    assert_eq!(
+        (med.lr, med.feature_dim, med.hidden_dim, med.batch_size),
+        (1e-4, 50, 1024, 256)
+    );
+    assert_eq!(
+        (
+            med.num_target_samples,
+            med.num_mixtures,
+            med.eta,
+            med.ppe_alpha
+        ),
+        (20, 3, 0.05, 2.0)
+    );
     assert!(Config::preset("nope").is_err());
     let partial = Config::from_toml("lr = 0.001\nproxy = \"uniform-action\"\n").unwrap();
     assert_eq!(partial.lr, 0.001);

@@ -11,7 +11,10 @@ fn st(v: f32) -> [f32; 1] {
 }
 
 fn obs(v: &[f32]) -> ObsRef<'_> {
-    ObsRef { pixels: None, state: Some(v) }
+    ObsRef {
+        pixels: None,
+        state: Some(v),
+    }
 }
 
 /// Every distinct (obs -> (return, discount, next obs)) over many uniform draws.
@@ -45,12 +48,31 @@ fn nstep_returns_at_terminal_truncation_and_env_discount() {
     r.start_episode(1, obs(&st(200.0))).unwrap();
     r.start_episode(2, obs(&st(300.0))).unwrap();
     let c_disc = [1.0, 0.5, 1.0, 1.0];
-    for i in 0..4 {
-        r.push(0, &[0.0], (i + 1) as f32, 1.0, obs(&st(101.0 + i as f32)), i == 3, false).unwrap();
+    for (i, &cd) in c_disc.iter().enumerate() {
+        r.push(
+            0,
+            &[0.0],
+            (i + 1) as f32,
+            1.0,
+            obs(&st(101.0 + i as f32)),
+            i == 3,
+            false,
+        )
+        .unwrap();
         if i < 2 {
-            r.push(1, &[0.0], 1.0, 1.0, obs(&st(201.0 + i as f32)), false, i == 1).unwrap();
+            r.push(
+                1,
+                &[0.0],
+                1.0,
+                1.0,
+                obs(&st(201.0 + i as f32)),
+                false,
+                i == 1,
+            )
+            .unwrap();
         }
-        r.push(2, &[0.0], 1.0, c_disc[i], obs(&st(301.0 + i as f32)), false, false).unwrap();
+        r.push(2, &[0.0], 1.0, cd, obs(&st(301.0 + i as f32)), false, false)
+            .unwrap();
     }
     assert_eq!(r.len(), 10);
     // A: 4 ready; B: 2 ready; C: the first 2 (the last 2 windows are incomplete).
@@ -68,7 +90,10 @@ fn nstep_returns_at_terminal_truncation_and_env_discount() {
     ]
     .into_iter()
     .collect();
-    assert_eq!(t.keys().collect::<Vec<_>>(), want.keys().collect::<Vec<_>>());
+    assert_eq!(
+        t.keys().collect::<Vec<_>>(),
+        want.keys().collect::<Vec<_>>()
+    );
     for (k, v) in &want {
         assert!(close(t[k], *v), "obs {k}: got {:?}, want {v:?}", t[k]);
     }
@@ -79,16 +104,20 @@ fn abandoned_stream_never_yields_incomplete_windows() {
     let mut r = Replay::new(100, ObsSpec::state(1), 1, 1, 3, 0.99, Sampler::Uniform).unwrap();
     r.start_episode(0, obs(&st(0.0))).unwrap();
     for i in 0..4 {
-        r.push(0, &[0.0], 1.0, 1.0, obs(&st(1.0 + i as f32)), false, false).unwrap();
+        r.push(0, &[0.0], 1.0, 1.0, obs(&st(1.0 + i as f32)), false, false)
+            .unwrap();
     }
     r.abandon(0);
     assert_eq!(r.num_sampleable(), 2);
-    assert!(r.push(0, &[0.0], 1.0, 1.0, obs(&st(9.0)), false, false).is_err());
+    assert!(r
+        .push(0, &[0.0], 1.0, 1.0, obs(&st(9.0)), false, false)
+        .is_err());
     let t = table(&r, 50);
     assert_eq!(t.keys().copied().collect::<Vec<_>>(), vec![0, 1]);
     // A new episode on the same stream works as usual.
     r.start_episode(0, obs(&st(50.0))).unwrap();
-    r.push(0, &[0.0], 1.0, 1.0, obs(&st(51.0)), true, false).unwrap();
+    r.push(0, &[0.0], 1.0, 1.0, obs(&st(51.0)), true, false)
+        .unwrap();
     assert_eq!(r.num_sampleable(), 3);
 }
 
@@ -107,21 +136,39 @@ fn server_stack(frames: &[u8], stack: usize, fl: usize) -> Vec<u8> {
 fn stacks_are_rebuilt_from_single_frames_across_interleaved_streams() {
     let (c, h, w, stack) = (3usize, 2usize, 2usize, 3usize);
     let fl = c * h * w;
-    let mut r = Replay::new(1000, ObsSpec::pixels(c * stack, h, w), stack, 2, 1, 0.99, Sampler::Uniform).unwrap();
+    let mut r = Replay::new(
+        1000,
+        ObsSpec::pixels(c * stack, h, w),
+        stack,
+        2,
+        1,
+        0.99,
+        Sampler::Uniform,
+    )
+    .unwrap();
     let mut history: Vec<Vec<u8>> = vec![Vec::new(); 3];
     let mut expected: HashMap<Vec<u8>, (Vec<u8>, [f32; 2])> = HashMap::new();
     let mut prev_stack: Vec<Vec<u8>> = vec![Vec::new(); 3];
     let mut id = 0u8;
     let frame = |id: &mut u8| {
         *id = id.wrapping_add(1);
-        (0..fl).map(|k| id.wrapping_mul(7).wrapping_add(k as u8)).collect::<Vec<u8>>()
+        (0..fl)
+            .map(|k| id.wrapping_mul(7).wrapping_add(k as u8))
+            .collect::<Vec<u8>>()
     };
     for step in 0..40 {
         for s in 0..3 {
             if step % (7 + s) == 0 {
                 history[s] = frame(&mut id);
                 prev_stack[s] = server_stack(&history[s], stack, fl);
-                r.start_episode(s, ObsRef { pixels: Some(&prev_stack[s]), state: None }).unwrap();
+                r.start_episode(
+                    s,
+                    ObsRef {
+                        pixels: Some(&prev_stack[s]),
+                        state: None,
+                    },
+                )
+                .unwrap();
                 continue;
             }
             let f = frame(&mut id);
@@ -129,7 +176,19 @@ fn stacks_are_rebuilt_from_single_frames_across_interleaved_streams() {
             let next = server_stack(&history[s], stack, fl);
             let a = [s as f32, step as f32];
             let done = step % (7 + s) == 6 + s;
-            r.push(s, &a, 0.0, 1.0, ObsRef { pixels: Some(&next), state: None }, done, false).unwrap();
+            r.push(
+                s,
+                &a,
+                0.0,
+                1.0,
+                ObsRef {
+                    pixels: Some(&next),
+                    state: None,
+                },
+                done,
+                false,
+            )
+            .unwrap();
             expected.insert(prev_stack[s].clone(), (next.clone(), a));
             prev_stack[s] = next;
         }
@@ -138,13 +197,18 @@ fn stacks_are_rebuilt_from_single_frames_across_interleaved_streams() {
     let per = fl * stack;
     for _ in 0..20 {
         let b = r.sample(32, &mut rng).unwrap();
-        assert_eq!(b.obs.size(), vec![32, (c * stack) as i64, h as i64, w as i64]);
+        assert_eq!(
+            b.obs.size(),
+            vec![32, (c * stack) as i64, h as i64, w as i64]
+        );
         let o = Vec::<u8>::try_from(b.obs.flatten(0, -1)).unwrap();
         let n = Vec::<u8>::try_from(b.next_obs.flatten(0, -1)).unwrap();
         let a = Vec::<f32>::try_from(b.action.flatten(0, -1)).unwrap();
         for i in 0..32 {
             let stack_i = &o[i * per..(i + 1) * per];
-            let (next, act) = expected.get(stack_i).expect("sampled obs is a stack the server sent");
+            let (next, act) = expected
+                .get(stack_i)
+                .expect("sampled obs is a stack the server sent");
             assert_eq!(&a[2 * i..2 * i + 2], act);
             assert_eq!(&n[i * per..(i + 1) * per], next.as_slice());
         }
@@ -157,7 +221,16 @@ fn evicted_frames_are_never_served() {
     let mut r = Replay::new(100, ObsSpec::state(1), 1, 1, 3, 0.99, Sampler::Uniform).unwrap();
     for i in 0..300 {
         r.start_episode(i % 4, obs(&st(i as f32))).unwrap();
-        r.push(i % 4, &[i as f32], 1.0, 1.0, obs(&st(i as f32 + 0.5)), true, false).unwrap();
+        r.push(
+            i % 4,
+            &[i as f32],
+            1.0,
+            1.0,
+            obs(&st(i as f32 + 0.5)),
+            true,
+            false,
+        )
+        .unwrap();
     }
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     for _ in 0..50 {
@@ -180,7 +253,16 @@ fn draw_counts(sampler: Sampler, cap: usize, n: usize) -> Vec<f64> {
     r.start_episode(0, obs(&st(0.0))).unwrap();
     for i in 0..total {
         let end = i % 10 == 9;
-        r.push(0, &[i as f32], 0.0, 1.0, obs(&st(i as f32 + 1.0)), end, false).unwrap();
+        r.push(
+            0,
+            &[i as f32],
+            0.0,
+            1.0,
+            obs(&st(i as f32 + 1.0)),
+            end,
+            false,
+        )
+        .unwrap();
         if end {
             r.start_episode(0, obs(&st(i as f32 + 1.0))).unwrap();
         }
@@ -201,7 +283,11 @@ fn draw_counts(sampler: Sampler, cap: usize, n: usize) -> Vec<f64> {
 fn chi_square(counts: &[f64], weights: &[f64]) -> f64 {
     let n: f64 = counts.iter().sum();
     let wsum: f64 = weights.iter().sum();
-    counts.iter().zip(weights).map(|(c, w)| (c - n * w / wsum).powi(2) / (n * w / wsum)).sum()
+    counts
+        .iter()
+        .zip(weights)
+        .map(|(c, w)| (c - n * w / wsum).powi(2) / (n * w / wsum))
+        .sum()
 }
 
 // Chi-square critical value for 39 degrees of freedom at p = 0.001.
@@ -211,13 +297,18 @@ const CHI2_39_P001: f64 = 72.05;
 fn ppe_frequencies_follow_eq8() {
     let cap = 40;
     let counts = draw_counts(Sampler::Ppe { alpha: 2.0 }, cap, 400);
-    let beta: Vec<f64> = (1..=cap as u64).map(|dt| ppe_weight(dt, cap, 2.0)).collect();
+    let beta: Vec<f64> = (1..=cap as u64)
+        .map(|dt| ppe_weight(dt, cap, 2.0))
+        .collect();
     assert!((beta[0] - 1.0).abs() < 1e-5 && (beta[cap - 1] - 0.5).abs() < 1e-12);
     let chi = chi_square(&counts[1..], &beta);
     assert!(chi < CHI2_39_P001, "PPE chi-square {chi}");
     // The test has power: the same draws are far from uniform.
     let chi_u = chi_square(&counts[1..], &vec![1.0; cap]);
-    assert!(chi_u > 10.0 * CHI2_39_P001, "PPE draws look uniform: {chi_u}");
+    assert!(
+        chi_u > 10.0 * CHI2_39_P001,
+        "PPE draws look uniform: {chi_u}"
+    );
 }
 
 #[test]
@@ -230,13 +321,61 @@ fn uniform_frequencies_are_uniform() {
 
 #[test]
 fn bad_inputs_are_errors_not_panics() {
-    let mut r = Replay::new(10, ObsSpec::pixels(9, 4, 4), 3, 2, 3, 0.99, Sampler::Uniform).unwrap();
+    let mut r = Replay::new(
+        10,
+        ObsSpec::pixels(9, 4, 4),
+        3,
+        2,
+        3,
+        0.99,
+        Sampler::Uniform,
+    )
+    .unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     assert!(r.sample(4, &mut rng).is_err());
-    assert!(r.start_episode(0, ObsRef { pixels: Some(&[0u8; 10]), state: None }).is_err());
-    assert!(r.push(3, &[0.0, 0.0], 0.0, 1.0, ObsRef::default(), false, false).is_err());
+    assert!(r
+        .start_episode(
+            0,
+            ObsRef {
+                pixels: Some(&[0u8; 10]),
+                state: None
+            }
+        )
+        .is_err());
+    assert!(r
+        .push(3, &[0.0, 0.0], 0.0, 1.0, ObsRef::default(), false, false)
+        .is_err());
     let px = [0u8; 9 * 16];
-    r.start_episode(0, ObsRef { pixels: Some(&px), state: None }).unwrap();
-    assert!(r.push(0, &[0.0], 0.0, 1.0, ObsRef { pixels: Some(&px), state: None }, false, false).is_err());
-    assert!(Replay::new(10, ObsSpec::pixels(8, 4, 4), 3, 2, 3, 0.99, Sampler::Uniform).is_err());
+    r.start_episode(
+        0,
+        ObsRef {
+            pixels: Some(&px),
+            state: None,
+        },
+    )
+    .unwrap();
+    assert!(r
+        .push(
+            0,
+            &[0.0],
+            0.0,
+            1.0,
+            ObsRef {
+                pixels: Some(&px),
+                state: None
+            },
+            false,
+            false
+        )
+        .is_err());
+    assert!(Replay::new(
+        10,
+        ObsSpec::pixels(8, 4, 4),
+        3,
+        2,
+        3,
+        0.99,
+        Sampler::Uniform
+    )
+    .is_err());
 }
