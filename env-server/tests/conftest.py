@@ -111,3 +111,50 @@ def code_of(fn) -> tuple[grpc.StatusCode, str]:
     except grpc.RpcError as e:
         return e.code(), e.details() or ""
     raise AssertionError("the call succeeded; an error status was expected")
+
+
+# ----------------------------------------------------------------------------------------------
+# docs/reliability.md, server section: written from what the reliability tests record.
+
+REPORT_BEGIN, REPORT_END = "<!-- BEGIN server -->", "<!-- END server -->"
+REPORT_ROWS: dict[str, tuple[str, str, str]] = {}
+# The rows a complete run records; the section is rewritten only when all of them passed.
+REPORT_EXPECTED = ("fuzz", "sessions", "cancel", "kill", "memory", "loopback", "insecure", "tls")
+
+
+def record(key: str, fault: str, count: str, outcome: str) -> None:
+    """Called by a reliability test once its assertions passed."""
+    REPORT_ROWS[key] = (fault, count, outcome)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if exitstatus != 0 or any(k not in REPORT_ROWS for k in REPORT_EXPECTED):
+        return
+    root = Path(__file__).resolve().parents[2]
+    path = root / "docs" / "reliability.md"
+    lines = [
+        "## Environment server",
+        "",
+        "Written by `env-server/tests/test_reliability.py` (run: `.venv/bin/python -m pytest "
+        "env-server/tests`) from the counts and measurements of its last passing run.",
+        "",
+        "| fault or bad input | how many | what happened |",
+        "|---|---:|---|",
+    ]
+    for key in REPORT_EXPECTED:
+        fault, count, outcome = REPORT_ROWS[key]
+        lines.append(f"| {fault} | {count} | {outcome} |")
+    for key, (fault, count, outcome) in sorted(REPORT_ROWS.items()):
+        if key not in REPORT_EXPECTED:
+            lines.append(f"| {fault} | {count} | {outcome} |")
+    block = REPORT_BEGIN + "\n" + "\n".join(lines) + "\n" + REPORT_END
+    text = path.read_text() if path.is_file() else "# Reliability\n"
+    if REPORT_BEGIN in text and REPORT_END in text:
+        head, rest = text.split(REPORT_BEGIN, 1)
+        _, tail = rest.split(REPORT_END, 1)
+        text = head + block + tail
+    else:
+        text = text.rstrip() + "\n\n" + block + "\n"
+    with contextlib.suppress(OSError):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)

@@ -381,6 +381,8 @@ class Servicer:
             try:
                 for req in request_iterator:
                     try:
+                        if isinstance(req, _Malformed):
+                            raise self._SessionError("INVALID_ARGUMENT", req.message)
                         h, fut = self._submit_step(req, failed)
                         used.add(h.id)
                     except BaseException as e:
@@ -440,6 +442,59 @@ class Servicer:
             ids = list(self.sessions)
         for sid in ids:
             self.close_session(sid, "server shutdown")
+
+
+class _Malformed:
+    """What the request deserializer returns for bytes that are not the request message."""
+
+    def __init__(self, kind: str, error: Exception) -> None:
+        self.message = f"request: not a valid {kind} ({type(error).__name__}: {error})"
+
+
+def _parser(cls):
+    def parse(data: bytes):
+        try:
+            return cls.FromString(data)
+        except Exception as e:
+            return _Malformed(cls.DESCRIPTOR.full_name, e)
+
+    return parse
+
+
+def _service_handler(servicer: Servicer, pb2):
+    """The EnvService handlers with our own request parsing, so that bytes that do not decode
+    get INVALID_ARGUMENT (the generated code's parsing failure would be INTERNAL)."""
+    import grpc
+
+    def unary(fn):
+        def call(request, context):
+            if isinstance(request, _Malformed):
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
+            return fn(request, context)
+
+        return call
+
+    methods = {
+        "ListTasks": (pb2.ListTasksRequest, pb2.ListTasksResponse),
+        "OpenSession": (pb2.OpenSessionRequest, pb2.OpenSessionResponse),
+        "CloseSession": (pb2.CloseSessionRequest, pb2.CloseSessionResponse),
+        "Reset": (pb2.ResetRequest, pb2.ResetResponse),
+        "Step": (pb2.StepRequest, pb2.StepResponse),
+    }
+    handlers = {
+        name: grpc.unary_unary_rpc_method_handler(
+            unary(getattr(servicer, name)),
+            request_deserializer=_parser(req),
+            response_serializer=resp.SerializeToString,
+        )
+        for name, (req, resp) in methods.items()
+    }
+    handlers["StepStream"] = grpc.stream_stream_rpc_method_handler(
+        servicer.StepStream,  # checks for _Malformed requests itself
+        request_deserializer=_parser(pb2.StepRequest),
+        response_serializer=pb2.StepResponse.SerializeToString,
+    )
+    return grpc.method_handlers_generic_handler(SERVICE, handlers)
 
 
 def _auth_interceptor(token: str):
@@ -565,7 +620,7 @@ def main(argv: list[str] | None = None) -> int:
     from .proto import load
     from .tasks import Registry
 
-    pb2, pb2_grpc = load()
+    pb2, _ = load()
     registry = Registry(tuple(x for x in args.gym_ids.split(",") if x), args.test_tasks)
     servicer = Servicer(args, pb2, registry, backend is not None)
     workers = args.workers or 2 * args.max_sessions + 8
@@ -580,7 +635,7 @@ def main(argv: list[str] | None = None) -> int:
         ],
         maximum_concurrent_rpcs=workers,
     )
-    pb2_grpc.add_EnvServiceServicer_to_server(servicer, server)
+    server.add_generic_rpc_handlers((_service_handler(servicer, pb2),))
     health_servicer = health.HealthServicer(experimental_non_blocking=True)
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection(
