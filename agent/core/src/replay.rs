@@ -7,7 +7,7 @@
 //! per step, oldest first). Memory per transition is about one frame plus scalars.
 use rand::Rng;
 use std::collections::VecDeque;
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 use crate::{Error, ObsSpec, Result};
 
@@ -454,27 +454,17 @@ impl Replay {
     }
 
     /// Samples `batch_size` transitions with the configured sampler and assembles the batch.
+    /// Stacks are written straight into the batch tensors' memory (no intermediate copy).
     pub fn sample<R: Rng + ?Sized>(&self, batch_size: usize, rng: &mut R) -> Result<Batch> {
         if self.num_ready == 0 {
             return Err(Error::Replay("no sampleable transitions yet".into()));
         }
-        let b = batch_size;
-        let a = self.action_dim;
+        let (b, a) = (batch_size, self.action_dim);
         let per = self.frame_len * self.frame_stack;
-        let is_px = self.pixel_frame.is_some();
-        let (mut opx, mut npx) = if is_px {
-            (vec![0u8; b * per], vec![0u8; b * per])
-        } else {
-            (vec![], vec![])
-        };
-        let (mut ost, mut nst) = if is_px {
-            (vec![], vec![])
-        } else {
-            (vec![0f32; b * per], vec![0f32; b * per])
-        };
         let mut act = vec![0f32; b * a];
         let mut rew = vec![0f32; b];
         let mut dis = vec![0f32; b];
+        let mut frames = Vec::with_capacity(b);
         for i in 0..b {
             let seq = self.draw(rng)?;
             let slot = (seq % self.capacity as u64) as usize;
@@ -482,37 +472,310 @@ impl Replay {
             rew[i] = r;
             dis[i] = d;
             act[i * a..(i + 1) * a].copy_from_slice(&self.t_action[slot * a..(slot + 1) * a]);
-            let range = i * per..(i + 1) * per;
-            if is_px {
-                self.write_obs(self.t_obs[slot], &mut opx[range.clone()], &mut []);
-                self.write_obs(nf, &mut npx[range], &mut []);
+            frames.push((self.t_obs[slot], nf));
+        }
+        let (shape, kind) = match self.pixel_frame {
+            Some((c, h, w)) => (
+                vec![b as i64, (c * self.frame_stack) as i64, h as i64, w as i64],
+                Kind::Uint8,
+            ),
+            None => (vec![b as i64, self.frame_len as i64], Kind::Float),
+        };
+        let obs = Tensor::empty(shape.as_slice(), (kind, Device::Cpu));
+        let next_obs = Tensor::empty(shape.as_slice(), (kind, Device::Cpu));
+        // SAFETY: both tensors were just allocated by torch on the CPU, contiguous, with exactly
+        // b * per elements of the chosen kind, and nothing else refers to them yet; the slices
+        // are dropped before the tensors are returned.
+        unsafe {
+            if self.pixel_frame.is_some() {
+                let o = std::slice::from_raw_parts_mut(obs.data_ptr() as *mut u8, b * per);
+                let n = std::slice::from_raw_parts_mut(next_obs.data_ptr() as *mut u8, b * per);
+                for (i, &(of, nf)) in frames.iter().enumerate() {
+                    self.write_obs(of, &mut o[i * per..(i + 1) * per], &mut []);
+                    self.write_obs(nf, &mut n[i * per..(i + 1) * per], &mut []);
+                }
             } else {
-                self.write_obs(self.t_obs[slot], &mut [], &mut ost[range.clone()]);
-                self.write_obs(nf, &mut [], &mut nst[range]);
+                let o = std::slice::from_raw_parts_mut(obs.data_ptr() as *mut f32, b * per);
+                let n = std::slice::from_raw_parts_mut(next_obs.data_ptr() as *mut f32, b * per);
+                for (i, &(of, nf)) in frames.iter().enumerate() {
+                    self.write_obs(of, &mut [], &mut o[i * per..(i + 1) * per]);
+                    self.write_obs(nf, &mut [], &mut n[i * per..(i + 1) * per]);
+                }
             }
         }
-        let (obs, next_obs) = match self.pixel_frame {
-            Some((c, h, w)) => {
-                let shape = [b as i64, (c * self.frame_stack) as i64, h as i64, w as i64];
-                (
-                    Tensor::from_data_size(&opx, &shape, Kind::Uint8),
-                    Tensor::from_data_size(&npx, &shape, Kind::Uint8),
-                )
-            }
-            None => {
-                let shape = [b as i64, self.frame_len as i64];
-                (
-                    Tensor::from_slice(&ost).view(shape),
-                    Tensor::from_slice(&nst).view(shape),
-                )
-            }
-        };
         Ok(Batch {
             obs,
             action: Tensor::from_slice(&act).view([b as i64, a as i64]),
             reward: Tensor::from_slice(&rew).view([b as i64, 1]),
             discount: Tensor::from_slice(&dis).view([b as i64, 1]),
             next_obs,
+        })
+    }
+}
+
+const REPLAY_MAGIC: &[u8; 16] = b"CP3ER-REPLAY-v1\n";
+
+/// Writer that hashes what it writes.
+struct HashWriter<W: std::io::Write> {
+    inner: W,
+    hash: sha2::Sha256,
+}
+
+impl<W: std::io::Write> HashWriter<W> {
+    fn put(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+        use sha2::Digest;
+        self.hash.update(bytes);
+        self.inner.write_all(bytes)
+    }
+}
+
+/// Reader that hashes what it reads.
+struct HashReader<R: std::io::Read> {
+    inner: R,
+    hash: sha2::Sha256,
+}
+
+impl<R: std::io::Read> HashReader<R> {
+    fn take(&mut self, buf: &mut [u8]) -> std::io::Result<()> {
+        use sha2::Digest;
+        self.inner.read_exact(buf)?;
+        self.hash.update(&*buf);
+        Ok(())
+    }
+    fn u64s(&mut self, n: usize) -> std::io::Result<Vec<u64>> {
+        let mut b = vec![0u8; n * 8];
+        self.take(&mut b)?;
+        Ok(b.chunks_exact(8)
+            .map(|c| u64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
+            .collect())
+    }
+    fn f32s(&mut self, n: usize) -> std::io::Result<Vec<f32>> {
+        let mut b = vec![0u8; n * 4];
+        self.take(&mut b)?;
+        Ok(b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap_or([0; 4])))
+            .collect())
+    }
+}
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct ReplayHeader {
+    capacity: usize,
+    frame_cap: usize,
+    frame_stack: usize,
+    action_dim: usize,
+    nstep: usize,
+    gamma: f32,
+    ppe_alpha: Option<f64>,
+    pixel_frame: Option<(usize, usize, usize)>,
+    frame_len: usize,
+    frames_added: u64,
+    added: u64,
+    num_ready: usize,
+    frames_stored: usize,
+    transitions_stored: usize,
+}
+
+impl Replay {
+    /// Writes the buffer to `path` atomically (temp file, fsync, rename), with a SHA-256
+    /// trailer. Running episodes are not saved: after a load each stream starts a new episode
+    /// (as after [`Replay::abandon`]).
+    pub fn save(&self, path: impl AsRef<std::path::Path>) -> Result<()> {
+        let path = path.as_ref();
+        let io = |e| Error::io(path, e);
+        let dir = path
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(std::path::Path::new("."));
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+        let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        let mut w = HashWriter {
+            inner: std::io::BufWriter::with_capacity(1 << 22, file),
+            hash: Default::default(),
+        };
+        let frames_stored = self.frame_prev.len();
+        let header = ReplayHeader {
+            capacity: self.capacity,
+            frame_cap: self.frame_cap,
+            frame_stack: self.frame_stack,
+            action_dim: self.action_dim,
+            nstep: self.nstep,
+            gamma: self.gamma,
+            ppe_alpha: match self.sampler {
+                Sampler::Ppe { alpha } => Some(alpha),
+                Sampler::Uniform => None,
+            },
+            pixel_frame: self.pixel_frame,
+            frame_len: self.frame_len,
+            frames_added: self.frames_added,
+            added: self.added,
+            num_ready: self.num_ready,
+            frames_stored,
+            transitions_stored: self.t_obs.len(),
+        };
+        let h = serde_json::to_vec(&header).map_err(|e| Error::Replay(e.to_string()))?;
+        w.put(REPLAY_MAGIC).map_err(io)?;
+        w.put(&(h.len() as u64).to_le_bytes()).map_err(io)?;
+        w.put(&h).map_err(io)?;
+        let u64s = |w: &mut HashWriter<_>, v: &[u64]| -> std::io::Result<()> {
+            let b: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+            w.put(&b)
+        };
+        let f32s = |w: &mut HashWriter<_>, v: &[f32]| -> std::io::Result<()> {
+            let b: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+            w.put(&b)
+        };
+        u64s(&mut w, &self.frame_prev).map_err(io)?;
+        for v in [
+            &self.t_obs,
+            &self.t_next_frame,
+            &self.t_oldest,
+            &self.t_next,
+        ] {
+            u64s(&mut w, v).map_err(io)?;
+        }
+        for v in [&self.t_action, &self.t_reward, &self.t_discount] {
+            f32s(&mut w, v).map_err(io)?;
+        }
+        w.put(&self.t_flags).map_err(io)?;
+        let ready: Vec<u8> = self.t_ready.iter().map(|&r| r as u8).collect();
+        w.put(&ready).map_err(io)?;
+        let fl = self.frame_len;
+        for f in 0..frames_stored {
+            let (c, o) = (f / CHUNK, f % CHUNK);
+            if self.pixel_frame.is_some() {
+                w.put(&self.pix_chunks[c][o * fl..(o + 1) * fl])
+                    .map_err(io)?;
+            } else {
+                f32s(&mut w, &self.state_chunks[c][o * fl..(o + 1) * fl]).map_err(io)?;
+            }
+        }
+        use sha2::Digest;
+        use std::io::Write;
+        let digest = w.hash.clone().finalize();
+        w.inner.write_all(&digest).map_err(io)?;
+        let file = w
+            .inner
+            .into_inner()
+            .map_err(|e| Error::io(&tmp, e.into_error()))?;
+        file.sync_all().map_err(|e| Error::io(&tmp, e))?;
+        std::fs::rename(&tmp, path).map_err(io)?;
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+        Ok(())
+    }
+
+    /// Reads a buffer written by [`Replay::save`], refusing a truncated or corrupt file.
+    pub fn load(path: impl AsRef<std::path::Path>) -> Result<Replay> {
+        let path = path.as_ref();
+        let bad = |m: String| Error::Replay(format!("{}: {m}", path.display()));
+        let io = |e: std::io::Error| bad(format!("truncated or unreadable: {e}"));
+        let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        let mut r = HashReader {
+            inner: std::io::BufReader::with_capacity(1 << 22, file),
+            hash: Default::default(),
+        };
+        let mut magic = [0u8; 16];
+        r.take(&mut magic).map_err(io)?;
+        if &magic != REPLAY_MAGIC {
+            return Err(bad("not a cp3er replay file".into()));
+        }
+        let mut n = [0u8; 8];
+        r.take(&mut n).map_err(io)?;
+        let n = u64::from_le_bytes(n) as usize;
+        if n > 1 << 20 {
+            return Err(bad("header too large (corrupt file)".into()));
+        }
+        let mut hb = vec![0u8; n];
+        r.take(&mut hb).map_err(io)?;
+        let h: ReplayHeader =
+            serde_json::from_slice(&hb).map_err(|e| bad(format!("bad header: {e}")))?;
+        let (nt, nf) = (h.transitions_stored, h.frames_stored);
+        if nt > h.capacity || nf > h.frame_cap || h.frame_stack == 0 || h.capacity == 0 {
+            return Err(bad("inconsistent header (corrupt file)".into()));
+        }
+        let frame_prev = r.u64s(nf).map_err(io)?;
+        let t_obs = r.u64s(nt).map_err(io)?;
+        let t_next_frame = r.u64s(nt).map_err(io)?;
+        let t_oldest = r.u64s(nt).map_err(io)?;
+        let t_next = r.u64s(nt).map_err(io)?;
+        let t_action = r.f32s(nt * h.action_dim).map_err(io)?;
+        let t_reward = r.f32s(nt).map_err(io)?;
+        let t_discount = r.f32s(nt).map_err(io)?;
+        let mut t_flags = vec![0u8; nt];
+        r.take(&mut t_flags).map_err(io)?;
+        let mut ready = vec![0u8; nt];
+        r.take(&mut ready).map_err(io)?;
+        let fl = h.frame_len;
+        let (mut pix_chunks, mut state_chunks) = (Vec::new(), Vec::new());
+        for f in 0..nf {
+            let (c, o) = (f / CHUNK, f % CHUNK);
+            if h.pixel_frame.is_some() {
+                if pix_chunks.len() <= c {
+                    pix_chunks.push(vec![0u8; CHUNK * fl]);
+                }
+                r.take(&mut pix_chunks[c][o * fl..(o + 1) * fl])
+                    .map_err(io)?;
+            } else {
+                if state_chunks.len() <= c {
+                    state_chunks.push(vec![0f32; CHUNK * fl]);
+                }
+                let v = r.f32s(fl).map_err(io)?;
+                state_chunks[c][o * fl..(o + 1) * fl].copy_from_slice(&v);
+            }
+        }
+        use sha2::Digest;
+        use std::io::Read;
+        let want = r.hash.clone().finalize();
+        let mut got = [0u8; 32];
+        r.inner.read_exact(&mut got).map_err(io)?;
+        if got[..] != want[..] {
+            return Err(bad("checksum mismatch (corrupt file)".into()));
+        }
+        let mut rest = [0u8; 1];
+        if r.inner.read(&mut rest).map_err(io)? != 0 {
+            return Err(bad("trailing bytes (corrupt file)".into()));
+        }
+        let t_ready: Vec<bool> = ready.iter().map(|&x| x != 0).collect();
+        // Every stored slot holds a live transition, so the ready ones are the sampleable ones.
+        let num_ready = t_ready.iter().filter(|&&x| x).count();
+        if num_ready != h.num_ready {
+            return Err(bad("inconsistent ready count (corrupt file)".into()));
+        }
+        Ok(Replay {
+            capacity: h.capacity,
+            frame_cap: h.frame_cap,
+            frame_stack: h.frame_stack,
+            action_dim: h.action_dim,
+            nstep: h.nstep,
+            gamma: h.gamma,
+            sampler: match h.ppe_alpha {
+                Some(alpha) => Sampler::Ppe { alpha },
+                None => Sampler::Uniform,
+            },
+            pixel_frame: h.pixel_frame,
+            frame_len: fl,
+            pix_chunks,
+            state_chunks,
+            frame_prev,
+            frames_added: h.frames_added,
+            t_obs,
+            t_next_frame,
+            t_oldest,
+            t_next,
+            t_action,
+            t_reward,
+            t_discount,
+            t_flags,
+            t_ready,
+            added: h.added,
+            num_ready,
+            streams: Vec::new(),
         })
     }
 }

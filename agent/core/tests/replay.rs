@@ -379,3 +379,80 @@ fn bad_inputs_are_errors_not_panics() {
     )
     .is_err());
 }
+
+#[test]
+fn save_and_load_give_the_same_samples() {
+    let (c, h, w, stack) = (3usize, 3usize, 3usize, 3usize);
+    let fl = c * h * w;
+    let mut r = Replay::new(
+        50,
+        ObsSpec::pixels(c * stack, h, w),
+        stack,
+        1,
+        3,
+        0.9,
+        Sampler::Ppe { alpha: 2.0 },
+    )
+    .unwrap();
+    let mut hist = Vec::new();
+    for i in 0..80u32 {
+        if i % 9 == 0 {
+            hist = vec![i as u8; fl];
+            r.start_episode(
+                0,
+                ObsRef {
+                    pixels: Some(&server_stack(&hist, stack, fl)),
+                    state: None,
+                },
+            )
+            .unwrap();
+            continue;
+        }
+        hist.extend(std::iter::repeat_n(i as u8, fl));
+        let st = server_stack(&hist, stack, fl);
+        r.push(
+            0,
+            &[i as f32],
+            i as f32,
+            1.0,
+            ObsRef {
+                pixels: Some(&st),
+                state: None,
+            },
+            i % 9 == 8,
+            false,
+        )
+        .unwrap();
+    }
+    let dir = std::env::temp_dir().join(format!("cp3er-replay-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("replay.bin");
+    r.save(&path).unwrap();
+    let l = Replay::load(&path).unwrap();
+    assert_eq!(
+        (l.len(), l.num_sampleable(), l.total_added()),
+        (r.len(), r.num_sampleable(), r.total_added())
+    );
+    let (mut g1, mut g2) = (ChaCha8Rng::seed_from_u64(1), ChaCha8Rng::seed_from_u64(1));
+    for _ in 0..5 {
+        let (a, b) = (
+            r.sample(16, &mut g1).unwrap(),
+            l.sample(16, &mut g2).unwrap(),
+        );
+        assert!(a.obs.equal(&b.obs) && a.next_obs.equal(&b.next_obs) && a.action.equal(&b.action));
+        assert!(a.reward.equal(&b.reward) && a.discount.equal(&b.discount));
+    }
+    let bytes = std::fs::read(&path).unwrap();
+    let mut bad = bytes.clone();
+    let n = bad.len();
+    bad[n - 100] ^= 1;
+    std::fs::write(&path, &bad).unwrap();
+    assert!(Replay::load(&path)
+        .err()
+        .unwrap()
+        .to_string()
+        .contains("checksum"));
+    std::fs::write(&path, &bytes[..n - 7]).unwrap();
+    assert!(Replay::load(&path).is_err());
+    let _ = std::fs::remove_dir_all(&dir);
+}

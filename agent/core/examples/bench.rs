@@ -1,0 +1,228 @@
+//! Benchmark of the agent for the paper's DMC-medium config (batch 256, 9x84x84, action dim 6,
+//! hidden 1024, feature 50): time per update, time to sample and assemble a batch, time per
+//! single-observation action, and resident memory per stored transition after filling 100k.
+//!
+//! cargo run --release -p cp3er-agent --example bench -- [--device auto|cpu|cuda] [--quick] [--no-write]
+//!
+//! Rewrites only its own section of docs/benchmarks.md (between the agent markers).
+use cp3er_agent::{Agent, Config, ObsRef, ObsSpec, Replay};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::path::PathBuf;
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+fn rss_bytes() -> u64 {
+    let statm = std::fs::read_to_string("/proc/self/statm").unwrap_or_default();
+    let pages: u64 = statm
+        .split_whitespace()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
+    pages * 4096
+}
+
+fn machine(device: Device) -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(0);
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let load = load.split_whitespace().next().unwrap_or("?").to_string();
+    let mut m = format!(
+        "{cpu}, {cores} cores available, torch threads {}, 1-min load average {load} at the end of the run (the cores are shared)",
+        tch::get_num_threads()
+    );
+    if let Device::Cuda(_) = device {
+        let gpu = std::process::Command::new("nvidia-smi")
+            .args(["--query-gpu=name", "--format=csv,noheader"])
+            .output()
+            .ok()
+            .map(|o| {
+                String::from_utf8_lossy(&o.stdout)
+                    .lines()
+                    .next()
+                    .unwrap_or("")
+                    .trim()
+                    .to_string()
+            })
+            .unwrap_or_else(|| "CUDA GPU".into());
+        m = format!("{gpu} (CUDA); host {m}");
+    }
+    m
+}
+
+fn write_section(text: &str) -> std::io::Result<PathBuf> {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../docs/benchmarks.md");
+    let (begin, end) = ("<!-- BEGIN agent -->", "<!-- END agent -->");
+    let old = std::fs::read_to_string(&path).unwrap_or_else(|_| "# Benchmarks\n\n".into());
+    let block = format!("{begin}\n{text}{end}");
+    let new = match (old.find(begin), old.find(end)) {
+        (Some(b), Some(e)) if e > b => format!("{}{block}{}", &old[..b], &old[e + end.len()..]),
+        _ => format!("{}\n\n{block}\n", old.trim_end()),
+    };
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    std::fs::write(&path, new)?;
+    Ok(path)
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let quick = args.iter().any(|a| a == "--quick");
+    let no_write = args.iter().any(|a| a == "--no-write");
+    let dev_arg = args
+        .iter()
+        .position(|a| a == "--device")
+        .and_then(|i| args.get(i + 1))
+        .map(String::as_str)
+        .unwrap_or("auto");
+    let device = match dev_arg {
+        "cpu" => Device::Cpu,
+        "cuda" => Device::Cuda(0),
+        _ => Device::cuda_if_available(),
+    };
+    let cfg = Config::preset("dmc-medium")?;
+    let (c, h, w, a) = (9usize, 84usize, 84usize, 6usize);
+    let spec = ObsSpec::pixels(c, h, w);
+    let fill = if quick { 10_000 } else { 100_000 };
+    let n_updates = if quick { 2 } else { 5 };
+    println!("device {device:?}, quick {quick}");
+
+    // Replay: fill from 4 interleaved streams with 500-step episodes.
+    let rss0 = rss_bytes();
+    let mut replay = Replay::new(
+        cfg.replay_capacity,
+        spec,
+        cfg.frame_stack,
+        a,
+        cfg.nstep,
+        cfg.gamma,
+        cfg.sampler(),
+    )?;
+    let frame = 3 * h * w;
+    let streams = 4;
+    let mut stacks: Vec<Vec<u8>> = (0..streams).map(|s| vec![s as u8; c * h * w]).collect();
+    for (s, st) in stacks.iter().enumerate() {
+        replay.start_episode(
+            s,
+            ObsRef {
+                pixels: Some(st),
+                state: None,
+            },
+        )?;
+    }
+    let action = vec![0.1f32; a];
+    let mut x = 1u32;
+    for i in 0..fill {
+        let s = i % streams;
+        let st = &mut stacks[s];
+        st.copy_within(frame.., 0);
+        for p in st[(cfg.frame_stack - 1) * frame..].iter_mut() {
+            x = x.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            *p = (x >> 24) as u8;
+        }
+        let end = (i / streams) % 500 == 499;
+        replay.push(
+            s,
+            &action,
+            1.0,
+            1.0,
+            ObsRef {
+                pixels: Some(st),
+                state: None,
+            },
+            false,
+            end,
+        )?;
+        if end {
+            replay.start_episode(
+                s,
+                ObsRef {
+                    pixels: Some(st),
+                    state: None,
+                },
+            )?;
+        }
+    }
+    let rss1 = rss_bytes();
+    let per_transition = (rss1.saturating_sub(rss0)) as f64 / fill as f64;
+    let scalars = 4 * a + 4 + 4 + 1 + 1 + 4 * 8 + 8;
+    let target = 1.05 * frame as f64 + scalars as f64;
+    drop(stacks);
+
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let _ = replay.sample(cfg.batch_size, &mut rng)?;
+    let n_samples = if quick { 5 } else { 20 };
+    let t = Instant::now();
+    let mut batch = None;
+    for _ in 0..n_samples {
+        batch = Some(replay.sample(cfg.batch_size, &mut rng)?);
+    }
+    let sample_s = t.elapsed().as_secs_f64() / n_samples as f64;
+    let batch = batch.ok_or("no batch")?;
+
+    let mut agent = Agent::new(&cfg, spec, a, device, 0)?;
+    agent.update(&batch); // warm-up
+    if let Device::Cuda(_) = device {
+        tch::Cuda::synchronize(0);
+    }
+    let t = Instant::now();
+    for _ in 0..n_updates {
+        let m = agent.update(&batch);
+        let _ = m.critic_loss; // metrics are read back to the host: the update is complete.
+    }
+    let update_s = t.elapsed().as_secs_f64() / n_updates as f64;
+
+    let obs = Tensor::randint(
+        256,
+        [1, c as i64, h as i64, w as i64],
+        (Kind::Uint8, Device::Cpu),
+    );
+    let _ = agent.act(&obs, false);
+    let n_act = if quick { 20 } else { 100 };
+    let t = Instant::now();
+    for _ in 0..n_act {
+        let _ = agent.act(&obs, false);
+    }
+    let act_s = t.elapsed().as_secs_f64() / n_act as f64;
+
+    let mode = if quick { " --quick" } else { "" };
+    let dev_flag = match device {
+        Device::Cpu => "cpu",
+        _ => "cuda",
+    };
+    let text = format!(
+        "## Agent (`cp3er-agent`)\n\n\
+         Machine: {}.\n\n\
+         Command: `cargo run --release -p cp3er-agent --example bench -- --device {dev_flag}{mode}`\n\
+         (DMC-medium config: batch 256, 9x84x84 pixels, action dim 6, hidden 1024, feature 50,\n\
+         trunk actor input, EMA consistency target, PPE replay of capacity 1e6).\n\n\
+         | measure | value |\n|---|---|\n\
+         | time per full update (critic + actor + soft update), mean of {n_updates} | {:.1} ms |\n\
+         | time to sample and assemble one batch of 256, mean of {n_samples} | {:.2} ms ({:.2}% of an update; target < 5%) |\n\
+         | time per single-observation action, mean of {n_act} | {:.2} ms |\n\
+         | resident memory per stored transition after {fill} transitions | {:.0} bytes (one frame {frame} B; target <= 1.05 x frame + scalars = {:.0} B) |\n\n",
+        machine(device),
+        update_s * 1e3,
+        sample_s * 1e3,
+        100.0 * sample_s / update_s,
+        act_s * 1e3,
+        per_transition,
+        target,
+    );
+    print!("{text}");
+    if !no_write {
+        let p = write_section(&text)?;
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}
