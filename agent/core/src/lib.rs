@@ -8,6 +8,25 @@
 //! - [`replay`]: multi-stream n-step replay with PPE sampling, eq. 8.
 //! - [`agent`]: the update (Algorithms 2 and 3). [`dormant`]: section 3.3.
 //! - [`checkpoint`]: exact, atomic, checksummed checkpoints. [`adam`]: Adam with saveable state.
+//! - [`noise`]: the seeded ChaCha stream all of the agent's randomness comes from.
+//!
+//! A training loop, in the order of Algorithm 1:
+//! ```no_run
+//! use cp3er_agent::{Agent, Config, ObsRef, ObsSpec, Replay};
+//! # fn main() -> cp3er_agent::Result<()> {
+//! let cfg = Config::preset("dmc-medium")?;
+//! let spec = ObsSpec::pixels(9, 84, 84);
+//! let mut agent = Agent::new(&cfg, spec, 6, tch::Device::cuda_if_available(), 1)?;
+//! let mut replay = Replay::new(cfg.replay_capacity, spec, cfg.frame_stack, 6, cfg.nstep, cfg.gamma, cfg.sampler())?;
+//! let mut rng = cp3er_agent::noise::rng_from_seed(2);
+//! let first = vec![0u8; 9 * 84 * 84];
+//! replay.start_episode(0, ObsRef { pixels: Some(&first), state: None })?;
+//! // ... a = agent.act(&obs, false); step the env; replay.push(0, &a, r, d, next, term, trunc)?;
+//! let batch = replay.sample(cfg.batch_size, &mut rng)?;
+//! let metrics = agent.update(&batch);
+//! agent.save("ckpt.safetensors", &serde_json::json!({"frames": 0}))?;
+//! # let _ = metrics; Ok(()) }
+//! ```
 pub mod adam;
 pub mod agent;
 pub mod augment;
