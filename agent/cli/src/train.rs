@@ -476,19 +476,15 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         window.env_wait_s += t_wait.elapsed().as_secs_f64();
         bar.set_position(c.frame);
 
-        // Train row at most every 5 s of wall time or at episode ends (handled in `handle`).
+        // A train row at every episode end (in `handle`), and every 30 s within long episodes.
         if window.updates > 0 && frame_at_row.1.elapsed() > Duration::from_secs(30) {
-            let fps = (c.frame - frame_at_row.0) as f64 / frame_at_row.1.elapsed().as_secs_f64();
-            let mut row = window.row();
-            row.insert("kind".into(), json!("train"));
-            row.insert("frame".into(), json!(c.frame));
-            row.insert("step".into(), json!(c.step));
-            row.insert("wall_time".into(), json!(wall(&started)));
-            row.insert("fps".into(), json!(fps));
-            row.insert("skipped_updates".into(), json!(c.skipped_updates));
-            run_dir.log(&Value::Object(row))?;
-            window = Window::default();
-            frame_at_row = (c.frame, Instant::now());
+            log_window(
+                &mut run_dir,
+                &mut window,
+                &c,
+                wall(&started),
+                &mut frame_at_row,
+            )?;
         }
         let fps = c.frame as f64 / wall(&started).max(1e-9);
         bar.set_message(format!(
@@ -528,6 +524,15 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         }
     }
     bar.finish_and_clear();
+    if window.updates > 0 {
+        log_window(
+            &mut run_dir,
+            &mut window,
+            &c,
+            wall(&started),
+            &mut frame_at_row,
+        )?;
+    }
     // Final evaluation at the end of the budget, and the final checkpoint either way.
     c.wall_time = wall(&started);
     let evaluated_here =
@@ -571,6 +576,28 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         }
         Some(r) => bail!("{r}; final checkpoint written: {summary}"),
     }
+}
+
+/// A train row of the updates since the last row (within long episodes and at the end).
+fn log_window(
+    run_dir: &mut RunDir,
+    window: &mut Window,
+    c: &Counters,
+    wall: f64,
+    since: &mut (u64, Instant),
+) -> Result<()> {
+    let fps = (c.frame - since.0) as f64 / since.1.elapsed().as_secs_f64().max(1e-9);
+    let mut row = window.row();
+    row.insert("kind".into(), json!("train"));
+    row.insert("frame".into(), json!(c.frame));
+    row.insert("step".into(), json!(c.step));
+    row.insert("wall_time".into(), json!(wall));
+    row.insert("fps".into(), json!(fps));
+    row.insert("skipped_updates".into(), json!(c.skipped_updates));
+    run_dir.log(&Value::Object(row))?;
+    *window = Window::default();
+    *since = (c.frame, Instant::now());
+    Ok(())
 }
 
 /// Applies one fleet event to the loop's state: stores transitions, closes episodes, marks
@@ -752,6 +779,7 @@ fn time_update(cfg: &Config, spec: ObsSpec, action_dim: usize) -> Result<f64> {
         reward: tch::Tensor::zeros([b, 1], (tch::Kind::Float, tch::Device::Cpu)),
         discount: tch::Tensor::ones([b, 1], (tch::Kind::Float, tch::Device::Cpu)),
     };
+    probe.update(&batch); // the first update allocates; time the second
     let t = Instant::now();
     probe.update(&batch);
     Ok(t.elapsed().as_secs_f64())
