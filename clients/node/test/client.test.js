@@ -4,6 +4,7 @@
 const { after, before, describe, test } = require('node:test');
 const assert = require('node:assert/strict');
 const { execFile } = require('node:child_process');
+const net = require('node:net');
 const path = require('node:path');
 const { promisify } = require('node:util');
 
@@ -107,11 +108,19 @@ describe('cp3er env client', () => {
   });
 
   test('calls have a deadline', async () => {
-    const hasty = new EnvClient(server.address, { timeoutMs: 0 });
+    // A peer that accepts connections and never answers: the call ends at its deadline.
+    const sockets = [];
+    const silent = net.createServer((socket) => sockets.push(socket));
+    await new Promise((resolve) => silent.listen(0, '127.0.0.1', resolve));
+    const hasty = new EnvClient(`127.0.0.1:${silent.address().port}`, { timeoutMs: 500 });
+    const started = Date.now();
     try {
-      await assert.rejects(hasty.listTasks(), { codeName: 'DEADLINE_EXCEEDED' });
+      await assert.rejects(hasty.listTasks(), { codeName: 'DEADLINE_EXCEEDED', code: 4 });
+      assert.ok(Date.now() - started < 10_000);
     } finally {
       hasty.close();
+      for (const socket of sockets) socket.destroy();
+      silent.close();
     }
   });
 

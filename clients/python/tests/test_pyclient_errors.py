@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import time
 
 import grpc
 import numpy as np
@@ -78,9 +79,17 @@ def client_reset_request(session_id: str) -> object:
     return pb.ResetRequest(session_id=session_id)
 
 
-def test_deadline(address: str) -> None:
-    with EnvClient(address, timeout=1e-6) as client, pytest.raises(DeadlineExceededError) as caught:
-        client.list_tasks()
+def test_deadline() -> None:
+    """A peer that accepts TCP connections but never answers: the call ends at its timeout."""
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen(8)
+        port = silent.getsockname()[1]
+        with EnvClient(f"127.0.0.1:{port}", timeout=0.5) as client:
+            started = time.monotonic()
+            with pytest.raises(DeadlineExceededError) as caught:
+                client.list_tasks()
+            assert time.monotonic() - started < 10
     assert caught.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
     assert isinstance(caught.value, TimeoutError)
 
