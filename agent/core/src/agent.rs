@@ -35,6 +35,9 @@ pub struct UpdateMetrics {
     pub critic_skipped: bool,
     /// The actor step was skipped: non-finite loss or gradient.
     pub actor_skipped: bool,
+    /// Updates in a row (ending with this one) with a skipped step; compare with
+    /// `Config::max_skipped_in_a_row`.
+    pub skipped_in_a_row: u64,
 }
 
 /// All the randomness of one update, drawn from the agent's RNG (CPU, f32 unless noted).
@@ -94,6 +97,7 @@ pub struct Agent {
     pub(crate) rng: AgentRng,
     pub(crate) updates: u64,
     pub(crate) skipped: u64,
+    pub(crate) skipped_in_a_row: u64,
 }
 
 fn sorted_vars(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
@@ -207,6 +211,7 @@ impl Agent {
             rng: noise::rng_from_seed(seed ^ 0x9e37_79b9_7f4a_7c15),
             updates: 0,
             skipped: 0,
+            skipped_in_a_row: 0,
         })
     }
 
@@ -233,6 +238,15 @@ impl Agent {
     /// Updates whose critic or actor step was skipped for a non-finite loss or gradient.
     pub fn num_skipped(&self) -> u64 {
         self.skipped
+    }
+    /// Skipped updates in a row, up to the last one.
+    pub fn skipped_in_a_row(&self) -> u64 {
+        self.skipped_in_a_row
+    }
+    /// True when `Config::max_skipped_in_a_row` (if non-zero) has been reached: the loop should
+    /// checkpoint and stop.
+    pub fn should_stop(&self) -> bool {
+        self.cfg.max_skipped_in_a_row > 0 && self.skipped_in_a_row >= self.cfg.max_skipped_in_a_row
     }
 
     /// Switches every network and optimizer state to `kind` (Float by default; Double for
@@ -514,14 +528,18 @@ impl Agent {
         self.updates += 1;
         if m.critic_skipped || m.actor_skipped {
             self.skipped += 1;
+            self.skipped_in_a_row += 1;
             tracing::warn!(
                 update = self.updates,
                 critic = m.critic_skipped,
                 actor = m.actor_skipped,
                 "non-finite loss or gradient: step skipped"
             );
+        } else {
+            self.skipped_in_a_row = 0;
         }
         m.update = self.updates;
+        m.skipped_in_a_row = self.skipped_in_a_row;
         m
     }
 }

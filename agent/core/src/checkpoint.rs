@@ -180,6 +180,7 @@ impl Agent {
         meta.insert("kind".into(), format!("{:?}", self.kind));
         meta.insert("updates".into(), self.updates.to_string());
         meta.insert("skipped".into(), self.skipped.to_string());
+        meta.insert("skipped_in_a_row".into(), self.skipped_in_a_row.to_string());
         meta.insert("rng".into(), noise::rng_state(&self.rng));
         meta.insert("extra".into(), extra.to_string());
         write_file(path, &tensors, meta)
@@ -247,6 +248,7 @@ impl Agent {
         }
         agent.updates = num("updates")?;
         agent.skipped = num("skipped")?;
+        agent.skipped_in_a_row = num("skipped_in_a_row")?;
         agent.rng = noise::rng_from_state(get("rng")?).ok_or_else(|| err(path, "bad rng state"))?;
         let extra = serde_json::from_str(get("extra")?).map_err(|e| err(path, e.to_string()))?;
         Ok((agent, extra))

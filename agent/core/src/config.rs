@@ -139,6 +139,9 @@ pub struct Config {
     pub frame_stack: usize,
     /// Training budget in environment frames.
     pub num_train_frames: u64,
+    /// Stop the run (with a checkpoint) after this many updates in a row were skipped for a
+    /// non-finite loss or gradient (0 = never stop).
+    pub max_skipped_in_a_row: u64,
 }
 
 impl Default for Config {
@@ -183,6 +186,7 @@ impl Default for Config {
             action_repeat: 2,
             frame_stack: 3,
             num_train_frames: 2_000_000,
+            max_skipped_in_a_row: 10,
         }
     }
 }

@@ -159,6 +159,7 @@ fn non_finite_losses_skip_the_step() {
     let m = agent.update(&batch);
     assert!(m.critic_skipped, "{m:?}");
     assert_eq!(agent.num_skipped(), 1);
+    assert_eq!(m.skipped_in_a_row, 1);
     let after = weights(&agent);
     for ((n, t0), (_, t1)) in before.iter().zip(&after) {
         if n.starts_with("encoder.") || n.starts_with("critic.") {
