@@ -1,0 +1,98 @@
+#!/usr/bin/env bash
+# GPU check (issue 6, part 4): on a machine with CUDA, checks that the agent trains on the GPU,
+# times the paper-config update, and trains CP3ER from pixels on one DMC task for a fixed budget
+# that fits in about 9 minutes, printing frames per second and the eval returns.
+#
+#   scripts/gpu_check.sh            # full check (needs CUDA; about 10 minutes with the build done)
+#   scripts/gpu_check.sh --quick    # shortened (a minute or two): what CI and CPU machines run
+#
+# Without CUDA it always runs the shortened version (so it cannot rot) and says so.
+# Knobs: TASK [dmc/cartpole_swingup]  FRAMES [60000, the full budget]  OUT [runs/gpu_check]
+#        TRAIN_TIMEOUT [540 s, the hard cap of the pixel run]
+set -euo pipefail
+ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$ROOT"
+source scripts/env.sh
+QUICK=0
+for arg in "$@"; do
+  case $arg in
+    --quick) QUICK=1 ;;
+    -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
+    *) echo "unknown argument $arg" >&2; exit 2 ;;
+  esac
+done
+TASK=${TASK:-dmc/cartpole_swingup}
+OUT=${OUT:-runs/gpu_check}
+TRAIN_TIMEOUT=${TRAIN_TIMEOUT:-540}
+
+echo "=== build"
+cargo build --release -p cp3er --quiet
+CP3ER=target/release/cp3er
+
+echo "=== device"
+$CP3ER info --device auto | tee /tmp/cp3er_gpu_check_info.txt
+if grep -q '^device: cuda' /tmp/cp3er_gpu_check_info.txt; then
+  DEVICE=cuda
+  command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+else
+  DEVICE=cpu
+  if [ $QUICK = 0 ]; then
+    echo "no CUDA device: running the shortened check on the CPU (the numbers are not the GPU's)"
+    QUICK=1
+  fi
+fi
+
+echo "=== paper-config update time ($DEVICE)"
+if [ -f agent/core/examples/bench.rs ]; then
+  BENCH_ARGS=(--device "$DEVICE" --no-write)
+  [ $QUICK = 1 ] && BENCH_ARGS+=(--quick)
+  cargo run --release --quiet -p cp3er-agent --example bench -- "${BENCH_ARGS[@]}"
+else
+  echo "agent/core/examples/bench.rs not found: skipping the update benchmark"
+fi
+
+echo "=== pixel training on $DEVICE: $TASK"
+if [ $QUICK = 1 ]; then
+  # Shortened: small images and networks, a few hundred updates; checks the loop, not learning.
+  FRAMES=${FRAMES:-3000}
+  ARGS=(--image-size 64 --set hidden_dim=128 --set batch_size=64 --set seed_frames=1000
+        --set exploration_frames=1000 --set eval_every_frames=1500 --set eval_episodes=1)
+else
+  # The paper's dmc-medium config (hidden 1024, batch 256, 84x84x9) on a budget that fits in
+  # 9 minutes on one recent GPU; evaluation every 10000 frames, 5 episodes.
+  FRAMES=${FRAMES:-60000}
+  ARGS=(--set eval_every_frames=10000 --set eval_episodes=5)
+fi
+rm -rf "$OUT"
+rc=0
+timeout --signal=TERM "$TRAIN_TIMEOUT" $CP3ER train --task "$TASK" --obs pixels --device "$DEVICE" \
+  --frames "$FRAMES" --seed 1 "${ARGS[@]}" --out "$OUT" --log warn || rc=$?
+if [ $rc = 124 ]; then
+  echo "the pixel run hit the ${TRAIN_TIMEOUT}s cap before $FRAMES frames (see the rows below)"
+elif [ $rc != 0 ]; then
+  echo "cp3er train failed with status $rc" >&2
+  exit $rc
+fi
+
+echo "=== result"
+python - "$OUT/metrics.jsonl" "$DEVICE" "$FRAMES" <<'EOF'
+import json
+import sys
+
+path, device, budget = sys.argv[1], sys.argv[2], int(sys.argv[3])
+rows = [json.loads(line) for line in open(path) if line.strip()]
+train = [r for r in rows if r.get("kind") == "train"]
+evals = [r for r in rows if r.get("kind") == "eval"]
+last = train[-1] if train else {}
+frames, wall = last.get("frame", 0), last.get("wall_time", 0.0)
+print(f"device {device}: {frames} of {budget} frames in {wall:.0f} s = {frames / max(wall, 1e-9):.0f} fps overall")
+upd = [r for r in train if r.get("updates_in_row")]
+if upd:
+    n = sum(r["updates_in_row"] for r in upd)
+    t = sum(r["update_s"] for r in upd)
+    print(f"updates: {n}, {1000 * t / max(n, 1):.1f} ms per update (inside the loop)")
+for r in evals:
+    print(f"eval at frame {r['frame']}: return {r['episode_return']:.1f} ± {r.get('episode_return_std', 0):.1f} ({r.get('episodes')} episodes)")
+if not evals:
+    sys.exit("no eval rows: the run did not reach its first evaluation")
+EOF
