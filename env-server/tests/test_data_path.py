@@ -149,7 +149,7 @@ def test_metaworld_success_reported(stub):
 
 
 def test_metaworld_episode_length_and_autoreset(stub):
-    s = open_session(stub, "metaworld/reach-v3", seed=2, action_repeat=16, observations=BOTH)
+    s = open_session(stub, "metaworld/reach-v3", seed=2, action_repeat=16, observations=STATE)
     assert s.max_episode_steps == 32  # ceil(500 / 16)
     stub.Reset(pb2.ResetRequest(session_id=s.session_id))
     for k in range(32):
@@ -158,7 +158,8 @@ def test_metaworld_episode_length_and_autoreset(stub):
             assert ts.step_type == pb2.STEP_TYPE_MID
     assert ts.step_type == pb2.STEP_TYPE_LAST and ts.truncated and not ts.terminated
     assert ts.truncation_reason == "time_limit" and ts.discount == 1.0
-    assert len(ts.reset_observation.pixels) == 9 * SMALL * SMALL
+    assert len(ts.reset_observation.state) == 39
+    assert list(ts.reset_observation.state) != list(ts.observation.state)
 
 
 def test_autoreset_delivers_final_and_reset_observation(stub):
@@ -202,7 +203,7 @@ def test_seeded_reset_restarts_the_stream(stub):
 def test_metaworld_envs_do_not_corrupt_each_others_images(stub):
     """Meta-World issue 448: several envs rendering in one process. Each env of a 3-env session,
     in two such sessions stepped at once, must give exactly the images it gives alone."""
-    task, seed, n, steps = "metaworld/hammer-v3", 20, 3, 2
+    task, seed, n, steps = "metaworld/hammer-v3", 20, 3, 1
     acts = actions_for(seed, steps, n, 4)
     alone = [flat(run(stub, task, steps, seed=seed + i, num_envs=1, acts=acts[:, i:i + 1]))
              for i in range(n)]

@@ -59,7 +59,15 @@ floats = st.one_of(
 )
 ids = st.lists(st.integers(0, 2**32 - 1) | st.integers(0, 4), max_size=6)
 small_lists = st.lists(floats, max_size=20)
-huge_lists = st.sampled_from([5_000, 100_000, 400_000]).map(lambda n: [0.0] * n)
+_HUGE: dict[tuple[str, int], bytes] = {}
+
+
+def huge_step(sid: str, n: int) -> bytes:
+    """A serialized StepRequest with n actions (built once: big messages are slow to build).
+    70,000 floats fit the fuzz server's 1 MiB limit; 300,000 do not."""
+    if (sid, n) not in _HUGE:
+        _HUGE[(sid, n)] = pb2.StepRequest(session_id=sid, actions=[0.25] * n).SerializeToString()
+    return _HUGE[(sid, n)]
 
 
 @st.composite
@@ -69,8 +77,10 @@ def requests(draw, sessions):
     kind = draw(st.sampled_from(
         ["step", "step", "step", "reset", "close", "open", "list", "raw", "stream"]))
     if kind == "step":
-        acts = draw(small_lists | small_lists | small_lists | huge_lists | st.just([0.0] * 2)
-                    | st.just([]))
+        if draw(st.integers(0, 9)) == 0:
+            # over the limit rarely: the runtime takes ~0.2 s to refuse each
+            return "Step", huge_step(sid, draw(st.sampled_from([70_000] * 7 + [300_000])))
+        acts = draw(small_lists | st.just([0.0] * 2) | st.just([]))
         return "Step", pb2.StepRequest(session_id=sid, env_ids=draw(ids), actions=acts)
     if kind == "reset":
         seeds = draw(st.lists(st.integers(0, 2**64 - 1), max_size=4))
@@ -112,8 +122,10 @@ class Fuzzer:
         self.sent = 0
         self.bad: list[str] = []
         self.opened: list[str] = []
+        self.seconds: collections.Counter = collections.Counter()
 
     def send(self, method: str, req) -> None:
+        t0 = time.perf_counter()
         try:
             if method == "StepStream":
                 reqs, cancel = req
@@ -140,6 +152,7 @@ class Fuzzer:
         except grpc.RpcError as e:
             code = e.code()
         self.codes[(method, code)] += 1
+        self.seconds[method] += time.perf_counter() - t0
         if code not in ALLOWED[method]:
             self.bad.append(f"{method} -> {code}: {req!r:.200}")
 
@@ -163,7 +176,9 @@ def test_fuzz_10000_requests(fuzz_server):
         for method, req in batch:
             fz.send(method, req)
 
+    t0 = time.perf_counter()
     fuzz()
+    print(f"fuzz: {time.perf_counter() - t0:.1f} s total, in calls {dict(fz.seconds)}")
     assert fz.sent >= FUZZ_REQUESTS, fz.sent
     assert not fz.bad, fz.bad[:10]
     assert fuzz_server.alive()
@@ -181,8 +196,8 @@ def test_fuzz_10000_requests(fuzz_server):
         by_code[code.name] += n
     summary = ", ".join(f"{k} {v}" for k, v in sorted(by_code.items()))
     record("fuzz", "Hypothesis fuzz: wrong shapes and counts, NaN/inf/out-of-bound actions, huge "
-           "(up to 1.6 MB) and empty payloads, undecodable bytes, unknown ids and tasks, odd "
-           "options, calls out of order, cancelled streams",
+           "(280 KB and 1.2 MB, over the 1 MiB limit) and empty payloads, undecodable bytes, "
+           "unknown ids and tasks, odd options, calls out of order, cancelled streams",
            f"{fz.sent} requests",
            f"only documented codes ({summary}); server up; a session opened before still "
            "steps byte-identically to a fresh reference")
