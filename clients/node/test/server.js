@@ -20,7 +20,7 @@ function startServer(extraArgs = []) {
   const command = serverCommand();
   const args = ['--listen', '127.0.0.1', '--port', '0', ...extraArgs];
   const child = spawn(command, args, {
-    env: { MUJOCO_GL: 'egl', ...process.env, PYTHONUNBUFFERED: '1' },
+    env: { ...process.env, PYTHONUNBUFFERED: '1' }, // the server picks its render backend
     stdio: ['ignore', 'pipe', 'pipe'],
   });
   let log = '';

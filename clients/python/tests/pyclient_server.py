@@ -47,7 +47,6 @@ class Server:
 
     def __init__(self, *extra_args: str, env: dict[str, str] | None = None) -> None:
         env = {**os.environ, **(env or {})}
-        env.setdefault("MUJOCO_GL", "egl")
         env["PYTHONUNBUFFERED"] = "1"
         self.command = [*server_command(), "--listen", "127.0.0.1", "--port", "0", *extra_args]
         self.process = subprocess.Popen(
