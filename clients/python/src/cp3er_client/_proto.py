@@ -138,6 +138,3 @@ def load() -> tuple[ModuleType, ModuleType]:
 
 
 __all__ = ["PROTO_FILE", "ensure_generated", "find_proto_root", "load"]
-
-if __name__ == "__main__":  # python -m cp3er_client._proto: (re)generate and say where
-    print(ensure_generated())
