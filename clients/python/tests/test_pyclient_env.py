@@ -191,3 +191,24 @@ def test_address_from_environment(address: str, monkeypatch: pytest.MonkeyPatch)
     monkeypatch.delenv(cp3er_client.client.ADDRESS_ENV_VAR)
     with pytest.raises(ValueError, match="CP3ER_ENV_ADDRESS"):
         RemoteEnv(task="dmc/cheetah_run")
+
+
+def test_gymnasium_task_terminates(address: str) -> None:
+    """Hopper falls under random actions: a terminated (not truncated) end, then reset()."""
+    env = gym.make("cp3er/gym-Hopper-v5", address=address, observations="state")
+    try:
+        assert env.observation_space.shape == (11,) and env.action_space.shape == (3,)
+        env.reset(seed=0)
+        env.action_space.seed(0)
+        for _ in range(env.unwrapped.max_episode_steps):
+            obs, _, terminated, truncated, info = env.step(env.action_space.sample())
+            if terminated or truncated:
+                break
+        assert terminated and not truncated
+        assert "truncation_reason" not in info
+        first, _ = env.reset()
+        assert not np.array_equal(first, obs)
+        _, _, terminated, _, _ = env.step(np.zeros(3, np.float32))
+        assert not terminated
+    finally:
+        env.close()

@@ -139,3 +139,23 @@ def test_vector_record_episode_statistics(address: str) -> None:
         assert env.episode_lengths.tolist() == [1, 1]  # counting the new episodes from here
     finally:
         env.close()
+
+
+def test_envs_end_at_different_steps(address: str) -> None:
+    """Hopper envs fall at different times: only an ended env has final_obs (and its mask)."""
+    with RemoteVectorEnv(address, "gym/Hopper-v5", 3, observations="state") as env:
+        env.reset(seed=0)
+        env.action_space.seed(0)
+        done = np.zeros(3, bool)
+        for _ in range(env.max_episode_steps):
+            obs, _, terminations, truncations, info = env.step(env.action_space.sample())
+            done = terminations | truncations
+            if done.any():
+                break
+        assert done.any() and terminations.any()
+        assert info["_final_obs"].tolist() == done.tolist()
+        assert info["_final_info"].tolist() == done.tolist()
+        for i in range(3):
+            assert (info["final_obs"][i] is not None) == done[i]
+            if done[i]:
+                assert not np.array_equal(info["final_obs"][i], obs[i])
