@@ -116,6 +116,17 @@ def test_kill9_then_resume_continues_counters(cp3er: Path, tmp_path: Path) -> No
     assert evals[-1] == 4000
 
 
+def test_saved_replay_is_restored_on_resume(cp3er: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    p = run(train_cmd(cp3er, out, "--save-replay", frames=1000))
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert (out / "checkpoints" / "replay.bin").is_file()
+    p = run([str(cp3er), "train", "--resume", str(out), "--frames", "1500"])
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "replay restored transitions=500" in p.stderr
+    assert max(x["frame"] for x in rows(out)) == 1500
+
+
 def test_ctrl_c_leaves_no_child_process(cp3er: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = subprocess.Popen(train_cmd(cp3er, out, frames=200000), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

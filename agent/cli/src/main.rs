@@ -119,6 +119,10 @@ pub struct TrainArgs {
     /// Continue the run in this directory from its latest checkpoint (same config and counters).
     #[arg(long, conflicts_with_all = ["task", "preset", "config", "out"])]
     pub resume: Option<PathBuf>,
+    /// Save the replay buffer with every checkpoint (checkpoints/replay.bin: about one frame,
+    /// 21 KB at 84x84, plus ~40 bytes per stored transition), so a resumed run keeps its data.
+    #[arg(long)]
+    pub save_replay: bool,
     /// Give up when no server has answered for this many seconds (a final checkpoint is written).
     #[arg(long, default_value_t = 300.0)]
     pub server_timeout: f64,

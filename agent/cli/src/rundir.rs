@@ -16,6 +16,8 @@ pub struct RunInfo {
     pub image_size: u32,
     pub envs_per_server: u32,
     pub servers: String,
+    #[serde(default)]
+    pub save_replay: bool,
     pub version: String,
 }
 
@@ -49,6 +51,9 @@ impl RunDir {
     }
     pub fn best(&self) -> PathBuf {
         self.path.join("checkpoints/best.safetensors")
+    }
+    pub fn replay(&self) -> PathBuf {
+        self.path.join("checkpoints/replay.bin")
     }
 
     /// Appends one row and flushes it, so a crash loses no written row.

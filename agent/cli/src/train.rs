@@ -176,7 +176,10 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     // ---- Run directory, config, counters ----
     let (info, cfg, out, resume) = match &a.resume {
         Some(dir) => {
-            let (info, cfg) = RunDir::load_info(dir)?;
+            let (info, mut cfg) = RunDir::load_info(dir)?;
+            if let Some(f) = a.frames {
+                cfg.num_train_frames = f; // extend (or shorten) the budget of a resumed run
+            }
             (info, cfg, dir.clone(), true)
         }
         None => {
@@ -188,6 +191,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                 image_size: a.image_size,
                 envs_per_server: a.envs_per_server,
                 servers: a.servers.servers.clone(),
+                save_replay: a.save_replay,
                 version: env!("CARGO_PKG_VERSION").into(),
             };
             let out = a.out.clone().unwrap_or_else(|| default_out(&a.task));
@@ -316,6 +320,11 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         cfg.gamma,
         cfg.sampler(),
     )?;
+    if resume && info.save_replay && run_dir.replay().exists() {
+        replay = Replay::load(run_dir.replay())
+            .with_context(|| format!("loading {}", run_dir.replay().display()))?;
+        tracing::info!(transitions = replay.len(), "replay restored");
+    }
     // After a resume without the replay, wait for seed frames of new data before updating.
     let min_replay = (cfg.seed_frames / cfg.action_repeat).max(cfg.batch_size as u64) as usize;
 
@@ -520,6 +529,9 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         if c.frame >= c.next_checkpoint_frame {
             c.next_checkpoint_frame += cfg.checkpoint_every_frames;
             c.wall_time = wall(&started);
+            if info.save_replay {
+                replay.save(run_dir.replay())?;
+            }
             save(&agent, &c, &rng, &info, &run_dir.latest())?;
         }
     }
@@ -552,6 +564,9 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         let _ = crate::plot::eval_curve(&out, false).and_then(|cv| {
             crate::plot::draw(&[cv], &out.join("curves.png"), "eval episode return")
         });
+    }
+    if info.save_replay {
+        replay.save(run_dir.replay())?;
     }
     save(&agent, &c, &rng, &info, &run_dir.latest())?;
     fleet.close();
