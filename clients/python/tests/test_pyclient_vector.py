@@ -108,6 +108,19 @@ def test_make_vec_uses_the_vector_entry_point(address: str) -> None:
         env.close()
 
 
+def test_gymnasium_sync_vectorization_over_remote_envs(address: str) -> None:
+    env = gym.make_vec("cp3er/dmc-cheetah_run-v0", num_envs=2, vectorization_mode="sync",
+                       address=address, observations="state")  # fmt: skip
+    try:
+        assert isinstance(env, gym.vector.SyncVectorEnv)
+        assert env.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+        obs, _ = env.reset(seed=3)
+        with RemoteVectorEnv(address, "dmc/cheetah_run", 2, observations="state") as ours:
+            np.testing.assert_array_equal(obs, ours.reset(seed=3)[0])  # seeds 3 and 4 alike
+    finally:
+        env.close()
+
+
 def test_render_gives_one_frame_per_env(address: str) -> None:
     with RemoteVectorEnv(address, "dmc/cheetah_run", 2, image_size=16, frame_stack=1,
                          render_mode="rgb_array") as env:  # fmt: skip
