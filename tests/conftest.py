@@ -2,18 +2,11 @@
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-BINARY = ROOT / "target" / "release" / "cp3er"
-SERVER = ROOT / ".venv" / "bin" / "cp3er-env-server"
+from cli_support import BINARY, Server
 
 
 @pytest.fixture(scope="session")
@@ -21,31 +14,6 @@ def cp3er() -> Path:
     if not BINARY.exists():
         pytest.fail(f"{BINARY} is missing: run scripts/setup.sh")
     return BINARY
-
-
-class Server:
-    """A cp3er-env-server subprocess on a free loopback port."""
-
-    def __init__(self, tmp: Path, name: str) -> None:
-        port_file = tmp / f"{name}.port"
-        self.log = tmp / f"{name}.log"
-        self.proc = subprocess.Popen(
-            [str(SERVER), "--listen", "127.0.0.1", "--port", "0", "--port-file", str(port_file)],
-            stdout=self.log.open("w"),
-            stderr=subprocess.STDOUT,
-        )
-        deadline = time.time() + 120
-        while not (port_file.exists() and port_file.read_text().strip()):
-            if self.proc.poll() is not None or time.time() > deadline:
-                raise RuntimeError(f"server {name} did not start:\n{self.log.read_text()}")
-            time.sleep(0.1)
-        self.port = int(port_file.read_text().strip())
-        self.addr = f"127.0.0.1:{self.port}"
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGKILL)
-            self.proc.wait(10)
 
 
 @pytest.fixture()
@@ -61,20 +29,3 @@ def start_server(tmp_path: Path) -> Iterator[Callable[[], Server]]:
     yield start
     for s in started:
         s.kill()
-
-
-def train_cmd(binary: Path, out: Path, *extra: str, frames: int = 1000, task: str = "dmc/cartpole_swingup") -> list[str]:
-    """A tiny, fast state-mode training command."""
-    return [
-        str(binary), "train", "--task", task, "--obs", "state", "--preset", "tiny",
-        "--frames", str(frames), "--seed", "3", "--out", str(out),
-        "--set", "eval_every_frames=500", "--set", "checkpoint_every_frames=500",
-        *extra,
-    ]
-
-
-def run(cmd: list[str], timeout: float = 600, **kw: object) -> subprocess.CompletedProcess[str]:
-    env = dict(os.environ)
-    env.setdefault("PYTHONUNBUFFERED", "1")
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, **kw)  # type: ignore[call-overload]
-

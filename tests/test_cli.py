@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import psutil
-from conftest import ROOT, run, train_cmd
+from cli_support import run, train_cmd
 
 
 def rows(out: Path) -> list[dict]:
@@ -185,5 +185,3 @@ def test_eval_command_and_plot(cp3er: Path, tmp_path: Path) -> None:
     assert p.returncode == 0, p.stderr
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
-
-_ = ROOT

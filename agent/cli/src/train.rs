@@ -283,7 +283,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
 
     // ---- Agent, replay, counters ----
     let (mut agent, mut c, mut rng): (Agent, Counters, AgentRng) = if resume {
-        let (agent, extra) = Agent::load(&run_dir.latest(), device)
+        let (agent, extra) = Agent::load(run_dir.latest(), device)
             .with_context(|| format!("--resume: {}", run_dir.latest().display()))?;
         let c: Counters =
             serde_json::from_value(extra.get("counters").cloned().unwrap_or_default())?;
