@@ -10,7 +10,7 @@ import time
 import grpc
 import numpy as np
 import pytest
-from conftest import SMALL, ServerProcess, code_of, open_session, pb2
+from envserver_testlib import SMALL, ServerProcess, code_of, open_session, pb2
 
 STATE = pb2.OBSERVATION_KIND_STATE
 BOTH = pb2.OBSERVATION_KIND_PIXELS_AND_STATE

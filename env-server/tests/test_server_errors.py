@@ -6,7 +6,7 @@ import math
 
 import grpc
 import pytest
-from conftest import ServerProcess, code_of, open_session, pb2, pb2_grpc
+from envserver_testlib import ServerProcess, code_of, open_session, pb2, pb2_grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 C = grpc.StatusCode
@@ -203,3 +203,17 @@ def test_health_and_reflection(server):
     req = health_pb2.HealthCheckRequest(service="cp3er.env.v1.EnvService")
     assert h.Check(req).status == health_pb2.HealthCheckResponse.SERVING
     assert isinstance(pb2_grpc.EnvServiceStub(ch), pb2_grpc.EnvServiceStub)
+
+
+def test_stream_answers_every_request_before_a_bad_one(stub, cheetah):
+    """Pipelined: the requests read before an invalid one are all answered, in order."""
+    good = [pb2.StepRequest(session_id=cheetah, actions=[0.0] * 12) for _ in range(6)]
+    got = []
+    with pytest.raises(grpc.RpcError) as e:
+        for r in stub.StepStream(iter([*good, pb2.StepRequest(session_id=cheetah,
+                                                              actions=[math.nan] * 12)])):
+            got.append(r)
+    assert e.value.code() == C.INVALID_ARGUMENT and "finite" in e.value.details()
+    assert len(got) == 6
+    steps = [r.timesteps[0].episode_step for r in got]
+    assert steps == sorted(steps) and len(set(steps)) == 6

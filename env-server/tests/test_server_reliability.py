@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import contextlib
 import socket
 import subprocess
 import sys
@@ -15,7 +16,7 @@ import grpc
 import numpy as np
 import psutil
 import pytest
-from conftest import ServerProcess, code_of, open_session, pb2, pb2_grpc, record
+from envserver_testlib import ServerProcess, code_of, open_session, pb2, pb2_grpc, record
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -46,8 +47,10 @@ FUZZ_REQUESTS = 10_000
 
 @pytest.fixture(scope="module")
 def fuzz_server():
+    # --keep-sessions-on-cancel: the fuzzer cancels many streams; that a cancel frees the
+    # session is tested on its own below.
     s = ServerProcess("--max-sessions", "16", "--max-message-bytes", str(1 << 20),
-                      "--idle-timeout", "0")
+                      "--idle-timeout", "0", "--keep-sessions-on-cancel")
     yield s
     assert s.stop() == 0
 
@@ -59,6 +62,9 @@ floats = st.one_of(
 )
 ids = st.lists(st.integers(0, 2**32 - 1) | st.integers(0, 4), max_size=6)
 small_lists = st.lists(floats, max_size=20)
+# Placeholders the fuzzer replaces, at send time, with the id of a live reset session and of a
+# live session never reset (re-opened whenever the fuzzing closed or reset them).
+LIVE, FRESH = "<live>", "<fresh>"
 _HUGE: dict[tuple[str, int], bytes] = {}
 
 
@@ -79,7 +85,7 @@ def requests(draw, sessions):
     if kind == "step":
         if draw(st.integers(0, 9)) == 0:
             # over the limit rarely: the runtime takes ~0.2 s to refuse each
-            return "Step", huge_step(sid, draw(st.sampled_from([70_000] * 7 + [300_000])))
+            return "Step", ("huge", sid, draw(st.sampled_from([70_000] * 7 + [300_000])))
         acts = draw(small_lists | st.just([0.0] * 2) | st.just([]))
         return "Step", pb2.StepRequest(session_id=sid, env_ids=draw(ids), actions=acts)
     if kind == "reset":
@@ -123,8 +129,61 @@ class Fuzzer:
         self.bad: list[str] = []
         self.opened: list[str] = []
         self.seconds: collections.Counter = collections.Counter()
+        self.live: str | None = None
+        self.fresh: str | None = None
+        self.fresh_used = False
+        self.reopened = 0
+        self.examples = 0
+
+    def ensure_sessions(self) -> None:
+        """(Re)opens the live and the fresh session when the fuzzing closed or reset them."""
+        self.examples += 1
+        for attr in ("live", "fresh"):
+            sid = getattr(self, attr, None)
+            # a used "fresh" session is replaced every 5th example only (opening costs time)
+            stale = attr == "fresh" and self.fresh_used and self.examples % 5 == 0
+            ok = sid is not None and not stale
+            if ok:
+                try:
+                    self.stub.Step(pb2.StepRequest(session_id=sid, actions=[0.0, 0.0]))
+                except grpc.RpcError as e:
+                    ok = e.code() != C.NOT_FOUND
+            if not ok:
+                if sid is not None:
+                    with contextlib.suppress(grpc.RpcError):
+                        self.stub.CloseSession(pb2.CloseSessionRequest(session_id=sid))
+                s = open_session(self.stub, "dmc/cartpole_balance", num_envs=2,
+                                 observations=STATE)
+                if attr == "live":
+                    self.stub.Reset(pb2.ResetRequest(session_id=s.session_id))
+                else:
+                    self.fresh_used = False
+                setattr(self, attr, s.session_id)
+                self.reopened += 1
+
+    def resolve(self, method: str, req):
+        if isinstance(req, tuple) and req and req[0] == "huge":
+            _, sid, n = req
+            return huge_step(self.resolve_id(sid), n)
+        if method == "StepStream":
+            reqs, cancel = req
+            for r in reqs:
+                r.session_id = self.resolve_id(r.session_id)
+            return reqs, cancel
+        if hasattr(req, "session_id"):
+            req.session_id = self.resolve_id(req.session_id)
+        return req
+
+    def resolve_id(self, sid: str) -> str:
+        if sid == LIVE:
+            return self.live
+        if sid == FRESH:
+            self.fresh_used = True
+            return self.fresh
+        return sid
 
     def send(self, method: str, req) -> None:
+        req = self.resolve(method, req)
         t0 = time.perf_counter()
         try:
             if method == "StepStream":
@@ -163,16 +222,15 @@ def test_fuzz_10000_requests(fuzz_server):
     good = open_session(stub, "dmc/cheetah_run", num_envs=2, seed=5, observations=STATE)
     reset0 = stub.Reset(pb2.ResetRequest(session_id=good.session_id)).timesteps
     first = stub.Step(pb2.StepRequest(session_id=good.session_id, actions=[0.5] * 12))
-    # ...and a reset one whose id the fuzzer uses (it may close it; that is allowed)
-    victim = open_session(stub, "dmc/cartpole_balance", num_envs=2, observations=STATE)
-    stub.Reset(pb2.ResetRequest(session_id=victim.session_id))
     fz = Fuzzer(fuzz_server)
+
+    targets = [LIVE] * 6 + [FRESH, "closed-session"]
 
     @settings(max_examples=FUZZ_REQUESTS // 20 + 10, deadline=None, derandomize=True,
               database=None, suppress_health_check=list(HealthCheck))
-    @given(st.lists(requests([victim.session_id, "closed-" + victim.session_id]),
-                    min_size=20, max_size=20))
+    @given(st.lists(requests(targets), min_size=20, max_size=20))
     def fuzz(batch):
+        fz.ensure_sessions()
         for method, req in batch:
             fz.send(method, req)
 
@@ -198,7 +256,7 @@ def test_fuzz_10000_requests(fuzz_server):
     record("fuzz", "Hypothesis fuzz: wrong shapes and counts, NaN/inf/out-of-bound actions, huge "
            "(280 KB and 1.2 MB, over the 1 MiB limit) and empty payloads, undecodable bytes, "
            "unknown ids and tasks, odd options, calls out of order, cancelled streams",
-           f"{fz.sent} requests",
+           f"{fz.sent} requests ({fz.reopened} target sessions re-opened)",
            f"only documented codes ({summary}); server up; a session opened before still "
            "steps byte-identically to a fresh reference")
 

@@ -154,10 +154,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tasks", default="dmc/cheetah_run,metaworld/hammer-v3")
     p.add_argument("--envs", default="1,8", help="envs per session, comma-separated")
     p.add_argument("--size", type=int, default=84)
-    p.add_argument("--seconds", type=float, default=3.0, help="timed seconds per measurement")
+    p.add_argument("--seconds", type=float, default=2.0, help="timed seconds per measurement")
     p.add_argument("--rounds", type=int, default=2,
                    help="rounds of the three measurements, interleaved; the best of each is kept")
-    p.add_argument("--min-steps", type=int, default=3, help="fewest timed steps per measurement")
+    p.add_argument("--min-steps", type=int, default=2, help="fewest timed steps per measurement")
     p.add_argument("--render-backend", default="auto", choices=("auto", "egl", "osmesa"))
     p.add_argument("--docs", type=Path, default=None,
                    help="benchmarks file to update (default: docs/benchmarks.md of the checkout)")
@@ -212,6 +212,23 @@ def main(argv: list[str] | None = None) -> int:
     for task, n, inproc, one, two in rows:
         lines.append(f"| {task} | {n} | {inproc:.1f} | {one:.1f} | {one / inproc:.3f} | "
                      f"{two:.1f} | {two / one:.2f} |")
+    cores = os.cpu_count() or 1
+    worst = min(one / inproc for *_, inproc, one, _ in rows) if rows else 0.0
+    scale = min(two / one for *_, one, two in rows) if rows else 0.0
+    lines += [
+        "",
+        f"Targets: gRPC / in-process >= 0.95 {'met' if worst >= 0.95 else 'missed'} "
+        f"(lowest {worst:.3f}); 2 servers >= 1.8x one {'met' if scale >= 1.8 else 'missed'} "
+        f"(lowest {scale:.2f}).",
+    ]
+    if max(load0, load1) > cores:
+        lines.append(
+            f"The load average ({max(load0, load1):.1f}) was above the {cores} cores during the "
+            "run: other processes took CPU time, so cells differ by contention as much as by "
+            "path, and a second server process has no free core to run on. With llvmpipe the "
+            "render (all of an env step's cost here) already uses every core, so two servers "
+            "can only scale on a machine with idle cores or a GPU."
+        )
     section = "\n".join(lines) + "\n"
     if not args.no_docs:
         docs = args.docs

@@ -386,7 +386,9 @@ class Servicer:
                         h, fut = self._submit_step(req, failed)
                         used.add(h.id)
                     except BaseException as e:
-                        failed.set()
+                        # Invalid before reaching the worker: answer the earlier requests, then
+                        # this error; read no further. (Only worker-side failures set `failed`,
+                        # so that jobs submitted before this one still run.)
                         fut = futures.Future()
                         fut.set_exception(e)
                         pending.put(fut)

@@ -1,0 +1,115 @@
+"""Helpers of the env-server tests: server processes on loopback ports, calls, the report.
+
+Named uniquely (not `conftest`) because one pytest run also collects other folders' conftests.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import grpc
+
+from cp3er_env_server.proto import load
+
+pb2, pb2_grpc = load()
+
+SMALL = 16  # image size used by most tests (pixels of 3 x 16 x 16 per frame)
+
+
+class ServerProcess:
+    """`python -m cp3er_env_server.server --port 0 ...` with its port read from --port-file."""
+
+    def __init__(self, *args: str, env: dict[str, str] | None = None, wait: bool = True):
+        self.tmp = tempfile.TemporaryDirectory()
+        self.port_file = Path(self.tmp.name) / "port"
+        self.log_path = Path(self.tmp.name) / "server.log"
+        self.args = [sys.executable, "-m", "cp3er_env_server.server", "--port", "0",
+                     "--port-file", str(self.port_file), *args]
+        self._log = open(self.log_path, "w")  # noqa: SIM115
+        full_env = dict(os.environ)
+        full_env.update(env or {})
+        self.proc = subprocess.Popen(
+            self.args, stdout=self._log, stderr=subprocess.STDOUT, env=full_env
+        )
+        self.port = 0
+        if wait:
+            self.wait_ready()
+
+    def wait_ready(self, timeout: float = 120.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.port_file.is_file():
+                self.port = int(self.port_file.read_text())
+                return
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log()}")
+            time.sleep(0.05)
+        raise TimeoutError(f"server not ready after {timeout} s:\n{self.log()}")
+
+    @property
+    def address(self) -> str:
+        return f"127.0.0.1:{self.port}"
+
+    def channel(self, **opts) -> grpc.Channel:
+        options = [("grpc.max_receive_message_length", 64 << 20),
+                   ("grpc.max_send_message_length", 64 << 20)]
+        options += list(opts.items())
+        return grpc.insecure_channel(self.address, options=options)
+
+    def stub(self) -> pb2_grpc.EnvServiceStub:
+        return pb2_grpc.EnvServiceStub(self.channel())
+
+    def log(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text()
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, timeout: float = 30.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+        with contextlib.suppress(Exception):
+            self.tmp.cleanup()
+        return self.proc.returncode
+
+
+def open_session(stub, task: str, **kw) -> pb2.OpenSessionResponse:
+    kw.setdefault("image_size", SMALL)
+    return stub.OpenSession(pb2.OpenSessionRequest(task=task, **kw))
+
+
+def code_of(fn) -> tuple[grpc.StatusCode, str]:
+    """Calls fn(); returns the status code and details of the RpcError it must raise."""
+    try:
+        fn()
+    except grpc.RpcError as e:
+        return e.code(), e.details() or ""
+    raise AssertionError("the call succeeded; an error status was expected")
+
+
+# ----------------------------------------------------------------------------------------------
+# docs/reliability.md, server section: written from what the reliability tests record.
+
+REPORT_BEGIN, REPORT_END = "<!-- BEGIN server -->", "<!-- END server -->"
+REPORT_ROWS: dict[str, tuple[str, str, str]] = {}
+# The rows a complete run records; the section is rewritten only when all of them passed.
+REPORT_EXPECTED = ("fuzz", "sessions", "cancel", "kill", "memory", "loopback", "insecure", "tls")
+
+
+def record(key: str, fault: str, count: str, outcome: str) -> None:
+    """Called by a reliability test once its assertions passed."""
+    REPORT_ROWS[key] = (fault, count, outcome)
