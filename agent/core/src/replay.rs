@@ -429,6 +429,49 @@ impl Replay {
         }
     }
 
+    /// Writes the obs and next-obs stacks of `frames` into `o` and `n` (one row per entry),
+    /// on several threads when the batch is large (the copy dominates sampling).
+    fn write_stacks<T: Send>(
+        &self,
+        frames: &[(u64, u64)],
+        o: &mut [T],
+        n: &mut [T],
+        write: impl Fn(&Replay, u64, &mut [T]) + Sync,
+    ) {
+        let b = frames.len().max(1);
+        let per = o.len() / b;
+        let bytes = std::mem::size_of_val(o);
+        let threads = if bytes >= 1 << 21 {
+            std::thread::available_parallelism()
+                .map(|t| t.get())
+                .unwrap_or(1)
+                .min(8)
+        } else {
+            1
+        };
+        let rows = b.div_ceil(threads);
+        let job = |fc: &[(u64, u64)], oc: &mut [T], nc: &mut [T]| {
+            for (i, &(of, nf)) in fc.iter().enumerate() {
+                write(self, of, &mut oc[i * per..(i + 1) * per]);
+                write(self, nf, &mut nc[i * per..(i + 1) * per]);
+            }
+        };
+        if threads == 1 {
+            job(frames, o, n);
+            return;
+        }
+        std::thread::scope(|sc| {
+            let parts = frames
+                .chunks(rows)
+                .zip(o.chunks_mut(rows * per))
+                .zip(n.chunks_mut(rows * per));
+            for ((fc, oc), nc) in parts {
+                let job = &job;
+                sc.spawn(move || job(fc, oc, nc));
+            }
+        });
+    }
+
     /// n-step return of the transition `seq`: (return, discount, newest frame of next_obs).
     fn nstep_of(&self, seq: u64) -> (f32, f32, u64) {
         let cap = self.capacity as u64;
@@ -490,17 +533,11 @@ impl Replay {
             if self.pixel_frame.is_some() {
                 let o = std::slice::from_raw_parts_mut(obs.data_ptr() as *mut u8, b * per);
                 let n = std::slice::from_raw_parts_mut(next_obs.data_ptr() as *mut u8, b * per);
-                for (i, &(of, nf)) in frames.iter().enumerate() {
-                    self.write_obs(of, &mut o[i * per..(i + 1) * per], &mut []);
-                    self.write_obs(nf, &mut n[i * per..(i + 1) * per], &mut []);
-                }
+                self.write_stacks(&frames, o, n, |r, f, out| r.write_obs(f, out, &mut []));
             } else {
                 let o = std::slice::from_raw_parts_mut(obs.data_ptr() as *mut f32, b * per);
                 let n = std::slice::from_raw_parts_mut(next_obs.data_ptr() as *mut f32, b * per);
-                for (i, &(of, nf)) in frames.iter().enumerate() {
-                    self.write_obs(of, &mut [], &mut o[i * per..(i + 1) * per]);
-                    self.write_obs(nf, &mut [], &mut n[i * per..(i + 1) * per]);
-                }
+                self.write_stacks(&frames, o, n, |r, f, out| r.write_obs(f, &mut [], out));
             }
         }
         Ok(Batch {

@@ -134,7 +134,17 @@ fn server_stack(frames: &[u8], stack: usize, fl: usize) -> Vec<u8> {
 
 #[test]
 fn stacks_are_rebuilt_from_single_frames_across_interleaved_streams() {
-    let (c, h, w, stack) = (3usize, 2usize, 2usize, 3usize);
+    stacks_case(2, 32);
+}
+
+#[test]
+fn stacks_are_rebuilt_on_several_threads_for_large_batches() {
+    // 64 x 9 x 64 x 64 bytes = 2.4 MB per obs tensor: the multi-threaded copy.
+    stacks_case(64, 64);
+}
+
+fn stacks_case(side: usize, batch: usize) {
+    let (c, h, w, stack) = (3usize, side, side, 3usize);
     let fl = c * h * w;
     let mut r = Replay::new(
         1000,
@@ -196,15 +206,13 @@ fn stacks_are_rebuilt_from_single_frames_across_interleaved_streams() {
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let per = fl * stack;
     for _ in 0..20 {
-        let b = r.sample(32, &mut rng).unwrap();
-        assert_eq!(
-            b.obs.size(),
-            vec![32, (c * stack) as i64, h as i64, w as i64]
-        );
+        let b = r.sample(batch, &mut rng).unwrap();
+        let want = vec![batch as i64, (c * stack) as i64, h as i64, w as i64];
+        assert_eq!(b.obs.size(), want);
         let o = Vec::<u8>::try_from(b.obs.flatten(0, -1)).unwrap();
         let n = Vec::<u8>::try_from(b.next_obs.flatten(0, -1)).unwrap();
         let a = Vec::<f32>::try_from(b.action.flatten(0, -1)).unwrap();
-        for i in 0..32 {
+        for i in 0..batch {
             let stack_i = &o[i * per..(i + 1) * per];
             let (next, act) = expected
                 .get(stack_i)
