@@ -20,9 +20,9 @@ def main() -> None:
     a = p.parse_args()
     rng = np.random.default_rng(a.seed)
     for task in a.tasks:
-        domain, name = task.removeprefix("dmc/").split("_", 1)
-        if domain == "ball":  # ball_in_cup
-            domain, name = "ball_in_cup", name.removeprefix("in_cup_")
+        # Domains may contain underscores (point_mass, ball_in_cup): match the suite's names.
+        full = task.removeprefix("dmc/")
+        domain, name = next((d, t) for d, t in suite.ALL_TASKS if f"{d}_{t}" == full)
         env = suite.load(domain, name, task_kwargs={"random": a.seed})
         spec = env.action_spec()
         returns = []

@@ -60,6 +60,6 @@ wait
 
 [ -x "$CURVES" ] || cargo build --release -p cp3er-experiments || exit 1
 for task in $TASKS; do
-  "$CURVES" --title "dmc/$task (states), $PROXY, hidden $HIDDEN" --out "$OUT/$task/curves.png" \
+  "$CURVES" --title "dmc/$task (states), $PROXY, hidden $HIDDEN" --out "$OUT/$task/curves-$PROXY.png" \
     --group "$PROXY=$(ls -d "$OUT/$task/$PROXY"-s* | paste -sd,)" --table
 done

@@ -107,13 +107,13 @@ impl BanditConfig {
     pub fn full() -> BanditConfig {
         BanditConfig {
             warmup_steps: 256,
-            train_steps: 2000,
-            batch_size: 256,
-            hidden_dim: 256,
+            train_steps: 1500,
+            batch_size: 128,
+            hidden_dim: 128,
             lr: 3e-4,
             eval_every: 50,
             eval_samples: 1000,
-            checkpoints: vec![0, 100, 250, 500, 1000, 2000],
+            checkpoints: vec![0, 100, 250, 500, 1000, 1500],
             bins: 50,
         }
     }
@@ -290,8 +290,8 @@ pub fn train(cfg: &BanditConfig, method: Method, seed: u64) -> Result<SeedRun> {
             &GaussianConfig {
                 hidden_dim: cfg.hidden_dim as i64,
                 lr: cfg.lr,
-                // Rewards are in [0, 1]; SAC's usual alpha = 1 start would keep the policy
-                // saturated at the box edges (the tanh Jacobian term) for most of the budget.
+                // Rewards are in [0, 1], so SAC's usual start alpha = 1 would make the entropy
+                // term dominate the whole short budget; 0.1 is the scale of the reward gaps.
                 init_alpha: 0.1,
             },
             1,

@@ -7,6 +7,10 @@
 use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
+/// Bounds of the policy's log standard deviation (CleanRL's).
+const LOG_STD_MIN: f64 = -5.0;
+const LOG_STD_MAX: f64 = 2.0;
+
 /// Settings of the Gaussian agent (the bandit's shared ones are passed in).
 #[derive(Clone, Debug)]
 pub struct GaussianConfig {
@@ -90,7 +94,10 @@ impl GaussianAgent {
     fn sample(&self, obs: &Tensor) -> (Tensor, Tensor) {
         let out = self.actor.forward(obs);
         let parts = out.split(self.action_dim, 1);
-        let (mean, log_std) = (&parts[0], parts[1].clamp(-5.0, 2.0));
+        // CleanRL's smooth squashing of log_std into [LOG_STD_MIN, LOG_STD_MAX] (a hard clamp
+        // would leave a saturated std without gradient).
+        let log_std = (parts[1].tanh() + 1.0) * (0.5 * (LOG_STD_MAX - LOG_STD_MIN)) + LOG_STD_MIN;
+        let mean = &parts[0];
         let std = log_std.exp();
         let eps = mean.randn_like();
         let u = mean + &std * &eps;
