@@ -79,7 +79,8 @@ def huge_step(sid: str, n: int) -> bytes:
 @st.composite
 def requests(draw, sessions):
     """One (method, request) pair: typed messages with odd values, or raw bytes."""
-    sid = draw(st.sampled_from(sessions) | st.text(max_size=30) | st.just(""))
+    known = st.sampled_from(sessions)
+    sid = draw(st.one_of(known, known, known, known, st.text(max_size=30), st.just("")))
     kind = draw(st.sampled_from(
         ["step", "step", "step", "reset", "close", "open", "list", "raw", "stream"]))
     if kind == "step":

@@ -375,7 +375,7 @@ class Servicer:
         failed = threading.Event()
         pending: queue.Queue = queue.Queue(maxsize=16)
         used: set[str] = set()
-        done = {"clean": False}
+        done = {"clean": False, "half_closed": False}
 
         def reader():
             try:
@@ -394,6 +394,8 @@ class Servicer:
                         pending.put(fut)
                         return
                     pending.put(fut)
+                # The requests ended: a half-close if the call is still up, else a cancel.
+                done["half_closed"] = context.is_active()
             except Exception:
                 pass  # the client went away; on_done below handles it
             finally:
@@ -412,7 +414,7 @@ class Servicer:
         while True:
             fut = pending.get()
             if fut is None:
-                done["clean"] = True
+                done["clean"] = done["half_closed"]
                 return
             try:
                 resp = self._call(context, fut.result)
