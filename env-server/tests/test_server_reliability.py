@@ -238,6 +238,7 @@ def test_fuzz_10000_requests(fuzz_server):
     t0 = time.perf_counter()
     fuzz()
     print(f"fuzz: {time.perf_counter() - t0:.1f} s total, in calls {dict(fz.seconds)}")
+    print(f"fuzz codes: {sorted((m, c.name, n) for (m, c), n in fz.codes.items())}")
     assert fz.sent >= FUZZ_REQUESTS, fz.sent
     assert not fz.bad, fz.bad[:10]
     assert fuzz_server.alive()
