@@ -16,11 +16,12 @@ SERVER = ROOT / ".venv" / "bin" / "cp3er-env-server"
 class Server:
     """A cp3er-env-server subprocess on a free loopback port."""
 
-    def __init__(self, tmp: Path, name: str) -> None:
+    def __init__(self, tmp: Path, name: str, *args: str) -> None:
         port_file = tmp / f"{name}.port"
         self.log = tmp / f"{name}.log"
+        listen = [] if "--listen" in args else ["--listen", "127.0.0.1"]
         self.proc = subprocess.Popen(
-            [str(SERVER), "--listen", "127.0.0.1", "--port", "0", "--port-file", str(port_file)],
+            [str(SERVER), *listen, "--port", "0", "--port-file", str(port_file), *args],
             stdout=self.log.open("w"),
             stderr=subprocess.STDOUT,
         )

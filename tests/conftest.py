@@ -17,12 +17,12 @@ def cp3er() -> Path:
 
 
 @pytest.fixture()
-def start_server(tmp_path: Path) -> Iterator[Callable[[], Server]]:
-    """Starts servers on demand; all are killed at the end of the test."""
+def start_server(tmp_path: Path) -> Iterator[Callable[..., Server]]:
+    """Starts servers on demand (extra server flags as arguments); all are killed at the end."""
     started: list[Server] = []
 
-    def start() -> Server:
-        s = Server(tmp_path, f"server{len(started)}")
+    def start(*args: str) -> Server:
+        s = Server(tmp_path, f"server{len(started)}", *args)
         started.append(s)
         return s
 

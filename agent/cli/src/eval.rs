@@ -1,6 +1,6 @@
 //! Evaluation: a separate session of `episodes` envs (its data never enters the replay), one
 //! episode each, actions from the policy's one-step sample; DMC return, Meta-World success.
-use crate::fleet::{ClientOptions, Connection, SessionOptions};
+use crate::fleet::{Connection, SessionOptions};
 use crate::rundir::RunInfo;
 use crate::video::Video;
 use anyhow::{anyhow, bail, Context, Result};
@@ -223,11 +223,7 @@ pub fn run_cmd(a: &crate::EvalArgs) -> Result<()> {
     } else {
         crate::fleet::resolve_servers(&a.servers.servers)?[0].clone()
     };
-    let copts = ClientOptions {
-        call_timeout: Duration::from_secs_f64(a.servers.call_timeout),
-        token: a.servers.token.clone(),
-        ..ClientOptions::default()
-    };
+    let copts = a.servers.client_options()?;
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;

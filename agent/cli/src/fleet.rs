@@ -38,6 +38,11 @@ pub struct ClientOptions {
     pub max_backoff: Duration,
     /// Shared token sent as `authorization: Bearer <token>` on every call.
     pub token: Option<String>,
+    /// PEM of the CA that signed the servers' certificates: connect with TLS.
+    pub tls_ca: Option<Vec<u8>>,
+    /// The name the servers' certificates are checked against (default: the host of each
+    /// address; set it when addresses are IPs resolved from a DNS name).
+    pub tls_domain: Option<String>,
 }
 
 impl Default for ClientOptions {
@@ -47,6 +52,8 @@ impl Default for ClientOptions {
             open_timeout: Duration::from_secs(120),
             max_backoff: Duration::from_secs(10),
             token: None,
+            tls_ca: None,
+            tls_domain: None,
         }
     }
 }
@@ -97,16 +104,30 @@ impl CallError {
 impl Connection {
     /// Connects to `host:port` (or `http://host:port`).
     pub async fn connect(addr: &str, opts: &ClientOptions) -> Result<Self, CallError> {
+        let scheme = if opts.tls_ca.is_some() {
+            "https"
+        } else {
+            "http"
+        };
         let uri = if addr.contains("://") {
             addr.to_string()
         } else {
-            format!("http://{addr}")
+            format!("{scheme}://{addr}")
         };
-        let endpoint = Endpoint::from_shared(uri)
-            .map_err(|e| CallError {
-                message: format!("bad server address {addr:?}: {e}"),
-                fatal: true,
-            })?
+        let bad = |e: &dyn std::fmt::Display| CallError {
+            message: format!("bad server address or TLS setting for {addr:?}: {e}"),
+            fatal: true,
+        };
+        let mut endpoint = Endpoint::from_shared(uri).map_err(|e| bad(&e))?;
+        if let Some(pem) = &opts.tls_ca {
+            let mut tls = tonic::transport::ClientTlsConfig::new()
+                .ca_certificate(tonic::transport::Certificate::from_pem(pem));
+            if let Some(d) = &opts.tls_domain {
+                tls = tls.domain_name(d.clone());
+            }
+            endpoint = endpoint.tls_config(tls).map_err(|e| bad(&e))?;
+        }
+        let endpoint = endpoint
             .connect_timeout(opts.open_timeout.min(Duration::from_secs(10)))
             .http2_keep_alive_interval(Duration::from_secs(20))
             .keep_alive_timeout(Duration::from_secs(20))

@@ -74,6 +74,12 @@ pub struct ServerArgs {
     /// from $CP3ER_TOKEN.
     #[arg(long, env = "CP3ER_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// PEM file of the CA that signed the servers' TLS certificates; connects with TLS.
+    #[arg(long)]
+    pub tls_ca: Option<PathBuf>,
+    /// Server name to check the certificates against (when addresses are resolved IPs).
+    #[arg(long, requires = "tls_ca")]
+    pub tls_domain: Option<String>,
     /// Deadline of one step or reset call, in seconds.
     #[arg(long, default_value_t = 60.0)]
     pub call_timeout: f64,
@@ -126,9 +132,6 @@ pub struct TrainArgs {
     /// Give up when no server has answered for this many seconds (a final checkpoint is written).
     #[arg(long, default_value_t = 300.0)]
     pub server_timeout: f64,
-    /// Stop after this many consecutive skipped (non-finite) updates, with a checkpoint.
-    #[arg(long, default_value_t = 100)]
-    pub max_bad_updates: u64,
 }
 
 #[derive(clap::Args, Debug)]
@@ -163,6 +166,31 @@ pub struct PlotArgs {
     /// Plot the success rate instead of the return (Meta-World).
     #[arg(long)]
     pub success: bool,
+}
+
+impl ServerArgs {
+    /// Deadlines, token and TLS of every connection.
+    pub fn client_options(&self) -> Result<fleet::ClientOptions> {
+        if !(self.call_timeout > 0.0 && self.call_timeout.is_finite()) {
+            anyhow::bail!(
+                "--call-timeout must be a positive number of seconds, got {}",
+                self.call_timeout
+            );
+        }
+        let tls_ca = match &self.tls_ca {
+            Some(p) => Some(
+                std::fs::read(p).map_err(|e| anyhow::anyhow!("--tls-ca {}: {e}", p.display()))?,
+            ),
+            None => None,
+        };
+        Ok(fleet::ClientOptions {
+            call_timeout: std::time::Duration::from_secs_f64(self.call_timeout),
+            token: self.token.clone(),
+            tls_ca,
+            tls_domain: self.tls_domain.clone(),
+            ..fleet::ClientOptions::default()
+        })
+    }
 }
 
 /// The tch device for a choice, with a clear error when CUDA is asked for but absent.

@@ -3,7 +3,7 @@
 //! the replies. Seed frames, uniform exploration frames, evaluation and checkpoints come from
 //! the config; frames are agent steps x action repeat.
 use crate::eval::{eval_session, evaluate, obs_tensor, save_video, to_env_actions};
-use crate::fleet::{resolve_servers, ClientOptions, Event, Fleet, SessionOptions};
+use crate::fleet::{resolve_servers, Event, Fleet, SessionOptions};
 use crate::local::LocalServer;
 use crate::rundir::{RunDir, RunInfo};
 use crate::{ObsChoice, TrainArgs};
@@ -226,11 +226,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         image_size: info.image_size,
         observations: crate::eval::observation_kind(info.obs, false),
     };
-    let copts = ClientOptions {
-        call_timeout: Duration::from_secs_f64(a.servers.call_timeout),
-        token: a.servers.token.clone(),
-        ..ClientOptions::default()
-    };
+    let copts = a.servers.client_options()?;
     tracing::info!(task = %info.task, servers = ?addrs, envs_per_server = k, out = %out.display(), "starting");
     let mut fleet = Fleet::start(addrs.clone(), session, copts)?;
     let server_timeout = Duration::from_secs_f64(a.server_timeout);
@@ -356,7 +352,6 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     let (mut last_train, mut last_eval): (Option<f64>, Option<f64>) = (None, c.best_eval);
     let mut window = Window::default();
     let mut frame_at_row = (c.frame, Instant::now());
-    let mut bad_in_row = 0u64;
     let mut all_down_since: Option<Instant> = None;
     let mut events: Vec<Event> = pending_ready;
     let mut stop_reason: Option<String> = None;
@@ -439,15 +434,15 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                 c.updates += 1;
                 if m.critic_skipped || m.actor_skipped {
                     c.skipped_updates += 1;
-                    bad_in_row += 1;
-                    if bad_in_row >= a.max_bad_updates {
+                    if agent.should_stop() {
                         stop_reason = Some(format!(
-                            "{bad_in_row} updates in a row had a non-finite loss or gradient"
+                            "{} updates in a row had a non-finite loss or gradient \
+                             (max_skipped_in_a_row = {}); check the learning rate and rewards",
+                            m.skipped_in_a_row, cfg.max_skipped_in_a_row
                         ));
                         break;
                     }
                 } else {
-                    bad_in_row = 0;
                     window.add(&m);
                 }
             }
@@ -507,7 +502,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         }
 
         // Evaluation and checkpoints.
-        if c.frame >= c.next_eval_frame {
+        if cfg.eval_episodes > 0 && c.frame >= c.next_eval_frame {
             c.next_eval_frame += cfg.eval_every_frames;
             let r = run_eval(&fleet, &slots, &mut agent, &info, &cfg, c.frame)?;
             if let Some(r) = r {
@@ -549,7 +544,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     c.wall_time = wall(&started);
     let evaluated_here =
         c.next_eval_frame > c.frame && c.next_eval_frame - cfg.eval_every_frames == c.frame;
-    if stop_reason.is_none() && !evaluated_here {
+    if stop_reason.is_none() && !evaluated_here && cfg.eval_episodes > 0 {
         if let Some(r) = run_eval(&fleet, &slots, &mut agent, &info, &cfg, c.frame)? {
             run_dir.log(&r.row(c.frame, c.step, wall(&started)))?;
             if !r.video.frames.is_empty() {

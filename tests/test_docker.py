@@ -1,0 +1,126 @@
+"""No Docker engine runs here, so the Docker and Kubernetes files are checked against the project:
+every command, flag, port and path they use must be one the project really has."""
+
+from __future__ import annotations
+
+import re
+import shlex
+import subprocess
+
+import pytest
+import yaml
+from cli_support import BINARY, ROOT, SERVER
+
+DOCKER = ROOT / "docker"
+
+
+def flags_of(cmd: list[str]) -> set[str]:
+    out = subprocess.run([*cmd, "--help"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return set(re.findall(r"(--[a-z][a-z0-9-]*)", out.stdout))
+
+
+@pytest.fixture(scope="module")
+def server_flags() -> set[str]:
+    return flags_of([str(SERVER)])
+
+
+@pytest.fixture(scope="module")
+def train_flags() -> set[str]:
+    return flags_of([str(BINARY), "train"])
+
+
+def used_flags(args: list[str]) -> set[str]:
+    return {a.split("=", 1)[0] for a in args if a.startswith("--")}
+
+
+def dockerfile(name: str) -> list[tuple[str, str]]:
+    """(instruction, argument) pairs, with continuation lines joined."""
+    text = (DOCKER / name).read_text().replace("\\\n", " ")
+    out = []
+    for line in text.splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            ins, _, arg = line.partition(" ")
+            out.append((ins.upper(), arg.strip()))
+    return out
+
+
+def exec_form(arg: str) -> list[str]:
+    import json
+
+    return json.loads(arg)
+
+
+@pytest.mark.parametrize("name", ["env-server.Dockerfile", "agent.Dockerfile"])
+def test_copied_paths_exist(name: str) -> None:
+    for ins, arg in dockerfile(name):
+        if ins == "COPY" and "--from=" not in arg:
+            *sources, _dest = shlex.split(arg)
+            for s in sources:
+                assert (ROOT / s).exists(), f"{name}: COPY {s} does not exist in the repository"
+
+
+def test_env_server_image_runs_our_console_script_with_real_flags(server_flags: set[str]) -> None:
+    steps = dict(dockerfile("env-server.Dockerfile"))
+    assert exec_form(steps["ENTRYPOINT"]) == ["cp3er-env-server"]
+    pyproject = (ROOT / "env-server" / "pyproject.toml").read_text()
+    assert re.search(r'^cp3er-env-server\s*=', pyproject, re.M), "console entry point declared"
+    cmd = exec_form(steps["CMD"])
+    assert used_flags(cmd) <= server_flags, used_flags(cmd) - server_flags
+    assert cmd[cmd.index("--port") + 1] == steps["EXPOSE"]
+
+
+def test_agent_image_builds_our_binary() -> None:
+    steps = dockerfile("agent.Dockerfile")
+    runs = " ".join(a for i, a in steps if i == "RUN")
+    assert "cargo build --release -p cp3er" in runs
+    cargo = (ROOT / "agent" / "cli" / "Cargo.toml").read_text()
+    assert 'name = "cp3er"' in cargo
+    entry = [a for i, a in steps if i == "ENTRYPOINT"][-1]
+    assert exec_form(entry) == ["cp3er"]
+    cmd = exec_form([a for i, a in steps if i == "CMD"][-1])
+    out = subprocess.run([str(BINARY), *cmd], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+
+
+def test_compose_services_flags_and_ports(server_flags: set[str], train_flags: set[str]) -> None:
+    compose = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    env, agent = compose["services"]["env-server"], compose["services"]["agent"]
+    for svc in (env, agent):
+        assert (DOCKER / svc["build"]["context"] / svc["build"]["dockerfile"]).is_file()
+    assert used_flags(env["command"]) <= server_flags
+    port = env["command"][env["command"].index("--port") + 1]
+    cmd = agent["command"]
+    assert cmd[0] == "train"
+    assert used_flags(cmd) <= train_flags, used_flags(cmd) - train_flags
+    assert cmd[cmd.index("--servers") + 1] == f"env-server:{port}", "the agent reaches the service by name"
+    assert env["deploy"]["replicas"] > 1
+    assert agent["depends_on"]["env-server"]["condition"] == "service_healthy"
+    # The health check uses grpcio-health-checking, which the image installs.
+    assert "grpc_health" in " ".join(env["healthcheck"]["test"])
+    subprocess.run([str(ROOT / ".venv/bin/python"), "-c", "import grpc_health.v1.health_pb2"], check=True)
+
+
+def test_kubernetes_env_farm(server_flags: set[str], train_flags: set[str]) -> None:
+    text = (DOCKER / "k8s" / "env-farm.yaml").read_text()
+    deploy, service = list(yaml.safe_load_all(text))
+    assert deploy["kind"] == "Deployment" and service["kind"] == "Service"
+    container = deploy["spec"]["template"]["spec"]["containers"][0]
+    args = container["args"]
+    assert used_flags(args) <= server_flags, used_flags(args) - server_flags
+    port = int(args[args.index("--port") + 1])
+    assert container["ports"][0]["containerPort"] == port
+    assert service["spec"]["clusterIP"] == "None", "headless: the agent resolves every pod"
+    assert service["spec"]["ports"][0]["targetPort"] == port
+    assert service["spec"]["selector"] == deploy["spec"]["template"]["metadata"]["labels"]
+    mount = container["volumeMounts"][0]["mountPath"]
+    for flag in ("--tls-cert", "--tls-key", "--token-file"):
+        assert args[args.index(flag) + 1].startswith(mount + "/")
+    # The agent command in the header comment is a real one.
+    m = re.search(r"cp3er (train .*)", text)
+    assert m
+    agent_args = shlex.split(m.group(1))
+    assert used_flags(agent_args) <= train_flags
+    name = service["metadata"]["name"]
+    assert agent_args[agent_args.index("--servers") + 1] == f"{name}.default.svc.cluster.local:{port}"

@@ -1,0 +1,105 @@
+"""The client side of failover: a fault injected before send, in flight, and after the reply of
+a step; a server gone for good; a run directory that cannot be written. Writes the agent section
+of docs/reliability.md from what it observed."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+from cli_support import ROOT, run, train_cmd
+from fault_proxy import FaultProxy
+
+REPORT: list[tuple[str, str, str]] = []
+BEGIN, END = "<!-- BEGIN agent -->", "<!-- END agent -->"
+
+
+def frames(out: Path) -> list[int]:
+    return [json.loads(x)["frame"] for x in (out / "metrics.jsonl").read_text().splitlines() if x]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def reliability_report():
+    yield
+    if not REPORT:
+        return
+    doc = ROOT / "docs" / "reliability.md"
+    lines = ["## Agent: client failover and run safety (tests/test_failover.py)", "",
+             "| fault injected | times | what happened |", "|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} |" for a, b, c in REPORT]
+    section = BEGIN + "\n" + "\n".join(lines) + "\n" + END
+    text = doc.read_text() if doc.exists() else "# Reliability\n\nWritten by the tests themselves.\n"
+    if BEGIN in text:
+        text = re.sub(re.escape(BEGIN) + ".*?" + re.escape(END), lambda _: section, text, flags=re.S)
+    else:
+        text = text.rstrip() + "\n\n" + section + "\n"
+    doc.parent.mkdir(exist_ok=True)
+    doc.write_text(text)
+
+
+@pytest.mark.parametrize("mode", ["before_send", "in_flight", "after_reply"])
+def test_fault_at_each_point_of_a_step_reconnects_and_finishes(mode: str, cp3er: Path, tmp_path: Path, start_server) -> None:
+    server = start_server()
+    proxy = FaultProxy(server.addr, mode, at_step=150)
+    try:
+        out = tmp_path / "run"
+        p = run(train_cmd(cp3er, out, "--servers", proxy.addr, "--envs-per-server", "2", frames=1200))
+    finally:
+        proxy.stop()
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert proxy.injected == 1
+    assert "injected fault" in p.stderr and "dropped out" in p.stderr
+    assert p.stderr.count("env server ready") == 2, "reconnected with a new session"
+    assert frames(out)[-1] == 1200 and "done: 1200 frames" in p.stdout
+    REPORT.append((f"Step fault `{mode}` at step 150 (2 envs)", "1",
+                   "server marked down, partial episodes discarded, new session opened, run finished 1200/1200 frames"))
+
+
+def test_server_gone_for_good_gives_up_with_a_checkpoint(cp3er: Path, tmp_path: Path, start_server) -> None:
+    server = start_server()
+    proxy = FaultProxy(server.addr, "dead", at_step=100)
+    try:
+        out = tmp_path / "run"
+        p = run(train_cmd(cp3er, out, "--servers", proxy.addr, "--server-timeout", "5", frames=100000))
+    finally:
+        proxy.stop()
+    assert p.returncode == 1
+    assert "all env servers gone" in p.stderr and "final checkpoint written" in p.stderr
+    assert "waiting" in p.stderr
+    assert (out / "checkpoints" / "latest.safetensors").is_file()
+    REPORT.append(("every call fails from step 100 on (server gone)", str(proxy.injected),
+                   "waited and said so, gave up after --server-timeout 5 s with exit 1 and a final checkpoint"))
+
+
+def test_tls_and_token(cp3er: Path, tmp_path: Path, start_server) -> None:
+    key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=localhost",
+                    "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1", "-keyout", str(key), "-out", str(cert)],
+                   check=True, capture_output=True)
+    token = tmp_path / "token"
+    token.write_text("s3cret\n")
+    server = start_server("--listen", "0.0.0.0", "--tls-cert", str(cert), "--tls-key", str(key), "--token-file", str(token))
+    addr = f"localhost:{server.port}"
+    out = tmp_path / "run"
+    tls = ["--servers", addr, "--tls-ca", str(cert)]
+    p = run(train_cmd(cp3er, out, *tls, "--token", "s3cret", frames=300))
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert frames(out)[-1] == 300
+    p = run(train_cmd(cp3er, tmp_path / "bad", *tls, "--token", "wrong", frames=300))
+    assert p.returncode == 1 and "Unauthenticated" in p.stderr
+    p = run(train_cmd(cp3er, tmp_path / "plain", "--servers", addr, "--server-timeout", "5", frames=300))
+    assert p.returncode == 1
+    REPORT.append(("TLS + token server: right token / wrong token / plaintext", "3",
+                   "trains / exits 1 with Unauthenticated at once / exits 1 after --server-timeout"))
+
+
+def test_unwritable_run_directory_is_reported_before_training(cp3er: Path, tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    p = run(train_cmd(cp3er, blocker / "run"), timeout=60)
+    assert p.returncode == 1 and "cannot create run directory" in p.stderr
+    assert "env server" not in p.stderr, "nothing started before the check"
+    REPORT.append(("--out under a regular file", "1", "refused before any server started, exit 1"))
