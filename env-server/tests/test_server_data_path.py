@@ -256,6 +256,9 @@ def test_stream_equals_unary(stub):
     streamed = list(stub.StepStream(iter([pb2.StepRequest(session_id=b.session_id,
                                                           actions=x.ravel()) for x in acts])))
     assert [r.SerializeToString() for r in unary] == [r.SerializeToString() for r in streamed]
+    # a stream the client half-closes (ends its requests) leaves its session open
+    more = stub.Step(pb2.StepRequest(session_id=b.session_id, actions=acts[0].ravel()))
+    assert more.timesteps[0].episode_step == 7
 
 
 def test_two_clients_two_sessions(server):

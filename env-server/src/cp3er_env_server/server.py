@@ -376,6 +376,17 @@ class Servicer:
         pending: queue.Queue = queue.Queue(maxsize=16)
         used: set[str] = set()
         done = {"clean": False, "half_closed": False}
+        finished = threading.Event()  # set when the call is over, however it ended
+
+        def put(item) -> bool:
+            """Queues for the response loop; gives up once the call is over (no stuck reader)."""
+            while not finished.is_set():
+                try:
+                    pending.put(item, timeout=0.5)
+                    return True
+                except queue.Full:
+                    continue
+            return False
 
         def reader():
             try:
@@ -391,18 +402,25 @@ class Servicer:
                         # so that jobs submitted before this one still run.)
                         fut = futures.Future()
                         fut.set_exception(e)
-                        pending.put(fut)
+                        put(fut)
                         return
-                    pending.put(fut)
+                    if not put(fut):
+                        return
                 # The requests ended: a half-close if the call is still up, else a cancel.
                 done["half_closed"] = context.is_active()
             except Exception:
                 pass  # the client went away; on_done below handles it
             finally:
-                pending.put(None)
+                put(None)
 
         def on_done():
-            if done["clean"] or self.args.keep_sessions_on_cancel or self._stop.is_set():
+            finished.set()
+            # grpcio records a cancel (client cancel, dropped connection, killed client) on the
+            # call's state before it runs these callbacks; the public API cannot tell a drop
+            # that looks like a half-close from a real one, so read it, with a fallback.
+            client = getattr(getattr(context, "_state", None), "client", None)
+            cancelled = client == "cancelled" if isinstance(client, str) else not done["clean"]
+            if not cancelled or self.args.keep_sessions_on_cancel or self._stop.is_set():
                 return
             for sid in list(used):
                 if self.close_session(sid, "its StepStream was cancelled by the client"):
@@ -412,7 +430,12 @@ class Servicer:
         context.add_callback(on_done)
         threading.Thread(target=reader, name="stream-reader", daemon=True).start()
         while True:
-            fut = pending.get()
+            try:
+                fut = pending.get(timeout=0.5)
+            except queue.Empty:
+                if finished.is_set():  # the call is over (cancelled): free this thread
+                    return
+                continue
             if fut is None:
                 done["clean"] = done["half_closed"]
                 return
