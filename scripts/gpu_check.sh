@@ -3,12 +3,12 @@
 # times the paper-config update, and trains CP3ER from pixels on one DMC task for a fixed budget
 # that fits in about 9 minutes, printing frames per second and the eval returns.
 #
-#   scripts/gpu_check.sh            # full check (needs CUDA; about 10 minutes with the build done)
-#   scripts/gpu_check.sh --quick    # shortened (a minute or two): what CI and CPU machines run
+#   scripts/gpu_check.sh            # full check (needs CUDA; about 11 minutes with the build done)
+#   scripts/gpu_check.sh --quick    # shortened (tiny nets; the update benchmark dominates)
 #
 # Without CUDA it always runs the shortened version (so it cannot rot) and says so.
 # Knobs: TASK [dmc/cartpole_swingup]  FRAMES [60000, the full budget]  OUT [runs/gpu_check]
-#        TRAIN_TIMEOUT [540 s, the hard cap of the pixel run]
+#        TRAIN_TIMEOUT [540 s, the hard cap of the pixel run]  SKIP_BENCH [0]
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$ROOT"
@@ -36,6 +36,9 @@ if grep -q '^device: cuda' /tmp/cp3er_gpu_check_info.txt; then
   command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 else
   DEVICE=cpu
+  # One torch thread per process: on shared cores libtorch's default threads oversubscribe
+  # (measured here: 1.7 s against 0.08 s per tiny pixel update at a load average of 20).
+  export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
   if [ $QUICK = 0 ]; then
     echo "no CUDA device: running the shortened check on the CPU (the numbers are not the GPU's)"
     QUICK=1
@@ -43,7 +46,9 @@ else
 fi
 
 echo "=== paper-config update time ($DEVICE)"
-if [ -f agent/core/examples/bench.rs ]; then
+if [ "${SKIP_BENCH:-0}" = 1 ]; then
+  echo "SKIP_BENCH=1: skipping the update benchmark"
+elif [ -f agent/core/examples/bench.rs ]; then
   BENCH_ARGS=(--device "$DEVICE" --no-write)
   [ $QUICK = 1 ] && BENCH_ARGS+=(--quick)
   cargo run --release --quiet -p cp3er-agent --example bench -- "${BENCH_ARGS[@]}"
@@ -53,10 +58,10 @@ fi
 
 echo "=== pixel training on $DEVICE: $TASK"
 if [ $QUICK = 1 ]; then
-  # Shortened: small images and networks, a few hundred updates; checks the loop, not learning.
-  FRAMES=${FRAMES:-3000}
-  ARGS=(--image-size 64 --set hidden_dim=128 --set batch_size=64 --set seed_frames=1000
-        --set exploration_frames=1000 --set eval_every_frames=1500 --set eval_episodes=1)
+  # Shortened: the `tiny` preset (hidden 32, batch 8, 4 conv channels) on 32x32 pixels, 450
+  # updates and two one-episode evaluations; checks the pixel loop on the device, not learning.
+  FRAMES=${FRAMES:-2000}
+  ARGS=(--preset tiny --image-size 32 --set eval_every_frames=1000 --set eval_episodes=1)
 else
   # The paper's dmc-medium config (hidden 1024, batch 256, 84x84x9) on a budget that fits in
   # 9 minutes on one recent GPU; evaluation every 10000 frames, 5 episodes.

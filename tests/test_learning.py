@@ -17,6 +17,7 @@ import time
 import warnings
 from pathlib import Path
 
+import pytest
 from cli_support import run
 
 TASK = "dmc/point_mass_easy"
@@ -44,7 +45,11 @@ class LearningResult(UserWarning):
     """What the learning test measured (shown in pytest's warnings summary)."""
 
 
-def test_learning_point_mass_easy_from_states_beats_random(cp3er: Path, tmp_path: Path) -> None:
+def test_learning_point_mass_easy_from_states_beats_random(
+    cp3er: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # One torch thread: libtorch's default of one per core oversubscribes shared cores badly.
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
     out = tmp_path / "run"
     cmd = [
         str(cp3er), "train", "--task", TASK, "--obs", "state", "--seed", str(SEED),
