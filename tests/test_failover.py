@@ -43,7 +43,7 @@ def reliability_report():
 @pytest.mark.parametrize("mode", ["before_send", "in_flight", "after_reply"])
 def test_fault_at_each_point_of_a_step_reconnects_and_finishes(mode: str, cp3er: Path, tmp_path: Path, start_server) -> None:
     server = start_server()
-    proxy = FaultProxy(server.addr, mode, at_step=150)
+    proxy = FaultProxy(server.addr, mode, at_step=50)  # frame 200, in training
     try:
         out = tmp_path / "run"
         p = run(train_cmd(cp3er, out, "--servers", proxy.addr, "--envs-per-server", "2", frames=1200))
@@ -54,8 +54,25 @@ def test_fault_at_each_point_of_a_step_reconnects_and_finishes(mode: str, cp3er:
     assert "injected fault" in p.stderr and "dropped out" in p.stderr
     assert p.stderr.count("env server ready") == 2, "reconnected with a new session"
     assert frames(out)[-1] == 1200 and "done: 1200 frames" in p.stdout
-    REPORT.append((f"Step fault `{mode}` at step 150 (2 envs)", "1",
+    REPORT.append((f"Step fault `{mode}` at step call 50 of training (2 envs)", "1",
                    "server marked down, partial episodes discarded, new session opened, run finished 1200/1200 frames"))
+
+
+def test_fault_during_evaluation_skips_it_and_training_goes_on(cp3er: Path, tmp_path: Path, start_server) -> None:
+    server = start_server()
+    # 2 envs: step call 125 is frame 500, the first evaluation; its 500 calls follow.
+    proxy = FaultProxy(server.addr, "in_flight", at_step=200)
+    try:
+        out = tmp_path / "run"
+        p = run(train_cmd(cp3er, out, "--servers", proxy.addr, "--envs-per-server", "2", frames=1200))
+    finally:
+        proxy.stop()
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert proxy.injected == 1 and "evaluation failed and is skipped" in p.stderr
+    assert p.stderr.count("env server ready") == 1, "the training session was not touched"
+    assert frames(out)[-1] == 1200
+    REPORT.append(("Step fault `in_flight` during an evaluation", "1",
+                   "that evaluation skipped with a warning; training session untouched; run finished"))
 
 
 def test_server_gone_for_good_gives_up_with_a_checkpoint(cp3er: Path, tmp_path: Path, start_server) -> None:
@@ -75,16 +92,21 @@ def test_server_gone_for_good_gives_up_with_a_checkpoint(cp3er: Path, tmp_path: 
 
 
 def test_tls_and_token(cp3er: Path, tmp_path: Path, start_server) -> None:
-    key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
-    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=localhost",
-                    "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1", "-keyout", str(key), "-out", str(cert)],
-                   check=True, capture_output=True)
+    # A CA and a leaf certificate signed by it (rustls refuses a CA certificate as the server's).
+    ca_key, ca, key, csr, cert, ext = (tmp_path / n for n in ("ca.key", "ca.pem", "key.pem", "req.csr", "cert.pem", "ext"))
+    ext.write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n")
+    for cmd in (
+        ["req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=cp3er-test-ca", "-keyout", ca_key, "-out", ca],
+        ["req", "-newkey", "rsa:2048", "-nodes", "-subj", "/CN=localhost", "-keyout", key, "-out", csr],
+        ["x509", "-req", "-in", csr, "-CA", ca, "-CAkey", ca_key, "-CAcreateserial", "-days", "2", "-out", cert, "-extfile", ext],
+    ):
+        subprocess.run(["openssl", *map(str, cmd)], check=True, capture_output=True)
     token = tmp_path / "token"
     token.write_text("s3cret\n")
     server = start_server("--listen", "0.0.0.0", "--tls-cert", str(cert), "--tls-key", str(key), "--token-file", str(token))
     addr = f"localhost:{server.port}"
     out = tmp_path / "run"
-    tls = ["--servers", addr, "--tls-ca", str(cert)]
+    tls = ["--servers", addr, "--tls-ca", str(ca)]
     p = run(train_cmd(cp3er, out, *tls, "--token", "s3cret", frames=300))
     assert p.returncode == 0, p.stderr[-3000:]
     assert frames(out)[-1] == 300
@@ -94,6 +116,18 @@ def test_tls_and_token(cp3er: Path, tmp_path: Path, start_server) -> None:
     assert p.returncode == 1
     REPORT.append(("TLS + token server: right token / wrong token / plaintext", "3",
                    "trains / exits 1 with Unauthenticated at once / exits 1 after --server-timeout"))
+
+
+def test_non_finite_updates_stop_the_run_with_a_checkpoint(cp3er: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    p = run(train_cmd(cp3er, out, "--set", "lr=1e37", frames=3000))
+    assert p.returncode == 1
+    assert "non-finite loss or gradient: step skipped" in p.stderr
+    assert "10 updates in a row had a non-finite loss or gradient" in p.stderr
+    assert "final checkpoint written" in p.stderr
+    assert (out / "checkpoints" / "latest.safetensors").is_file()
+    REPORT.append(("learning rate 1e37 (weights overflow, every loss non-finite)", "10",
+                   "each update skipped and counted; after max_skipped_in_a_row = 10 the run stopped, exit 1, checkpoint written"))
 
 
 def test_unwritable_run_directory_is_reported_before_training(cp3er: Path, tmp_path: Path) -> None:

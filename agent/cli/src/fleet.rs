@@ -93,9 +93,16 @@ impl CallError {
             fatal,
         }
     }
-    fn transport(addr: &str, what: &str, e: impl std::fmt::Display) -> Self {
+    fn transport(addr: &str, what: &str, e: impl std::error::Error) -> Self {
+        // The causes say what went wrong (refused, TLS handshake, ...), the top error does not.
+        let mut message = format!("{addr}: {what}: {e}");
+        let mut cause = e.source();
+        while let Some(c) = cause {
+            message.push_str(&format!(": {c}"));
+            cause = c.source();
+        }
         CallError {
-            message: format!("{addr}: {what}: {e}"),
+            message,
             fatal: false,
         }
     }

@@ -385,13 +385,14 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             .filter(|&s| slots[s].live && !slots[s].in_flight)
             .collect();
         if idle.is_empty() && !slots.iter().any(|s| s.in_flight) {
+            let first = all_down_since.is_none();
             let since = *all_down_since.get_or_insert_with(Instant::now);
             if since.elapsed() > server_timeout {
                 stop_reason = Some(format!("all env servers gone for {server_timeout:?}"));
                 break;
             }
             bar.set_message("waiting for env servers");
-            if last_log.elapsed() > Duration::from_secs(10) {
+            if first || last_log.elapsed() > Duration::from_secs(10) {
                 tracing::warn!(
                     "all env servers are down; waiting (gives up after {server_timeout:?})"
                 );
@@ -747,9 +748,18 @@ fn run_eval(
         info.seed.wrapping_add(1_000_000_007).wrapping_add(frame),
         record,
     );
-    let mut conn = fleet.connect(server)?;
     let t = Instant::now();
-    let r = fleet.block_on(evaluate(&mut conn, agent, &opts, record))?;
+    // A server failing during evaluation skips that evaluation; training goes on.
+    let r = match fleet
+        .connect(server)
+        .and_then(|mut conn| fleet.block_on(evaluate(&mut conn, agent, &opts, record)))
+    {
+        Ok(r) => r,
+        Err(e) => {
+            tracing::warn!(frame, "evaluation failed and is skipped: {e:#}");
+            return Ok(None);
+        }
+    };
     tracing::info!(frame, episodes = r.returns.len(), eval_return = format!("{:.1}", r.mean()), success_rate = ?r.success_rate, seconds = format!("{:.1}", t.elapsed().as_secs_f64()), "eval");
     Ok(Some(r))
 }
