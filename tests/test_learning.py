@@ -22,7 +22,7 @@ from cli_support import run
 
 TASK = "dmc/point_mass_easy"
 SEED = 1
-FRAMES = 30000
+FRAMES = 50000
 # Uniformly random actions on point_mass_easy (scripts/experiments/random_returns.py, seeds 0 and
 # 1, 400 episodes): median 0, p99 252, max RANDOM_MAX (the reward is about 1 per step only inside
 # the target, so a random episode scores only when the target spawns near the mass). The
@@ -30,7 +30,9 @@ FRAMES = 30000
 RANDOM_MAX = 509.2
 THRESHOLD = 600.0
 # Smaller networks and a larger step than the paper (hidden 1024, batch 256, lr 1e-4) so that
-# the run takes about 5 minutes on 2 loaded cores; evaluation every 5000 frames, 3 episodes.
+# the run takes about 4 minutes on 2 lightly loaded cores; evaluation every 5000 frames, 3
+# episodes. With these settings seeds 1, 2, 3 passed 600 by 30000, 35000 and 45000 frames
+# (docs/results.md), so 50000 leaves a margin beyond this seed.
 CONFIG = {
     "hidden_dim": "128",
     "batch_size": "128",
