@@ -2,7 +2,7 @@
 84x84 pixels, batch 256): frames per second with 1 and 2 local env servers, and the share of wall
 time spent waiting for envs versus updating. Rewrites its section of docs/benchmarks.md.
 
-    .venv/bin/python scripts/bench_train.py [--frames 1000] [--seed-frames 400]
+    .venv/bin/python scripts/bench_train.py [--frames 700] [--seed-frames 600]
 
 Updates start after --seed-frames (the paper: 4000) so a short run measures both phases.
 """
@@ -85,8 +85,9 @@ def one(n_servers: int, frames: int, seed_frames: int, device: str, tmp: Path) -
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, default=1000, help="training budget of each run, in frames")
-    ap.add_argument("--seed-frames", type=int, default=400, help="frames before the first update")
+    ap.add_argument("--frames", type=int, default=700, help="training budget of each run, in frames")
+    ap.add_argument("--seed-frames", type=int, default=600,
+                    help="frames before the first update (at least 2 x batch 256 at action repeat 2)")
     ap.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     ap.add_argument("--no-write", action="store_true", help="print only; leave docs/benchmarks.md alone")
     a = ap.parse_args()

@@ -7,7 +7,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use cp3er_agent::Agent;
 use cp3er_proto::{ObservationKind, StepType, Timestep};
 use serde_json::json;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 
 /// The outcome of one evaluation.
@@ -246,14 +246,10 @@ pub fn run_cmd(a: &crate::EvalArgs) -> Result<()> {
             .unwrap_or_default()
     );
     if let Some(v) = &a.video {
-        save_video(&result.video, v)?;
+        result.video.save(v, 30)?;
         println!("wrote {}", v.display());
     }
     Ok(())
-}
-
-pub fn save_video(video: &Video, path: &Path) -> Result<()> {
-    video.save(path, 30)
 }
 
 #[cfg(test)]

@@ -2,7 +2,7 @@
 //! every idle server, send the steps, run the updates owed while they are in flight, then store
 //! the replies. Seed frames, uniform exploration frames, evaluation and checkpoints come from
 //! the config; frames are agent steps x action repeat.
-use crate::eval::{eval_session, evaluate, obs_tensor, save_video, to_env_actions};
+use crate::eval::{eval_session, evaluate, obs_tensor, to_env_actions};
 use crate::fleet::{resolve_servers, Event, Fleet, SessionOptions};
 use crate::local::LocalServer;
 use crate::rundir::{RunDir, RunInfo};
@@ -505,34 +505,28 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         // Evaluation and checkpoints.
         if cfg.eval_episodes > 0 && c.frame >= c.next_eval_frame {
             c.next_eval_frame += cfg.eval_every_frames;
-            let r = run_eval(&fleet, &slots, &mut agent, &info, &cfg, c.frame)?;
-            if let Some(r) = r {
-                last_eval = Some(r.mean());
-                run_dir.log(&r.row(c.frame, c.step, wall(&started)))?;
-                if !r.video.frames.is_empty() {
-                    save_video(&r.video, &out.join("eval.gif"))?;
-                }
-                if c.best_eval.is_none_or(|b| r.mean() > b) {
-                    c.best_eval = Some(r.mean());
-                    c.wall_time = wall(&started);
-                    save(&agent, &c, &rng, &info, &run_dir.best())?;
-                }
-                let _ = crate::plot::eval_curve(&out, false).and_then(|cv| {
-                    crate::plot::draw(&[cv], &out.join("curves.png"), "eval episode return")
-                });
+            c.wall_time = wall(&started);
+            if let Some(r) = evaluate_and_record(
+                &fleet,
+                &slots,
+                &mut agent,
+                &info,
+                &cfg,
+                &mut c,
+                &rng,
+                &mut run_dir,
+            )? {
+                last_eval = Some(r);
             }
         }
         if c.frame >= c.next_checkpoint_frame {
             c.next_checkpoint_frame += cfg.checkpoint_every_frames;
             c.wall_time = wall(&started);
-            if info.save_replay {
-                replay.save(run_dir.replay())?;
-            }
-            save(&agent, &c, &rng, &info, &run_dir.latest())?;
+            checkpoint(&agent, &c, &rng, &info, &run_dir, &replay)?;
         }
     }
     bar.finish_and_clear();
-    if window.updates > 0 {
+    if c.frame > frame_at_row.0 {
         log_window(
             &mut run_dir,
             &mut window,
@@ -546,25 +540,20 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     let evaluated_here =
         c.next_eval_frame > c.frame && c.next_eval_frame - cfg.eval_every_frames == c.frame;
     if stop_reason.is_none() && !evaluated_here && cfg.eval_episodes > 0 {
-        if let Some(r) = run_eval(&fleet, &slots, &mut agent, &info, &cfg, c.frame)? {
-            run_dir.log(&r.row(c.frame, c.step, wall(&started)))?;
-            if !r.video.frames.is_empty() {
-                save_video(&r.video, &out.join("eval.gif"))?;
-            }
-            if c.best_eval.is_none_or(|b| r.mean() > b) {
-                c.best_eval = Some(r.mean());
-                save(&agent, &c, &rng, &info, &run_dir.best())?;
-            }
-            last_eval = Some(r.mean());
+        if let Some(r) = evaluate_and_record(
+            &fleet,
+            &slots,
+            &mut agent,
+            &info,
+            &cfg,
+            &mut c,
+            &rng,
+            &mut run_dir,
+        )? {
+            last_eval = Some(r);
         }
-        let _ = crate::plot::eval_curve(&out, false).and_then(|cv| {
-            crate::plot::draw(&[cv], &out.join("curves.png"), "eval episode return")
-        });
     }
-    if info.save_replay {
-        replay.save(run_dir.replay())?;
-    }
-    save(&agent, &c, &rng, &info, &run_dir.latest())?;
+    checkpoint(&agent, &c, &rng, &info, &run_dir, &replay)?;
     fleet.close();
     drop(local);
     let summary = format!(
@@ -762,6 +751,59 @@ fn run_eval(
     };
     tracing::info!(frame, episodes = r.returns.len(), eval_return = format!("{:.1}", r.mean()), success_rate = ?r.success_rate, seconds = format!("{:.1}", t.elapsed().as_secs_f64()), "eval");
     Ok(Some(r))
+}
+
+/// Evaluates, logs the eval row, writes eval.gif, curves.png and (on a new best) the best
+/// checkpoint. Returns the mean return, or None when the evaluation could not run.
+#[allow(clippy::too_many_arguments)]
+fn evaluate_and_record(
+    fleet: &Fleet,
+    slots: &[Slot],
+    agent: &mut Agent,
+    info: &RunInfo,
+    cfg: &Config,
+    c: &mut Counters,
+    rng: &AgentRng,
+    run_dir: &mut RunDir,
+) -> Result<Option<f64>> {
+    let Some(r) = run_eval(fleet, slots, agent, info, cfg, c.frame)? else {
+        return Ok(None);
+    };
+    run_dir.log(&r.row(c.frame, c.step, c.wall_time))?;
+    if !r.video.frames.is_empty() {
+        r.video.save(&run_dir.path.join("eval.gif"), 30)?;
+    }
+    if c.best_eval.is_none_or(|b| r.mean() > b) {
+        c.best_eval = Some(r.mean());
+        save(agent, c, rng, info, &run_dir.best())?;
+    }
+    let curve = crate::plot::eval_curve(&run_dir.path, false);
+    if let Err(e) = curve.and_then(|cv| {
+        crate::plot::draw(
+            &[cv],
+            &run_dir.path.join("curves.png"),
+            "eval episode return",
+        )
+    }) {
+        tracing::warn!("curves.png not written: {e:#}");
+    }
+    Ok(Some(r.mean()))
+}
+
+/// The latest checkpoint (and the replay, with --save-replay: written first, so a crash between
+/// the two leaves a replay at least as new as the checkpoint).
+fn checkpoint(
+    agent: &Agent,
+    c: &Counters,
+    rng: &AgentRng,
+    info: &RunInfo,
+    run_dir: &RunDir,
+    replay: &Replay,
+) -> Result<()> {
+    if info.save_replay {
+        replay.save(run_dir.replay())?;
+    }
+    save(agent, c, rng, info, &run_dir.latest())
 }
 
 fn save(

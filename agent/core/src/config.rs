@@ -129,7 +129,7 @@ pub struct Config {
     pub update_every_steps: u64,
     /// Evaluate every this many environment frames.
     pub eval_every_frames: u64,
-    /// Episodes per evaluation.
+    /// Episodes per evaluation (0: no evaluation).
     pub eval_episodes: u64,
     /// Write a checkpoint every this many environment frames.
     pub checkpoint_every_frames: u64,
