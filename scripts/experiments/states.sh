@@ -50,8 +50,9 @@ run_one() { # task seed
 }
 
 jobs_running() { jobs -rp | wc -l; }
-for task in $TASKS; do
-  for seed in $SEEDS; do
+# Seed-major order, so that a budget cut short still leaves every task with its first seeds.
+for seed in $SEEDS; do
+  for task in $TASKS; do
     while [ "$(jobs_running)" -ge "$PARALLEL" ]; do sleep 2; done
     run_one "$task" "$seed" &
   done

@@ -1,0 +1,44 @@
+"""scripts/gpu_check.sh (issue 6, part 4) runs to the end on a machine without CUDA.
+
+On the CPU the script always takes its shortened path (tiny nets, 32x32 pixels); this test runs
+that path with a smaller budget and no update benchmark, and checks the figures it prints: the
+device, the frames of the budget, the milliseconds per update and one line per evaluation.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+from cli_support import ROOT
+
+FRAMES = 1200
+
+
+def test_gpu_check_cpu_path_prints_its_figures(tmp_path: Path) -> None:
+    if os.path.exists("/dev/nvidia0"):
+        pytest.skip("a CUDA machine runs the full check: scripts/gpu_check.sh")
+    out = tmp_path / "gpu_check"
+    env = dict(os.environ, FRAMES=str(FRAMES), SKIP_BENCH="1", OUT=str(out), TRAIN_TIMEOUT="400")
+    proc = subprocess.run(
+        ["bash", str(ROOT / "scripts" / "gpu_check.sh"), "--quick"],
+        capture_output=True, text=True, timeout=500, env=env, cwd=ROOT,
+    )
+    text = proc.stdout + proc.stderr
+    assert proc.returncode == 0, text
+    assert re.search(rf"^device cpu: {FRAMES} of {FRAMES} frames in \d+ s = \d+ fps overall$", text, re.M), text
+    m = re.search(r"^updates: (\d+), ([0-9.]+) ms per update", text, re.M)
+    assert m and int(m.group(1)) > 0 and float(m.group(2)) > 0, text
+    evals = re.findall(r"^eval at frame (\d+): return (-?[0-9.]+)", text, re.M)
+    # The shortened run evaluates every 1000 frames, and once more at the end of the budget.
+    assert [int(f) for f, _ in evals][:1] == [1000], text
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    assert max(r["frame"] for r in rows) == FRAMES
+    # The printed returns are the metrics' eval rows, not numbers of the script's own.
+    printed = [round(float(r), 1) for _, r in evals]
+    logged = [round(r["episode_return"], 1) for r in rows if r["kind"] == "eval"]
+    assert printed == logged
