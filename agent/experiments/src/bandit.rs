@@ -69,6 +69,15 @@ impl Method {
             Method::Cp3er => "CP3ER (PPE)",
         }
     }
+    /// Name on the command line (`cp3er-bandit --methods`).
+    pub fn key(self) -> &'static str {
+        match self {
+            Method::MaxEntGp => "gp",
+            Method::ConsistencyAc => "cac",
+            Method::MaxEntCp => "maxent-cp",
+            Method::Cp3er => "cp3er",
+        }
+    }
     fn proxy(self) -> Option<Proxy> {
         match self {
             Method::MaxEntGp => None,
@@ -100,6 +109,8 @@ pub struct BanditConfig {
     pub checkpoints: Vec<usize>,
     /// Bins of the action histograms over [-1, 1].
     pub bins: usize,
+    /// Weight eta of the consistency loss (eq. 6) for MaxEnt CP and CP3ER (the paper: 0.05).
+    pub eta: f64,
 }
 
 impl BanditConfig {
@@ -115,6 +126,7 @@ impl BanditConfig {
             eval_samples: 1000,
             checkpoints: vec![0, 100, 250, 500, 1000, 1500],
             bins: 50,
+            eta: 0.05,
         }
     }
 
@@ -126,6 +138,7 @@ impl BanditConfig {
             batch_size: self.batch_size,
             hidden_dim: self.hidden_dim,
             proxy,
+            eta: self.eta,
             replay_capacity: self.warmup_steps + self.train_steps,
             nstep: 1,
             frame_stack: 1,

@@ -85,6 +85,7 @@ pub fn returns_figure(runs: &[SeedRun], out: &Path) -> Result<()> {
     load_font()?;
     let groups: Vec<Group> = Method::ALL
         .into_iter()
+        .filter(|m| runs.iter().any(|r| r.method == *m))
         .map(|m| Group {
             label: m.name().into(),
             curves: runs

@@ -21,6 +21,12 @@ struct Args {
     /// Folder for bandit_actions.png, bandit_returns.png and bandit_results.json.
     #[arg(long, default_value = "docs/figures")]
     out: PathBuf,
+    /// Weight eta of the consistency loss for MaxEnt CP and CP3ER (the paper's 0.05).
+    #[arg(long, default_value_t = 0.05)]
+    eta: f64,
+    /// Methods to train (comma-separated names: gp, cac, maxent-cp, cp3er); all by default.
+    #[arg(long, value_delimiter = ',', value_parser = ["gp", "cac", "maxent-cp", "cp3er"])]
+    methods: Vec<String>,
     /// Torch intra-op threads.
     #[arg(long, default_value_t = 1)]
     threads: i32,
@@ -40,9 +46,19 @@ fn main() -> Result<()> {
         cfg.eval_every = (cfg.eval_every as f64 * scale).round().max(1.0) as usize;
         cfg.train_steps = s;
     }
+    anyhow::ensure!(
+        a.eta.is_finite() && a.eta > 0.0,
+        "--eta must be a finite number > 0 (got {}); Consistency-AC is the method with eta = 0",
+        a.eta
+    );
+    cfg.eta = a.eta;
+    let methods: Vec<Method> = Method::ALL
+        .into_iter()
+        .filter(|m| a.methods.is_empty() || a.methods.iter().any(|n| n == m.key()))
+        .collect();
     std::fs::create_dir_all(&a.out)?;
     let mut runs = Vec::new();
-    for m in Method::ALL {
+    for &m in &methods {
         for seed in 0..a.seeds {
             let r = bandit::train(&cfg, m, seed)?;
             let l = r.last();
@@ -58,9 +74,9 @@ fn main() -> Result<()> {
             runs.push(r);
         }
     }
-    let summaries: Vec<_> = Method::ALL
-        .into_iter()
-        .map(|m| bandit::summarize(&runs, m))
+    let summaries: Vec<_> = methods
+        .iter()
+        .map(|&m| bandit::summarize(&runs, m))
         .collect();
     println!("{}", bandit::table(&summaries));
     actions_figure(&cfg, &runs, &a.out.join("bandit_actions.png"))?;
