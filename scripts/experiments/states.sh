@@ -3,7 +3,8 @@
 # then one curve plot per task and a table of final eval returns (mean ± std over seeds).
 #
 #   scripts/experiments/states.sh                 # the budget: 100k agent steps, paper nets
-#   FRAMES=40000 HIDDEN=256 scripts/experiments/states.sh   # what docs/results.md ran on 2 CPU cores
+#   FRAMES=200000 HIDDEN=256 EVAL_EVERY=20000 EVAL_EPISODES=5 PARALLEL=2 OUT=runs/states100k \
+#     scripts/experiments/states.sh      # what docs/results.md ran on 2 CPU cores (about 2.5 h)
 #
 # Environment knobs (defaults in brackets):
 #   TASKS ["reacher_easy cartpole_swingup cheetah_run"]  DMC tasks (dmc/ is prepended)
