@@ -106,7 +106,8 @@ fn sorted_vars(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
     v
 }
 
-fn soft_update(target: &nn::VarStore, online: &nn::VarStore, tau: f64) {
+/// Soft update target <- (1 - tau) target + tau online, variable by variable (Algorithms 2 and 3).
+pub fn soft_update(target: &nn::VarStore, online: &nn::VarStore, tau: f64) {
     let on = online.variables();
     tch::no_grad(|| {
         for (name, mut t) in target.variables() {

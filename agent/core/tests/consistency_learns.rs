@@ -5,6 +5,7 @@
 //! It also measures how long that takes from a fresh network (docs/results.md, section 1):
 //! `CT_STEPS=10001 CT_LR=3e-4 cargo test --release -p cp3er-agent --test consistency_learns -- --nocapture`
 //! prints the sampled distribution every 500 updates.
+use cp3er_agent::agent::soft_update;
 use cp3er_agent::config::{ActorInput, Config};
 use cp3er_agent::consistency::{consistency_loss, ConsistencyPolicy, Schedule};
 use rand::{Rng, SeedableRng};
@@ -91,12 +92,7 @@ fn consistency_loss_alone_learns_a_bimodal_distribution() {
         let loss = consistency_loss((&pi, &cond), (&target, &cond), &sched, &a, &k, &z);
         opt.backward_step(&loss);
         // The EMA target of Algorithm 3, rate tau.
-        tch::no_grad(|| {
-            let on = vs.variables();
-            for (name, mut t) in tvs.variables() {
-                t.copy_(&(&t * (1.0 - cfg.tau) + &on[&name] * cfg.tau));
-            }
-        });
+        soft_update(&tvs, &vs, cfg.tau);
         if step % 500 == 0 {
             let (m, sd, l, r, gap) = stats(&pi, 2000);
             eprintln!("step {step}: mean {m:.3} sd {sd:.3} near -0.5 {l:.3} near +0.5 {r:.3} near 0 {gap:.3}");

@@ -25,7 +25,7 @@ struct Args {
     #[arg(long, default_value_t = 0.05)]
     eta: f64,
     /// Methods to train (comma-separated names: gp, cac, maxent-cp, cp3er); all by default.
-    #[arg(long, value_delimiter = ',', value_parser = ["gp", "cac", "maxent-cp", "cp3er"])]
+    #[arg(long, value_delimiter = ',', value_parser = clap::builder::PossibleValuesParser::new(Method::ALL.map(Method::key)))]
     methods: Vec<String>,
     /// Torch intra-op threads.
     #[arg(long, default_value_t = 1)]
