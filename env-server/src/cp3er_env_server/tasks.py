@@ -410,6 +410,7 @@ class Registry:
             self._add(f"dmc/{domain}_{task}", "dmc", self._dmc(domain, task))
         for name in sorted(ALL_V3_ENVIRONMENTS):
             self._add(f"metaworld/{name}", "metaworld", self._mw(name))
+        self._add("synthetic/point_reach", "synthetic", self._point_reach)
         self._gym_ids = tuple(gym_ids)
         for gid in self._gym_ids:
             self._add(f"gym/{gid}", "gym", self._gym(gid))
@@ -427,6 +428,12 @@ class Registry:
     @staticmethod
     def _dmc(domain, task):
         return lambda size, cam: DmcEnv(domain, task)
+
+    @staticmethod
+    def _point_reach(size, cam):
+        from .synthetic import PointReachEnv
+
+        return PointReachEnv()
 
     @staticmethod
     def _mw(name):
@@ -461,7 +468,7 @@ class Registry:
         raise TaskError(
             "NOT_FOUND",
             f"task: unknown task {name!r}{hint} (ListTasks lists them: dmc/<domain>_<task>, "
-            "metaworld/<name>-v3, gym/<registered Gymnasium id>)",
+            "metaworld/<name>-v3, gym/<registered Gymnasium id>, synthetic/point_reach)",
         )
 
     def spec(self, name: str) -> TaskSpec:
