@@ -8,6 +8,18 @@ from pathlib import Path
 import pytest
 from cli_support import BINARY, Server
 
+# Every test gets this many seconds unless it sets its own @pytest.mark.timeout (pytest-timeout,
+# pinned in env-server/requirements.txt): a hang becomes a failure, not a stuck CI job.
+DEFAULT_TIMEOUT_S = 900
+
+
+def pytest_collection_modifyitems(config, items):
+    if not config.pluginmanager.hasplugin("timeout"):
+        return
+    for item in items:
+        if item.get_closest_marker("timeout") is None:
+            item.add_marker(pytest.mark.timeout(DEFAULT_TIMEOUT_S))
+
 
 @pytest.fixture(scope="session")
 def cp3er() -> Path:

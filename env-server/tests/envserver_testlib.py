@@ -102,14 +102,45 @@ def code_of(fn) -> tuple[grpc.StatusCode, str]:
 
 
 # ----------------------------------------------------------------------------------------------
-# docs/reliability.md, server section: written from what the reliability tests record.
+# Reliability figures: what the reliability tests record goes to an ignored artifact file
+# (.cache/artifacts/reliability/server.json); scripts/reliability_report.py puts it into
+# docs/reliability.md when someone means to. Tests never rewrite committed files.
 
-REPORT_BEGIN, REPORT_END = "<!-- BEGIN server -->", "<!-- END server -->"
+ROOT = Path(__file__).resolve().parents[2]
+ARTIFACTS = ROOT / ".cache" / "artifacts" / "reliability"
 REPORT_ROWS: dict[str, tuple[str, str, str]] = {}
-# The rows a complete run records; the section is rewritten only when all of them passed.
-REPORT_EXPECTED = ("fuzz", "sessions", "cancel", "kill", "memory", "loopback", "insecure", "tls")
+# The rows a complete run records; the script refreshes the doc only from a complete run.
+REPORT_EXPECTED = ("fuzz", "sessions", "cancel", "kill", "memory", "loopback", "insecure", "tls",
+                   "budget_open", "budget_concurrent", "budget_fuzz", "env_fault",
+                   "cancel_slow", "deadline_open", "seeds")
 
 
 def record(key: str, fault: str, count: str, outcome: str) -> None:
     """Called by a reliability test once its assertions passed."""
     REPORT_ROWS[key] = (fault, count, outcome)
+
+
+def write_report(path: Path | None = None) -> Path:
+    """Writes the recorded rows (expected ones first) as JSON for scripts/reliability_report.py."""
+    import json
+    import platform
+
+    path = path or ARTIFACTS / "server.json"
+    keys = [k for k in REPORT_EXPECTED if k in REPORT_ROWS]
+    keys += sorted(k for k in REPORT_ROWS if k not in REPORT_EXPECTED)
+    data = {
+        "title": "Environment server",
+        "intro": "Recorded by `env-server/tests` (`test_server_reliability.py`, "
+                 "`test_server_budget.py`) from the counts and measurements of one run.",
+        "command": ".venv/bin/python -m pytest -q env-server/tests",
+        "when": time.strftime("%Y-%m-%d", time.gmtime()),
+        "machine": f"{os.cpu_count()} CPUs, {platform.machine()}",
+        "expected": list(REPORT_EXPECTED),
+        "rows": [dict(zip(("fault", "count", "outcome"), REPORT_ROWS[k], strict=True), key=k)
+                 for k in keys],
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    os.replace(tmp, path)
+    return path

@@ -280,7 +280,7 @@ def test_many_concurrent_sessions():
         code, _ = code_of(lambda: open_session(stub, "dmc/cartpole_swingup",
                                                observations=STATE))
         assert code == C.RESOURCE_EXHAUSTED
-        barrier = threading.Barrier(n_sessions)
+        barrier = threading.Barrier(n_sessions, timeout=60)  # a lost thread fails, never hangs
 
         def client(k):
             try:
@@ -300,7 +300,8 @@ def test_many_concurrent_sessions():
         for t in threads:
             t.start()
         for t in threads:
-            t.join()
+            t.join(timeout=max(1.0, 120 - (time.monotonic() - t0)))
+        assert not any(t.is_alive() for t in threads), "client threads still running after 120 s"
         dt = time.monotonic() - t0
         assert not errors, errors[:3]
         assert len(results) == n_sessions
@@ -368,13 +369,25 @@ CLIENT = textwrap.dedent("""
 """)
 
 
+def readline(proc: subprocess.Popen, timeout: float) -> str:
+    """One line of the child's stdout, or "" once `timeout` passed (the child is killed then)."""
+    import selectors
+
+    with selectors.DefaultSelector() as sel:
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        if sel.select(timeout):
+            return proc.stdout.readline()
+    proc.kill()
+    return ""
+
+
 def test_killed_client_frees_its_session():
     srv = ServerProcess("--max-sessions", "1")
     try:
         proc = subprocess.Popen([sys.executable, "-c", CLIENT, srv.address],
                                 stdout=subprocess.PIPE, text=True)
-        sid = proc.stdout.readline().strip()
-        assert sid
+        sid = readline(proc, timeout=60).strip()
+        assert sid, "the client printed no session id within 60 s"
         proc.kill()  # no goodbye: the TCP connection just drops
         proc.wait()
         stub = srv.stub()
