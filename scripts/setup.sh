@@ -29,8 +29,8 @@ if [ ! -x .venv/bin/python ]; then
   say "creating .venv"
   python3 -m venv .venv
 fi
-pyprojects=(env-server/pyproject.toml)
-[ -f clients/python/pyproject.toml ] && pyprojects+=(clients/python/pyproject.toml)
+pyprojects=(env-server/pyproject.toml env-server/setup.py)
+[ -f clients/python/pyproject.toml ] && pyprojects+=(clients/python/pyproject.toml clients/python/setup.py)
 want=$(fingerprint env-server/requirements.txt "${pyprojects[@]}")
 if [ "$(cat "$stamps/python" 2>/dev/null)" != "$want" ]; then
   say "installing Python packages (torch is ~4.7 GB the first time; pip caches it)"
@@ -41,6 +41,10 @@ if [ "$(cat "$stamps/python" 2>/dev/null)" != "$want" ]; then
   .venv/bin/python -m pip install -q --no-deps --no-build-isolation "${editable[@]}"
   echo "$want" > "$stamps/python"
 fi
+# The gRPC code of both packages is generated from proto/ when they are built (here: by the
+# editable installs above) and git-ignored; regenerate it when env.proto changed since (writes
+# nothing when it is fresh).
+.venv/bin/python proto/python/cp3er_protogen.py
 
 # 3. Node client (npm ci only when the lock file changed).
 if [ -f clients/node/package-lock.json ]; then

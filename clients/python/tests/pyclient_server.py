@@ -21,6 +21,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -45,16 +46,28 @@ def server_command() -> list[str]:
 class Server:
     """A server subprocess; ``address`` is ``127.0.0.1:PORT``; ``output`` what it has logged."""
 
-    def __init__(self, *extra_args: str, env: dict[str, str] | None = None) -> None:
-        env = {**os.environ, **(env or {})}
+    def __init__(
+        self,
+        *extra_args: str,
+        env: dict[str, str] | None = None,
+        command: list[str] | None = None,
+        cwd: str | os.PathLike[str] | None = None,
+        base_env: dict[str, str] | None = None,
+    ) -> None:
+        """``command`` replaces :func:`server_command`; ``base_env`` replaces ``os.environ``
+        (``env`` is added on top of it); ``cwd`` is the server's working folder."""
+        env = {**(os.environ if base_env is None else base_env), **(env or {})}
         env["PYTHONUNBUFFERED"] = "1"
-        self.command = [*server_command(), "--listen", "127.0.0.1", "--port", "0", *extra_args]
+        self.command = [
+            *(command or server_command()), "--listen", "127.0.0.1", "--port", "0", *extra_args
+        ]
         self.process = subprocess.Popen(
             self.command,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
             env=env,
+            cwd=cwd,
         )
         self.lines: list[str] = []
         self._found = threading.Event()
@@ -114,8 +127,8 @@ def make_server() -> Iterator[Callable[..., Server]]:
     """Starts extra servers with other flags (stopped after the test)."""
     started: list[Server] = []
 
-    def make(*args: str, env: dict[str, str] | None = None) -> Server:
-        started.append(Server(*args, env=env))
+    def make(*args: str, env: dict[str, str] | None = None, **kwargs: Any) -> Server:
+        started.append(Server(*args, env=env, **kwargs))
         return started[-1]
 
     yield make

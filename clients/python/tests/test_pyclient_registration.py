@@ -7,7 +7,7 @@ import sys
 
 import gymnasium as gym
 import pytest
-from pyclient_server import address  # noqa: F401 (pytest fixtures)
+from pyclient_server import REPO, address  # noqa: F401 (pytest fixtures)
 
 from cp3er_client import EnvClient, _proto, env_id, register_server_tasks
 
@@ -50,15 +50,23 @@ def test_every_server_task_has_an_id(address: str) -> None:
         assert gym.spec(id_).kwargs["task"] == name
 
 
-def test_generated_code_is_fresh_and_regenerates(tmp_path) -> None:
-    root = _proto.find_proto_root()
-    assert root is not None and (root / _proto.PROTO_FILE).is_file()
-    stamp = _proto._stamp(root)
-    assert _proto._is_fresh(_proto._PB_DIR, stamp)
-    assert not _proto._is_fresh(tmp_path, stamp)
-    _proto._generate(root, tmp_path, stamp)
-    assert _proto._is_fresh(tmp_path, stamp)
-    assert not _proto._is_fresh(tmp_path, "another proto\n")
+def test_the_shared_generator_writes_a_loadable_set(tmp_path) -> None:
+    """proto/python/cp3er_protogen.py, the build step of both packages."""
+    sys.path.insert(0, str(REPO / "proto" / "python"))
+    try:
+        import cp3er_protogen as gen
+    finally:
+        sys.path.pop(0)
+    proto_root = REPO / "proto"
+    assert gen.is_fresh(_proto.PB_DIR, proto_root)
+    assert not gen.is_fresh(tmp_path, proto_root)
+    gen.generate(proto_root, tmp_path)
+    assert gen.is_fresh(tmp_path, proto_root)
+    assert "source" not in gen.read_stamp(tmp_path)
+    (tmp_path / "env_pb2.pyi").unlink()  # an incomplete set is not fresh
+    assert not gen.is_fresh(tmp_path, proto_root)
+    gen.generate(proto_root, tmp_path, record_source=True)
+    assert gen.read_stamp(tmp_path)["source"] == str(proto_root.resolve() / gen.PROTO_FILE)
     grpc_module = (tmp_path / "env_pb2_grpc.py").read_text()
     assert "from . import env_pb2" in grpc_module and "from cp3er" not in grpc_module
     # The generated messages module loads on its own.
