@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 from envserver_testlib import SMALL, ServerProcess, code_of, open_session, pb2
 
+from cp3er_env_server.session import env_seed
+
 STATE = pb2.OBSERVATION_KIND_STATE
 BOTH = pb2.OBSERVATION_KIND_PIXELS_AND_STATE
 
@@ -20,11 +22,12 @@ def actions_for(seed: int, steps: int, n: int, dim: int, low=-1.0, high=1.0) -> 
     return np.random.default_rng(seed).uniform(low, high, (steps, n, dim)).astype(np.float32)
 
 
-def run(stub, task, steps, seed=3, num_envs=2, acts=None, **kw):
+def run(stub, task, steps, seed=3, num_envs=2, acts=None, reset_seeds=(), **kw):
     """Opens, resets and steps a session; returns (reset timesteps, list of step timesteps)."""
     s = open_session(stub, task, num_envs=num_envs, seed=seed, **kw)
     dim = s.action_spec.shape[0]
-    first = list(stub.Reset(pb2.ResetRequest(session_id=s.session_id)).timesteps)
+    first = list(stub.Reset(pb2.ResetRequest(session_id=s.session_id,
+                                             seeds=reset_seeds)).timesteps)
     out = []
     for a in acts if acts is not None else actions_for(seed, steps, num_envs, dim):
         out.append(list(stub.Step(pb2.StepRequest(session_id=s.session_id,
@@ -56,7 +59,7 @@ def test_determinism_across_processes(server):
                 assert len(x.observation.pixels) == 9 * SMALL * SMALL
                 assert list(x.observation.state) == list(y.observation.state)
                 assert x.reward == y.reward
-            # the two envs of a session are seeded differently (seed + i)
+            # the two envs of a session are seeded differently (env_seed(seed, i))
             assert fa[0].observation.state != fa[1].observation.state
     finally:
         assert other.stop() == 0
@@ -87,7 +90,7 @@ def test_action_repeat_matches_in_process_dm_control(stub):
               for a in acts]
     for i in range(2):
         env = suite.load("cheetah", "run", task_kwargs={
-            "random": np.random.RandomState(np.random.MT19937(seed + i))})
+            "random": np.random.RandomState(np.random.MT19937(env_seed(seed, i)))})
         ts = env.reset()
         flat = np.concatenate([np.asarray(v, np.float32).ravel() for v in ts.observation.values()])
         assert np.array_equal(flat, np.asarray(first[i].observation.state, np.float32))
@@ -113,7 +116,7 @@ def test_gymnasium_rewards_match_in_process(stub):
     first = stub.Reset(pb2.ResetRequest(session_id=s.session_id)).timesteps[0]
     assert len(first.observation.pixels) == 9 * SMALL * SMALL
     env = gym.make("Hopper-v5")
-    obs, _ = env.reset(seed=seed)
+    obs, _ = env.reset(seed=env_seed(seed, 0))
     assert np.array_equal(np.asarray(obs, np.float32), np.asarray(first.observation.state))
     for a in actions_for(seed, 4, 1, 3):
         ts = stub.Step(pb2.StepRequest(session_id=s.session_id, actions=a.ravel())).timesteps[0]
@@ -193,7 +196,8 @@ def test_seeded_reset_restarts_the_stream(stub):
     a = open_session(stub, "dmc/cheetah_run", num_envs=2, seed=100, observations=STATE)
     b = open_session(stub, "dmc/cheetah_run", num_envs=1, seed=0, observations=STATE)
     ra = stub.Reset(pb2.ResetRequest(session_id=a.session_id)).timesteps
-    rb = stub.Reset(pb2.ResetRequest(session_id=b.session_id, seeds=[101])).timesteps
+    rb = stub.Reset(pb2.ResetRequest(session_id=b.session_id,
+                                     seeds=[env_seed(100, 1)])).timesteps
     assert list(ra[1].observation.state) == list(rb[0].observation.state)
     again = stub.Reset(pb2.ResetRequest(session_id=a.session_id, env_ids=[1])).timesteps
     assert again[0].env_id == 1
@@ -205,8 +209,8 @@ def test_metaworld_envs_do_not_corrupt_each_others_images(stub):
     in two such sessions stepped at once, must give exactly the images it gives alone."""
     task, seed, n, steps = "metaworld/hammer-v3", 20, 3, 1
     acts = actions_for(seed, steps, n, 4)
-    alone = [flat(run(stub, task, steps, seed=seed + i, num_envs=1, acts=acts[:, i:i + 1]))
-             for i in range(n)]
+    alone = [flat(run(stub, task, steps, num_envs=1, acts=acts[:, i:i + 1],
+                      reset_seeds=[env_seed(seed, i)])) for i in range(n)]
     results = {}
 
     def many(key):
@@ -229,7 +233,7 @@ def test_metaworld_envs_do_not_corrupt_each_others_images(stub):
 def test_physics_failure_truncates_one_env(stub):
     s = open_session(stub, "test/unstable", num_envs=2, seed=0, action_repeat=1,
                      observations=BOTH)
-    stub.Reset(pb2.ResetRequest(session_id=s.session_id))
+    stub.Reset(pb2.ResetRequest(session_id=s.session_id, seeds=[0, 1]))
     for _ in range(4):
         ts = stub.Step(pb2.StepRequest(session_id=s.session_id, actions=[0.0, 0.0])).timesteps
         assert [t.step_type for t in ts] == [pb2.STEP_TYPE_MID] * 2

@@ -61,6 +61,14 @@ def probe_backend(backend: str, timeout: float = 60.0) -> str | None:
     return lines[-1] if lines else "?"
 
 
+_GL_RENDERER = ""
+
+
+def last_gl_renderer() -> str:
+    """The GL_RENDERER string of the backend `configure_backend` picked ("" if none)."""
+    return _GL_RENDERER
+
+
 def configure_backend(requested: str = "auto") -> tuple[str | None, str]:
     """Picks the render backend and sets MUJOCO_GL / PYOPENGL_PLATFORM for this process.
 
@@ -73,6 +81,8 @@ def configure_backend(requested: str = "auto") -> tuple[str | None, str]:
     for backend in candidates:
         renderer = probe_backend(backend)
         if renderer is not None:
+            global _GL_RENDERER
+            _GL_RENDERER = renderer
             os.environ["MUJOCO_GL"] = backend
             os.environ["PYOPENGL_PLATFORM"] = backend
             how = "picked automatically" if requested == "auto" else "requested"

@@ -2,6 +2,11 @@
 
 Contract: proto/cp3er/env/v1/env.proto. Handler threads validate requests (status codes as the
 proto lists them) and hand the work to the session's own worker thread (see session.py).
+Admission against the resource budget: budget.py. Nothing that can block runs on grpcio's own
+threads (its callbacks): closing the sessions of a cancelled stream is handed to a closer thread.
+
+`cp3er-env-server probe ...` is a health probe client (for Docker HEALTHCHECK and Kubernetes exec
+probes): see `cp3er-env-server probe --help`.
 """
 
 from __future__ import annotations
@@ -34,6 +39,41 @@ LIMITS = {
 DEFAULTS = {"num_envs": 1, "frame_stack": 3, "action_repeat": 2, "image_size": 84}
 # Bytes of protobuf framing per Timestep beyond its payloads (generous upper bound).
 _TIMESTEP_OVERHEAD = 512
+# The versions GetServerInfo reports (distribution names).
+VERSIONED = ("cp3er-env-server", "mujoco", "dm-control", "metaworld", "gymnasium", "numpy",
+             "grpcio", "protobuf")
+HEALTH_PREFIX = "/grpc.health.v1.Health/"
+
+
+def package_versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in VERSIONED:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            continue
+    return out
+
+
+def parse_bytes(text: str) -> int:
+    """`--memory-budget`: bytes, or with a suffix K, M, G, T (powers of 1024), e.g. 8G."""
+    s = text.strip().upper().removesuffix("IB").removesuffix("B")
+    mult = 1
+    for i, suffix in enumerate("KMGT", start=1):
+        if s.endswith(suffix):
+            s, mult = s[:-1], 1024**i
+            break
+    try:
+        v = float(s) * mult
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a byte count (e.g. 8000000000, 8G or 512M)"
+        ) from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: a byte count is >= 0")
+    return int(v)
 
 
 def _is_loopback(host: str) -> bool:
@@ -48,9 +88,19 @@ def _is_loopback(host: str) -> bool:
 class Servicer:
     """Implements cp3er.env.v1.EnvService."""
 
-    def __init__(self, args: argparse.Namespace, pb2, registry, render_ok: bool) -> None:
+    def __init__(
+        self,
+        args: argparse.Namespace,
+        pb2,
+        registry,
+        render_ok: bool,
+        budget=None,
+        render_backend: str = "",
+        gl_renderer: str = "",
+    ) -> None:
         import grpc
 
+        from .budget import Budget, default_budget
         from .session import SessionError
 
         self._grpc = grpc
@@ -59,11 +109,26 @@ class Servicer:
         self.pb2 = pb2
         self.registry = registry
         self.render_ok = render_ok
+        self.render_backend = render_backend if render_ok else ""
+        self.gl_renderer = gl_renderer if render_ok else ""
+        if budget is None:
+            b, source, limit_bytes = default_budget()
+            if args.memory_budget:
+                b, source = args.memory_budget, "--memory-budget"
+            budget = Budget(args.max_envs, b or (1 << 62), source, limit_bytes)
+        self.budget = budget
         self.sessions: dict = {}
         self.reserved = 0
         self.lock = threading.Lock()
         self.stats = {"opened": 0, "closed_idle": 0, "closed_cancel": 0}
         self._stop = threading.Event()
+        # One build at a time measures a task's unknown cost; others of that task wait for it.
+        self._measuring: dict[str, threading.Lock] = {}
+        # Sessions to close, handed over by grpcio callbacks (which must never block).
+        self._to_close: queue.SimpleQueue = queue.SimpleQueue()
+        threading.Thread(target=self._closer, name="session-closer", daemon=True).start()
+        self.health = None  # (HealthServicer, health_pb2), set by main()
+        self._ready: bool | None = None
         if args.idle_timeout > 0:
             threading.Thread(target=self._reaper, name="idle-reaper", daemon=True).start()
 
@@ -74,11 +139,12 @@ class Servicer:
 
     def _call(self, context, fn):
         """Runs fn(); maps SessionError/TaskError to their status, anything else to INTERNAL."""
+        from .budget import BudgetError
         from .tasks import TaskError
 
         try:
             return fn()
-        except (self._SessionError, TaskError) as e:
+        except (self._SessionError, TaskError, BudgetError) as e:
             self._abort(context, e.code, e.message)
         except Exception as e:
             if isinstance(e, self._grpc.RpcError) or type(e).__name__ == "_AbortError":
@@ -173,9 +239,10 @@ class Servicer:
         return self._call(context, run)
 
     def OpenSession(self, request, context):
-        return self._call(context, lambda: self._open(request))
+        return self._call(context, lambda: self._open(request, context))
 
-    def _open(self, request):
+    def _open(self, request, context=None):
+        from .budget import FLOOR_ENV_BYTES, BudgetError, fmt_bytes, rss_bytes
         from .session import Options, Session, SessionHandle, Worker
 
         session_error = self._SessionError
@@ -232,29 +299,115 @@ class Servicer:
                 f"over the server's --max-message-bytes {self.args.max_message_bytes}; "
                 "use fewer envs per session or a smaller image_size",
             )
-        with self.lock:
-            if len(self.sessions) + self.reserved >= self.args.max_sessions:
+        def gave_up() -> bool:
+            return context is not None and not context.is_active()
+
+        n = opts.num_envs
+        cost_key = f"{request.task}|{'pixels' if pixels else 'state'}"
+        # Frames beyond what the measured cost covers: the stack, the observation and the
+        # response copies of every env, and its share of the offscreen buffers.
+        extra = size * size * (9 * vals["frame_stack"] + 16) if pixels else 0
+        measuring: threading.Lock | None = None
+        known = self.registry.env_cost(request.task, pixels)
+        if known is None:
+            with self.lock:
+                m_lock = self._measuring.setdefault(cost_key, threading.Lock())
+            remaining = context.time_remaining() if context is not None else None
+            wait = 300.0 if remaining is None else max(0.0, min(300.0, remaining))
+            if not m_lock.acquire(timeout=wait):
                 raise session_error(
-                    "RESOURCE_EXHAUSTED",
-                    f"session: the server already holds {self.args.max_sessions} sessions "
-                    "(--max-sessions); close one first",
+                    "UNAVAILABLE",
+                    f"task: another session of {request.task} is being built to measure its "
+                    "memory per env; try again",
                 )
-            self.reserved += 1
-        sid = secrets.token_hex(12)
+            known = self.registry.env_cost(request.task, pixels)
+            if known is None:
+                measuring = m_lock
+            else:
+                m_lock.release()
+        try:
+            per_env = known[0] if known else FLOOR_ENV_BYTES
+            need = n * (per_env + extra)
+            what = (f"{n} envs x {fmt_bytes(per_env + extra)} per env of {request.task}"
+                    + ("" if known else ", not measured yet"))
+            sid = secrets.token_hex(12)
+            with self.lock:
+                if len(self.sessions) + self.reserved >= self.args.max_sessions:
+                    raise session_error(
+                        "RESOURCE_EXHAUSTED",
+                        f"session: the server already holds {self.args.max_sessions} sessions "
+                        "(--max-sessions); close one first",
+                    )
+                self.budget.admit(sid, n, need, what)
+                self.reserved += 1
+            self._update_health()
+        except BaseException:
+            if measuring is not None:
+                measuring.release()
+            raise
+        if gave_up():
+            self._unreserve(sid, measuring)
+            raise session_error("DEADLINE_EXCEEDED", "the caller gave up before the build")
         worker = Worker(f"session-{sid[:8]}")
         handle = SessionHandle(sid, opts, worker)
+        marks: dict[str, int] = {"before": rss_bytes()}
+        est = {"per_env": per_env}
+
+        def after_env(k: int) -> None:
+            """Runs on the worker after env k is built: measure, re-check, guard."""
+            rss = rss_bytes()
+            if k == 0:
+                marks["first"] = rss
+            if measuring is not None and "measured" not in marks:
+                m = min(n - 1, 3)
+                if n == 1:  # one env: its cost includes one-time costs (imports); provisional
+                    cost, over = max(FLOOR_ENV_BYTES, rss - marks["before"]), 0
+                elif k == m:
+                    cost, over = max(FLOOR_ENV_BYTES, (rss - marks["first"]) // m), m
+                else:
+                    cost = 0
+                if cost:
+                    marks["measured"] = 1
+                    self.registry.record_cost(request.task, pixels, cost, over)
+                    measuring.release()
+                    est["per_env"] = cost
+                    self.budget.resize(
+                        sid, n * (cost + extra),
+                        f"{n} envs x {fmt_bytes(cost + extra)} per env of {request.task}")
+            if k == n - 1 and n - 1 > 3:  # the whole build: a better estimate
+                cost = max(FLOOR_ENV_BYTES, (rss - marks["first"]) // (n - 1))
+                self.registry.record_cost(request.task, pixels, cost, n - 1)
+            if gave_up():
+                raise session_error(
+                    "DEADLINE_EXCEEDED",
+                    "the caller gave up (deadline or cancel) while the session was built; "
+                    "the build was abandoned",
+                )
+            if k < n - 1:
+                self.budget.check_build(sid, k + 1, n, est["per_env"] + extra)
+
         try:
 
             def build():
                 s = Session(sid, entry, opts, pb2)
-                s.build()
+                s.build(after_env)
                 return s
 
             session = worker.submit(build).result()
-        except BaseException:
+            if gave_up():
+                # Nobody will read the response: close at once, never leave an orphan.
+                worker.submit(session.close).result(timeout=30)
+                raise session_error(
+                    "DEADLINE_EXCEEDED",
+                    "the caller gave up (deadline or cancel) while the session was built; "
+                    "it was closed",
+                )
+        except BaseException as e:
             worker.stop()
-            with self.lock:
-                self.reserved -= 1
+            released = measuring is not None and "measured" not in marks
+            self._unreserve(sid, measuring if released else None)
+            if isinstance(e, BudgetError):
+                log.warning("refused session of %s x%d: %s", request.task, n, e.message)
             raise
         handle.session = session
         spec = session.spec
@@ -266,6 +419,7 @@ class Servicer:
             self.reserved -= 1
             self.sessions[sid] = handle
             self.stats["opened"] += 1
+        self._update_health()
         log.info(
             "opened session %s: %s x%d (seed %d, stack %d, repeat %d, size %d, camera %r, "
             "pixels %s, state %s) on thread %s",
@@ -302,7 +456,16 @@ class Servicer:
             image_size=opts.image_size,
             camera=opts.camera or spec.default_camera,
             observations=kind,
+            seed=opts.seed,
         )
+
+    def _unreserve(self, sid: str, measuring: threading.Lock | None) -> None:
+        with self.lock:
+            self.reserved -= 1
+        self.budget.release(sid)
+        if measuring is not None:
+            measuring.release()
+        self._update_health()
 
     def close_session(self, sid: str, why: str) -> bool:
         with self.lock:
@@ -322,8 +485,21 @@ class Servicer:
             fut.result(timeout=30)
         except Exception as e:
             log.warning("closing session %s: %s", sid, e)
+        self.budget.release(sid)
+        self._update_health()
         log.info("closed session %s (%s)", sid, why)
         return True
+
+    def _closer(self) -> None:
+        """Closes the sessions that grpcio callbacks handed over (they must not block)."""
+        while True:
+            sid, why, counter = self._to_close.get()
+            try:
+                if self.close_session(sid, why) and counter:
+                    with self.lock:
+                        self.stats[counter] += 1
+            except Exception:
+                log.exception("closing session %s", sid)
 
     def CloseSession(self, request, context):
         def run():
@@ -422,10 +598,11 @@ class Servicer:
             cancelled = client == "cancelled" if isinstance(client, str) else not done["clean"]
             if not cancelled or self.args.keep_sessions_on_cancel or self._stop.is_set():
                 return
+            # This runs on grpcio's polling thread: hand the closing (which waits for a
+            # running step) to the closer thread, or every call of the server would stall.
             for sid in list(used):
-                if self.close_session(sid, "its StepStream was cancelled by the client"):
-                    with self.lock:
-                        self.stats["closed_cancel"] += 1
+                self._to_close.put(
+                    (sid, "its StepStream was cancelled by the client", "closed_cancel"))
 
         context.add_callback(on_done)
         threading.Thread(target=reader, name="stream-reader", daemon=True).start()
@@ -445,6 +622,78 @@ class Servicer:
                 done["clean"] = True  # ended by an error status, not by a disconnect
                 raise
             yield resp
+
+    def GetServerInfo(self, request, context):
+        def run():
+            from .budget import rss_bytes
+            from .session import envs_rebuilt
+
+            pb2 = self.pb2
+            b = self.budget
+            versions = package_versions()
+            with self.lock:
+                sessions = len(self.sessions) + self.reserved
+                stats = dict(self.stats)
+            return pb2.GetServerInfoResponse(
+                server_version=versions.get("cp3er-env-server", ""),
+                package_versions=versions,
+                render_backend=self.render_backend,
+                gl_renderer=self.gl_renderer,
+                limits=pb2.ServerLimits(
+                    max_sessions=self.args.max_sessions,
+                    max_envs=b.max_envs,
+                    memory_budget_bytes=b.budget_bytes,
+                    memory_limit_bytes=b.limit_bytes,
+                    memory_budget_source=b.source,
+                    max_envs_per_session=LIMITS["num_envs"][1],
+                    max_message_bytes=self.args.max_message_bytes,
+                ),
+                usage=pb2.ServerUsage(
+                    sessions=sessions,
+                    envs=b.envs,
+                    memory_in_use_bytes=b.in_use(),
+                    rss_bytes=rss_bytes(),
+                    sessions_opened=stats["opened"],
+                    sessions_closed_idle=stats["closed_idle"],
+                    sessions_closed_cancel=stats["closed_cancel"],
+                    opens_refused_budget=b.refused,
+                    envs_rebuilt=envs_rebuilt(),
+                    ready=self.ready(),
+                ),
+            )
+
+        return self._call(context, run)
+
+    # -- health ------------------------------------------------------------------------------
+
+    def ready(self) -> bool:
+        """Whether a new session can be taken (the readiness health service)."""
+        with self.lock:
+            sessions = len(self.sessions) + self.reserved
+        return (
+            self.render_ok
+            and sessions < self.args.max_sessions
+            and not self.budget.full()
+        )
+
+    def _update_health(self) -> None:
+        if self.health is None or self._stop.is_set():
+            return
+        servicer, health_pb2 = self.health
+        ready = self.ready()
+        if ready != self._ready:
+            self._ready = ready
+            st = health_pb2.HealthCheckResponse
+            servicer.set(SERVICE, st.SERVING if ready else st.NOT_SERVING)
+            log.info("readiness: %s", "SERVING" if ready else "NOT_SERVING")
+
+    def monitor(self, period: float = 1.0) -> None:
+        """Keeps the readiness status current (memory use also moves between calls)."""
+        while not self._stop.wait(period):
+            try:
+                self._update_health()
+            except Exception:
+                log.exception("health monitor")
 
     # -- idle sessions -----------------------------------------------------------------------
 
@@ -507,6 +756,7 @@ def _service_handler(servicer: Servicer, pb2):
         "CloseSession": (pb2.CloseSessionRequest, pb2.CloseSessionResponse),
         "Reset": (pb2.ResetRequest, pb2.ResetResponse),
         "Step": (pb2.StepRequest, pb2.StepResponse),
+        "GetServerInfo": (pb2.GetServerInfoRequest, pb2.GetServerInfoResponse),
     }
     handlers = {
         name: grpc.unary_unary_rpc_method_handler(
@@ -541,6 +791,8 @@ def _auth_interceptor(token: str):
 
     class Interceptor(grpc.ServerInterceptor):
         def intercept_service(self, continuation, details):
+            if details.method.startswith(HEALTH_PREFIX):
+                return continuation(details)  # probes carry no credentials (see env.proto)
             got = ""
             for k, v in details.invocation_metadata or ():
                 if k == "authorization":
@@ -575,6 +827,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write the bound port (one line) to this file once serving")
     p.add_argument("--max-sessions", type=int, default=64,
                    help="sessions held at once; more get RESOURCE_EXHAUSTED")
+    p.add_argument("--max-envs", type=int, default=1024,
+                   help="envs held at once across all sessions (default 1024); an OpenSession "
+                   "that would exceed it gets RESOURCE_EXHAUSTED")
+    p.add_argument("--memory-budget", type=parse_bytes, default=None, metavar="BYTES",
+                   help="resident memory the server may hold, in bytes or with a K/M/G suffix "
+                   "(default: 0.75 x the memory the process may use: the smallest of physical "
+                   "memory, the cgroup limit and RLIMIT_AS). OpenSession is admitted against "
+                   "each task's measured memory per env; what would not fit gets "
+                   "RESOURCE_EXHAUSTED")
     p.add_argument("--render-backend", choices=("auto", "egl", "osmesa"), default="auto",
                    help="MuJoCo GL backend; auto tries egl then osmesa and logs the choice")
     p.add_argument("--idle-timeout", type=float, default=600.0,
@@ -603,7 +864,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "probe":
+        from .probe import main as probe_main
+
+        return probe_main(argv[1:])
     args = build_parser().parse_args(argv)
+    if args.max_envs < 1:
+        log.error("--max-envs must be >= 1")
+        return 2
     logging.basicConfig(
         level=args.log_level,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
@@ -632,7 +901,7 @@ def main(argv: list[str] | None = None) -> int:
     if token and not tls:
         log.warning("a token without TLS travels in clear text; give --tls-cert/--tls-key")
 
-    from .render import configure_backend
+    from .render import configure_backend, last_gl_renderer
 
     backend, how = configure_backend(args.render_backend)
     if backend is None:
@@ -649,7 +918,11 @@ def main(argv: list[str] | None = None) -> int:
 
     pb2, _ = load()
     registry = Registry(tuple(x for x in args.gym_ids.split(",") if x), args.test_tasks)
-    servicer = Servicer(args, pb2, registry, backend is not None)
+    servicer = Servicer(args, pb2, registry, backend is not None,
+                        render_backend=backend or "", gl_renderer=last_gl_renderer())
+    b = servicer.budget
+    log.info("budget: %d envs (--max-envs), memory %d bytes (%s; resident at start %d)",
+             b.max_envs, b.budget_bytes, b.source, b.base_rss)
     workers = args.workers or 2 * args.max_sessions + 8
     interceptors = [_auth_interceptor(token)] if token else []
     server = grpc.server(
@@ -688,8 +961,10 @@ def main(argv: list[str] | None = None) -> int:
         log.error("cannot listen on %s", addr)
         return 2
     server.start()
-    for name in ("", SERVICE):
-        health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
+    health_servicer.set("", health_pb2.HealthCheckResponse.SERVING)
+    servicer.health = (health_servicer, health_pb2)
+    servicer._update_health()
+    threading.Thread(target=servicer.monitor, name="health-monitor", daemon=True).start()
     shown = addr.rsplit(":", 1)[0]
     print(f"listening on {shown}:{port}", flush=True)
     log.info(

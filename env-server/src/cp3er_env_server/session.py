@@ -8,6 +8,7 @@ order they were submitted.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import queue
@@ -26,6 +27,40 @@ from .tasks import EnvAdapter, TaskEntry, TaskError, TaskSpec
 log = logging.getLogger(__name__)
 
 MASK64 = (1 << 64) - 1
+_GOLDEN = 0x9E3779B97F4A7C15
+
+
+def splitmix64(z: int) -> int:
+    """The SplitMix64 finalizer (a bijection of 64-bit integers)."""
+    z &= MASK64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & MASK64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & MASK64
+    return z ^ (z >> 31)
+
+
+def env_seed(session_seed: int, env_index: int) -> int:
+    """The seed of env `env_index` of a session opened with `session_seed` (see env.proto):
+    splitmix64((splitmix64(session_seed) + (env_index + 1) * 0x9E3779B97F4A7C15) mod 2^64).
+
+    A hash, not `session_seed + env_index`, so that sessions with nearby seeds (s and s + 1)
+    share no env seed stream."""
+    return splitmix64(splitmix64(session_seed) + (env_index + 1) * _GOLDEN)
+
+
+# Envs rebuilt after an error, since the process started (GetServerInfo reports it).
+_rebuilds_lock = threading.Lock()
+_rebuilds = 0
+
+
+def envs_rebuilt() -> int:
+    with _rebuilds_lock:
+        return _rebuilds
+
+
+def error_reason(e: BaseException) -> str:
+    """The truncation reason of an env whose step raised: `error: <type>: <message>`."""
+    msg = " ".join(str(e).split())[:300]
+    return f"error: {type(e).__name__}: {msg}"
 
 
 class SessionError(Exception):
@@ -97,6 +132,8 @@ class EnvSlot:
         self.episode_step = 0
         self.env_steps = 0
         self.state: np.ndarray | None = None
+        # Why the env is unusable (it failed and could not be rebuilt); None when it is fine.
+        self.broken: str | None = None
 
 
 class Session:
@@ -114,20 +151,15 @@ class Session:
 
     # -- lifecycle -----------------------------------------------------------------------
 
-    def build(self) -> None:
+    def build(self, after_env: Callable[[int], None] | None = None) -> None:
+        """Builds the envs (and their renderers) one by one; `after_env(k)` runs after env k is
+        built and may raise to abandon the build (the memory budget's check)."""
         o = self.opts
         try:
-            for _ in range(o.num_envs):
-                env = self.entry.factory(o.image_size if o.pixels else None, o.camera)
-                self.slots.append(EnvSlot(env))
-                if self.spec is None:
-                    self.spec = env.spec
-            if o.pixels:
-                if self.slots[0].env.uses_gl_context:
-                    self.gl = ThreadGLContext(o.image_size, o.image_size)
-                camera = o.camera or self.spec.default_camera
-                for slot in self.slots:
-                    slot.env.setup_render(self.gl, o.image_size, camera)
+            for k in range(o.num_envs):
+                self.slots.append(EnvSlot(self._new_env()))
+                if after_env is not None:
+                    after_env(k)
         except CameraError as e:
             self.close()
             raise SessionError("INVALID_ARGUMENT", str(e)) from None
@@ -137,6 +169,44 @@ class Session:
         except BaseException:
             self.close()
             raise
+
+    def _new_env(self) -> EnvAdapter:
+        """One env of this session with its renderer set up (the GL context made on first use)."""
+        o = self.opts
+        env = self.entry.factory(o.image_size if o.pixels else None, o.camera)
+        try:
+            if self.spec is None:
+                self.spec = env.spec
+            if o.pixels:
+                if env.uses_gl_context and self.gl is None:
+                    self.gl = ThreadGLContext(o.image_size, o.image_size)
+                env.setup_render(self.gl, o.image_size, o.camera or self.spec.default_camera)
+        except BaseException:
+            with contextlib.suppress(Exception):
+                env.close()
+            raise
+        return env
+
+    def _rebuild(self, slot: EnvSlot, i: int, why: str, seed: int | None = None) -> bool:
+        """Replaces a failed env by a new one and starts its next episode (with `seed`, or a
+        seed drawn from the env's stream). Returns False, and marks the env broken, when that
+        fails too."""
+        global _rebuilds
+        log.warning("session %s env %d: %s; rebuilding the env", self.id, i, why)
+        with _rebuilds_lock:
+            _rebuilds += 1
+        with contextlib.suppress(Exception):
+            slot.env.close()
+        try:
+            slot.env = self._new_env()
+            self._begin_episode(slot, seed)
+            slot.broken = None
+            return True
+        except Exception as e:
+            slot.broken = f"{why}; rebuilding it failed: {error_reason(e)}"
+            slot.started = False
+            log.error("session %s env %d: %s", self.id, i, slot.broken)
+            return False
 
     def close(self) -> None:
         for slot in self.slots:
@@ -161,14 +231,19 @@ class Session:
             episode_seed = seed
         else:
             episode_seed = int(slot.rng.integers(0, 1 << 63))
+        slot.started = False  # until the reset below completed
         slot.env.reset(episode_seed)
+        state = slot.env.state()
+        frames = None
+        if self.opts.pixels:
+            frame = slot.env.render()
+            frames = deque([frame] * self.opts.frame_stack, maxlen=self.opts.frame_stack)
+        slot.state = state
+        if frames is not None:
+            slot.frames = frames
         slot.started = True
         slot.episode_step = 0
         slot.env_steps = 0
-        slot.state = slot.env.state()
-        if self.opts.pixels:
-            frame = slot.env.render()
-            slot.frames = deque([frame] * self.opts.frame_stack, maxlen=self.opts.frame_stack)
 
     def _observation(self, slot: EnvSlot):
         obs = self.pb2.Observation()
@@ -184,11 +259,20 @@ class Session:
             slot = self.slots[i]
             if seeds:
                 seed = seeds[k]
-            elif not slot.started:
-                seed = (self.opts.seed + i) & MASK64
+            elif slot.rng is None:
+                seed = env_seed(self.opts.seed, i)
             else:
                 seed = None
-            self._begin_episode(slot, seed)
+            if slot.broken is not None:
+                ok = self._rebuild(slot, i, slot.broken, seed)
+            else:
+                try:
+                    self._begin_episode(slot, seed)
+                    ok = True
+                except Exception as e:  # rebuild the env once, then give up with INTERNAL
+                    ok = self._rebuild(slot, i, f"reset failed: {error_reason(e)}", seed)
+            if not ok:
+                raise SessionError("INTERNAL", f"env {i}: {slot.broken}")
             out.append(
                 self.pb2.Timestep(
                     env_id=i,
@@ -203,6 +287,12 @@ class Session:
 
     def check_started(self, env_ids: list[int]) -> None:
         for i in env_ids:
+            if self.slots[i].broken is not None:
+                raise SessionError(
+                    "FAILED_PRECONDITION",
+                    f"env_ids: env {i} failed and could not be rebuilt ({self.slots[i].broken}); "
+                    "Reset it to try again",
+                )
             if not self.slots[i].started:
                 raise SessionError(
                     "FAILED_PRECONDITION",
@@ -211,20 +301,25 @@ class Session:
                 )
 
     def step(self, env_ids: list[int], actions: np.ndarray) -> list:
+        """Steps each env; an exception in one env (step, state, render, autoreset) ends only
+        that env's episode (truncated, `error: <type>: <message>`), and every env's timestep
+        is returned."""
         self.check_started(env_ids)
+        return [self._step_one(i, actions[k]) for k, i in enumerate(env_ids)]
+
+    def _step_one(self, i: int, action: np.ndarray):
         pb2 = self.pb2
         limit = self.spec.max_episode_env_steps
-        out = []
-        for k, i in enumerate(env_ids):
-            slot = self.slots[i]
-            action = actions[k]
-            reward = 0.0
-            discount = 1.0
-            terminated = truncated = False
-            reason = ""
-            info: dict[str, float] = {}
-            success = 0.0
-            failed = False
+        slot = self.slots[i]
+        reward = 0.0
+        discount = 1.0
+        terminated = truncated = False
+        reason = ""
+        info: dict[str, float] = {}
+        success = 0.0
+        failed = False  # physics failure: reset the env
+        error: str | None = None  # an exception: rebuild the env
+        try:
             for _ in range(self.opts.action_repeat):
                 r = slot.env.step(action)
                 slot.env_steps += 1
@@ -242,39 +337,51 @@ class Session:
                 if r.truncated or (limit and slot.env_steps >= limit):
                     truncated, reason = True, "time_limit"
                     break
-            if "success" in info:
-                info = dict(info)
-                info["success"] = success
-            slot.episode_step += 1
             if not failed:
                 state = slot.env.state()
                 if not np.all(np.isfinite(state)):
                     truncated, reason, failed = True, "physics: non-finite state", True
                 else:
+                    frame = slot.env.render() if self.opts.pixels else None
                     slot.state = state
-                    if self.opts.pixels:
-                        slot.frames.append(slot.env.render())
-            ts = pb2.Timestep(
-                env_id=i,
-                observation=self._observation(slot),
-                reward=reward,
-                discount=discount,
-                terminated=terminated,
-                truncated=truncated,
-                episode_step=slot.episode_step,
-                truncation_reason=reason if truncated else "",
-            )
-            for key, v in info.items():
-                if math.isfinite(v):
-                    ts.info[key] = v
-            if terminated or truncated:
-                ts.step_type = pb2.STEP_TYPE_LAST
+                    if frame is not None:
+                        slot.frames.append(frame)
+        except Exception as e:
+            error = error_reason(e)
+            terminated, truncated, reason = False, True, error
+            discount = 1.0
+        if "success" in info:
+            info = dict(info)
+            info["success"] = success
+        slot.episode_step += 1
+        ts = pb2.Timestep(
+            env_id=i,
+            observation=self._observation(slot),
+            reward=reward,
+            discount=discount,
+            terminated=terminated,
+            truncated=truncated,
+            episode_step=slot.episode_step,
+            truncation_reason=reason if truncated else "",
+        )
+        for key, v in info.items():
+            if math.isfinite(v):
+                ts.info[key] = v
+        if not (terminated or truncated):
+            ts.step_type = pb2.STEP_TYPE_MID
+            return ts
+        ts.step_type = pb2.STEP_TYPE_LAST
+        if error is not None:
+            ok = self._rebuild(slot, i, error)
+        else:
+            try:
                 self._begin_episode(slot, None)
-                ts.reset_observation.CopyFrom(self._observation(slot))
-            else:
-                ts.step_type = pb2.STEP_TYPE_MID
-            out.append(ts)
-        return out
+                ok = True
+            except Exception as e:  # the autoreset failed: rebuild the env
+                ok = self._rebuild(slot, i, f"autoreset failed: {error_reason(e)}")
+        if ok:
+            ts.reset_observation.CopyFrom(self._observation(slot))
+        return ts
 
 
 class SessionHandle:

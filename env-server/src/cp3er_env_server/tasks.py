@@ -111,9 +111,7 @@ def _resize_nearest(img: np.ndarray, size: int) -> np.ndarray:
 
 
 class DmcEnv(EnvAdapter):
-    def __init__(
-        self, domain: str, task: str, fail_at_env_step: int | None = None, name: str = ""
-    ) -> None:
+    def __init__(self, domain: str, task: str, name: str = "") -> None:
         from dm_control import suite
         from dm_control.rl import control
 
@@ -138,21 +136,12 @@ class DmcEnv(EnvAdapter):
         )
         self._ts = None
         self._renderer: MjRenderer | None = None
-        self._fail_at = fail_at_env_step
-        self._inject = False
-        self._t = 0
 
     def reset(self, seed: int) -> None:
         self._env.task._random = np.random.RandomState(np.random.MT19937(seed))
         self._ts = self._env.reset()
-        self._t = 0
-        # Test task only: episodes with an odd seed blow up at env step `fail_at`.
-        self._inject = self._fail_at is not None and seed % 2 == 1
 
     def step(self, action: np.ndarray) -> StepResult:
-        self._t += 1
-        if self._inject and self._t == self._fail_at:
-            self._env.physics.data.qpos[:] = np.nan
         try:
             ts = self._env.step(action)
         except self._physics_error as e:
@@ -398,7 +387,8 @@ class TaskEntry:
 
 
 class Registry:
-    """Knows every task name; builds envs; caches task specs in memory and on disk."""
+    """Knows every task name; builds envs; caches task specs and measured env costs (bytes of
+    resident memory per env, see budget.py) in memory and on disk."""
 
     def __init__(self, gym_ids: tuple[str, ...] = DEFAULT_GYM_IDS, test_tasks: bool = False):
         from dm_control import suite
@@ -414,13 +404,14 @@ class Registry:
         self._gym_ids = tuple(gym_ids)
         for gid in self._gym_ids:
             self._add(f"gym/{gid}", "gym", self._gym(gid))
-        if test_tasks:
-            self._add(
-                "test/unstable",
-                "dmc",
-                lambda size, cam: DmcEnv("cartpole", "balance", 5, "test/unstable"),
-            )
+        if test_tasks:  # failure injection for the tests only (--test-tasks)
+            from .testtasks import TEST_TASKS
+
+            for name, factory in TEST_TASKS.items():
+                self._add(name, "test", factory)
         self._specs: dict[str, TaskSpec] = {}
+        # "<task>|pixels" or "<task>|state" -> (bytes per env, envs it was measured over)
+        self._costs: dict[str, tuple[int, int]] = {}
         self._lock = threading.Lock()
         self._cache_path = _spec_cache_path()
         self._load_cache()
@@ -496,14 +487,34 @@ class Registry:
                 self._specs[spec.name] = spec
                 self._save_cache()
 
+    @staticmethod
+    def _cost_key(name: str, pixels: bool) -> str:
+        return f"{name}|{'pixels' if pixels else 'state'}"
+
+    def env_cost(self, name: str, pixels: bool) -> tuple[int, int] | None:
+        """(bytes per env, envs measured over) of the task, or None if never measured."""
+        with self._lock:
+            return self._costs.get(self._cost_key(name, pixels))
+
+    def record_cost(self, name: str, pixels: bool, per_env: int, measured_over: int) -> None:
+        """Keeps a measured cost unless one measured over more envs is already known."""
+        key = self._cost_key(name, pixels)
+        with self._lock:
+            old = self._costs.get(key)
+            if old is not None and old[1] > measured_over:
+                return
+            self._costs[key] = (int(per_env), int(measured_over))
+            self._save_cache()
+
     def _load_cache(self) -> None:
         if self._cache_path is None or not self._cache_path.is_file():
             return
         try:
             data = json.loads(self._cache_path.read_text())
-            self._specs = {k: TaskSpec(**v) for k, v in data.items()}
-        except (OSError, ValueError, TypeError):
-            self._specs = {}
+            self._specs = {k: TaskSpec(**v) for k, v in data["specs"].items()}
+            self._costs = {k: (int(v[0]), int(v[1])) for k, v in data["costs"].items()}
+        except (OSError, ValueError, TypeError, KeyError, IndexError):
+            self._specs, self._costs = {}, {}
 
     def _save_cache(self) -> None:
         if self._cache_path is None:
@@ -511,14 +522,17 @@ class Registry:
         try:
             self._cache_path.parent.mkdir(parents=True, exist_ok=True)
             tmp = self._cache_path.with_suffix(f".{os.getpid()}.tmp")
-            tmp.write_text(json.dumps({k: asdict(v) for k, v in self._specs.items()}))
+            data = {"specs": {k: asdict(v) for k, v in self._specs.items()},
+                    "costs": {k: list(v) for k, v in self._costs.items()}}
+            tmp.write_text(json.dumps(data))
             os.replace(tmp, self._cache_path)
         except OSError:
             pass
 
 
 def _spec_cache_path() -> Path | None:
-    """A per-version cache file of task specs (building 80 envs to list them is slow)."""
+    """A per-version cache file of task specs (building 80 envs to list them is slow) and of
+    the measured memory per env of each task."""
     if os.environ.get("CP3ER_SPEC_CACHE") == "0":
         return None
     try:
@@ -528,4 +542,4 @@ def _spec_cache_path() -> Path | None:
     except Exception:
         return None
     cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
-    return cache / "cp3er-env-server" / f"task-specs-{tag}-v1.json"
+    return cache / "cp3er-env-server" / f"task-specs-{tag}-v2.json"

@@ -1,0 +1,226 @@
+"""The server's resource budget: envs across sessions and bytes of resident memory.
+
+Admission (`Budget.admit`) is decided on an account, not on the live RSS: the resident memory the
+process had when it started serving plus the estimated cost of every admitted session (its
+envs times the task's measured bytes per env, plus its frame buffers). The live RSS guards the
+build itself (`Budget.check_build`): a build whose next env would take the process over the
+budget is abandoned. Costs are measured while sessions are built (the growth of the RSS per env
+after the first one, which also carries one-time costs such as imports) and kept with the task
+specs in the registry's cache file, so a server learns them once per software version.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+# The default memory budget is this fraction of the memory the process may use: the rest is
+# headroom for what the account does not see (gRPC buffers, allocator slack, imports).
+DEFAULT_MEMORY_FRACTION = 0.75
+# A task whose cost is not known yet is charged this much per env until it is measured.
+FLOOR_ENV_BYTES = 1 << 20
+# The readiness check reports NOT_SERVING when less than this is left of the memory budget
+# (or 1% of the budget, whichever is larger).
+MIN_HEADROOM_BYTES = 32 << 20
+_UNLIMITED = 1 << 60
+
+
+def rss_bytes() -> int:
+    """The resident set size of this process now."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def _read_int(path: Path) -> int | None:
+    try:
+        text = path.read_text().strip()
+    except OSError:
+        return None
+    if text == "max":
+        return None
+    try:
+        v = int(text)
+    except ValueError:
+        return None
+    return v if 0 < v < _UNLIMITED else None
+
+
+def _cgroup_limits(proc_cgroup: Path, root: Path) -> list[tuple[int, str]]:
+    """Memory limits of this process's cgroup and its ancestors (v2 and v1)."""
+    out: list[tuple[int, str]] = []
+    try:
+        lines = proc_cgroup.read_text().splitlines()
+    except OSError:
+        lines = []
+    for line in lines:
+        parts = line.split(":", 2)
+        if len(parts) != 3:
+            continue
+        _, controllers, path = parts
+        rel = path.lstrip("/")
+        if controllers == "":  # v2 unified hierarchy
+            base, name = root, "memory.max"
+        elif "memory" in controllers.split(","):
+            base, name = root / "memory", "memory.limit_in_bytes"
+        else:
+            continue
+        d = base / rel if rel else base
+        while True:
+            v = _read_int(d / name)
+            if v is not None:
+                out.append((v, f"cgroup {name}"))
+            if d == base or base not in d.parents:
+                break
+            d = d.parent
+    return out
+
+
+def memory_limit(
+    proc_cgroup: Path = Path("/proc/self/cgroup"), root: Path = Path("/sys/fs/cgroup")
+) -> tuple[int, str]:
+    """(bytes, what) of the memory this process may use: the smallest of physical memory, the
+    cgroup limit and RLIMIT_AS. (0, "unknown") when none can be read."""
+    found: list[tuple[int, str]] = []
+    try:
+        phys = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        if phys > 0:
+            found.append((phys, "physical memory"))
+    except (OSError, ValueError):
+        pass
+    found += _cgroup_limits(proc_cgroup, root)
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if 0 < soft < _UNLIMITED and soft != resource.RLIM_INFINITY:
+        found.append((soft, "RLIMIT_AS"))
+    if not found:
+        return 0, "unknown"
+    return min(found)
+
+
+def fmt_bytes(n: int) -> str:
+    return f"{n} bytes ({n / 2**20:.0f} MiB)"
+
+
+@dataclass
+class Reservation:
+    envs: int
+    bytes: int
+
+
+class BudgetError(Exception):
+    """A request does not fit the budget (RESOURCE_EXHAUSTED)."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self.code = "RESOURCE_EXHAUSTED"
+        self.message = message
+
+
+class Budget:
+    """Envs and bytes of the admitted sessions; thread-safe."""
+
+    def __init__(self, max_envs: int, budget_bytes: int, source: str, limit: int) -> None:
+        self.max_envs = max_envs
+        self.budget_bytes = budget_bytes
+        self.source = source
+        self.limit_bytes = limit
+        self.base_rss = rss_bytes()
+        self._lock = threading.Lock()
+        self._held: dict[str, Reservation] = {}
+        self.refused = 0
+
+    @property
+    def envs(self) -> int:
+        with self._lock:
+            return sum(r.envs for r in self._held.values())
+
+    def accounted(self) -> int:
+        with self._lock:
+            return self.base_rss + sum(r.bytes for r in self._held.values())
+
+    def in_use(self) -> int:
+        """What usage reports: the larger of the account and the live RSS."""
+        return max(self.accounted(), rss_bytes())
+
+    def headroom(self) -> int:
+        return max(MIN_HEADROOM_BYTES, self.budget_bytes // 100)
+
+    def full(self) -> bool:
+        """At the budget: no env, or less than the headroom of memory, left."""
+        return self.envs >= self.max_envs or (
+            self.accounted() + self.headroom() > self.budget_bytes
+        )
+
+    def admit(self, key: str, envs: int, need: int, what: str) -> None:
+        """Reserves `envs` envs and `need` bytes under `key`, or raises BudgetError."""
+        with self._lock:
+            held_envs = sum(r.envs for r in self._held.values())
+            used = self.base_rss + sum(r.bytes for r in self._held.values())
+            if held_envs + envs > self.max_envs:
+                self.refused += 1
+                raise BudgetError(
+                    f"num_envs: the server holds {held_envs} of its {self.max_envs} envs "
+                    f"(--max-envs) and the request needs {envs} more; use fewer envs or "
+                    "another server"
+                )
+            if used + need > self.budget_bytes:
+                self.refused += 1
+                raise BudgetError(
+                    f"num_envs: memory budget {fmt_bytes(self.budget_bytes)} "
+                    f"({self.source}); in use {fmt_bytes(used)}; the request needs "
+                    f"{fmt_bytes(need)} ({what}); use fewer envs, a smaller image_size, "
+                    "or another server"
+                )
+            self._held[key] = Reservation(envs, need)
+
+    def resize(self, key: str, need: int, what: str) -> None:
+        """Re-checks a reservation with a better estimate; raises BudgetError (releasing it)
+        when it no longer fits."""
+        with self._lock:
+            r = self._held.get(key)
+            if r is None:
+                return
+            others = self.base_rss + sum(x.bytes for k, x in self._held.items() if k != key)
+            if others + need > self.budget_bytes:
+                del self._held[key]
+                self.refused += 1
+                raise BudgetError(
+                    f"num_envs: memory budget {fmt_bytes(self.budget_bytes)} "
+                    f"({self.source}); in use {fmt_bytes(others)}; the request needs "
+                    f"{fmt_bytes(need)} ({what}, measured while building it); the build was "
+                    "abandoned; use fewer envs or another server"
+                )
+            r.bytes = need
+
+    def check_build(self, key: str, built: int, total: int, next_env_bytes: int) -> None:
+        """During a build: abandons it (BudgetError) when the next env would take the live RSS
+        over the budget."""
+        rss = rss_bytes()
+        if rss + next_env_bytes > self.budget_bytes:
+            self.release(key)
+            with self._lock:
+                self.refused += 1
+            raise BudgetError(
+                f"num_envs: building the session overshot the memory budget "
+                f"{fmt_bytes(self.budget_bytes)} ({self.source}): resident memory "
+                f"{fmt_bytes(rss)} after {built} of {total} envs, and the next env needs about "
+                f"{fmt_bytes(next_env_bytes)}; the build was abandoned; use fewer envs or "
+                "another server"
+            )
+
+    def release(self, key: str) -> None:
+        with self._lock:
+            self._held.pop(key, None)
+
+
+def default_budget(fraction: float = DEFAULT_MEMORY_FRACTION) -> tuple[int, str, int]:
+    """(budget bytes, where it came from, the limit it is a fraction of)."""
+    limit, what = memory_limit()
+    if limit <= 0:
+        return 0, "no memory limit found: memory unbounded", 0
+    return int(limit * fraction), f"{fraction:g} x {what}", limit
