@@ -1,4 +1,5 @@
-"""RemoteVectorEnv against a real server: SAME_STEP autoreset, seeding, masks, make_vec."""
+"""RemoteVectorEnv against a real server: seeding, masks, SAME_STEP details, make_vec (the three
+autoreset modes against Gymnasium are in test_pyclient_autoreset.py)."""
 
 from __future__ import annotations
 
@@ -13,11 +14,12 @@ from pyclient_server import address  # noqa: F401 (pytest fixtures)
 from cp3er_client import RemoteEnv, RemoteVectorEnv
 
 FAST = {"observations": "state", "action_repeat": 16}  # cheetah: 1000 / 16 -> 63 agent steps
+SAME = {**FAST, "autoreset_mode": AutoresetMode.SAME_STEP}
 
 
 def test_metadata_and_spaces(address: str) -> None:
     with RemoteVectorEnv(address, "dmc/cheetah_run", 3, image_size=16, frame_stack=2) as env:
-        assert env.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+        assert env.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP  # Gymnasium's default
         assert env.num_envs == 3
         assert env.single_observation_space.shape == (6, 16, 16)
         assert env.observation_space.shape == (3, 6, 16, 16)
@@ -44,8 +46,8 @@ def test_int_seed_seeds_env_i_with_seed_plus_i(address: str) -> None:
 
 
 def test_same_step_autoreset(address: str) -> None:
-    with RemoteVectorEnv(address, "dmc/cheetah_run", 2, seed=5, **FAST) as env, \
-         RemoteVectorEnv(address, "dmc/cheetah_run", 2, seed=5, **FAST) as twin:  # fmt: skip
+    with RemoteVectorEnv(address, "dmc/cheetah_run", 2, seed=5, **SAME) as env, \
+         RemoteVectorEnv(address, "dmc/cheetah_run", 2, seed=5, **SAME) as twin:  # fmt: skip
         steps = env.max_episode_steps
         assert steps == 63
         obs, _ = env.reset(seed=5)
@@ -131,11 +133,11 @@ def test_render_gives_one_frame_per_env(address: str) -> None:
 
 
 def test_vector_record_episode_statistics(address: str) -> None:
-    """Gymnasium's vector RecordEpisodeStatistics reads our SAME_STEP mode from the metadata."""
+    """Gymnasium's vector RecordEpisodeStatistics reads the SAME_STEP mode from the metadata."""
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # e.g. "missing `autoreset_mode`" would fail here
         env = RecordEpisodeStatistics(
-            RemoteVectorEnv(address, "dmc/cheetah_run", 2, seed=0, **FAST)
+            RemoteVectorEnv(address, "dmc/cheetah_run", 2, seed=0, **SAME)
         )
     try:
         env.reset(seed=0)
@@ -156,7 +158,8 @@ def test_vector_record_episode_statistics(address: str) -> None:
 
 def test_envs_end_at_different_steps(address: str) -> None:
     """Hopper envs fall at different times: only an ended env has final_obs (and its mask)."""
-    with RemoteVectorEnv(address, "gym/Hopper-v5", 3, observations="state") as env:
+    with RemoteVectorEnv(address, "gym/Hopper-v5", 3, observations="state",
+                         autoreset_mode="same_step") as env:  # fmt: skip
         env.reset(seed=0)
         env.action_space.seed(0)
         done = np.zeros(3, bool)

@@ -15,24 +15,49 @@ from .client import DEFAULT_TIMEOUT_S, EnvClient, Observation, Session, Timestep
 from .env import DEFAULT_RENDER_FPS, latest_frame, observation_names, session_kind, to_info, to_obs
 
 
+def parse_autoreset_mode(value: AutoresetMode | str) -> AutoresetMode:
+    """An ``AutoresetMode`` from itself, its value (``"NextStep"``) or name (``"next_step"``)."""
+    if isinstance(value, AutoresetMode):
+        return value
+    for mode in AutoresetMode:
+        if isinstance(value, str) and value.lower() in (mode.value.lower(), mode.name.lower()):
+            return mode
+    allowed = ", ".join(f"{m.name} ({m.value!r})" for m in AutoresetMode)
+    raise ValueError(f"autoreset_mode must be one of {allowed}, got {value!r}")
+
+
 class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
     """``num_envs`` environments of one task in one server session, stepped in one call.
 
-    Autoreset is ``AutoresetMode.SAME_STEP`` (declared in ``metadata["autoreset_mode"]``), the
-    server's rule: on the step that ends an env's episode, the returned observation for that env
-    is already the first one of its next episode, and ``info["final_obs"][i]`` /
-    ``info["final_info"]`` (with masks ``info["_final_obs"]``, ``info["_final_info"]``) hold the
-    ended episode's last observation and info, exactly as Gymnasium's ``SyncVectorEnv`` in that
-    mode. No step is spent on the reset and no action is ignored.
+    ``autoreset_mode`` (declared in ``metadata["autoreset_mode"]``) is one of Gymnasium's:
 
-    Arguments are those of :class:`~cp3er_client.RemoteEnv`, plus ``num_envs`` (1..256). Env
-    ``i`` of a session opened with ``seed`` is seeded ``seed + i``.
+    * ``AutoresetMode.NEXT_STEP`` (the default, as Gymnasium's own vector envs): the step that
+      ends env ``i``'s episode returns its last observation and info; the next ``step()`` ignores
+      env ``i``'s action and returns the new episode's first observation, reward 0, not
+      terminated nor truncated.
+    * ``AutoresetMode.SAME_STEP``: the step that ends the episode already returns the next
+      episode's first observation, and ``info["final_obs"][i]`` / ``info["final_info"]`` (masks
+      ``info["_final_obs"]``, ``info["_final_info"]``) hold the ended episode's last observation
+      and info. No action is ignored.
+    * ``AutoresetMode.DISABLED``: the step that ends the episode returns its last observation;
+      ``reset(options={"reset_mask": mask})`` must start the ended envs again before the next
+      ``step()`` (which otherwise raises ``gymnasium.error.ResetNeeded``).
+
+    The server resets an env as its episode ends (its new first observation comes with the last
+    timestep), so no mode costs an extra call: NEXT_STEP and DISABLED hold that observation
+    until the next step or reset, and NEXT_STEP steps only the other envs on the server. In all
+    three modes the episodes are those of Gymnasium's ``SyncVectorEnv`` over ``RemoteEnv`` with
+    the same seeds and actions.
+
+    Arguments are those of :class:`~cp3er_client.RemoteEnv`, plus ``num_envs`` (1..256) and
+    ``autoreset_mode`` (an ``AutoresetMode`` or its value or name, e.g. ``"SameStep"`` or
+    ``"same_step"``). Env ``i`` of a session opened with ``seed`` is seeded ``seed + i``.
     """
 
     metadata: dict[str, Any] = {
         "render_modes": ["rgb_array"],
         "render_fps": DEFAULT_RENDER_FPS,
-        "autoreset_mode": AutoresetMode.SAME_STEP,
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
     }
 
     def __init__(
@@ -53,13 +78,19 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
         token: str | None = None,
         tls: bool = False,
         root_certificates: bytes | str | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
     ) -> None:
         if not task:
             raise ValueError("RemoteVectorEnv needs a task, e.g. task='dmc/cheetah_run'")
+        self.autoreset_mode = parse_autoreset_mode(autoreset_mode)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
-        self.metadata = {**type(self).metadata, "render_fps": render_fps or DEFAULT_RENDER_FPS}
+        self.metadata = {
+            **type(self).metadata,
+            "render_fps": render_fps or DEFAULT_RENDER_FPS,
+            "autoreset_mode": self.autoreset_mode,
+        }
         self._names = observation_names(observations)
         self._client = EnvClient(
             address, timeout=timeout, token=token, tls=tls, root_certificates=root_certificates
@@ -87,6 +118,9 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._last: list[Observation | None] = [None] * self.num_envs
+        # The first observation of the episode the server started when env i's ended, not yet
+        # returned (NEXT_STEP: until the next step; DISABLED: until a reset of env i).
+        self._pending: list[Observation | None] = [None] * self.num_envs
 
     def reset(
         self,
@@ -124,13 +158,20 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
             chosen = [int(i) for i in np.flatnonzero(mask)]
             if not chosen:
                 raise ValueError("reset_mask must have at least one True value")
+        # An unseeded reset of an env that the server already reset (its episode ended) starts
+        # that episode without a call, as RemoteEnv.reset() does.
+        started = [i for i in chosen if seeds[i] is None and self._pending[i] is not None]
         seeded = [i for i in chosen if seeds[i] is not None]
-        unseeded = [i for i in chosen if seeds[i] is None]
+        unseeded = [i for i in chosen if seeds[i] is None and i not in started]
         timesteps: list[Timestep] = []
         if seeded:
             timesteps += self.session.reset(self._ids(seeded), [seeds[i] for i in seeded])  # type: ignore[misc]
         if unseeded:
             timesteps += self.session.reset(self._ids(unseeded))
+        for i in started:
+            self._last[i] = self._pending[i]
+        for i in chosen:
+            self._pending[i] = None
         infos: dict[str, Any] = {}
         for ts in sorted(timesteps, key=lambda t: t.env_id):
             self._last[ts.env_id] = ts.observation
@@ -148,17 +189,34 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
         terminations = np.zeros(self.num_envs, dtype=np.bool_)
         truncations = np.zeros(self.num_envs, dtype=np.bool_)
         infos: dict[str, Any] = {}
-        for ts in self.session.step(actions):
+        waiting = [i for i in range(self.num_envs) if self._pending[i] is not None]
+        if waiting and self.autoreset_mode == AutoresetMode.DISABLED:
+            raise gym.error.ResetNeeded(
+                f"envs {waiting} ended their episodes: with autoreset_mode DISABLED, reset them "
+                "(reset(options={'reset_mask': mask})) before stepping"
+            )
+        if any(obs is None for obs in self._last):
+            raise gym.error.ResetNeeded("reset the vector env before stepping it")
+        # NEXT_STEP: an env whose episode ended last step starts its next one now, and its
+        # action is ignored (the server has already reset it); the others are stepped.
+        stepped = [i for i in range(self.num_envs) if self._pending[i] is None]
+        for i in waiting:
+            self._last[i], self._pending[i] = self._pending[i], None
+        timesteps = self.session.step(actions[stepped], self._ids(stepped)) if stepped else []
+        same_step = self.autoreset_mode == AutoresetMode.SAME_STEP
+        for ts in timesteps:
             i = ts.env_id
             rewards[i], terminations[i], truncations[i] = ts.reward, ts.terminated, ts.truncated
             info = to_info(ts)
+            self._last[i] = ts.observation
             if ts.reset_observation is not None:
-                final = {"final_obs": to_obs(ts.observation, self._names), "final_info": info}
-                infos = self._add_info(infos, final, i)
-                self._last[i] = ts.reset_observation
-            else:
-                self._last[i] = ts.observation
-                infos = self._add_info(infos, info, i)
+                if same_step:
+                    final = {"final_obs": to_obs(ts.observation, self._names), "final_info": info}
+                    infos = self._add_info(infos, final, i)
+                    self._last[i] = ts.reset_observation
+                    continue
+                self._pending[i] = ts.reset_observation
+            infos = self._add_info(infos, info, i)
         return self._batch(), rewards, terminations, truncations, infos
 
     def render(self) -> tuple[np.ndarray, ...] | None:
