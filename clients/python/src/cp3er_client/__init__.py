@@ -1,4 +1,4 @@
-"""Gymnasium clients for the cp3er environment server (``cp3er.env.v1.EnvService``).
+"""Gymnasium and dm_env clients for the cp3er environment server (``cp3er.env.v1.EnvService``).
 
 import gymnasium as gym
 import cp3er_client  # registers the cp3er/... ids
@@ -23,6 +23,19 @@ from .vector import RemoteVectorEnv
 
 register_tasks(DEFAULT_TASKS)
 
+
+def __getattr__(name: str) -> object:
+    # RemoteDmEnv needs dm-env (the `dm` extra): imported on first use only.
+    if name == "RemoteDmEnv":
+        try:
+            from .dm import RemoteDmEnv
+        except ImportError as e:
+            raise ImportError(
+                "cp3er_client.RemoteDmEnv needs dm-env: pip install 'cp3er-client[dm]'"
+            ) from e
+        return RemoteDmEnv
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 __version__ = "0.1.0"
 
 __all__ = [
@@ -33,6 +46,7 @@ __all__ = [
     "InvalidArgumentError",
     "NotFoundError",
     "ProtocolError",
+    "RemoteDmEnv",
     "RemoteEnv",
     "RemoteError",
     "RemoteVectorEnv",

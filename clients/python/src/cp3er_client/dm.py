@@ -1,0 +1,138 @@
+"""``RemoteDmEnv``: one environment of a server session, as a ``dm_env.Environment``.
+
+Needs the ``dm-env`` package (``pip install 'cp3er-client[dm]'``; dm_control brings it too).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import dm_env
+import numpy as np
+from dm_env import specs
+
+from . import spaces as _spaces
+from .client import DEFAULT_TIMEOUT_S, EnvClient, Observation, Session, Timestep
+from .env import observation_names, to_obs
+
+
+def _spec(spec: Any) -> specs.Array:
+    """A TensorSpec as a dm_env spec: a BoundedArray where the server gives bounds (with the
+    float32 rounding of the Gymnasium Box, so every value in it is within the server's)."""
+    box = _spaces.box(spec)
+    if np.isfinite(box.low).any() or np.isfinite(box.high).any():
+        return specs.BoundedArray(
+            box.shape, box.dtype, minimum=box.low, maximum=box.high, name=spec.name
+        )
+    return specs.Array(box.shape, box.dtype, name=spec.name)
+
+
+class RemoteDmEnv(dm_env.Environment):
+    """One environment served by a cp3er env server, with DeepMind's ``dm_env`` API.
+
+    Arguments are those of :class:`~cp3er_client.RemoteEnv` (``address``, ``task``,
+    ``observations``, ``frame_stack``, ``action_repeat``, ``image_size``, ``camera``, ``seed``,
+    ``timeout``, ``token``, ``tls``, ``root_certificates``); there is no ``render_mode``.
+
+    * ``observation_spec()`` / ``action_spec()`` are the server's TensorSpecs (uint8 pixels
+      ``[3 * frame_stack, H, W]`` in [0, 255], float32 state, the action's bounds); a dict of
+      ``pixels`` and ``state`` for ``observations="pixels_and_state"``.
+    * Each ``TimeStep`` has the server's step type, reward and discount (``None`` on FIRST, as
+      dm_env wants): a time limit ends an episode with discount 1, a termination with the
+      task's own (0 for a fall), as dm_control does.
+    * ``step()`` on a fresh env, or after a LAST timestep, starts a new episode and returns its
+      FIRST timestep (the action is ignored); after a LAST the server has already reset the env,
+      so this costs no call. ``reset(seed=...)`` restarts the env's seed stream.
+    """
+
+    def __init__(
+        self,
+        address: str | None = None,
+        task: str = "",
+        *,
+        observations: str = "pixels",
+        frame_stack: int = 0,
+        action_repeat: int = 0,
+        image_size: int = 0,
+        camera: str = "",
+        seed: int | None = None,
+        timeout: float = DEFAULT_TIMEOUT_S,
+        token: str | None = None,
+        tls: bool = False,
+        root_certificates: bytes | str | None = None,
+    ) -> None:
+        if not task:
+            raise ValueError("RemoteDmEnv needs a task, e.g. task='dmc/cheetah_run'")
+        self._names = observation_names(observations)
+        self._client = EnvClient(
+            address, timeout=timeout, token=token, tls=tls, root_certificates=root_certificates
+        )
+        try:
+            self.session: Session = self._client.open_session(
+                task,
+                num_envs=1,
+                seed=seed,
+                frame_stack=frame_stack,
+                action_repeat=action_repeat,
+                image_size=image_size,
+                camera=camera,
+                observations=observations,
+            )
+        except BaseException:
+            self._client.close()
+            raise
+        self.task: str = self.session.task.name
+        self.task_info = self.session.task
+        self.max_episode_steps: int = self.session.max_episode_steps
+        self._observation_spec: Any = (
+            _spec(self.session.specs[self._names[0]])
+            if len(self._names) == 1
+            else {name: _spec(self.session.specs[name]) for name in self._names}
+        )
+        self._action_spec = _spec(self.session.action_spec)
+        self._action_shape = tuple(int(d) for d in self.session.action_spec.shape)
+        # The next episode's first observation, once the server has reset the env (after LAST).
+        self._pending: Observation | None = None
+        self._needs_reset = True
+
+    def reset(self, seed: int | None = None) -> dm_env.TimeStep:
+        """Starts an episode (FIRST). ``seed`` restarts the env's seed stream; without one,
+        right after a LAST, this is the episode the server already started."""
+        pending, self._pending = self._pending, None
+        self._needs_reset = False
+        if seed is None and pending is not None:
+            return dm_env.restart(to_obs(pending, self._names))
+        (ts,) = self.session.reset(seeds=() if seed is None else (seed,))
+        return dm_env.restart(to_obs(ts.observation, self._names))
+
+    def step(self, action: Any) -> dm_env.TimeStep:
+        if self._needs_reset:
+            return self.reset()
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != self._action_shape:
+            raise ValueError(f"action must have shape {self._action_shape}, got {action.shape}")
+        (ts,) = self.session.step(action)
+        return self._timestep(ts)
+
+    def _timestep(self, ts: Timestep) -> dm_env.TimeStep:
+        obs = to_obs(ts.observation, self._names)
+        if ts.reset_observation is None:
+            return dm_env.TimeStep(dm_env.StepType.MID, ts.reward, ts.discount, obs)
+        self._pending = ts.reset_observation
+        self._needs_reset = True
+        return dm_env.TimeStep(dm_env.StepType.LAST, ts.reward, ts.discount, obs)
+
+    def observation_spec(self) -> Any:
+        return self._observation_spec
+
+    def action_spec(self) -> specs.Array:
+        return self._action_spec
+
+    def close(self) -> None:
+        """Closes the session and the channel; closing again does nothing."""
+        session = getattr(self, "session", None)
+        if session is not None:
+            session.close()
+        client = getattr(self, "_client", None)
+        if client is not None:
+            client.close()
