@@ -144,7 +144,8 @@ def test_record_episode_statistics_and_autoreset(address: str) -> None:
     env = RecordEpisodeStatistics(
         RemoteEnv(address, "dmc/cheetah_run", observations="state", action_repeat=8)
     )
-    vec = RemoteVectorEnv(address, "dmc/cheetah_run", 1, observations="state", action_repeat=8)
+    vec = RemoteVectorEnv(address, "dmc/cheetah_run", 1, observations="state", action_repeat=8,
+                          autoreset_mode="same_step")  # fmt: skip
     try:
         assert env.unwrapped.max_episode_steps == 125
         env.reset(seed=seed)
