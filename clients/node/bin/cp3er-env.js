@@ -9,7 +9,10 @@ const USAGE = `usage:
   cp3er-env tasks [PREFIX] [--address HOST:PORT]
   cp3er-env episode TASK [--address HOST:PORT] [--seed N] [--image-size N] [--frame-stack N]
                          [--action-repeat N] [--camera NAME] [--observations pixels|state|pixels_and_state]
-The address defaults to $CP3ER_ENV_ADDRESS, else ${DEFAULT_ADDRESS}.`;
+                         [--stream]
+Both take [--tls-ca PEM_FILE] [--tls] [--token TOKEN] [--timeout-ms N].
+The address defaults to $CP3ER_ENV_ADDRESS, else ${DEFAULT_ADDRESS}; the token to $CP3ER_ENV_TOKEN.
+--seed is a uint64 (any of its 20 digits); --stream steps over StepStream.`;
 
 const OBSERVATIONS = {
   pixels: 'OBSERVATION_KIND_PIXELS',
@@ -37,6 +40,10 @@ async function main(argv) {
       camera: { type: 'string', default: '' },
       observations: { type: 'string', default: 'pixels' },
       'timeout-ms': { type: 'string', default: '60000' },
+      'tls-ca': { type: 'string' },
+      tls: { type: 'boolean', default: false },
+      token: { type: 'string' },
+      stream: { type: 'boolean', default: false },
       help: { type: 'boolean', short: 'h' },
     },
   });
@@ -45,7 +52,12 @@ async function main(argv) {
     console.log(USAGE);
     return values.help ? 0 : 2;
   }
-  const client = new EnvClient(values.address, { timeoutMs: integer('timeout-ms', values['timeout-ms']) });
+  const client = new EnvClient(values.address, {
+    timeoutMs: integer('timeout-ms', values['timeout-ms']),
+    token: values.token,
+    tls: values.tls,
+    rootCertificates: values['tls-ca'],
+  });
   try {
     if (command === 'tasks') {
       for (const task of await client.listTasks(arg || '')) {
@@ -59,7 +71,8 @@ async function main(argv) {
         throw new Error(`--observations must be one of ${Object.keys(OBSERVATIONS).join(', ')}`);
       }
       const result = await runEpisode(client, arg, {
-        seed: values.seed === undefined ? undefined : integer('seed', values.seed),
+        seed: values.seed, // a decimal string: toSeed checks it (uint64)
+        stream: values.stream,
         image_size: integer('image-size', values['image-size']),
         frame_stack: integer('frame-stack', values['frame-stack']),
         action_repeat: integer('action-repeat', values['action-repeat']),

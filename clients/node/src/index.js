@@ -1,18 +1,63 @@
 'use strict';
-// A small Node.js client for cp3er.env.v1.EnvService: loads ../../proto at run time with
-// @grpc/proto-loader (field names as in the proto, snake_case), gives every call a deadline, and
-// turns failed calls into RemoteError carrying the server's status code and message.
+// A Node.js client for cp3er.env.v1.EnvService: loads the proto with @grpc/proto-loader (field
+// names as in the proto, snake_case), gives every call a deadline, speaks TLS (a CA) and the
+// server's token, steps over StepStream, takes uint64 seeds as BigInt or strings, and turns
+// failed calls into RemoteError carrying the server's status code and message.
+//
+// The proto is the package's own copy (`proto/`, put in the tarball by `npm pack`), else the
+// repository's `proto/` (a source checkout), else $CP3ER_PROTO_PATH when set.
 
+const fs = require('node:fs');
 const path = require('node:path');
 const grpc = require('@grpc/grpc-js');
 const protoLoader = require('@grpc/proto-loader');
 
 const PROTO_FILE = 'cp3er/env/v1/env.proto';
-const PROTO_ROOT = process.env.CP3ER_PROTO_PATH || path.resolve(__dirname, '..', '..', '..', 'proto');
+const BUNDLED_PROTO_ROOT = path.resolve(__dirname, '..', 'proto');
+const REPO_PROTO_ROOT = path.resolve(__dirname, '..', '..', '..', 'proto');
+
+function findProtoRoot() {
+  if (process.env.CP3ER_PROTO_PATH) return process.env.CP3ER_PROTO_PATH;
+  for (const root of [BUNDLED_PROTO_ROOT, REPO_PROTO_ROOT]) {
+    if (fs.existsSync(path.join(root, PROTO_FILE))) return root;
+  }
+  throw new Error(
+    `@cp3er/env-client: ${PROTO_FILE} not found in ${BUNDLED_PROTO_ROOT} (an installed package) ` +
+      `or ${REPO_PROTO_ROOT} (the repository); set CP3ER_PROTO_PATH to a folder holding it`,
+  );
+}
+
+const PROTO_ROOT = findProtoRoot();
 const DEFAULT_ADDRESS = process.env.CP3ER_ENV_ADDRESS || '127.0.0.1:50051';
 const DEFAULT_TIMEOUT_MS = 60_000;
 // gRPC's default receive limit (4 MiB) is smaller than one 64-env batch of 84x84 pixels.
 const MAX_MESSAGE_BYTES = 512 * 1024 * 1024;
+const UINT64_MAX = (1n << 64n) - 1n;
+
+/**
+ * A uint64 seed as the decimal string the wire takes: a BigInt, a string of decimal digits, or
+ * a safe integer Number (larger Numbers have already lost digits, so they are refused).
+ */
+function toSeed(value, field = 'seed') {
+  let big;
+  if (typeof value === 'bigint') big = value;
+  else if (typeof value === 'string' && /^[0-9]+$/.test(value)) big = BigInt(value);
+  else if (typeof value === 'number' && Number.isSafeInteger(value)) big = BigInt(value);
+  else if (typeof value === 'number' && Number.isInteger(value)) {
+    throw new RangeError(
+      `${field} ${value} is above Number.MAX_SAFE_INTEGER (2^53 - 1) and has lost precision; ` +
+        'pass it as a BigInt or a decimal string',
+    );
+  } else {
+    throw new TypeError(
+      `${field} must be a BigInt, a decimal string or a safe integer Number, got ${typeof value} ${String(value)}`,
+    );
+  }
+  if (big < 0n || big > UINT64_MAX) {
+    throw new RangeError(`${field} must be in [0, 2^64 - 1], got ${big}`);
+  }
+  return big.toString();
+}
 
 let cachedService = null;
 
@@ -47,11 +92,32 @@ class RemoteError extends Error {
 
 /** A connection to one environment server. */
 class EnvClient {
-  constructor(address = DEFAULT_ADDRESS, { timeoutMs = DEFAULT_TIMEOUT_MS } = {}) {
+  /**
+   * @param {string} address host:port
+   * @param {object} options timeoutMs (per call), token (default $CP3ER_ENV_TOKEN; sent as
+   *   `authorization: Bearer <token>`), tls (true for TLS with the system's CAs),
+   *   rootCertificates (a PEM Buffer, or a file path: TLS trusting that CA)
+   */
+  constructor(address = DEFAULT_ADDRESS, options = {}) {
+    const { timeoutMs = DEFAULT_TIMEOUT_MS, token, tls = false, rootCertificates } = options;
+    if (!(Number.isFinite(timeoutMs) && timeoutMs > 0)) {
+      throw new RangeError(`timeoutMs must be a positive number, got ${timeoutMs}`);
+    }
     const Service = loadService();
     this.address = address;
     this.timeoutMs = timeoutMs;
-    this.stub = new Service(address, grpc.credentials.createInsecure(), {
+    const secret = token !== undefined ? token : process.env.CP3ER_ENV_TOKEN || '';
+    this.metadata = new grpc.Metadata();
+    if (secret) this.metadata.set('authorization', `Bearer ${secret}`);
+    let credentials;
+    if (tls || rootCertificates !== undefined) {
+      let pem = rootCertificates;
+      if (typeof pem === 'string') pem = fs.readFileSync(pem);
+      credentials = grpc.credentials.createSsl(pem || null);
+    } else {
+      credentials = grpc.credentials.createInsecure();
+    }
+    this.stub = new Service(address, credentials, {
       'grpc.max_receive_message_length': MAX_MESSAGE_BYTES,
       'grpc.max_send_message_length': MAX_MESSAGE_BYTES,
     });
@@ -60,7 +126,7 @@ class EnvClient {
   call(method, request, timeoutMs = this.timeoutMs) {
     return new Promise((resolve, reject) => {
       const deadline = new Date(Date.now() + timeoutMs);
-      this.stub[method](request, { deadline }, (error, response) => {
+      this.stub[method](request, this.metadata, { deadline }, (error, response) => {
         if (error) reject(new RemoteError(method, error));
         else resolve(response);
       });
@@ -72,16 +138,24 @@ class EnvClient {
     return (await this.call('ListTasks', { prefix })).tasks;
   }
 
-  /** Opens a session; options are the OpenSessionRequest fields (0 or '' for the default). */
+  /**
+   * Opens a session; options are the OpenSessionRequest fields (0 or '' for the default).
+   * `seed`: a BigInt, a decimal string or a safe integer (uint64).
+   */
   openSession(task, options = {}) {
     const request = { task, ...options };
     if (request.seed === undefined || request.seed === null) delete request.seed;
-    else request.seed = String(request.seed);
+    else request.seed = toSeed(request.seed);
     return this.call('OpenSession', request);
   }
 
+  /** Resets the envs (all when `envIds` is empty), with one seed each (BigInt/string) or none. */
   async reset(sessionId, { envIds = [], seeds = [] } = {}) {
-    const request = { session_id: sessionId, env_ids: envIds, seeds: seeds.map(String) };
+    const request = {
+      session_id: sessionId,
+      env_ids: envIds,
+      seeds: seeds.map((seed, i) => toSeed(seed, `seeds[${i}]`)),
+    };
     return (await this.call('Reset', request)).timesteps;
   }
 
@@ -91,12 +165,74 @@ class EnvClient {
     return (await this.call('Step', request)).timesteps;
   }
 
+  /** A StepStream: `await stream.step(sessionId, actions)` per step, `await stream.end()`. */
+  stepStream(options = {}) {
+    return new StepStream(this, options);
+  }
+
   async closeSession(sessionId) {
     await this.call('CloseSession', { session_id: sessionId });
   }
 
   close() {
     this.stub.close();
+  }
+}
+
+/**
+ * One `StepStream` call: each `step()` sends a StepRequest and resolves with its timesteps (the
+ * server answers every request, in order, so several may be in flight). A failed request ends
+ * the stream: it and every later one reject with a RemoteError (the session stays open). Each
+ * step has `timeoutMs` (default: the client's); past it the stream is cancelled. `end()`
+ * half-closes the stream and resolves once the server has finished it.
+ */
+class StepStream {
+  constructor(client, { timeoutMs = client.timeoutMs } = {}) {
+    this.timeoutMs = timeoutMs;
+    this.pending = [];
+    this.error = null;
+    this.call = client.stub.StepStream(client.metadata);
+    this.done = new Promise((resolve) => {
+      this.call.on('status', resolve);
+    });
+    this.call.on('data', (response) => {
+      const next = this.pending.shift();
+      if (next) {
+        clearTimeout(next.timer);
+        next.resolve(response.timesteps);
+      }
+    });
+    this.call.on('error', (error) => this.fail(new RemoteError('StepStream', error)));
+    this.call.on('end', () => {
+      if (this.pending.length) {
+        this.fail(new RemoteError('StepStream', { code: grpc.status.INTERNAL, details: 'the stream ended with requests unanswered' }));
+      }
+    });
+  }
+
+  fail(error) {
+    if (!this.error) this.error = error;
+    for (const p of this.pending.splice(0)) {
+      clearTimeout(p.timer);
+      p.reject(this.error);
+    }
+  }
+
+  step(sessionId, actions, { envIds = [] } = {}) {
+    if (this.error) return Promise.reject(this.error);
+    return new Promise((resolve, reject) => {
+      const timer = setTimeout(() => {
+        this.fail(new RemoteError('StepStream', { code: grpc.status.DEADLINE_EXCEEDED, details: `no answer in ${this.timeoutMs} ms` }));
+        this.call.cancel();
+      }, this.timeoutMs);
+      this.pending.push({ resolve, reject, timer });
+      this.call.write({ session_id: sessionId, env_ids: envIds, actions: Array.from(actions) });
+    });
+  }
+
+  async end() {
+    this.call.end();
+    await this.done;
   }
 }
 
@@ -128,19 +264,22 @@ function seededRandom(seed) {
  * Opens a one-env session of `task`, runs one episode with random actions and closes it.
  * Returns { task, steps, return, terminated, truncated, truncationReason, info }.
  */
-async function runEpisode(client, task, { seed, random, ...options } = {}) {
+async function runEpisode(client, task, { seed, random, stream = false, ...options } = {}) {
   const session = await client.openSession(task, { ...options, num_envs: 1, seed });
-  const rng = random || (seed === undefined ? Math.random : seededRandom(Number(seed)));
+  // The action generator's seed: the low 32 bits of the session seed.
+  const rng = random || (seed === undefined ? Math.random : seededRandom(Number(BigInt(toSeed(seed)) & 0xffffffffn)));
+  const steps = stream ? client.stepStream() : null;
+  const step = (actions) => (steps ? steps.step(session.session_id, actions) : client.step(session.session_id, actions));
   try {
     await client.reset(session.session_id);
     let total = 0;
-    for (let steps = 1; ; steps++) {
-      const [ts] = await client.step(session.session_id, randomAction(session.action_spec, rng));
+    for (let n = 1; ; n++) {
+      const [ts] = await step(randomAction(session.action_spec, rng));
       total += ts.reward;
       if (ts.terminated || ts.truncated) {
         return {
           task: session.task.name,
-          steps,
+          steps: n,
           return: total,
           terminated: ts.terminated,
           truncated: ts.truncated,
@@ -150,6 +289,7 @@ async function runEpisode(client, task, { seed, random, ...options } = {}) {
       }
     }
   } finally {
+    if (steps) await steps.end();
     await client.closeSession(session.session_id);
   }
 }
@@ -160,8 +300,10 @@ module.exports = {
   PROTO_FILE,
   PROTO_ROOT,
   RemoteError,
+  StepStream,
   loadService,
   randomAction,
   runEpisode,
   seededRandom,
+  toSeed,
 };

@@ -1,0 +1,158 @@
+// Type declarations of @cp3er/env-client (src/index.js). Messages are plain objects with the
+// proto's field names (snake_case); uint64 fields arrive as decimal strings, enums as their names.
+
+import type { Metadata } from '@grpc/grpc-js';
+
+/** A uint64 seed: a BigInt, a decimal string, or a Number up to Number.MAX_SAFE_INTEGER. */
+export type Seed = bigint | string | number;
+
+export type DType = 'DTYPE_INVALID' | 'DTYPE_UINT8' | 'DTYPE_FLOAT32' | (string & {});
+export type ObservationKind =
+  | 'OBSERVATION_KIND_UNSPECIFIED'
+  | 'OBSERVATION_KIND_PIXELS'
+  | 'OBSERVATION_KIND_STATE'
+  | 'OBSERVATION_KIND_PIXELS_AND_STATE';
+export type StepType = 'STEP_TYPE_INVALID' | 'STEP_TYPE_FIRST' | 'STEP_TYPE_MID' | 'STEP_TYPE_LAST';
+
+export interface TensorSpec {
+  name: string;
+  /** int64 dimensions, as decimal strings. */
+  shape: string[];
+  dtype: DType;
+  minimum: number[];
+  maximum: number[];
+  [field: string]: unknown;
+}
+
+export interface TaskInfo {
+  name: string;
+  suite: string;
+  action: TensorSpec;
+  state: TensorSpec;
+  max_episode_env_steps: number;
+  default_camera: string;
+  info_keys: string[];
+  [field: string]: unknown;
+}
+
+export interface OpenSessionOptions {
+  num_envs?: number;
+  seed?: Seed;
+  frame_stack?: number;
+  action_repeat?: number;
+  image_size?: number;
+  camera?: string;
+  observations?: ObservationKind;
+  [field: string]: unknown;
+}
+
+export interface OpenSessionResponse {
+  session_id: string;
+  num_envs: number;
+  observation_specs: TensorSpec[];
+  action_spec: TensorSpec;
+  max_episode_steps: number;
+  task: TaskInfo;
+  frame_stack: number;
+  action_repeat: number;
+  image_size: number;
+  camera: string;
+  observations: ObservationKind;
+  [field: string]: unknown;
+}
+
+export interface Observation {
+  /** uint8 [3 * frame_stack, H, W], channels first, oldest frame first. */
+  pixels: Buffer;
+  state: number[];
+}
+
+export interface Timestep {
+  env_id: number;
+  step_type: StepType;
+  observation: Observation;
+  reward: number;
+  discount: number;
+  terminated: boolean;
+  truncated: boolean;
+  info: Record<string, number>;
+  /** Set on the step that ends an episode: the first observation of the next one. */
+  reset_observation: Observation | null;
+  episode_step: number;
+  truncation_reason: string;
+  [field: string]: unknown;
+}
+
+export interface EnvClientOptions {
+  /** Milliseconds each call may take (default 60000). */
+  timeoutMs?: number;
+  /** Sent as `authorization: Bearer <token>`; default $CP3ER_ENV_TOKEN. */
+  token?: string;
+  /** TLS with the system's CAs. */
+  tls?: boolean;
+  /** TLS trusting this CA: PEM bytes, or the path of a PEM file. */
+  rootCertificates?: Buffer | string;
+}
+
+/** A failed call: the gRPC status (`code`, `codeName`) and the server's message (`details`). */
+export class RemoteError extends Error {
+  readonly method: string;
+  readonly code: number;
+  readonly codeName: string;
+  readonly details: string;
+}
+
+export class EnvClient {
+  constructor(address?: string, options?: EnvClientOptions);
+  readonly address: string;
+  readonly timeoutMs: number;
+  readonly metadata: Metadata;
+  call(method: string, request: object, timeoutMs?: number): Promise<any>;
+  listTasks(prefix?: string): Promise<TaskInfo[]>;
+  openSession(task: string, options?: OpenSessionOptions): Promise<OpenSessionResponse>;
+  reset(sessionId: string, options?: { envIds?: number[]; seeds?: Seed[] }): Promise<Timestep[]>;
+  step(
+    sessionId: string,
+    actions: ArrayLike<number>,
+    options?: { envIds?: number[] },
+  ): Promise<Timestep[]>;
+  stepStream(options?: { timeoutMs?: number }): StepStream;
+  closeSession(sessionId: string): Promise<void>;
+  close(): void;
+}
+
+/** One StepStream call; requests may be pipelined (answers come in order). */
+export class StepStream {
+  step(
+    sessionId: string,
+    actions: ArrayLike<number>,
+    options?: { envIds?: number[] },
+  ): Promise<Timestep[]>;
+  /** Half-closes the stream and waits for the server to finish it. */
+  end(): Promise<void>;
+}
+
+export interface EpisodeResult {
+  task: string;
+  steps: number;
+  return: number;
+  terminated: boolean;
+  truncated: boolean;
+  truncationReason: string;
+  info: Record<string, number>;
+}
+
+export function runEpisode(
+  client: EnvClient,
+  task: string,
+  options?: OpenSessionOptions & { random?: () => number; stream?: boolean },
+): Promise<EpisodeResult>;
+export function randomAction(spec: TensorSpec, random?: () => number): number[];
+export function seededRandom(seed: number): () => number;
+/** The decimal string of a uint64 seed; throws RangeError/TypeError naming `field`. */
+export function toSeed(value: Seed, field?: string): string;
+export function loadService(): any;
+
+export const DEFAULT_ADDRESS: string;
+export const PROTO_FILE: string;
+export const PROTO_ROOT: string;
