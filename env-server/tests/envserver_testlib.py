@@ -92,12 +92,15 @@ def open_session(stub, task: str, **kw) -> pb2.OpenSessionResponse:
     return stub.OpenSession(pb2.OpenSessionRequest(task=task, **kw))
 
 
-def code_of(fn) -> tuple[grpc.StatusCode, str]:
-    """Calls fn(); returns the status code and details of the RpcError it must raise."""
+def code_of(fn, allow_ok: bool = False) -> tuple[grpc.StatusCode, str]:
+    """Calls fn(); returns the status code and details of the RpcError it must raise (or OK
+    when it succeeds and `allow_ok`)."""
     try:
         fn()
     except grpc.RpcError as e:
         return e.code(), e.details() or ""
+    if allow_ok:
+        return grpc.StatusCode.OK, ""
     raise AssertionError("the call succeeded; an error status was expected")
 
 

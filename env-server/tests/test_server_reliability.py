@@ -506,7 +506,9 @@ def test_tls_and_token_on_every_call(tmp_path):
             denied(lambda md=md: stub.ListTasks(pb2.ListTasksRequest(prefix="gym/"), metadata=md))
             denied(lambda md=md: stub.OpenSession(pb2.OpenSessionRequest(task="dmc/cartpole_"
                                                                          "balance"), metadata=md))
-            denied(lambda md=md: health.Check(health_pb2.HealthCheckRequest(), metadata=md))
+            # health is exempt from the token (probes send none) and reveals no session data
+            assert health.Check(health_pb2.HealthCheckRequest(), metadata=md).status == 1
+            denied(lambda md=md: stub.GetServerInfo(pb2.GetServerInfoRequest(), metadata=md))
             denied(lambda md=md: list(stub.StepStream(iter([pb2.StepRequest()]), metadata=md)))
         s = stub.OpenSession(pb2.OpenSessionRequest(task="dmc/cartpole_balance",
                                                     observations=STATE), metadata=good)
@@ -522,9 +524,10 @@ def test_tls_and_token_on_every_call(tmp_path):
                                                   timeout=5))
         assert code == C.UNAVAILABLE
         record("tls", "TLS + token server: calls with no, wrong, malformed or padded token "
-               "(ListTasks, OpenSession, health, StepStream, Step)", str(counts["denied"]),
-               "every one UNAUTHENTICATED; the right token works on every call; plaintext "
-               "connections fail")
+               "(ListTasks, OpenSession, GetServerInfo, StepStream, Step)",
+               str(counts["denied"]),
+               "every one UNAUTHENTICATED; the right token works on every call; health answers "
+               "without a token (for probes); plaintext connections fail")
     finally:
         assert srv.stop() == 0
 

@@ -1,12 +1,16 @@
 """The server's resource budget: envs across sessions and bytes of resident memory.
 
-Admission (`Budget.admit`) is decided on an account, not on the live RSS: the resident memory the
-process had when it started serving plus the estimated cost of every admitted session (its
-envs times the task's measured bytes per env, plus its frame buffers). The live RSS guards the
-build itself (`Budget.check_build`): a build whose next env would take the process over the
-budget is abandoned. Costs are measured while sessions are built (the growth of the RSS per env
-after the first one, which also carries one-time costs such as imports) and kept with the task
-specs in the registry's cache file, so a server learns them once per software version.
+Admission (`Budget.admit`) counts as in use the larger of an account and the live RSS. The
+account is the resident memory the process had when it started serving plus the estimated cost
+of every admitted session (its envs times the task's measured bytes per env, plus its frame
+buffers); the RSS covers what the account misses (allocator slack, leaks of a simulator). The
+live RSS also guards the build itself (`Budget.check_build`): a build whose next env would take
+the process over the budget is abandoned. Closing a session returns the allocator's free memory
+to the OS (`release_free_memory`), so the RSS falls back after a close.
+
+Costs are measured while sessions are built (the growth of the RSS per env after the first one,
+which also carries one-time costs such as imports) and kept with the task specs in the
+registry's cache file, so a server learns them once per software version.
 """
 
 from __future__ import annotations
@@ -22,8 +26,8 @@ from pathlib import Path
 DEFAULT_MEMORY_FRACTION = 0.75
 # A task whose cost is not known yet is charged this much per env until it is measured.
 FLOOR_ENV_BYTES = 1 << 20
-# The readiness check reports NOT_SERVING when less than this is left of the memory budget
-# (or 1% of the budget, whichever is larger).
+# Headroom kept free of the memory budget (or 1% of the budget, whichever is larger): admission
+# leaves it free, and the readiness check reports NOT_SERVING when less is left.
 MIN_HEADROOM_BYTES = 32 << 20
 _UNLIMITED = 1 << 60
 
@@ -35,6 +39,23 @@ def rss_bytes() -> int:
             return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
     except (OSError, ValueError, IndexError):
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+_libc = None
+
+
+def release_free_memory() -> None:
+    """Returns the allocator's free memory to the OS (glibc malloc_trim, every arena), so that
+    the RSS drops after a session is closed; a no-op elsewhere."""
+    global _libc
+    try:
+        if _libc is None:
+            import ctypes
+
+            _libc = ctypes.CDLL("libc.so.6")
+        _libc.malloc_trim(0)
+    except (OSError, AttributeError):
+        _libc = False
 
 
 def _read_int(path: Path) -> int | None:
@@ -153,14 +174,16 @@ class Budget:
     def full(self) -> bool:
         """At the budget: no env, or less than the headroom of memory, left."""
         return self.envs >= self.max_envs or (
-            self.accounted() + self.headroom() > self.budget_bytes
+            self.in_use() + self.headroom() > self.budget_bytes
         )
 
     def admit(self, key: str, envs: int, need: int, what: str) -> None:
-        """Reserves `envs` envs and `need` bytes under `key`, or raises BudgetError."""
+        """Reserves `envs` envs and `need` bytes under `key`, or raises BudgetError. In use is
+        the larger of the account and the live RSS (memory the account does not see counts)."""
+        rss = rss_bytes()
         with self._lock:
             held_envs = sum(r.envs for r in self._held.values())
-            used = self.base_rss + sum(r.bytes for r in self._held.values())
+            used = max(rss, self.base_rss + sum(r.bytes for r in self._held.values()))
             if held_envs + envs > self.max_envs:
                 self.refused += 1
                 raise BudgetError(
@@ -168,13 +191,13 @@ class Budget:
                     f"(--max-envs) and the request needs {envs} more; use fewer envs or "
                     "another server"
                 )
-            if used + need > self.budget_bytes:
+            if used + need + self.headroom() > self.budget_bytes:
                 self.refused += 1
                 raise BudgetError(
                     f"num_envs: memory budget {fmt_bytes(self.budget_bytes)} "
                     f"({self.source}); in use {fmt_bytes(used)}; the request needs "
-                    f"{fmt_bytes(need)} ({what}); use fewer envs, a smaller image_size, "
-                    "or another server"
+                    f"{fmt_bytes(need)} ({what}) and {fmt_bytes(self.headroom())} of headroom "
+                    "must stay free; use fewer envs, a smaller image_size, or another server"
                 )
             self._held[key] = Reservation(envs, need)
 
@@ -186,29 +209,31 @@ class Budget:
             if r is None:
                 return
             others = self.base_rss + sum(x.bytes for k, x in self._held.items() if k != key)
-            if others + need > self.budget_bytes:
+            others = max(others, rss_bytes() - r.bytes)
+            if others + need + self.headroom() > self.budget_bytes:
                 del self._held[key]
                 self.refused += 1
                 raise BudgetError(
                     f"num_envs: memory budget {fmt_bytes(self.budget_bytes)} "
                     f"({self.source}); in use {fmt_bytes(others)}; the request needs "
-                    f"{fmt_bytes(need)} ({what}, measured while building it); the build was "
+                    f"{fmt_bytes(need)} ({what}, measured while building it) and "
+                    f"{fmt_bytes(self.headroom())} of headroom must stay free; the build was "
                     "abandoned; use fewer envs or another server"
                 )
             r.bytes = need
 
     def check_build(self, key: str, built: int, total: int, next_env_bytes: int) -> None:
         """During a build: abandons it (BudgetError) when the next env would take the live RSS
-        over the budget."""
+        over the budget (with a margin: twice the estimate, or the headroom if larger)."""
         rss = rss_bytes()
-        if rss + next_env_bytes > self.budget_bytes:
+        if rss + max(2 * next_env_bytes, self.headroom()) > self.budget_bytes:
             self.release(key)
             with self._lock:
                 self.refused += 1
             raise BudgetError(
                 f"num_envs: building the session overshot the memory budget "
-                f"{fmt_bytes(self.budget_bytes)} ({self.source}): resident memory "
-                f"{fmt_bytes(rss)} after {built} of {total} envs, and the next env needs about "
+                f"{fmt_bytes(self.budget_bytes)} ({self.source}): in use {fmt_bytes(rss)} "
+                f"(resident) after {built} of {total} envs, and the next env needs "
                 f"{fmt_bytes(next_env_bytes)}; the build was abandoned; use fewer envs or "
                 "another server"
             )

@@ -124,6 +124,8 @@ class Servicer:
         self._stop = threading.Event()
         # One build at a time measures a task's unknown cost; others of that task wait for it.
         self._measuring: dict[str, threading.Lock] = {}
+        self._building = 0  # builds running now
+        self._build_gen = 0  # builds started so far
         # Sessions to close, handed over by grpcio callbacks (which must never block).
         self._to_close: queue.SimpleQueue = queue.SimpleQueue()
         threading.Thread(target=self._closer, name="session-closer", daemon=True).start()
@@ -358,8 +360,10 @@ class Servicer:
             rss = rss_bytes()
             if k == 0:
                 marks["first"] = rss
+                with self.lock:
+                    marks["gen"] = self._build_gen
             if measuring is not None and "measured" not in marks:
-                m = min(n - 1, 3)
+                m = min(n - 1, 2)  # envs after the first, which carries one-time costs
                 if n == 1:  # one env: its cost includes one-time costs (imports); provisional
                     cost, over = max(FLOOR_ENV_BYTES, rss - marks["before"]), 0
                 elif k == m:
@@ -374,9 +378,12 @@ class Servicer:
                     self.budget.resize(
                         sid, n * (cost + extra),
                         f"{n} envs x {fmt_bytes(cost + extra)} per env of {request.task}")
-            if k == n - 1 and n - 1 > 3:  # the whole build: a better estimate
-                cost = max(FLOOR_ENV_BYTES, (rss - marks["first"]) // (n - 1))
-                self.registry.record_cost(request.task, pixels, cost, n - 1)
+            if k == n - 1 and n > 2:  # the whole build: a better estimate, unless another
+                with self.lock:  # build ran meanwhile (its growth would count as ours)
+                    alone = self._building == 1 and self._build_gen == marks["gen"]
+                if alone:
+                    cost = max(FLOOR_ENV_BYTES, (rss - marks["first"]) // (n - 1))
+                    self.registry.record_cost(request.task, pixels, cost, n - 1)
             if gave_up():
                 raise session_error(
                     "DEADLINE_EXCEEDED",
@@ -389,9 +396,16 @@ class Servicer:
         try:
 
             def build():
-                s = Session(sid, entry, opts, pb2)
-                s.build(after_env)
-                return s
+                with self.lock:
+                    self._building += 1
+                    self._build_gen += 1
+                try:
+                    s = Session(sid, entry, opts, pb2)
+                    s.build(after_env)
+                    return s
+                finally:
+                    with self.lock:
+                        self._building -= 1
 
             session = worker.submit(build).result()
             if gave_up():
@@ -404,6 +418,10 @@ class Servicer:
                 )
         except BaseException as e:
             worker.stop()
+            worker.join(30)  # the abandoned envs are freed on it (Session.build closes them)
+            from .budget import release_free_memory
+
+            release_free_memory()
             released = measuring is not None and "measured" not in marks
             self._unreserve(sid, measuring if released else None)
             if isinstance(e, BudgetError):
@@ -485,6 +503,9 @@ class Servicer:
             fut.result(timeout=30)
         except Exception as e:
             log.warning("closing session %s: %s", sid, e)
+        from .budget import release_free_memory
+
+        release_free_memory()
         self.budget.release(sid)
         self._update_health()
         log.info("closed session %s (%s)", sid, why)

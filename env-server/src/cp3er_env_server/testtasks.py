@@ -10,8 +10,8 @@ picks which env fails (Reset with explicit seeds) and when:
   kind 4 ends the episode (time limit) at env step `at` and then raises in the autoreset's
   `reset`; kind 5 makes every env step from `at` on take SLOW_STEP_S seconds. Any other seed
   gives a normal episode.
-* `test/hog`: state only; each env holds HOG_BYTES of touched memory (a cheap, large env for the
-  memory budget's tests).
+* `test/hog`: no simulator; each env holds HOG_BYTES of touched memory (a cheap, large env for
+  the memory budget's tests).
 * `test/slow_open`: building an env takes SLOW_BUILD_S seconds (an OpenSession that outlives
   its caller's deadline).
 """
@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from .tasks import DmcEnv, StepResult
+from .tasks import DmcEnv, EnvAdapter, StepResult, TaskSpec
 
 FAULT_BASE = 7_000_000
 SLOW_STEP_S = 2.0
@@ -95,10 +95,37 @@ class FaultyEnv(DmcEnv):
         return super().render()
 
 
-class HogEnv(DmcEnv):
+class HogEnv(EnvAdapter):
+    """No simulator: a 4-dim state that follows the action, and HOG_BYTES of resident ballast.
+    Cheap to build and step, large in memory."""
+
+    uses_gl_context = False
+
     def __init__(self) -> None:
-        super().__init__("cartpole", "balance", name="test/hog")
+        self.spec = TaskSpec(name="test/hog", suite="test", action_low=[-1.0],
+                             action_high=[1.0], state_dim=4, max_episode_env_steps=100,
+                             default_camera="", info_keys=[])
         self._ballast = np.ones(HOG_BYTES, dtype=np.uint8)  # touched: resident
+        self._x = np.zeros(4, np.float32)
+        self._size = 16
+
+    def reset(self, seed: int) -> None:
+        self._x = np.random.default_rng(seed).uniform(-1, 1, 4).astype(np.float32)
+
+    def step(self, action: np.ndarray) -> StepResult:
+        self._x = np.roll(self._x, 1)
+        self._x[0] = float(action[0])
+        return StepResult(float(-abs(self._x).sum()), 1.0, False, False)
+
+    def state(self) -> np.ndarray:
+        return self._x.copy()
+
+    def setup_render(self, gl, size, camera):
+        self._size = size
+
+    def render(self) -> np.ndarray:
+        v = int((self._x[0] + 1) * 127)
+        return np.full((3, self._size, self._size), v, np.uint8)
 
 
 class SlowOpenEnv(DmcEnv):
