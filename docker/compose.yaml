@@ -8,12 +8,25 @@ services:
       dockerfile: docker/env-server.Dockerfile
     image: cp3er-env-server
     # A private compose network: no TLS. Across machines use --tls-cert/--tls-key/--token-file.
-    command: ["--listen", "0.0.0.0", "--port", "50051", "--insecure", "--max-sessions", "8"]
+    # The memory budget defaults to 0.75 x the container's memory limit (read from its cgroup).
+    command: ["--listen", "0.0.0.0", "--port", "50051", "--insecure", "--max-sessions", "8",
+              "--max-envs", "16"]
     deploy:
       replicas: 4
+      resources:
+        limits: { cpus: "2", memory: 4g }
+        reservations: { memory: 1g }
+    # Docker's default 10 s grace before SIGKILL covers --drain-seconds (10).
+    stop_grace_period: 15s
+    read_only: true
+    tmpfs: ["/tmp", "/home/cp3er/.cache"]
+    security_opt: ["no-new-privileges:true"]
+    cap_drop: [ALL]
     healthcheck:
-      test: ["CMD", "python", "-c", "import grpc,sys; from grpc_health.v1 import health_pb2 as h, health_pb2_grpc as g; sys.exit(0 if g.HealthStub(grpc.insecure_channel('127.0.0.1:50051')).Check(h.HealthCheckRequest(), timeout=5).status == 1 else 1)"]
+      test: ["CMD", "cp3er-env-server", "probe", "--address", "127.0.0.1:50051", "--check", "live"]
       interval: 10s
+      timeout: 8s
+      start_period: 60s
       retries: 12
   agent:
     build:
@@ -26,6 +39,7 @@ services:
     command: ["train", "--task", "dmc/cheetah_run", "--servers", "env-server:50051", "--envs-per-server", "2", "--out", "/runs/cheetah"]
     volumes:
       - ./runs:/runs
+    stop_grace_period: 15s
     # For a GPU host: uncomment.
     # deploy:
     #   resources:

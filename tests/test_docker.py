@@ -97,30 +97,97 @@ def test_compose_services_flags_and_ports(server_flags: set[str], train_flags: s
     assert cmd[cmd.index("--servers") + 1] == f"env-server:{port}", "the agent reaches the service by name"
     assert env["deploy"]["replicas"] > 1
     assert agent["depends_on"]["env-server"]["condition"] == "service_healthy"
-    # The health check uses grpcio-health-checking, which the image installs.
-    assert "grpc_health" in " ".join(env["healthcheck"]["test"])
-    subprocess.run([str(ROOT / ".venv/bin/python"), "-c", "import grpc_health.v1.health_pb2"], check=True)
 
 
-def test_kubernetes_env_farm(server_flags: set[str], train_flags: set[str]) -> None:
+@pytest.fixture(scope="module")
+def probe_flags() -> set[str]:
+    return flags_of([str(SERVER), "probe"])
+
+
+def assert_probe(cmd: list[str], probe_flags: set[str], port: int) -> None:
+    """An exec/healthcheck command that runs our probe with real flags on the server's port."""
+    assert cmd[:2] == ["cp3er-env-server", "probe"], cmd
+    assert used_flags(cmd) <= probe_flags, used_flags(cmd) - probe_flags
+    assert cmd[cmd.index("--address") + 1] == f"127.0.0.1:{port}"
+
+
+def test_env_server_image_is_unprivileged_and_probes_itself(probe_flags: set[str]) -> None:
+    steps = dockerfile("env-server.Dockerfile")
+    user = [a for i, a in steps if i == "USER"]
+    assert user and not user[-1].startswith(("root", "0")), "the server does not run as root"
+    health = [a for i, a in steps if i == "HEALTHCHECK"][-1]
+    cmd = exec_form(health[health.index("CMD") + 3:].strip())
+    assert_probe(cmd, probe_flags, int(dict(steps)["EXPOSE"]))
+    # The runtime requirements keep packaging (Gymnasium's rendering imports it) and drop the
+    # test tools (pytest-timeout would pull pytest in).
+    run = " ".join(a for i, a in steps if i == "RUN")
+    pattern = re.search(r"grep -v -E '([^']+)'", run).group(1)
+    reqs = (ROOT / "env-server" / "requirements.txt").read_text().splitlines()
+    kept = {line.split("==")[0] for line in reqs if line and not line.startswith("#")
+            and not re.search(pattern, line)}
+    assert "packaging" in kept and "grpcio-health-checking" in kept
+    assert not kept & {"torch", "pytest", "pytest-timeout", "hypothesis", "ruff"}, kept
+    ignore = (ROOT / ".dockerignore").read_text().split()
+    for heavy in ("target/", ".venv/", ".cache/", ".git"):
+        assert heavy in ignore, f".dockerignore leaves {heavy} in the build context"
+
+
+def test_compose_limits_and_health(probe_flags: set[str]) -> None:
+    compose = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    env = compose["services"]["env-server"]
+    port = int(env["command"][env["command"].index("--port") + 1])
+    assert env["deploy"]["resources"]["limits"]["memory"]
+    assert env["deploy"]["resources"]["limits"]["cpus"]
+    assert env["cap_drop"] == ["ALL"] and env["read_only"] is True
+    assert_probe(env["healthcheck"]["test"][1:], probe_flags, port)
+
+
+def test_kubernetes_env_farm(server_flags: set[str], train_flags: set[str],
+                             probe_flags: set[str]) -> None:
     text = (DOCKER / "k8s" / "env-farm.yaml").read_text()
-    deploy, service = list(yaml.safe_load_all(text))
-    assert deploy["kind"] == "Deployment" and service["kind"] == "Service"
-    container = deploy["spec"]["template"]["spec"]["containers"][0]
+    docs = {d["kind"]: d for d in yaml.safe_load_all(text)}
+    sts, service = docs["StatefulSet"], docs["Service"]
+    name = service["metadata"]["name"]
+    # A StatefulSet under a headless Service: stable pod names, found again after a restart.
+    assert sts["spec"]["serviceName"] == name
+    assert service["spec"]["clusterIP"] == "None", "headless: the agent resolves every pod"
+    pod = sts["spec"]["template"]["spec"]
+    container = pod["containers"][0]
     args = container["args"]
     assert used_flags(args) <= server_flags, used_flags(args) - server_flags
     port = int(args[args.index("--port") + 1])
     assert container["ports"][0]["containerPort"] == port
-    assert service["spec"]["clusterIP"] == "None", "headless: the agent resolves every pod"
     assert service["spec"]["ports"][0]["targetPort"] == port
-    assert service["spec"]["selector"] == deploy["spec"]["template"]["metadata"]["labels"]
+    assert service["spec"]["selector"] == sts["spec"]["template"]["metadata"]["labels"]
+    assert sts["spec"]["selector"]["matchLabels"] == sts["spec"]["template"]["metadata"]["labels"]
     mount = container["volumeMounts"][0]["mountPath"]
     for flag in ("--tls-cert", "--tls-key", "--token-file"):
         assert args[args.index(flag) + 1].startswith(mount + "/")
+    # gRPC-aware probes (exec: the built-in gRPC probe speaks no TLS): readiness asks "ready",
+    # liveness "live"; with TLS they verify the certificate for the Service's name.
+    checks = {}
+    for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
+        cmd = container[probe]["exec"]["command"]
+        assert_probe(cmd, probe_flags, port)
+        assert cmd[cmd.index("--tls-ca") + 1] == args[args.index("--tls-cert") + 1]
+        assert cmd[cmd.index("--tls-server-name") + 1] == f"{name}.default.svc.cluster.local"
+        checks[probe] = cmd[cmd.index("--check") + 1]
+    assert checks == {"startupProbe": "live", "readinessProbe": "ready", "livenessProbe": "live"}
+    # memory limit (the budget's default follows it) and an unprivileged, locked-down pod
+    limits = container["resources"]["limits"]
+    assert limits["memory"] == container["resources"]["requests"]["memory"]
+    assert pod["securityContext"]["runAsNonRoot"] is True
+    assert pod["securityContext"]["runAsUser"] != 0
+    sc = container["securityContext"]
+    assert sc["allowPrivilegeEscalation"] is False and sc["readOnlyRootFilesystem"] is True
+    assert sc["capabilities"]["drop"] == ["ALL"]
+    writable = {m["mountPath"] for m in container["volumeMounts"]} - {mount}
+    env = {e["name"]: e["value"] for e in container.get("env", [])}
+    assert env["XDG_CACHE_HOME"] in writable, "the spec/cost cache is writable"
+    assert pod["terminationGracePeriodSeconds"] >= 10
     # The agent command in the header comment is a real one.
     m = re.search(r"cp3er (train .*)", text)
     assert m
     agent_args = shlex.split(m.group(1))
     assert used_flags(agent_args) <= train_flags
-    name = service["metadata"]["name"]
     assert agent_args[agent_args.index("--servers") + 1] == f"{name}.default.svc.cluster.local:{port}"
