@@ -4,7 +4,7 @@ use crate::fleet::{Connection, SessionOptions};
 use crate::rundir::RunInfo;
 use crate::video::Video;
 use anyhow::{anyhow, bail, Context, Result};
-use cp3er_agent::Agent;
+use cp3er_agent::{load_algorithm, Algorithm};
 use cp3er_proto::{ObservationKind, StepType, Timestep};
 use serde_json::json;
 use std::path::PathBuf;
@@ -101,7 +101,7 @@ pub fn obs_tensor(
 /// Runs `episodes` evaluation episodes on `conn`, all envs of one session stepped together.
 pub async fn evaluate(
     conn: &mut Connection,
-    agent: &mut Agent,
+    agent: &mut dyn Algorithm,
     opts: &SessionOptions,
     record: bool,
 ) -> Result<EvalResult> {
@@ -116,7 +116,7 @@ pub async fn evaluate(
 
 async fn run_episodes(
     conn: &mut Connection,
-    agent: &mut Agent,
+    agent: &mut dyn Algorithm,
     session: &cp3er_proto::OpenSessionResponse,
     record: bool,
 ) -> Result<EvalResult> {
@@ -201,16 +201,38 @@ pub fn eval_session(
     }
 }
 
+/// The checkpoint file of `--checkpoint`: a file as given, or a run directory's best checkpoint,
+/// or its latest one (said so) while the run has not been evaluated yet.
+pub fn checkpoint_of(path: &std::path::Path) -> Result<PathBuf> {
+    if !path.is_dir() {
+        return Ok(path.to_path_buf());
+    }
+    let best = path.join("checkpoints/best.safetensors");
+    let latest = path.join("checkpoints/latest.safetensors");
+    if best.is_file() {
+        Ok(best)
+    } else if latest.is_file() {
+        eprintln!(
+            "{}: no best checkpoint yet (the run has not been evaluated); using {}",
+            path.display(),
+            latest.display()
+        );
+        Ok(latest)
+    } else {
+        bail!(
+            "--checkpoint {}: a directory without checkpoints/best.safetensors or \
+             checkpoints/latest.safetensors (is it a run directory of `cp3er train`?)",
+            path.display()
+        )
+    }
+}
+
 /// `cp3er eval`.
 pub fn run_cmd(a: &crate::EvalArgs) -> Result<()> {
-    let ckpt: PathBuf = if a.checkpoint.is_dir() {
-        a.checkpoint.join("checkpoints/best.safetensors")
-    } else {
-        a.checkpoint.clone()
-    };
+    let ckpt = checkpoint_of(&a.checkpoint)?;
     let device = crate::device(a.device.device)?;
-    let (mut agent, extra) =
-        Agent::load(&ckpt, device).with_context(|| format!("--checkpoint {}", ckpt.display()))?;
+    let (mut agent, extra) = load_algorithm(&ckpt, device)
+        .with_context(|| format!("--checkpoint {}", ckpt.display()))?;
     let info: RunInfo = serde_json::from_value(extra.get("run").cloned().unwrap_or_default())
         .with_context(|| format!("{}: no run information in the checkpoint", ckpt.display()))?;
     let cfg = agent.config().clone();
@@ -232,7 +254,7 @@ pub fn run_cmd(a: &crate::EvalArgs) -> Result<()> {
         let mut conn = Connection::connect(&addr, &copts)
             .await
             .map_err(|e| anyhow!(e.message))?;
-        evaluate(&mut conn, &mut agent, &opts, a.video.is_some()).await
+        evaluate(&mut conn, agent.as_mut(), &opts, a.video.is_some()).await
     })?;
     println!(
         "{}: {} episodes, return {:.1} +- {:.1}{}",

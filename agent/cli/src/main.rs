@@ -47,6 +47,24 @@ pub enum DeviceChoice {
     Cuda,
 }
 
+/// The algorithm `cp3er train` runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum AlgoChoice {
+    /// CP3ER: consistency policy, MoG critic, PPE-regularized consistency loss.
+    Cp3er,
+    /// DrQ-v2: deterministic actor with scheduled noise, twin Q (the paper's baseline).
+    Drqv2,
+}
+
+impl From<AlgoChoice> for cp3er_agent::Algo {
+    fn from(a: AlgoChoice) -> Self {
+        match a {
+            AlgoChoice::Cp3er => cp3er_agent::Algo::Cp3er,
+            AlgoChoice::Drqv2 => cp3er_agent::Algo::Drqv2,
+        }
+    }
+}
+
 /// Which observations the agent learns from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -90,8 +108,13 @@ pub struct TrainArgs {
     /// Task, as the server names it: dmc/<domain>_<task>, metaworld/<name>-v3, gym/<id>.
     #[arg(long, default_value = "dmc/cheetah_run")]
     pub task: String,
-    /// Hyperparameter preset: dmc-medium, dmc-hard, metaworld or tiny. Default: metaworld for
-    /// metaworld/ tasks, dmc-hard for dog and humanoid, else dmc-medium.
+    /// Algorithm: cp3er (the paper's method) or drqv2 (its baseline, on the same encoder,
+    /// replay, loop and env fleet). Default: the config's (cp3er).
+    #[arg(long, value_enum)]
+    pub algo: Option<AlgoChoice>,
+    /// Hyperparameter preset: dmc-medium, dmc-hard, metaworld, dmc-cpu or tiny. Default:
+    /// metaworld for metaworld/ tasks, dmc-hard for dog and humanoid, else dmc-medium; for
+    /// pixels without a GPU, dmc-cpu (the paper's method at CPU-sized networks, 64x64 images).
     #[arg(long)]
     pub preset: Option<String>,
     /// A TOML config file (fields not in it keep the preset's values).
@@ -114,9 +137,9 @@ pub struct TrainArgs {
     /// Observations: pixels (the paper) or state (proprioceptive vector, fast on CPU).
     #[arg(long, value_enum, default_value = "pixels")]
     pub obs: ObsChoice,
-    /// Rendered image side in pixels (the paper: 84).
-    #[arg(long, default_value_t = 84, value_parser = clap::value_parser!(u32).range(16..=512))]
-    pub image_size: u32,
+    /// Rendered image side in pixels. Default: 84 (the paper), or 64 with the CPU preset.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(16..=512))]
+    pub image_size: Option<u32>,
     #[command(flatten)]
     pub device: DeviceArg,
     /// Run directory; default runs/<task>/<time>.

@@ -1,7 +1,9 @@
-//! `cp3er train`: the paper's Algorithm 1 over a fleet of env servers. Per iteration: act for
-//! every idle server, send the steps, run the updates owed while they are in flight, then store
-//! the replies. Seed frames, uniform exploration frames, evaluation and checkpoints come from
-//! the config; frames are agent steps x action repeat.
+//! `cp3er train`: the paper's Algorithm 1 over a fleet of env servers, for CP3ER or the DrQ-v2
+//! baseline (`--algo`). Each iteration runs the phases in order, each a function of [`Learner`]
+//! or of the fleet: act (for every idle server), step (send), update (the updates owed, while
+//! the steps are in flight), store (the replies into the replay), then evaluate and checkpoint
+//! on their schedules. Seed frames, uniform exploration frames, evaluation and checkpoints come
+//! from the config; frames are agent steps x action repeat.
 use crate::eval::{eval_session, evaluate, obs_tensor, to_env_actions};
 use crate::fleet::{resolve_servers, Event, Fleet, SessionOptions};
 use crate::local::LocalServer;
@@ -9,7 +11,9 @@ use crate::rundir::{RunDir, RunInfo};
 use crate::{ObsChoice, TrainArgs};
 use anyhow::{anyhow, bail, Context, Result};
 use cp3er_agent::noise::{rng_from_seed, rng_from_state, rng_state, AgentRng};
-use cp3er_agent::{Agent, Config, ObsRef, ObsSpec, Replay, UpdateMetrics};
+use cp3er_agent::{
+    load_algorithm, new_algorithm, Algorithm, Config, ObsRef, ObsSpec, Replay, UpdateMetrics,
+};
 use cp3er_proto::{Observation, OpenSessionResponse, StepType, Timestep};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::Rng;
@@ -19,10 +23,11 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+use tch::Device;
 
 /// The loop's counters, saved in every checkpoint so `--resume` continues them.
-#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
-struct Counters {
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub(crate) struct Counters {
     frame: u64,
     step: u64,
     episodes: u64,
@@ -41,14 +46,28 @@ struct Slot {
     live: bool,
     in_flight: bool,
     obs: Vec<Observation>,
+    /// Policy-space actions of the step in flight (what the replay stores).
     actions: Vec<f32>,
     ep_return: Vec<f64>,
     ep_success: Vec<bool>,
 }
 
+impl Slot {
+    fn new(k: usize) -> Slot {
+        Slot {
+            live: false,
+            in_flight: false,
+            obs: vec![],
+            actions: vec![],
+            ep_return: vec![0.0; k],
+            ep_success: vec![false; k],
+        }
+    }
+}
+
 /// Per-episode and per-update figures between two train rows.
 #[derive(Default)]
-struct Window {
+pub(crate) struct Window {
     updates: u64,
     sums: std::collections::BTreeMap<&'static str, f64>,
     update_s: f64,
@@ -90,9 +109,17 @@ impl Window {
     }
 }
 
-fn resolve_config(a: &TrainArgs) -> Result<Config> {
+/// The preset a CPU-only pixel run gets when no --preset or --config is given, and its image side.
+pub(crate) const CPU_PRESET: &str = "dmc-cpu";
+pub(crate) const CPU_IMAGE_SIZE: u32 = 64;
+
+/// The run's config: --config or the preset (by default the task's paper preset, or the CPU
+/// preset for pixels without a GPU), then --set overrides, --algo and --frames.
+fn resolve_config(a: &TrainArgs, cpu_pixels: bool) -> Result<Config> {
     let preset = a.preset.clone().unwrap_or_else(|| {
-        if a.task.starts_with("metaworld/") {
+        if cpu_pixels && a.config.is_none() && !a.task.starts_with("metaworld/") {
+            CPU_PRESET.into()
+        } else if a.task.starts_with("metaworld/") {
             "metaworld".into()
         } else if a.task.contains("dog_") || a.task.contains("humanoid_") {
             "dmc-hard".into()
@@ -122,6 +149,9 @@ fn resolve_config(a: &TrainArgs) -> Result<Config> {
             table.insert(k.to_string(), value);
         }
         cfg = Config::from_toml(&toml::to_string(&table)?).map_err(|e| anyhow!("--set: {e}"))?;
+    }
+    if let Some(algo) = a.algo {
+        cfg.algo = algo.into();
     }
     if let Some(f) = a.frames {
         cfg.num_train_frames = f;
@@ -168,12 +198,206 @@ fn obs_ref(o: &Observation) -> ObsRef<'_> {
     }
 }
 
-pub fn run(a: &TrainArgs) -> Result<()> {
-    let stop = Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
-    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+/// Policy-space actions (in [-1, 1], what the replay stores) and the same actions mapped to the
+/// env's bounds (what the server is sent).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub(crate) struct Actions {
+    pub policy: Vec<f32>,
+    pub env: Vec<f32>,
+}
 
-    // ---- Run directory, config, counters ----
+/// The learner's half of Algorithm 1, apart from the servers so that each phase can be tested:
+/// the algorithm, the replay, the loop's counters and its RNG.
+pub(crate) struct Learner {
+    pub cfg: Config,
+    pub agent: Box<dyn Algorithm>,
+    pub replay: Replay,
+    pub c: Counters,
+    pub rng: AgentRng,
+    pub spec: ObsSpec,
+    pub action_dim: usize,
+    /// Sampleable transitions needed before the first update: the seed frames' worth of agent
+    /// steps (so a resume without its replay waits for new data), and at least one batch.
+    pub min_replay: usize,
+    pub device: Device,
+    /// Per-update metrics since the last train row.
+    pub window: Window,
+}
+
+impl Learner {
+    pub fn new(
+        cfg: &Config,
+        agent: Box<dyn Algorithm>,
+        c: Counters,
+        rng: AgentRng,
+        device: Device,
+    ) -> Result<Learner> {
+        let spec = agent.obs_spec();
+        let action_dim = agent.action_dim();
+        let replay = Replay::new(
+            cfg.replay_capacity,
+            spec,
+            cfg.frame_stack,
+            action_dim,
+            cfg.nstep,
+            cfg.gamma,
+            cfg.sampler(),
+        )?;
+        Ok(Learner {
+            cfg: cfg.clone(),
+            agent,
+            replay,
+            c,
+            rng,
+            spec,
+            action_dim,
+            min_replay: (cfg.seed_frames / cfg.action_repeat).max(cfg.batch_size as u64) as usize,
+            device,
+            window: Window::default(),
+        })
+    }
+
+    /// Phase "act": actions for `obs`, uniform in the box for the first `exploration_frames`
+    /// (from the loop's RNG), the algorithm's own after that.
+    pub fn act(&mut self, obs: &[&Observation], low: &[f64], high: &[f64]) -> Result<Actions> {
+        let n = obs.len() * self.action_dim;
+        let policy: Vec<f32> = if self.c.frame < self.cfg.exploration_frames {
+            (0..n)
+                .map(|_| self.rng.random_range(-1.0f32..=1.0))
+                .collect()
+        } else {
+            self.agent.set_step(self.c.step);
+            let x = obs_tensor(obs, self.spec)?.to_device(self.device);
+            Vec::<f32>::try_from(self.agent.act(&x, false).flatten(0, -1))?
+        };
+        let mut env = policy.clone();
+        to_env_actions(&mut env, low, high);
+        Ok(Actions { policy, env })
+    }
+
+    /// Phase "store": the transition of replay stream `stream` (taken with policy action
+    /// `action`) into the replay; counts frames and the updates it owes. Returns the
+    /// observation the env acts on next (the reset observation after an episode's last step)
+    /// and whether the episode ended.
+    pub fn store(
+        &mut self,
+        stream: usize,
+        action: &[f32],
+        t: Timestep,
+    ) -> Result<(Observation, bool)> {
+        let obs = t.observation.unwrap_or_default();
+        self.replay.push(
+            stream,
+            action,
+            t.reward,
+            t.discount,
+            obs_ref(&obs),
+            t.terminated,
+            t.truncated,
+        )?;
+        self.c.step += 1;
+        self.c.frame += self.cfg.action_repeat;
+        self.c.owed += 1.0 / self.cfg.update_every_steps as f64;
+        if t.step_type != StepType::Last as i32 {
+            return Ok((obs, false));
+        }
+        self.c.episodes += 1;
+        let next = t.reset_observation.unwrap_or_default();
+        self.replay.start_episode(stream, obs_ref(&next))?;
+        Ok((next, true))
+    }
+
+    /// Whether updates may run: past the seed frames, with enough sampleable transitions.
+    pub fn may_update(&self) -> bool {
+        self.c.frame >= self.cfg.seed_frames && self.replay.num_sampleable() >= self.min_replay
+    }
+
+    /// Phase "update": the updates owed (one per `update_every_steps` stored transitions),
+    /// checking `stop` before each so a signal is answered within one update. Before the gates
+    /// open nothing is owed beyond one update. Returns a reason to stop the run, if any.
+    pub fn update(&mut self, stop: &AtomicBool) -> Result<Option<String>> {
+        if !self.may_update() {
+            self.c.owed = self.c.owed.min(1.0);
+            return Ok(None);
+        }
+        while self.c.owed >= 1.0 {
+            if stop.load(Ordering::Relaxed) {
+                return Ok(None);
+            }
+            self.c.owed -= 1.0;
+            self.agent.set_step(self.c.step);
+            let batch = self.replay.sample(self.cfg.batch_size, &mut self.rng)?;
+            let m = self.agent.update(&batch);
+            self.c.updates += 1;
+            if m.critic_skipped || m.actor_skipped {
+                self.c.skipped_updates += 1;
+                if self.agent.should_stop() {
+                    return Ok(Some(format!(
+                        "{} updates in a row had a non-finite loss or gradient \
+                         (max_skipped_in_a_row = {}); check the learning rate and rewards",
+                        m.skipped_in_a_row, self.cfg.max_skipped_in_a_row
+                    )));
+                }
+            } else {
+                self.window.add(&m);
+            }
+        }
+        Ok(None)
+    }
+
+    /// Phase "checkpoint": the latest checkpoint (and the replay, with --save-replay: written
+    /// first, so a crash between the two leaves a replay at least as new as the checkpoint).
+    pub fn checkpoint(&self, info: &RunInfo, run_dir: &RunDir) -> Result<()> {
+        if info.save_replay {
+            self.replay.save(run_dir.replay())?;
+        }
+        self.save(info, &run_dir.latest())
+    }
+
+    /// Writes the algorithm with the loop's counters, RNG and run info to `path`.
+    pub fn save(&self, info: &RunInfo, path: &std::path::Path) -> Result<()> {
+        let extra = json!({ "counters": self.c, "loop_rng": rng_state(&self.rng), "run": info });
+        self.agent
+            .save(path, &extra)
+            .with_context(|| format!("writing checkpoint {}", path.display()))
+    }
+
+    /// The algorithm, counters and loop RNG of a checkpoint (the replay is separate).
+    pub fn load(
+        path: &std::path::Path,
+        device: Device,
+    ) -> Result<(Box<dyn Algorithm>, Counters, AgentRng)> {
+        let (agent, extra) = load_algorithm(path, device)
+            .with_context(|| format!("--resume: {}", path.display()))?;
+        let c: Counters =
+            serde_json::from_value(extra.get("counters").cloned().unwrap_or_default())?;
+        let rng = extra
+            .get("loop_rng")
+            .and_then(Value::as_str)
+            .and_then(rng_from_state)
+            .ok_or_else(|| anyhow!("{}: checkpoint has no loop RNG state", path.display()))?;
+        Ok((agent, c, rng))
+    }
+}
+
+/// Everything `run` sets up before the loop: run directory, servers, fleet, learner.
+struct Setup {
+    info: RunInfo,
+    out: PathBuf,
+    run_dir: RunDir,
+    local: Option<LocalServer>,
+    addrs: Vec<String>,
+    fleet: Fleet,
+    slots: Vec<Slot>,
+    events: Vec<Event>,
+    learner: Learner,
+    low: Vec<f64>,
+    high: Vec<f64>,
+    k: usize,
+}
+
+fn setup(a: &TrainArgs) -> Result<Setup> {
+    // ---- Run directory, config ----
     let (info, cfg, out, resume) = match &a.resume {
         Some(dir) => {
             let (info, mut cfg) = RunDir::load_info(dir)?;
@@ -183,12 +407,19 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             (info, cfg, dir.clone(), true)
         }
         None => {
-            let cfg = resolve_config(a)?;
+            let device = crate::device(a.device.device)?;
+            let cpu_pixels = matches!(device, Device::Cpu) && a.obs == ObsChoice::Pixels;
+            let cfg = resolve_config(a, cpu_pixels)?;
+            let image_size = a.image_size.unwrap_or(if cfg.name == CPU_PRESET {
+                CPU_IMAGE_SIZE
+            } else {
+                84
+            });
             let info = RunInfo {
                 task: a.task.clone(),
                 seed: a.seed,
                 obs: a.obs,
-                image_size: a.image_size,
+                image_size,
                 envs_per_server: a.envs_per_server,
                 servers: a.servers.servers.clone(),
                 save_replay: a.save_replay,
@@ -227,22 +458,13 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         observations: crate::eval::observation_kind(info.obs, false),
     };
     let copts = a.servers.client_options()?;
-    tracing::info!(task = %info.task, servers = ?addrs, envs_per_server = k, out = %out.display(), "starting");
+    tracing::info!(task = %info.task, algo = cfg.algo.key(), servers = ?addrs, envs_per_server = k, out = %out.display(), "starting");
     let mut fleet = Fleet::start(addrs.clone(), session, copts)?;
     let server_timeout = Duration::from_secs_f64(a.server_timeout);
 
     // The first server that answers gives the specs.
-    let mut slots: Vec<Slot> = (0..addrs.len())
-        .map(|_| Slot {
-            live: false,
-            in_flight: false,
-            obs: vec![],
-            actions: vec![],
-            ep_return: vec![0.0; k],
-            ep_success: vec![false; k],
-        })
-        .collect();
-    let mut pending_ready = Vec::new();
+    let slots: Vec<Slot> = (0..addrs.len()).map(|_| Slot::new(k)).collect();
+    let mut events = Vec::new();
     let first_session = loop {
         match fleet.next_event(server_timeout) {
             Some(Event::Ready {
@@ -251,7 +473,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                 first,
             }) => {
                 let s = (*session).clone();
-                pending_ready.push(Event::Ready {
+                events.push(Event::Ready {
                     server,
                     session,
                     first,
@@ -275,19 +497,10 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     let spec = obs_spec(&first_session, info.obs)?;
     let action_spec = first_session.action_spec.clone().unwrap_or_default();
     let action_dim = action_spec.shape.iter().product::<i64>() as usize;
-    let (low, high) = (action_spec.minimum.clone(), action_spec.maximum.clone());
 
-    // ---- Agent, replay, counters ----
-    let (mut agent, mut c, mut rng): (Agent, Counters, AgentRng) = if resume {
-        let (agent, extra) = Agent::load(run_dir.latest(), device)
-            .with_context(|| format!("--resume: {}", run_dir.latest().display()))?;
-        let c: Counters =
-            serde_json::from_value(extra.get("counters").cloned().unwrap_or_default())?;
-        let rng = extra
-            .get("loop_rng")
-            .and_then(Value::as_str)
-            .and_then(rng_from_state)
-            .ok_or_else(|| anyhow!("checkpoint has no loop RNG state"))?;
+    // ---- Algorithm, replay, counters ----
+    let learner = if resume {
+        let (agent, c, rng) = Learner::load(&run_dir.latest(), device)?;
         RunDir::truncate_after(&out, c.frame)?;
         run_dir = RunDir::open(&out)?;
         tracing::info!(
@@ -296,42 +509,80 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             updates = c.updates,
             "resumed"
         );
-        (agent, c, rng)
+        let mut l = Learner::new(&cfg, agent, c, rng, device)?;
+        if info.save_replay && run_dir.replay().exists() {
+            l.replay = Replay::load(run_dir.replay())
+                .with_context(|| format!("loading {}", run_dir.replay().display()))?;
+            tracing::info!(transitions = l.replay.len(), "replay restored");
+        }
+        l
     } else {
         run_dir.save_info(&info, &cfg)?;
-        let agent = Agent::new(&cfg, spec, action_dim, device, info.seed)?;
+        let agent = new_algorithm(&cfg, spec, action_dim, device, info.seed)?;
         let c = Counters {
             next_eval_frame: cfg.eval_every_frames,
             next_checkpoint_frame: cfg.checkpoint_every_frames,
             ..Counters::default()
         };
-        (agent, c, rng_from_seed(info.seed ^ 0x5eed_100b))
+        Learner::new(
+            &cfg,
+            agent,
+            c,
+            rng_from_seed(info.seed ^ 0x5eed_100b),
+            device,
+        )?
     };
-    let mut replay = Replay::new(
-        cfg.replay_capacity,
-        spec,
-        cfg.frame_stack,
-        action_dim,
-        cfg.nstep,
-        cfg.gamma,
-        cfg.sampler(),
-    )?;
-    if resume && info.save_replay && run_dir.replay().exists() {
-        replay = Replay::load(run_dir.replay())
-            .with_context(|| format!("loading {}", run_dir.replay().display()))?;
-        tracing::info!(transitions = replay.len(), "replay restored");
-    }
-    // After a resume without the replay, wait for seed frames of new data before updating.
-    let min_replay = (cfg.seed_frames / cfg.action_repeat).max(cfg.batch_size as u64) as usize;
-
-    if matches!(device, tch::Device::Cpu) && spec.pixels.is_some() {
+    if matches!(device, Device::Cpu) && spec.pixels.is_some() {
         let t = time_update(&cfg, spec, action_dim)?;
-        tracing::warn!(
-            "no GPU: pixel training runs on the CPU at {t:.2} s per update ({} updates for this budget). \
-             For a quick run use state-vector mode: --obs state",
-            cfg.num_train_frames / cfg.action_repeat / cfg.update_every_steps
-        );
+        let updates = cfg.num_train_frames / cfg.action_repeat / cfg.update_every_steps;
+        if cfg.name == CPU_PRESET {
+            tracing::info!(
+                "no GPU: training with the {CPU_PRESET} preset (image {}x{}, see `cp3er train --help`) at {t:.3} s per update, about {:.1} h of updates for {} frames",
+                info.image_size, info.image_size, t * updates as f64 / 3600.0, cfg.num_train_frames
+            );
+        } else {
+            tracing::warn!(
+                "no GPU: pixel training runs on the CPU at {t:.2} s per update ({updates} updates for this budget). \
+                 Without --preset, the CPU preset {CPU_PRESET} is used; for a quick run use --obs state"
+            );
+        }
     }
+    Ok(Setup {
+        info,
+        out,
+        run_dir,
+        local,
+        addrs,
+        fleet,
+        slots,
+        events,
+        learner,
+        low: action_spec.minimum.clone(),
+        high: action_spec.maximum.clone(),
+        k,
+    })
+}
+
+pub fn run(a: &TrainArgs) -> Result<()> {
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+    let Setup {
+        info,
+        out,
+        mut run_dir,
+        local,
+        addrs,
+        mut fleet,
+        mut slots,
+        mut events,
+        learner: mut l,
+        low,
+        high,
+        k,
+    } = setup(a)?;
+    let cfg = l.cfg.clone();
+    let server_timeout = Duration::from_secs_f64(a.server_timeout);
 
     // ---- Progress ----
     let tty = std::io::stderr().is_terminal();
@@ -344,24 +595,22 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         ProgressStyle::with_template("{bar:30} {pos}/{len} frames {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    bar.set_position(c.frame);
+    bar.set_position(l.c.frame);
     let started = Instant::now();
-    let wall0 = c.wall_time;
+    let wall0 = l.c.wall_time;
     let wall = |s: &Instant| wall0 + s.elapsed().as_secs_f64();
     let mut last_log = Instant::now();
-    let (mut last_train, mut last_eval): (Option<f64>, Option<f64>) = (None, c.best_eval);
-    let mut window = Window::default();
-    let mut frame_at_row = (c.frame, Instant::now());
+    let (mut last_train, mut last_eval): (Option<f64>, Option<f64>) = (None, l.c.best_eval);
+    let mut frame_at_row = (l.c.frame, Instant::now());
     let mut all_down_since: Option<Instant> = None;
-    let mut events: Vec<Event> = pending_ready;
     let mut stop_reason: Option<String> = None;
 
-    while c.frame < cfg.num_train_frames {
+    while l.c.frame < cfg.num_train_frames {
         if stop.load(Ordering::Relaxed) {
             stop_reason = Some("interrupted".into());
             break;
         }
-        // Drain events that arrived (reconnections, failures).
+        // Events that arrived meanwhile (reconnections, failures).
         while let Some(e) = fleet.next_event(Duration::ZERO) {
             events.push(e);
         }
@@ -369,18 +618,15 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             handle(
                 e,
                 &mut slots,
-                &mut replay,
-                &mut c,
-                &mut run_dir,
-                &cfg,
+                &mut l,
                 k,
                 &addrs,
                 wall(&started),
+                &mut run_dir,
                 &mut last_train,
-                &mut window,
             )?;
         }
-        // 1. Act for every idle live server, and send.
+        // 1. Act for every idle live server, and 2. step: send the actions.
         let idle: Vec<usize> = (0..slots.len())
             .filter(|&s| slots[s].live && !slots[s].in_flight)
             .collect();
@@ -405,71 +651,36 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         }
         all_down_since = None;
         if !idle.is_empty() {
-            let n = idle.len() * k;
-            let mut actions: Vec<f32> = if c.frame < cfg.exploration_frames {
-                (0..n * action_dim)
-                    .map(|_| rng.random_range(-1.0f32..=1.0))
-                    .collect()
-            } else {
-                let obs: Vec<&Observation> =
-                    idle.iter().flat_map(|&s| slots[s].obs.iter()).collect();
-                let x = obs_tensor(&obs, spec)?.to_device(device);
-                Vec::<f32>::try_from(agent.act(&x, false).flatten(0, -1))?
-            };
+            let obs: Vec<&Observation> = idle.iter().flat_map(|&s| slots[s].obs.iter()).collect();
+            let acts = l.act(&obs, &low, &high)?;
+            let per = k * l.action_dim;
             for (j, &s) in idle.iter().enumerate() {
-                let policy = actions[j * k * action_dim..(j + 1) * k * action_dim].to_vec();
-                let env = &mut actions[j * k * action_dim..(j + 1) * k * action_dim];
-                to_env_actions(env, &low, &high);
-                fleet.step(s, env.to_vec());
-                slots[s].actions = policy;
+                let part = j * per..(j + 1) * per;
+                fleet.step(s, acts.env[part.clone()].to_vec());
+                slots[s].actions = acts.policy[part].to_vec();
                 slots[s].in_flight = true;
             }
         }
-        // 2. The updates owed, while the steps are in flight.
+        // 3. Update: the updates owed, while the steps are in flight.
         let t_update = Instant::now();
-        if c.frame >= cfg.seed_frames && replay.num_sampleable() >= min_replay {
-            while c.owed >= 1.0 {
-                c.owed -= 1.0;
-                let batch = replay.sample(cfg.batch_size, &mut rng)?;
-                let m = agent.update(&batch);
-                c.updates += 1;
-                if m.critic_skipped || m.actor_skipped {
-                    c.skipped_updates += 1;
-                    if agent.should_stop() {
-                        stop_reason = Some(format!(
-                            "{} updates in a row had a non-finite loss or gradient \
-                             (max_skipped_in_a_row = {}); check the learning rate and rewards",
-                            m.skipped_in_a_row, cfg.max_skipped_in_a_row
-                        ));
-                        break;
-                    }
-                } else {
-                    window.add(&m);
-                }
-            }
-        } else {
-            c.owed = c.owed.min(1.0);
-        }
-        window.update_s += t_update.elapsed().as_secs_f64();
+        stop_reason = l.update(&stop)?;
+        l.window.update_s += t_update.elapsed().as_secs_f64();
         if stop_reason.is_some() {
             break;
         }
-        // 3. Wait for every in-flight reply.
+        // 4. Store: wait for every in-flight reply and put it into the replay.
         let t_wait = Instant::now();
         while slots.iter().any(|s| s.in_flight) {
             match fleet.next_event(server_timeout) {
                 Some(e) => handle(
                     e,
                     &mut slots,
-                    &mut replay,
-                    &mut c,
-                    &mut run_dir,
-                    &cfg,
+                    &mut l,
                     k,
                     &addrs,
                     wall(&started),
+                    &mut run_dir,
                     &mut last_train,
-                    &mut window,
                 )?,
                 None => {
                     for s in slots.iter_mut() {
@@ -478,90 +689,60 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                 }
             }
         }
-        window.env_wait_s += t_wait.elapsed().as_secs_f64();
-        bar.set_position(c.frame);
+        l.window.env_wait_s += t_wait.elapsed().as_secs_f64();
+        bar.set_position(l.c.frame);
 
         // A train row at every episode end (in `handle`), and every 30 s within long episodes.
-        if window.updates > 0 && frame_at_row.1.elapsed() > Duration::from_secs(30) {
-            log_window(
-                &mut run_dir,
-                &mut window,
-                &c,
-                wall(&started),
-                &mut frame_at_row,
-            )?;
+        if l.window.updates > 0 && frame_at_row.1.elapsed() > Duration::from_secs(30) {
+            log_window(&mut run_dir, &mut l, wall(&started), &mut frame_at_row)?;
         }
-        let fps = c.frame as f64 / wall(&started).max(1e-9);
+        let fps = l.c.frame as f64 / wall(&started).max(1e-9);
         bar.set_message(format!(
             "{fps:.0} fps | train return {} | eval return {}",
             last_train.map(|r| format!("{r:.1}")).unwrap_or("-".into()),
             last_eval.map(|r| format!("{r:.1}")).unwrap_or("-".into())
         ));
         if !tty && last_log.elapsed() > Duration::from_secs(30) {
-            tracing::info!(frame = c.frame, fps = format!("{fps:.0}"), train_return = ?last_train, eval_return = ?last_eval, "progress");
+            tracing::info!(frame = l.c.frame, fps = format!("{fps:.0}"), train_return = ?last_train, eval_return = ?last_eval, "progress");
             last_log = Instant::now();
         }
 
-        // Evaluation and checkpoints.
-        if cfg.eval_episodes > 0 && c.frame >= c.next_eval_frame {
-            c.next_eval_frame += cfg.eval_every_frames;
-            c.wall_time = wall(&started);
-            if let Some(r) = evaluate_and_record(
-                &fleet,
-                &slots,
-                &mut agent,
-                &info,
-                &cfg,
-                &mut c,
-                &rng,
-                &mut run_dir,
-            )? {
+        // 5. Evaluate and 6. checkpoint, on their schedules.
+        if cfg.eval_episodes > 0 && l.c.frame >= l.c.next_eval_frame {
+            l.c.next_eval_frame += cfg.eval_every_frames;
+            l.c.wall_time = wall(&started);
+            if let Some(r) = evaluate_and_record(&fleet, &slots, &mut l, &info, &mut run_dir)? {
                 last_eval = Some(r);
             }
         }
-        if c.frame >= c.next_checkpoint_frame {
-            c.next_checkpoint_frame += cfg.checkpoint_every_frames;
-            c.wall_time = wall(&started);
-            checkpoint(&agent, &c, &rng, &info, &run_dir, &replay)?;
+        if l.c.frame >= l.c.next_checkpoint_frame {
+            l.c.next_checkpoint_frame += cfg.checkpoint_every_frames;
+            l.c.wall_time = wall(&started);
+            l.checkpoint(&info, &run_dir)?;
         }
     }
     bar.finish_and_clear();
-    if c.frame > frame_at_row.0 {
-        log_window(
-            &mut run_dir,
-            &mut window,
-            &c,
-            wall(&started),
-            &mut frame_at_row,
-        )?;
+    if l.c.frame > frame_at_row.0 {
+        log_window(&mut run_dir, &mut l, wall(&started), &mut frame_at_row)?;
     }
     // Final evaluation at the end of the budget, and the final checkpoint either way.
-    c.wall_time = wall(&started);
+    l.c.wall_time = wall(&started);
     let evaluated_here =
-        c.next_eval_frame > c.frame && c.next_eval_frame - cfg.eval_every_frames == c.frame;
+        l.c.next_eval_frame > l.c.frame && l.c.next_eval_frame - cfg.eval_every_frames == l.c.frame;
     if stop_reason.is_none() && !evaluated_here && cfg.eval_episodes > 0 {
-        if let Some(r) = evaluate_and_record(
-            &fleet,
-            &slots,
-            &mut agent,
-            &info,
-            &cfg,
-            &mut c,
-            &rng,
-            &mut run_dir,
-        )? {
+        if let Some(r) = evaluate_and_record(&fleet, &slots, &mut l, &info, &mut run_dir)? {
             last_eval = Some(r);
         }
     }
-    checkpoint(&agent, &c, &rng, &info, &run_dir, &replay)?;
+    l.checkpoint(&info, &run_dir)?;
     fleet.close();
     drop(local);
     let summary = format!(
         "{} frames, {} updates ({} skipped), {:.0} s, last eval return {}, run dir {}",
-        c.frame,
-        c.updates,
-        c.skipped_updates,
-        c.wall_time,
+        l.c.frame,
+        l.c.updates,
+        l.c.skipped_updates,
+        l.c.wall_time,
         last_eval.map(|r| format!("{r:.1}")).unwrap_or("-".into()),
         out.display()
     );
@@ -581,44 +762,39 @@ pub fn run(a: &TrainArgs) -> Result<()> {
 /// A train row of the updates since the last row (within long episodes and at the end).
 fn log_window(
     run_dir: &mut RunDir,
-    window: &mut Window,
-    c: &Counters,
+    l: &mut Learner,
     wall: f64,
     since: &mut (u64, Instant),
 ) -> Result<()> {
-    let fps = (c.frame - since.0) as f64 / since.1.elapsed().as_secs_f64().max(1e-9);
-    let mut row = window.row();
+    let fps = (l.c.frame - since.0) as f64 / since.1.elapsed().as_secs_f64().max(1e-9);
+    let mut row = l.window.row();
     row.insert("kind".into(), json!("train"));
-    row.insert("frame".into(), json!(c.frame));
-    row.insert("step".into(), json!(c.step));
+    row.insert("frame".into(), json!(l.c.frame));
+    row.insert("step".into(), json!(l.c.step));
     row.insert("wall_time".into(), json!(wall));
     row.insert("fps".into(), json!(fps));
-    row.insert("skipped_updates".into(), json!(c.skipped_updates));
+    row.insert("skipped_updates".into(), json!(l.c.skipped_updates));
     run_dir.log(&Value::Object(row))?;
-    *window = Window::default();
-    *since = (c.frame, Instant::now());
+    l.window = Window::default();
+    *since = (l.c.frame, Instant::now());
     Ok(())
 }
 
-/// Applies one fleet event to the loop's state: stores transitions, closes episodes, marks
-/// servers up or down.
+/// Applies one fleet event to the loop's state: stores transitions (phase "store"), closes
+/// episodes with a train row, marks servers up or down.
 #[allow(clippy::too_many_arguments)]
 fn handle(
     e: Event,
     slots: &mut [Slot],
-    replay: &mut Replay,
-    c: &mut Counters,
-    run_dir: &mut RunDir,
-    cfg: &Config,
+    l: &mut Learner,
     k: usize,
     addrs: &[String],
     wall: f64,
+    run_dir: &mut RunDir,
     last_train: &mut Option<f64>,
-    window: &mut Window,
 ) -> Result<()> {
     match e {
         Event::Ready { server, first, .. } => {
-            let slot = &mut slots[server];
             if first.len() != k {
                 bail!(
                     "{}: session has {} envs, expected {k}",
@@ -626,17 +802,16 @@ fn handle(
                     first.len()
                 );
             }
+            let slot = &mut slots[server];
+            *slot = Slot::new(k);
             slot.obs = first
                 .into_iter()
                 .map(|t| t.observation.unwrap_or_default())
                 .collect();
             for (env, o) in slot.obs.iter().enumerate() {
-                replay.start_episode(server * k + env, obs_ref(o))?;
+                l.replay.start_episode(server * k + env, obs_ref(o))?;
             }
-            slot.ep_return = vec![0.0; k];
-            slot.ep_success = vec![false; k];
             slot.live = true;
-            slot.in_flight = false;
             tracing::info!(server = %addrs[server], "env server ready");
         }
         Event::Down { server, error, .. } => {
@@ -645,7 +820,7 @@ fn handle(
                 tracing::warn!(server = %addrs[server], "env server dropped out, its partial episodes are discarded: {error}");
             }
             for env in 0..k {
-                replay.abandon(server * k + env);
+                l.replay.abandon(server * k + env);
             }
             slot.live = false;
             slot.in_flight = false;
@@ -653,62 +828,38 @@ fn handle(
         Event::Stepped { server, timesteps } => {
             let slot = &mut slots[server];
             slot.in_flight = false;
-            let action_dim = slot.actions.len() / k.max(1);
+            let a = l.action_dim;
             for t in timesteps {
-                let Timestep {
-                    env_id,
-                    observation,
-                    reward,
-                    discount,
-                    terminated,
-                    truncated,
-                    info,
-                    reset_observation,
-                    step_type,
-                    ..
-                } = t;
-                let env = env_id as usize;
-                let obs = observation.unwrap_or_default();
-                let a = &slot.actions[env * action_dim..(env + 1) * action_dim];
-                replay.push(
-                    server * k + env,
-                    a,
-                    reward,
-                    discount,
-                    obs_ref(&obs),
-                    terminated,
-                    truncated,
-                )?;
-                slot.ep_return[env] += reward as f64;
-                if info.get("success").is_some_and(|s| *s > 0.5) {
+                let env = t.env_id as usize;
+                if env >= k {
+                    bail!(
+                        "{}: timestep for env {env} of a {k}-env session",
+                        addrs[server]
+                    );
+                }
+                slot.ep_return[env] += t.reward as f64;
+                if t.info.get("success").is_some_and(|s| *s > 0.5) {
                     slot.ep_success[env] = true;
                 }
-                c.step += 1;
-                c.frame += cfg.action_repeat;
-                c.owed += 1.0 / cfg.update_every_steps as f64;
-                if step_type == StepType::Last as i32 {
-                    c.episodes += 1;
-                    let ret = slot.ep_return[env];
+                let action = &slot.actions[env * a..(env + 1) * a];
+                let (next, ended) = l.store(server * k + env, action, t)?;
+                slot.obs[env] = next;
+                if ended {
+                    let ret = std::mem::take(&mut slot.ep_return[env]);
+                    let success = std::mem::take(&mut slot.ep_success[env]);
                     *last_train = Some(ret);
-                    let mut row = window.row();
+                    let mut row = l.window.row();
                     row.insert("kind".into(), json!("train"));
-                    row.insert("frame".into(), json!(c.frame));
-                    row.insert("step".into(), json!(c.step));
-                    row.insert("episode".into(), json!(c.episodes));
+                    row.insert("frame".into(), json!(l.c.frame));
+                    row.insert("step".into(), json!(l.c.step));
+                    row.insert("episode".into(), json!(l.c.episodes));
                     row.insert("wall_time".into(), json!(wall));
-                    row.insert("fps".into(), json!(c.frame as f64 / wall.max(1e-9)));
+                    row.insert("fps".into(), json!(l.c.frame as f64 / wall.max(1e-9)));
                     row.insert("episode_return".into(), json!(ret));
-                    row.insert("success".into(), json!(slot.ep_success[env]));
-                    row.insert("skipped_updates".into(), json!(c.skipped_updates));
+                    row.insert("success".into(), json!(success));
+                    row.insert("skipped_updates".into(), json!(l.c.skipped_updates));
                     run_dir.log(&Value::Object(row))?;
-                    *window = Window::default();
-                    let next = reset_observation.unwrap_or_default();
-                    replay.start_episode(server * k + env, obs_ref(&next))?;
-                    slot.obs[env] = next;
-                    slot.ep_return[env] = 0.0;
-                    slot.ep_success[env] = false;
-                } else {
-                    slot.obs[env] = obs;
+                    l.window = Window::default();
                 }
             }
         }
@@ -720,7 +871,7 @@ fn handle(
 fn run_eval(
     fleet: &Fleet,
     slots: &[Slot],
-    agent: &mut Agent,
+    agent: &mut dyn Algorithm,
     info: &RunInfo,
     cfg: &Config,
     frame: u64,
@@ -753,29 +904,25 @@ fn run_eval(
     Ok(Some(r))
 }
 
-/// Evaluates, logs the eval row, writes eval.gif, curves.png and (on a new best) the best
-/// checkpoint. Returns the mean return, or None when the evaluation could not run.
-#[allow(clippy::too_many_arguments)]
+/// Phase "evaluate": evaluates, logs the eval row, writes eval.gif, curves.png and (on a new
+/// best) the best checkpoint. Returns the mean return, or None when the evaluation could not run.
 fn evaluate_and_record(
     fleet: &Fleet,
     slots: &[Slot],
-    agent: &mut Agent,
+    l: &mut Learner,
     info: &RunInfo,
-    cfg: &Config,
-    c: &mut Counters,
-    rng: &AgentRng,
     run_dir: &mut RunDir,
 ) -> Result<Option<f64>> {
-    let Some(r) = run_eval(fleet, slots, agent, info, cfg, c.frame)? else {
+    let Some(r) = run_eval(fleet, slots, l.agent.as_mut(), info, &l.cfg, l.c.frame)? else {
         return Ok(None);
     };
-    run_dir.log(&r.row(c.frame, c.step, c.wall_time))?;
+    run_dir.log(&r.row(l.c.frame, l.c.step, l.c.wall_time))?;
     if !r.video.frames.is_empty() {
         r.video.save(&run_dir.path.join("eval.gif"), 30)?;
     }
-    if c.best_eval.is_none_or(|b| r.mean() > b) {
-        c.best_eval = Some(r.mean());
-        save(agent, c, rng, info, &run_dir.best())?;
+    if l.c.best_eval.is_none_or(|b| r.mean() > b) {
+        l.c.best_eval = Some(r.mean());
+        l.save(info, &run_dir.best())?;
     }
     let curve = crate::plot::eval_curve(&run_dir.path, false);
     if let Err(e) = curve.and_then(|cv| {
@@ -790,59 +937,253 @@ fn evaluate_and_record(
     Ok(Some(r.mean()))
 }
 
-/// The latest checkpoint (and the replay, with --save-replay: written first, so a crash between
-/// the two leaves a replay at least as new as the checkpoint).
-fn checkpoint(
-    agent: &Agent,
-    c: &Counters,
-    rng: &AgentRng,
-    info: &RunInfo,
-    run_dir: &RunDir,
-    replay: &Replay,
-) -> Result<()> {
-    if info.save_replay {
-        replay.save(run_dir.replay())?;
-    }
-    save(agent, c, rng, info, &run_dir.latest())
-}
-
-fn save(
-    agent: &Agent,
-    c: &Counters,
-    rng: &AgentRng,
-    info: &RunInfo,
-    path: &std::path::Path,
-) -> Result<()> {
-    let extra = json!({ "counters": c, "loop_rng": rng_state(rng), "run": info });
-    agent
-        .save(path, &extra)
-        .with_context(|| format!("writing checkpoint {}", path.display()))?;
-    Ok(())
-}
-
 /// Seconds per update of this config, measured on a throwaway agent and a zero batch.
 fn time_update(cfg: &Config, spec: ObsSpec, action_dim: usize) -> Result<f64> {
-    let mut probe = Agent::new(cfg, spec, action_dim, tch::Device::Cpu, 0)?;
+    let mut probe = new_algorithm(cfg, spec, action_dim, Device::Cpu, 0)?;
     let b = cfg.batch_size as i64;
     let obs = match spec.pixels {
         Some((ch, h, w)) => tch::Tensor::zeros(
             [b, ch as i64, h as i64, w as i64],
-            (tch::Kind::Uint8, tch::Device::Cpu),
+            (tch::Kind::Uint8, Device::Cpu),
         ),
         None => tch::Tensor::zeros(
             [b, spec.state_dim.unwrap_or(1) as i64],
-            (tch::Kind::Float, tch::Device::Cpu),
+            (tch::Kind::Float, Device::Cpu),
         ),
     };
     let batch = cp3er_agent::Batch {
         next_obs: obs.shallow_clone(),
         obs,
-        action: tch::Tensor::zeros([b, action_dim as i64], (tch::Kind::Float, tch::Device::Cpu)),
-        reward: tch::Tensor::zeros([b, 1], (tch::Kind::Float, tch::Device::Cpu)),
-        discount: tch::Tensor::ones([b, 1], (tch::Kind::Float, tch::Device::Cpu)),
+        action: tch::Tensor::zeros([b, action_dim as i64], (tch::Kind::Float, Device::Cpu)),
+        reward: tch::Tensor::zeros([b, 1], (tch::Kind::Float, Device::Cpu)),
+        discount: tch::Tensor::ones([b, 1], (tch::Kind::Float, Device::Cpu)),
     };
     probe.update(&batch); // the first update allocates; time the second
     let t = Instant::now();
     probe.update(&batch);
     Ok(t.elapsed().as_secs_f64())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cp3er_agent::Algo;
+
+    const LOW: [f64; 2] = [0.0, -5.0];
+    const HIGH: [f64; 2] = [10.0, -3.0];
+
+    fn cfg(algo: Algo) -> Config {
+        Config {
+            algo,
+            batch_size: 4,
+            seed_frames: 20,
+            exploration_frames: 40,
+            update_every_steps: 2,
+            action_repeat: 2,
+            nstep: 1,
+            replay_capacity: 1000,
+            ..Config::preset("tiny").unwrap()
+        }
+    }
+
+    fn state(x: f32) -> Observation {
+        Observation {
+            state: vec![x, 1.0 - x],
+            ..Default::default()
+        }
+    }
+
+    fn learner(cfg: &Config) -> Learner {
+        let agent = new_algorithm(cfg, ObsSpec::state(2), 2, Device::Cpu, 1).unwrap();
+        let mut l = Learner::new(
+            cfg,
+            agent,
+            Counters::default(),
+            rng_from_seed(3),
+            Device::Cpu,
+        )
+        .unwrap();
+        l.replay.start_episode(0, obs_ref(&state(0.0))).unwrap();
+        l
+    }
+
+    /// A fake env: the next state is the first action; episodes of 7 steps.
+    fn timestep(step: u64, action: &[f32]) -> Timestep {
+        let last = (step + 1).is_multiple_of(7);
+        Timestep {
+            step_type: if last { StepType::Last } else { StepType::Mid } as i32,
+            observation: Some(state(action[0])),
+            reward: action[0],
+            discount: 1.0,
+            truncated: last,
+            reset_observation: last.then(|| state(0.0)),
+            ..Default::default()
+        }
+    }
+
+    /// `n` iterations of the loop's phases for one env: act, update, store. Returns the
+    /// actions taken and the update count after each iteration.
+    fn run(l: &mut Learner, obs: &mut Observation, n: usize) -> Vec<(Actions, u64)> {
+        let stop = AtomicBool::new(false);
+        (0..n)
+            .map(|_| {
+                let acts = l.act(&[&*obs], &LOW, &HIGH).unwrap();
+                assert!(l.update(&stop).unwrap().is_none());
+                let t = timestep(l.c.step, &acts.env);
+                let (next, _) = l.store(0, &acts.policy, t).unwrap();
+                *obs = next;
+                (acts, l.c.updates)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn updates_wait_for_the_seed_frames_then_one_per_update_every_steps() {
+        for algo in [Algo::Cp3er, Algo::Drqv2] {
+            let cfg = cfg(algo);
+            let mut l = learner(&cfg);
+            let mut obs = state(0.0);
+            let trace = run(&mut l, &mut obs, 60);
+            // 20 seed frames = 10 agent steps (and min_replay = 10 transitions): the update of
+            // iteration i runs before its store, so iterations 0..10 update nothing, and the
+            // owed count is held at one meanwhile: iteration 10 runs exactly one update.
+            assert!(
+                trace[..10].iter().all(|(_, u)| *u == 0),
+                "{algo:?}: {trace:?}"
+            );
+            assert_eq!(trace[10].1, 1, "{algo:?}");
+            // Then one update per 2 stored transitions (one owed update carried over).
+            assert_eq!(trace[59].1 - trace[19].1, 20, "{algo:?}");
+            assert_eq!(l.agent.num_updates(), l.c.updates);
+            assert_eq!((l.c.step, l.c.frame), (60, 120));
+        }
+    }
+
+    #[test]
+    fn the_owed_update_loop_stops_at_the_stop_flag() {
+        let cfg = cfg(Algo::Cp3er);
+        let mut l = learner(&cfg);
+        let mut obs = state(0.0);
+        run(&mut l, &mut obs, 30);
+        l.c.owed = 50.0;
+        let before = l.c.updates;
+        assert!(l.update(&AtomicBool::new(true)).unwrap().is_none());
+        assert_eq!(
+            l.c.updates, before,
+            "updates ran after the stop flag was set"
+        );
+        assert_eq!(l.c.owed, 50.0);
+    }
+
+    #[test]
+    fn exploration_is_uniform_in_the_box_then_the_policy_acts() {
+        let cfg = Config {
+            exploration_frames: 4000,
+            ..cfg(Algo::Cp3er)
+        };
+        let mut l = learner(&cfg);
+        let obs = state(0.5);
+        let mut xs = Vec::new();
+        for _ in 0..1000 {
+            xs.extend(l.act(&[&obs], &LOW, &HIGH).unwrap().policy);
+        }
+        let n = xs.len() as f64;
+        let mean = xs.iter().map(|&x| x as f64).sum::<f64>() / n;
+        let var = xs.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / n;
+        assert!(xs.iter().all(|x| (-1.0..=1.0).contains(x)));
+        // U[-1, 1]: mean 0, variance 1/3 (standard errors 0.013 and 0.006 for 2000 draws).
+        assert!(
+            mean.abs() < 0.05 && (var - 1.0 / 3.0).abs() < 0.03,
+            "mean {mean} var {var}"
+        );
+        // Past the exploration frames the loop's RNG is not drawn from: the algorithm acts.
+        l.c.frame = cfg.exploration_frames;
+        let before = rng_state(&l.rng);
+        l.act(&[&obs], &LOW, &HIGH).unwrap();
+        assert_eq!(rng_state(&l.rng), before);
+    }
+
+    #[test]
+    fn the_replay_stores_policy_space_actions_and_the_env_gets_its_bounds() {
+        for frame in [0, 1000] {
+            let cfg = cfg(Algo::Cp3er);
+            let mut l = learner(&cfg);
+            l.c.frame = frame; // uniform exploration, then the policy's own actions
+            let mut obs = state(0.0);
+            let trace = run(&mut l, &mut obs, 40);
+            let mut policy = Vec::new();
+            for (acts, _) in &trace {
+                for (i, (p, e)) in acts.policy.iter().zip(&acts.env).enumerate() {
+                    let (lo, hi) = (LOW[i % 2] as f32, HIGH[i % 2] as f32);
+                    assert!((-1.0..=1.0).contains(p));
+                    assert!((lo..=hi).contains(e), "env action {e} outside [{lo}, {hi}]");
+                    let want = lo + (p + 1.0) * 0.5 * (hi - lo);
+                    assert!((e - want).abs() < 1e-5);
+                }
+                policy.push(acts.policy.clone());
+            }
+            let b = l.replay.sample(32, &mut rng_from_seed(1)).unwrap();
+            let stored = Vec::<f32>::try_from(b.action.flatten(0, -1)).unwrap();
+            for a in stored.chunks(2) {
+                assert!(
+                    policy.iter().any(|p| p == a),
+                    "replay action {a:?} was never a policy action"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_resumed_learner_continues_exactly_as_the_uninterrupted_one() {
+        for algo in [Algo::Cp3er, Algo::Drqv2] {
+            let cfg = Config {
+                stddev_schedule: "linear(1.0,0.1,100)".into(),
+                ..cfg(algo)
+            };
+            let dir = std::env::temp_dir().join(format!(
+                "cp3er-resume-{}-{}",
+                std::process::id(),
+                algo.key()
+            ));
+            std::fs::create_dir_all(&dir).unwrap();
+            let info = RunInfo {
+                task: "test".into(),
+                seed: 1,
+                obs: ObsChoice::State,
+                image_size: 84,
+                envs_per_server: 1,
+                servers: String::new(),
+                save_replay: true,
+                version: "test".into(),
+            };
+            // Checkpoint at an episode's end (35 = 5 x 7 steps): a resumed run restarts the
+            // episodes in progress, so the two runs see the same episodes from here on.
+            let mut l = learner(&cfg);
+            let mut obs = state(0.0);
+            run(&mut l, &mut obs, 35);
+            l.save(&info, &dir.join("ckpt.safetensors")).unwrap();
+            l.replay.save(dir.join("replay.bin")).unwrap();
+            let mut obs2 = obs.clone();
+            let a = run(&mut l, &mut obs, 25);
+
+            let (agent, c, rng) =
+                Learner::load(&dir.join("ckpt.safetensors"), Device::Cpu).unwrap();
+            let mut r = Learner::new(&cfg, agent, c, rng, Device::Cpu).unwrap();
+            r.replay = Replay::load(dir.join("replay.bin")).unwrap();
+            r.replay.start_episode(0, obs_ref(&obs2)).unwrap();
+            let b = run(&mut r, &mut obs2, 25);
+            assert_eq!(
+                a, b,
+                "{algo:?}: actions or update counts differ after the resume"
+            );
+            assert_eq!(l.c, r.c, "{algo:?}");
+            assert_eq!(rng_state(&l.rng), rng_state(&r.rng));
+            let (x, y) = (
+                l.replay.sample(8, &mut l.rng).unwrap(),
+                r.replay.sample(8, &mut r.rng).unwrap(),
+            );
+            assert!(x.obs.equal(&y.obs) && x.action.equal(&y.action));
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+    }
 }

@@ -144,8 +144,7 @@ impl Agent {
         }
         // Weight init draws from torch's process-wide generator: hold it while seeding and
         // initializing so that agents built on several threads still get their seed's weights.
-        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-        let _init = INIT.lock().unwrap_or_else(|e| e.into_inner());
+        let _init = crate::init_lock();
         tch::manual_seed(seed as i64);
         let a = action_dim as i64;
         let enc_vs = nn::VarStore::new(device);

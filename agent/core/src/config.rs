@@ -39,12 +39,60 @@ pub enum ConsistencyTarget {
     Ema,
 }
 
+/// Which learning algorithm `cp3er train` runs on the shared loop, encoder, replay and fleet.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Algo {
+    /// CP3ER: consistency policy, MoG critic, PPE-regularized L_c (the paper; the default).
+    #[default]
+    Cp3er,
+    /// DrQ-v2 (Yarats et al. 2021): deterministic actor with scheduled Gaussian exploration
+    /// noise, twin Q critic, the same encoder and augmentation: the paper's main baseline.
+    Drqv2,
+}
+
+impl Algo {
+    /// The name used on the command line and in checkpoints.
+    pub fn key(self) -> &'static str {
+        match self {
+            Algo::Cp3er => "cp3er",
+            Algo::Drqv2 => "drqv2",
+        }
+    }
+}
+
+/// DrQ-v2's exploration noise schedule: a constant, or `linear(init,final,duration)` over agent
+/// steps, as in its release (`utils.schedule`).
+pub fn parse_schedule(s: &str) -> Result<(f64, f64, f64), String> {
+    let s = s.trim();
+    if let Ok(c) = s.parse::<f64>() {
+        return Ok((c, c, 1.0));
+    }
+    let inner = s
+        .strip_prefix("linear(")
+        .and_then(|r| r.strip_suffix(')'))
+        .ok_or_else(|| format!("{s:?}: expected a number or linear(init,final,duration)"))?;
+    let v: Vec<f64> = inner
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| format!("{s:?}: {e}"))?;
+    match v[..] {
+        [a, b, d] if d > 0.0 => Ok((a, b, d)),
+        _ => Err(format!(
+            "{s:?}: expected linear(init,final,duration) with duration > 0"
+        )),
+    }
+}
+
 /// The whole configuration of an agent and its training loop. Defaults are `dmc-medium`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Config {
     /// Name of the preset this config started from (informational).
     pub name: String,
+    /// The algorithm: `cp3er` (default) or `drqv2` (the baseline, same harness).
+    pub algo: Algo,
 
     // ---- Optimization (paper table) ----
     /// Adam learning rate for encoder, critic and actor (1e-4; 8e-5 on DMC hard).
@@ -100,6 +148,13 @@ pub struct Config {
     /// Consistency target: `ema` (default, the paper's pi_theta-bar) or `online` (the release).
     pub consistency_target: ConsistencyTarget,
 
+    // ---- DrQ-v2 (algo = drqv2 only) ----
+    /// DrQ-v2's exploration std over agent steps: `linear(1.0,0.1,500000)` on DMC medium
+    /// (its release's value), `linear(1.0,0.1,100000)` on its easy tasks.
+    pub stddev_schedule: String,
+    /// DrQ-v2's clip of the target-policy and actor-update noise.
+    pub stddev_clip: f64,
+
     // ---- Replay and returns ----
     /// Replay capacity |B| in transitions.
     pub replay_capacity: usize,
@@ -148,6 +203,7 @@ impl Default for Config {
     fn default() -> Self {
         Config {
             name: "dmc-medium".into(),
+            algo: Algo::Cp3er,
             lr: 1e-4,
             adam_beta1: 0.9,
             adam_beta2: 0.999,
@@ -170,6 +226,8 @@ impl Default for Config {
             eta: 0.05,
             proxy: Proxy::Ppe,
             consistency_target: ConsistencyTarget::Ema,
+            stddev_schedule: "linear(1.0,0.1,500000)".into(),
+            stddev_clip: 0.3,
             replay_capacity: 1_000_000,
             nstep: 3,
             gamma: 0.99,
@@ -193,10 +251,11 @@ impl Default for Config {
 
 impl Config {
     /// Names accepted by [`Config::preset`].
-    pub const PRESETS: [&'static str; 4] = ["dmc-medium", "dmc-hard", "metaworld", "tiny"];
+    pub const PRESETS: [&'static str; 5] =
+        ["dmc-medium", "dmc-hard", "metaworld", "dmc-cpu", "tiny"];
 
-    /// A named preset: `dmc-medium`, `dmc-hard`, `metaworld` (the paper's table), or `tiny`
-    /// (small nets and buffer, for tests and smoke runs).
+    /// A named preset: `dmc-medium`, `dmc-hard`, `metaworld` (the paper's table), `dmc-cpu`
+    /// (dmc-medium at CPU sizes), or `tiny` (small nets and buffer, for tests and smoke runs).
     pub fn preset(name: &str) -> Result<Config, Error> {
         let base = Config::default();
         let c = match name {
@@ -211,6 +270,20 @@ impl Config {
             "metaworld" => Config {
                 name: name.into(),
                 num_train_frames: 2_000_000,
+                ..base
+            },
+            // The paper's DMC-medium method at sizes a 2-core CPU trains in hours (with 64x64
+            // images, the CLI's default for this preset): batch 128, hidden 256, 16 conv
+            // channels. Update times of the candidates are in docs/results.md.
+            "dmc-cpu" => Config {
+                name: name.into(),
+                batch_size: 128,
+                hidden_dim: 256,
+                encoder_channels: 16,
+                num_train_frames: 100_000,
+                eval_every_frames: 5000,
+                eval_episodes: 5,
+                checkpoint_every_frames: 10_000,
                 ..base
             },
             "tiny" => Config {
@@ -305,6 +378,12 @@ impl Config {
         }
         if self.shift_pad < 0 {
             return bad("shift_pad must be >= 0");
+        }
+        if let Err(e) = parse_schedule(&self.stddev_schedule) {
+            return Err(Error::Config(format!("stddev_schedule: {e}")));
+        }
+        if !(self.stddev_clip >= 0.0 && self.stddev_clip.is_finite()) {
+            return bad("stddev_clip must be a finite number >= 0");
         }
         Ok(())
     }

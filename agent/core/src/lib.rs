@@ -7,6 +7,7 @@
 //! - [`critic`]: the mixture-of-Gaussians critic, eq. 9.
 //! - [`replay`]: multi-stream n-step replay with PPE sampling, eq. 8.
 //! - [`agent`]: the update (Algorithms 2 and 3). [`dormant`]: section 3.3.
+//! - [`drqv2`]: the DrQ-v2 baseline on the same parts; [`algo`]: the interface both implement.
 //! - [`checkpoint`]: exact, atomic, checksummed checkpoints. [`adam`]: Adam with saveable state.
 //! - [`noise`]: the seeded ChaCha stream all of the agent's randomness comes from.
 //!
@@ -29,18 +30,22 @@
 //! ```
 pub mod adam;
 pub mod agent;
+pub mod algo;
 pub mod augment;
 pub mod checkpoint;
 pub mod config;
 pub mod consistency;
 pub mod critic;
 pub mod dormant;
+pub mod drqv2;
 pub mod encoder;
 pub mod noise;
 pub mod replay;
 
 pub use agent::{Agent, UpdateMetrics};
-pub use config::{ActorInput, Config, ConsistencyTarget, Proxy};
+pub use algo::{load_algorithm, new_algorithm, Algorithm};
+pub use config::{ActorInput, Algo, Config, ConsistencyTarget, Proxy};
+pub use drqv2::DrqV2;
 pub use replay::{Batch, ObsRef, Replay, Sampler};
 
 use std::path::{Path, PathBuf};
@@ -75,7 +80,7 @@ impl ObsSpec {
 /// Errors of the agent library.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("unknown preset {0:?} (known: dmc-medium, dmc-hard, metaworld, tiny)")]
+    #[error("unknown preset {0:?} (known: dmc-medium, dmc-hard, metaworld, dmc-cpu, tiny)")]
     UnknownPreset(String),
     #[error("invalid config: {0}")]
     Config(String),
@@ -101,6 +106,13 @@ impl Error {
             source,
         }
     }
+}
+
+/// Held while a network is seeded and initialized: weight init draws from torch's process-wide
+/// generator, so agents built on several threads at once would otherwise get each other's draws.
+pub(crate) fn init_lock() -> std::sync::MutexGuard<'static, ()> {
+    static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    INIT.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// Result with the library's [`Error`].

@@ -1,0 +1,568 @@
+//! DrQ-v2 (Yarats et al. 2021), the paper's main baseline, on the same encoder, augmentation,
+//! replay and loop as CP3ER: a deterministic actor with scheduled, clipped Gaussian noise, and a
+//! twin Q critic whose target is the minimum of the two target heads. As its release (`drqv2.py`):
+//! `update_critic` (encoder and critic), then `update_actor` (encoder output detached), then the
+//! soft update of the target critic.
+use std::collections::BTreeMap;
+use std::path::Path;
+use tch::{nn, Device, Kind, Tensor};
+
+use crate::adam::Adam;
+use crate::agent::{soft_update, UpdateMetrics};
+use crate::augment::random_shift;
+use crate::checkpoint::{read_file, write_file};
+use crate::config::{parse_schedule, Config};
+use crate::consistency::ortho_linear;
+use crate::encoder::Encoder;
+use crate::noise::{self, AgentRng};
+use crate::replay::Batch;
+use crate::{Error, ObsSpec, Result};
+
+/// Checkpoint format tag of a DrQ-v2 agent.
+pub const FORMAT: &str = "cp3er-drqv2-checkpoint-v1";
+
+/// Clamp bound of DrQ-v2's TruncatedNormal: actions stay in [-1 + 1e-6, 1 - 1e-6].
+const ACTION_EPS: f64 = 1e-6;
+
+/// DrQ-v2's trunk Linear(repr -> feature) + LayerNorm + Tanh, shared by its actor and critic.
+#[derive(Debug)]
+struct Trunk(nn::Linear, nn::LayerNorm);
+
+impl Trunk {
+    fn new(p: &nn::Path, repr: i64, f: i64) -> Trunk {
+        Trunk(
+            ortho_linear(p / "trunk", repr, f),
+            nn::layer_norm(p / "trunk_ln", vec![f], Default::default()),
+        )
+    }
+    fn forward(&self, h: &Tensor) -> Tensor {
+        h.apply(&self.0).apply(&self.1).tanh()
+    }
+}
+
+/// Linear -> ReLU -> Linear -> ReLU -> Linear.
+#[derive(Debug)]
+struct Mlp(nn::Linear, nn::Linear, nn::Linear);
+
+impl Mlp {
+    fn new(p: &nn::Path, i: i64, h: i64, o: i64) -> Mlp {
+        Mlp(
+            ortho_linear(p / "l1", i, h),
+            ortho_linear(p / "l2", h, h),
+            ortho_linear(p / "l3", h, o),
+        )
+    }
+    fn forward(&self, x: &Tensor) -> Tensor {
+        x.apply(&self.0).relu().apply(&self.1).relu().apply(&self.2)
+    }
+}
+
+/// The deterministic actor mu(h) = tanh(MLP(trunk(h))).
+#[derive(Debug)]
+pub struct Actor {
+    trunk: Trunk,
+    policy: Mlp,
+}
+
+impl Actor {
+    fn new(p: &nn::Path, cfg: &Config, repr: i64, a: i64) -> Actor {
+        let (f, h) = (cfg.feature_dim as i64, cfg.hidden_dim as i64);
+        Actor {
+            trunk: Trunk::new(p, repr, f),
+            policy: Mlp::new(&(p / "policy"), f, h, a),
+        }
+    }
+    /// The mean action mu(h) in (-1, 1).
+    pub fn mean(&self, h: &Tensor) -> Tensor {
+        self.policy.forward(&self.trunk.forward(h)).tanh()
+    }
+}
+
+/// The twin critic Q1, Q2 on [trunk(h), a].
+#[derive(Debug)]
+pub struct TwinCritic {
+    trunk: Trunk,
+    q1: Mlp,
+    q2: Mlp,
+}
+
+impl TwinCritic {
+    fn new(p: &nn::Path, cfg: &Config, repr: i64, a: i64) -> TwinCritic {
+        let (f, h) = (cfg.feature_dim as i64, cfg.hidden_dim as i64);
+        TwinCritic {
+            trunk: Trunk::new(p, repr, f),
+            q1: Mlp::new(&(p / "q1"), f + a, h, 1),
+            q2: Mlp::new(&(p / "q2"), f + a, h, 1),
+        }
+    }
+    /// (Q1, Q2), each [B, 1].
+    pub fn forward(&self, h: &Tensor, a: &Tensor) -> (Tensor, Tensor) {
+        let x = Tensor::cat(&[self.trunk.forward(h), a.shallow_clone()], 1);
+        (self.q1.forward(&x), self.q2.forward(&x))
+    }
+}
+
+/// A sample of DrQ-v2's TruncatedNormal(mu, std): mu + std * z with the noise clipped to
+/// [-clip, clip] (`clip` None: unclipped), then clamped into the action box with a
+/// straight-through gradient (the gradient of the sample is the gradient of mu).
+pub fn truncated_sample(mu: &Tensor, std: f64, z: &Tensor, clip: Option<f64>) -> Tensor {
+    let mut eps = z * std;
+    if let Some(c) = clip {
+        eps = eps.clamp(-c, c);
+    }
+    let x = mu + eps;
+    let clamped = x.clamp(-1.0 + ACTION_EPS, 1.0 - ACTION_EPS).detach();
+    &x - x.detach() + clamped
+}
+
+/// All the randomness of one DrQ-v2 update (CPU, f32 unless noted).
+#[derive(Debug)]
+pub struct DrqNoise {
+    /// Random shifts (dy, dx) of obs and next_obs, i64 [B, 2] (pixel mode only).
+    pub shift_obs: Option<Tensor>,
+    pub shift_next: Option<Tensor>,
+    /// Standard normals of the target policy's action noise, [B, A].
+    pub next_z: Tensor,
+    /// Standard normals of the actor update's action noise, [B, A].
+    pub actor_z: Tensor,
+}
+
+/// The DrQ-v2 agent: encoder, actor, twin critic and its target, three Adams, step and RNG.
+pub struct DrqV2 {
+    pub(crate) cfg: Config,
+    spec: ObsSpec,
+    action_dim: usize,
+    device: Device,
+    kind: Kind,
+    enc_vs: nn::VarStore,
+    encoder: Option<Encoder>,
+    actor_vs: nn::VarStore,
+    actor: Actor,
+    critic_vs: nn::VarStore,
+    critic: TwinCritic,
+    critic_target_vs: nn::VarStore,
+    critic_target: TwinCritic,
+    enc_opt: Adam,
+    actor_opt: Adam,
+    critic_opt: Adam,
+    schedule: (f64, f64, f64),
+    rng: AgentRng,
+    /// The loop's agent step, which the exploration schedule reads.
+    step: u64,
+    updates: u64,
+    skipped_in_a_row: u64,
+}
+
+fn finite(t: &Tensor, grads: &[Tensor]) -> bool {
+    let bad = grads
+        .iter()
+        .filter(|g| g.defined())
+        .any(|g| !bool::try_from(g.isfinite().all()).unwrap_or(false));
+    !bad && bool::try_from(t.isfinite().all()).unwrap_or(false)
+}
+
+impl DrqV2 {
+    /// A fresh agent for `spec` and `action_dim` actions in [-1, 1]; `seed` seeds the weight init
+    /// and the agent's RNG.
+    pub fn new(
+        cfg: &Config,
+        spec: ObsSpec,
+        action_dim: usize,
+        device: Device,
+        seed: u64,
+    ) -> Result<DrqV2> {
+        cfg.validate()?;
+        if action_dim == 0 {
+            return Err(Error::ObsSpec("action_dim must be > 0".into()));
+        }
+        let schedule = parse_schedule(&cfg.stddev_schedule).map_err(Error::Config)?;
+        let _init = crate::init_lock();
+        tch::manual_seed(seed as i64);
+        let a = action_dim as i64;
+        let enc_vs = nn::VarStore::new(device);
+        let (encoder, repr) = match (spec.pixels, spec.state_dim) {
+            (Some((c, h, w)), _) => {
+                if h < 15 || w < 15 {
+                    return Err(Error::ObsSpec(format!(
+                        "images of {h}x{w} are too small for the encoder (>= 15x15)"
+                    )));
+                }
+                let e = Encoder::new(
+                    &enc_vs.root(),
+                    c as i64,
+                    h as i64,
+                    w as i64,
+                    cfg.encoder_channels as i64,
+                );
+                let r = e.repr_dim;
+                (Some(e), r)
+            }
+            (None, Some(d)) if d > 0 => (None, d as i64),
+            _ => return Err(Error::ObsSpec("need pixels or a state_dim > 0".into())),
+        };
+        let actor_vs = nn::VarStore::new(device);
+        let actor = Actor::new(&actor_vs.root(), cfg, repr, a);
+        let critic_vs = nn::VarStore::new(device);
+        let critic = TwinCritic::new(&critic_vs.root(), cfg, repr, a);
+        let mut critic_target_vs = nn::VarStore::new(device);
+        let critic_target = TwinCritic::new(&critic_target_vs.root(), cfg, repr, a);
+        critic_target_vs.copy(&critic_vs)?;
+        critic_target_vs.freeze();
+        let adam =
+            |vs: &nn::VarStore| Adam::new(vs, cfg.lr, cfg.adam_beta1, cfg.adam_beta2, cfg.adam_eps);
+        Ok(DrqV2 {
+            cfg: cfg.clone(),
+            spec,
+            action_dim,
+            device,
+            kind: Kind::Float,
+            enc_opt: adam(&enc_vs),
+            actor_opt: adam(&actor_vs),
+            critic_opt: adam(&critic_vs),
+            enc_vs,
+            encoder,
+            actor_vs,
+            actor,
+            critic_vs,
+            critic,
+            critic_target_vs,
+            critic_target,
+            schedule,
+            rng: noise::rng_from_seed(seed ^ 0xd1c0_2e71_5a3b_9f01),
+            step: 0,
+            updates: 0,
+            skipped_in_a_row: 0,
+        })
+    }
+
+    /// The config.
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+    /// The observation spec.
+    pub fn obs_spec(&self) -> ObsSpec {
+        self.spec
+    }
+    /// The action dimension.
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+    /// Updates done so far.
+    pub fn num_updates(&self) -> u64 {
+        self.updates
+    }
+    /// Sets the agent step the exploration schedule reads (the loop's counter).
+    pub fn set_step(&mut self, step: u64) {
+        self.step = step;
+    }
+    /// True when `max_skipped_in_a_row` non-finite updates in a row happened.
+    pub fn should_stop(&self) -> bool {
+        self.cfg.max_skipped_in_a_row > 0 && self.skipped_in_a_row >= self.cfg.max_skipped_in_a_row
+    }
+
+    /// The exploration std at the current step: `linear(init, final, duration)`.
+    pub fn stddev(&self) -> f64 {
+        let (a, b, d) = self.schedule;
+        let mix = (self.step as f64 / d).clamp(0.0, 1.0);
+        (1.0 - mix) * a + mix * b
+    }
+
+    /// Switches every network and optimizer state to `kind` (Double for reference checks).
+    pub fn set_kind(&mut self, kind: Kind) {
+        for vs in [
+            &mut self.enc_vs,
+            &mut self.actor_vs,
+            &mut self.critic_vs,
+            &mut self.critic_target_vs,
+        ] {
+            vs.set_kind(kind);
+        }
+        for opt in [&mut self.enc_opt, &mut self.actor_opt, &mut self.critic_opt] {
+            for t in opt.m.iter_mut().chain(opt.v.iter_mut()) {
+                *t = t.to_kind(kind);
+            }
+        }
+        self.kind = kind;
+    }
+
+    /// Named variables, prefixed `encoder.`, `actor.`, `critic.`, `critic_target.`, sorted.
+    pub fn named_weights(&self) -> Vec<(String, Tensor)> {
+        let mut out = Vec::new();
+        for (prefix, vs) in [
+            ("encoder", &self.enc_vs),
+            ("actor", &self.actor_vs),
+            ("critic", &self.critic_vs),
+            ("critic_target", &self.critic_target_vs),
+        ] {
+            let mut v: Vec<_> = vs.variables().into_iter().collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            out.extend(v.into_iter().map(|(n, t)| (format!("{prefix}.{n}"), t)));
+        }
+        out
+    }
+
+    fn dev(&self, t: &Tensor) -> Tensor {
+        t.to_device(self.device).to_kind(self.kind)
+    }
+
+    /// Encoder output of (optionally shifted) pixels, or the state itself.
+    fn features(&self, obs: &Tensor, shift: Option<&Tensor>) -> Tensor {
+        let x = self.dev(obs);
+        match &self.encoder {
+            Some(e) => e.forward(&match shift {
+                Some(s) => random_shift(&x, s),
+                None => x,
+            }),
+            None => x,
+        }
+    }
+
+    /// Actions for a batch of observations: mu in evaluation, mu + std(step) z clamped to the
+    /// box in training (DrQ-v2's `act`). f32 [B, action_dim] on the CPU.
+    pub fn act(&mut self, obs: &Tensor, eval: bool) -> Tensor {
+        let b = obs.size()[0];
+        let z = noise::normals(&mut self.rng, b as usize * self.action_dim);
+        let z = noise::to_tensor(&z, &[b, self.action_dim as i64], self.kind, self.device);
+        let std = self.stddev();
+        tch::no_grad(|| {
+            let mu = self.actor.mean(&self.features(obs, None));
+            let a = if eval {
+                mu
+            } else {
+                truncated_sample(&mu, std, &z, None)
+            };
+            a.to_kind(Kind::Float).to_device(Device::Cpu)
+        })
+    }
+
+    /// Draws the randomness of one update for a batch of `b`.
+    pub fn draw_noise(&mut self, b: usize) -> DrqNoise {
+        let (bi, a) = (b as i64, self.action_dim);
+        let pad = self.cfg.shift_pad;
+        let rng = &mut self.rng;
+        let mut shift = || Tensor::from_slice(&noise::ints(rng, 2 * b, -pad, pad)).view([bi, 2]);
+        let (shift_obs, shift_next) = if self.encoder.is_some() {
+            (Some(shift()), Some(shift()))
+        } else {
+            (None, None)
+        };
+        let next_z = Tensor::from_slice(&noise::normals(&mut self.rng, b * a)).view([bi, a as i64]);
+        let actor_z =
+            Tensor::from_slice(&noise::normals(&mut self.rng, b * a)).view([bi, a as i64]);
+        DrqNoise {
+            shift_obs,
+            shift_next,
+            next_z,
+            actor_z,
+        }
+    }
+
+    /// One update on `batch` with noise from the agent's RNG.
+    pub fn update(&mut self, batch: &Batch) -> UpdateMetrics {
+        let noise = self.draw_noise(batch.action.size()[0] as usize);
+        self.update_with_noise(batch, &noise)
+    }
+
+    /// update_critic: y = r + discount min(Q'_1, Q'_2)(h', a'), a' the clipped-noise target
+    /// action; loss = MSE(Q1, y) + MSE(Q2, y); encoder and critic step on it. Returns the
+    /// (undetached) h, the metrics and the gradients (encoder's, then critic's).
+    fn update_critic(
+        &mut self,
+        batch: &Batch,
+        n: &DrqNoise,
+    ) -> (Tensor, [f64; 2], bool, Vec<Tensor>) {
+        let std = self.stddev();
+        let clip = Some(self.cfg.stddev_clip);
+        let h = self.features(&batch.obs, n.shift_obs.as_ref());
+        let target = tch::no_grad(|| {
+            let next_h = self.features(&batch.next_obs, n.shift_next.as_ref());
+            let mu = self.actor.mean(&next_h);
+            let next_a = truncated_sample(&mu, std, &self.dev(&n.next_z), clip);
+            let (t1, t2) = self.critic_target.forward(&next_h, &next_a);
+            self.dev(&batch.reward) + self.dev(&batch.discount) * t1.minimum(&t2)
+        });
+        let (q1, q2) = self.critic.forward(&h, &self.dev(&batch.action));
+        let loss =
+            q1.mse_loss(&target, tch::Reduction::Mean) + q2.mse_loss(&target, tch::Reduction::Mean);
+        let mut params = self.enc_opt.tensors();
+        let n_enc = params.len();
+        params.extend(self.critic_opt.tensors());
+        let grads = Tensor::run_backward(&[&loss], &params, false, false);
+        let ok = finite(&loss, &grads);
+        if ok {
+            self.enc_opt.step(&grads[..n_enc]);
+            self.critic_opt.step(&grads[n_enc..]);
+        }
+        let mean_q = q1.detach().mean(self.kind).double_value(&[]);
+        (h, [loss.double_value(&[]), mean_q], !ok, grads)
+    }
+
+    /// update_actor: loss = -mean min(Q1, Q2)(h, a), a = mu(h) + clipped noise, h detached.
+    /// Returns [loss, Q], whether the step was skipped, and the actor's gradients.
+    fn update_actor(&mut self, h: &Tensor, n: &DrqNoise) -> ([f64; 2], bool, Vec<Tensor>) {
+        let h = h.detach();
+        let mu = self.actor.mean(&h);
+        let z = self.dev(&n.actor_z);
+        let a = truncated_sample(&mu, self.stddev(), &z, Some(self.cfg.stddev_clip));
+        let (q1, q2) = self.critic.forward(&h, &a);
+        let q = q1.minimum(&q2).mean(self.kind);
+        let loss = -&q;
+        let grads = Tensor::run_backward(&[&loss], &self.actor_opt.tensors(), false, false);
+        let ok = finite(&loss, &grads);
+        if ok {
+            self.actor_opt.step(&grads);
+        }
+        ([loss.double_value(&[]), q.double_value(&[])], !ok, grads)
+    }
+
+    /// One update with given noise: critic, actor, soft update of the target critic.
+    pub fn update_with_noise(&mut self, batch: &Batch, noise: &DrqNoise) -> UpdateMetrics {
+        self.update_with_grads(batch, noise).0
+    }
+
+    /// [`DrqV2::update_with_noise`], also returning the gradients it stepped on, named like
+    /// [`DrqV2::named_weights`] (encoder and critic from the critic loss, actor from the actor
+    /// loss), for reference checks.
+    pub fn update_with_grads(
+        &mut self,
+        batch: &Batch,
+        noise: &DrqNoise,
+    ) -> (UpdateMetrics, Vec<(String, Tensor)>) {
+        let (h, [critic_loss, mean_q], critic_skipped, cg) = self.update_critic(batch, noise);
+        let ([actor_loss, actor_q], actor_skipped, ag) = self.update_actor(&h, noise);
+        soft_update(&self.critic_target_vs, &self.critic_vs, self.cfg.tau);
+        self.updates += 1;
+        if critic_skipped || actor_skipped {
+            self.skipped_in_a_row += 1;
+            tracing::warn!(
+                update = self.updates,
+                "non-finite loss or gradient: step skipped"
+            );
+        } else {
+            self.skipped_in_a_row = 0;
+        }
+        let mut names = Vec::new();
+        for (prefix, opt) in [
+            ("encoder", &self.enc_opt),
+            ("critic", &self.critic_opt),
+            ("actor", &self.actor_opt),
+        ] {
+            names.extend(opt.params.iter().map(|(n, _)| format!("{prefix}.{n}")));
+        }
+        let grads = names.into_iter().zip(cg.into_iter().chain(ag)).collect();
+        let m = UpdateMetrics {
+            update: self.updates,
+            critic_loss,
+            mean_q,
+            actor_q,
+            consistency_loss: f64::NAN,
+            actor_loss,
+            dormant_ratio: None,
+            critic_skipped,
+            actor_skipped,
+            skipped_in_a_row: self.skipped_in_a_row,
+        };
+        (m, grads)
+    }
+
+    /// The exploration std and clip the update uses now, for reference checks.
+    pub fn noise_settings(&self) -> (f64, f64) {
+        (self.stddev(), self.cfg.stddev_clip)
+    }
+
+    fn opts(&self) -> [(&'static str, &Adam); 3] {
+        [
+            ("encoder", &self.enc_opt),
+            ("actor", &self.actor_opt),
+            ("critic", &self.critic_opt),
+        ]
+    }
+
+    /// Saves weights, Adam states, counters, RNG and config (and the caller's `extra`) to `path`.
+    pub fn save(&self, path: impl AsRef<Path>, extra: &serde_json::Value) -> Result<()> {
+        let path = path.as_ref();
+        let mut tensors = self.named_weights();
+        let mut meta = BTreeMap::new();
+        for (name, opt) in self.opts() {
+            for (i, (p, _)) in opt.params.iter().enumerate() {
+                tensors.push((format!("adam.{name}.m.{p}"), opt.m[i].shallow_clone()));
+                tensors.push((format!("adam.{name}.v.{p}"), opt.v[i].shallow_clone()));
+            }
+            meta.insert(format!("adam.{name}.step"), opt.step.to_string());
+        }
+        let spec = serde_json::to_string(&self.spec)
+            .map_err(|e| Error::Config(format!("obs spec: {e}")))?;
+        meta.insert("format".into(), FORMAT.into());
+        meta.insert("config".into(), self.cfg.to_toml());
+        meta.insert("obs_spec".into(), spec);
+        meta.insert("action_dim".into(), self.action_dim.to_string());
+        meta.insert("updates".into(), self.updates.to_string());
+        meta.insert("skipped_in_a_row".into(), self.skipped_in_a_row.to_string());
+        meta.insert("rng".into(), noise::rng_state(&self.rng));
+        meta.insert("extra".into(), extra.to_string());
+        write_file(path, &tensors, meta)
+    }
+
+    /// Loads a checkpoint written by [`DrqV2::save`]; returns the agent and its `extra`.
+    pub fn load(path: impl AsRef<Path>, device: Device) -> Result<(DrqV2, serde_json::Value)> {
+        let path = path.as_ref();
+        let err = |msg: String| Error::Checkpoint {
+            path: path.to_path_buf(),
+            msg,
+        };
+        let (tensors, meta) = read_file(path)?;
+        let get = |k: &str| {
+            meta.get(k)
+                .ok_or_else(|| err(format!("metadata {k} missing")))
+        };
+        let num = |k: &str| -> Result<u64> {
+            get(k)?
+                .parse()
+                .map_err(|_| err(format!("metadata {k} is not a number")))
+        };
+        if get("format")? != FORMAT {
+            return Err(err(format!(
+                "format {:?}, expected {FORMAT}",
+                get("format")?
+            )));
+        }
+        let cfg = Config::from_toml(get("config")?)?;
+        let spec: ObsSpec =
+            serde_json::from_str(get("obs_spec")?).map_err(|e| err(e.to_string()))?;
+        let mut agent = DrqV2::new(&cfg, spec, num("action_dim")? as usize, device, 0)?;
+        let fetch = |name: &str, dst: &Tensor| -> Result<()> {
+            let src = tensors
+                .get(name)
+                .ok_or_else(|| err(format!("tensor {name} missing")))?;
+            if src.size() != dst.size() {
+                return Err(err(format!(
+                    "tensor {name}: shape {:?}, expected {:?}",
+                    src.size(),
+                    dst.size()
+                )));
+            }
+            tch::no_grad(|| dst.shallow_clone().copy_(src));
+            Ok(())
+        };
+        for (name, t) in agent.named_weights() {
+            fetch(&name, &t)?;
+        }
+        let mut steps = Vec::new();
+        for (name, opt) in agent.opts() {
+            for (i, (p, _)) in opt.params.iter().enumerate() {
+                fetch(&format!("adam.{name}.m.{p}"), &opt.m[i])?;
+                fetch(&format!("adam.{name}.v.{p}"), &opt.v[i])?;
+            }
+            steps.push(num(&format!("adam.{name}.step"))?);
+        }
+        agent.enc_opt.step = steps[0];
+        agent.actor_opt.step = steps[1];
+        agent.critic_opt.step = steps[2];
+        agent.updates = num("updates")?;
+        agent.skipped_in_a_row = num("skipped_in_a_row")?;
+        agent.rng =
+            noise::rng_from_state(get("rng")?).ok_or_else(|| err("bad rng state".into()))?;
+        let extra = serde_json::from_str(get("extra")?).map_err(|e| err(e.to_string()))?;
+        Ok((agent, extra))
+    }
+}
