@@ -7,8 +7,9 @@ use cp3er_proto::{
     CloseSessionRequest, ObservationKind, OpenSessionRequest, OpenSessionResponse, ResetRequest,
     StepRequest, Timestep,
 };
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, oneshot, Notify};
 use tonic::transport::{Channel, Endpoint};
 use tonic::Code;
 
@@ -217,7 +218,126 @@ impl Connection {
     }
 }
 
-/// What a server's task reports to the learner.
+impl Connection {
+    /// Resets every env of `session`, env i with `seeds[i]` (a seeded reset restarts the env's
+    /// seed stream, so later episodes follow from it).
+    pub async fn reset_seeded(
+        &mut self,
+        session: &str,
+        seeds: Vec<u64>,
+    ) -> Result<Vec<Timestep>, tonic::Status> {
+        let msg = ResetRequest {
+            session_id: session.to_string(),
+            env_ids: vec![],
+            seeds,
+        };
+        let req = self.request(msg, self.opts.call_timeout);
+        Ok(self.client.reset(req).await?.into_inner().timesteps)
+    }
+}
+
+/// splitmix64's output function of `z + golden gamma`: a bijection of u64 whose outputs for
+/// nearby inputs share no structure.
+pub fn splitmix64(z: u64) -> u64 {
+    let mut z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// A seed from a sequence of numbers (order matters): each part is mixed into the state with
+/// splitmix64, so seeds of (s, ...) and (s + 1, ...) are unrelated.
+pub fn hash_seed(parts: &[u64]) -> u64 {
+    parts
+        .iter()
+        .fold(0x6370_3365_725f_7365, |h, &p| splitmix64(h ^ splitmix64(p)))
+}
+
+/// The seed of the session a server's `generation`-th (re)connection opens. `epoch` tells runs
+/// of one seed apart: a resumed run passes the frame it resumes from, so it draws new episodes.
+pub fn session_seed(run_seed: u64, server: u64, generation: u64, epoch: u64) -> u64 {
+    hash_seed(&[run_seed, server, generation, epoch])
+}
+
+/// The seed of env `env` of a session seeded `session_seed` (sent with the session's first Reset,
+/// replacing the server's `seed + env`).
+pub fn env_seed(session_seed: u64, env: u64) -> u64 {
+    hash_seed(&[session_seed, env])
+}
+
+/// Looks up a `host:port` name: the `ip:port` addresses it names now (e.g. the ready pods of a
+/// Kubernetes headless service). Called again on every reconnection and every
+/// `FleetOptions::refresh`; tests inject their own.
+pub type Resolver = Arc<dyn Fn(&str) -> std::io::Result<Vec<String>> + Send + Sync>;
+
+/// The system's resolver (getaddrinfo), addresses sorted and deduplicated.
+pub fn system_resolver() -> Resolver {
+    Arc::new(|hostport: &str| {
+        use std::net::ToSocketAddrs;
+        let mut v: Vec<String> = hostport.to_socket_addrs()?.map(|a| a.to_string()).collect();
+        v.sort();
+        v.dedup();
+        Ok(v)
+    })
+}
+
+/// One entry of `--servers`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum ServerEntry {
+    /// An IP address and port: one server, for the whole run.
+    Addr(String),
+    /// A host name and port: one server per address it resolves to, followed as that changes.
+    Name(String),
+}
+
+/// Parses `--servers` (comma-separated `host:port`, optionally `dns:///host:port`).
+pub fn parse_servers(list: &str) -> Result<Vec<ServerEntry>> {
+    let mut out = Vec::new();
+    for entry in list.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+        let hostport = entry.strip_prefix("dns:///").unwrap_or(entry);
+        let Some((host, port)) = hostport.rsplit_once(':') else {
+            bail!("--servers: {entry:?} is not host:port (e.g. 127.0.0.1:50051 or envs.default.svc:50051)");
+        };
+        port.parse::<u16>()
+            .with_context(|| format!("--servers: port of {entry:?} must be a number 1..65535"))?;
+        if host.is_empty() {
+            bail!("--servers: {entry:?} has no host (e.g. 127.0.0.1:50051)");
+        }
+        if host.parse::<std::net::IpAddr>().is_ok() || host.starts_with('[') {
+            out.push(ServerEntry::Addr(hostport.to_string()));
+        } else {
+            out.push(ServerEntry::Name(hostport.to_string()));
+        }
+    }
+    if out.is_empty() {
+        bail!("--servers: give at least one host:port");
+    }
+    Ok(out)
+}
+
+/// How the fleet follows its servers.
+#[derive(Clone, Debug)]
+pub struct FleetOptions {
+    /// How often `--servers` names are resolved again. A server's failure also triggers a
+    /// resolution (at most one per second), so a restarted pod's new address is found at once.
+    pub refresh: Duration,
+    /// Mixed into every session seed (see `session_seed`): the caller passes the frame count it
+    /// starts from, so a resumed run does not replay the first run's episodes.
+    pub epoch: u64,
+}
+
+impl Default for FleetOptions {
+    fn default() -> Self {
+        FleetOptions {
+            refresh: Duration::from_secs(30),
+            epoch: 0,
+        }
+    }
+}
+
+/// What a server's task reports to the learner. The events of one server arrive in order:
+/// `Added` (only for servers found after start), then any number of `Ready`, `Stepped` and
+/// `Down`, then at most one `Removed`, after which nothing more comes from it.
 #[derive(Debug)]
 pub enum Event {
     /// The session is open and reset: the first timestep of each of its envs.
@@ -237,6 +357,14 @@ pub enum Event {
         error: String,
         fatal: bool,
     },
+    /// A `--servers` name now resolves to a new address: a new server with index `server`,
+    /// which is always the number of servers so far (`Fleet::addrs().len()` before it; indices
+    /// are never reused). A `Ready` follows once its session is open.
+    Added { server: usize, addr: String },
+    /// The address of `server` left its name's resolution (the pod is gone or was replaced): its
+    /// in-flight step, if any, is dropped, its session closed (best effort), and it sends
+    /// nothing more. `Fleet::step` on it does nothing.
+    Removed { server: usize, addr: String },
 }
 
 enum Command {
@@ -244,53 +372,185 @@ enum Command {
     Close,
 }
 
+/// What the fleet's tasks share with the learner's thread.
+#[derive(Default)]
+struct Shared {
+    /// `host:port` of each server, index = server id; only grows.
+    addrs: Mutex<Vec<String>>,
+    commands: Mutex<Vec<mpsc::UnboundedSender<Command>>>,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Starts server tasks (the initial ones and those the supervisor adds).
+#[derive(Clone)]
+struct Spawner {
+    session: SessionOptions,
+    client: ClientOptions,
+    epoch: u64,
+    events: mpsc::UnboundedSender<Event>,
+    shared: Arc<Shared>,
+    resolve_now: Arc<Notify>,
+    /// Held by every server task: `Fleet::close` waits until all are dropped.
+    alive: mpsc::Sender<()>,
+}
+
+impl Spawner {
+    /// Registers a server, announces it (`Added`, when `announce`) and starts its task; returns
+    /// its index and the sender that removes it.
+    fn spawn(
+        &self,
+        rt: &tokio::runtime::Handle,
+        addr: String,
+        announce: bool,
+    ) -> (usize, oneshot::Sender<()>) {
+        let (ctx, crx) = mpsc::unbounded_channel();
+        let (stop_tx, stop_rx) = oneshot::channel();
+        let server = {
+            let mut addrs = lock(&self.shared.addrs);
+            let mut commands = lock(&self.shared.commands);
+            addrs.push(addr.clone());
+            commands.push(ctx);
+            addrs.len() - 1
+        };
+        if announce {
+            let _ = self.events.send(Event::Added {
+                server,
+                addr: addr.clone(),
+            });
+        }
+        let task = ServerTask {
+            server,
+            addr,
+            opts: self.session.clone(),
+            copts: self.client.clone(),
+            epoch: self.epoch,
+            events: self.events.clone(),
+            resolve_now: self.resolve_now.clone(),
+            _alive: self.alive.clone(),
+        };
+        rt.spawn(task.run(crx, stop_rx));
+        (server, stop_tx)
+    }
+}
+
+/// A server the supervisor follows: which entry of `--servers` it came from, and (while it is
+/// part of the fleet) the sender that removes it.
+struct Member {
+    entry: usize,
+    addr: String,
+    stop: Option<oneshot::Sender<()>>,
+}
+
 /// All env servers of a run.
 pub struct Fleet {
     rt: tokio::runtime::Runtime,
-    commands: Vec<mpsc::UnboundedSender<Command>>,
     events: mpsc::UnboundedReceiver<Event>,
-    /// `host:port` of each server, index = server id.
-    pub addrs: Vec<String>,
+    shared: Arc<Shared>,
     client_opts: ClientOptions,
+    supervisor: tokio::task::JoinHandle<()>,
+    /// Closed once every server task has ended.
+    alive: mpsc::Receiver<()>,
 }
 
 impl Fleet {
-    /// Starts one task per address; each connects, opens a session and reports `Event::Ready`.
+    /// Resolves `servers` (the `--servers` list) with the system's resolver and starts one task
+    /// per address; each connects, opens a session and reports `Event::Ready`. Servers
+    /// `0..fleet.len()` exist from the start; later ones are announced by `Event::Added`.
     pub fn start(
-        addrs: Vec<String>,
+        servers: &str,
         session: SessionOptions,
         client: ClientOptions,
+        opts: FleetOptions,
     ) -> Result<Self> {
+        Self::start_with_resolver(servers, session, client, opts, system_resolver())
+    }
+
+    /// `start` with the given resolver (tests inject one whose answers change).
+    pub fn start_with_resolver(
+        servers: &str,
+        session: SessionOptions,
+        client: ClientOptions,
+        opts: FleetOptions,
+        resolver: Resolver,
+    ) -> Result<Self> {
+        let entries = parse_servers(servers)?;
+        // The first resolution: a name that does not resolve yet is tried again later, as long
+        // as some entry gives a server now.
+        let mut initial: Vec<(usize, String)> = Vec::new();
+        let mut errors = Vec::new();
+        for (i, e) in entries.iter().enumerate() {
+            match e {
+                ServerEntry::Addr(a) => initial.push((i, a.clone())),
+                ServerEntry::Name(hp) => match resolver(hp) {
+                    Ok(v) if !v.is_empty() => initial.extend(v.into_iter().map(|a| (i, a))),
+                    Ok(_) => errors.push(format!("{hp:?} resolves to no address")),
+                    Err(e) => errors.push(format!("cannot resolve {hp:?}: {e}")),
+                },
+            }
+        }
+        if initial.is_empty() {
+            bail!("--servers: {}", errors.join("; "));
+        }
+        for e in &errors {
+            tracing::warn!("--servers: {e}; trying again every {:?}", opts.refresh);
+        }
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
             .enable_all()
             .build()?;
         let (tx, events) = mpsc::unbounded_channel();
-        let mut commands = Vec::new();
-        for (server, addr) in addrs.iter().enumerate() {
-            let (ctx, crx) = mpsc::unbounded_channel();
-            commands.push(ctx);
-            rt.spawn(serve(
-                server,
-                addr.clone(),
-                session.clone(),
-                client.clone(),
-                crx,
-                tx.clone(),
-            ));
-        }
+        let shared = Arc::new(Shared::default());
+        let (alive_tx, alive) = mpsc::channel(1);
+        let spawner = Spawner {
+            alive: alive_tx,
+            session,
+            client: client.clone(),
+            epoch: opts.epoch,
+            events: tx,
+            shared: shared.clone(),
+            resolve_now: Arc::new(Notify::new()),
+        };
+        let members: Vec<Member> = initial
+            .into_iter()
+            .map(|(entry, addr)| {
+                let (_, stop) = spawner.spawn(rt.handle(), addr.clone(), false);
+                Member {
+                    entry,
+                    addr,
+                    stop: Some(stop),
+                }
+            })
+            .collect();
+        let supervisor = rt.spawn(supervise(entries, resolver, members, spawner, opts.refresh));
         Ok(Fleet {
             rt,
-            commands,
             events,
-            addrs,
+            shared,
             client_opts: client,
+            supervisor,
+            alive,
         })
     }
 
+    /// `host:port` of every server so far, index = server id.
+    pub fn addrs(&self) -> Vec<String> {
+        lock(&self.shared.addrs).clone()
+    }
+
+    /// `host:port` of one server.
+    pub fn addr(&self, server: usize) -> Option<String> {
+        lock(&self.shared.addrs).get(server).cloned()
+    }
+
     /// Sends one agent step to every env of `server` (actions row-major [K, action_dim]).
+    /// Does nothing for a removed server.
     pub fn step(&self, server: usize, actions: Vec<f32>) {
-        let _ = self.commands[server].send(Command::Step(actions));
+        if let Some(c) = lock(&self.shared.commands).get(server) {
+            let _ = c.send(Command::Step(actions));
+        }
     }
 
     /// The next event, or None after `timeout`.
@@ -311,97 +571,287 @@ impl Fleet {
 
     /// Opens a new connection to `server` (for evaluation).
     pub fn connect(&self, server: usize) -> Result<Connection> {
-        let addr = self.addrs[server].clone();
+        let addr = self
+            .addr(server)
+            .ok_or_else(|| anyhow!("no env server {server}"))?;
         self.rt
             .block_on(Connection::connect(&addr, &self.client_opts))
             .map_err(|e| anyhow!(e.message))
     }
 
-    /// Closes every session (best effort, bounded by a few seconds).
-    pub fn close(self) {
-        for c in &self.commands {
+    /// Closes every session and waits for the servers to answer (best effort, bounded by a
+    /// few seconds), so no session is left to the servers' idle timeout.
+    pub fn close(mut self) {
+        for c in lock(&self.shared.commands).iter() {
             let _ = c.send(Command::Close);
         }
-        self.rt.shutdown_timeout(Duration::from_secs(3));
+        // No more servers are added; a task still connecting or backing off stops at once.
+        self.supervisor.abort();
+        let alive = &mut self.alive;
+        self.rt.block_on(async {
+            let all_ended = async { while alive.recv().await.is_some() {} };
+            let _ = tokio::time::timeout(Duration::from_secs(5), all_ended).await;
+        });
+        self.rt.shutdown_timeout(Duration::from_secs(1));
     }
 }
 
-/// One server's task: connect, open, reset, then step on command; on failure report Down and
-/// reconnect with exponential backoff (a step is never retried: it may have run).
-async fn serve(
+/// Resolves the names of `--servers` again every `refresh` and whenever a server fails, adding a
+/// server for each new address and removing those whose address is gone. A failed or empty
+/// resolution keeps the servers it has (a DNS hiccup must not empty the fleet).
+async fn supervise(
+    entries: Vec<ServerEntry>,
+    resolver: Resolver,
+    mut members: Vec<Member>,
+    spawner: Spawner,
+    refresh: Duration,
+) {
+    let min_gap = refresh.min(Duration::from_secs(1));
+    let mut last = tokio::time::Instant::now();
+    let rt = tokio::runtime::Handle::current();
+    loop {
+        tokio::select! {
+            _ = tokio::time::sleep(refresh) => {}
+            _ = spawner.resolve_now.notified() => {}
+        }
+        tokio::time::sleep_until(last + min_gap).await;
+        last = tokio::time::Instant::now();
+        if spawner.events.is_closed() {
+            return;
+        }
+        for (i, entry) in entries.iter().enumerate() {
+            let ServerEntry::Name(hostport) = entry else {
+                continue;
+            };
+            let (r, hp) = (resolver.clone(), hostport.clone());
+            let lookup = tokio::task::spawn_blocking(move || r(&hp));
+            let found = match tokio::time::timeout(Duration::from_secs(10), lookup).await {
+                Ok(Ok(Ok(v))) if !v.is_empty() => v,
+                Ok(Ok(Ok(_))) => {
+                    tracing::warn!("{hostport}: resolves to no address now; keeping its servers");
+                    continue;
+                }
+                Ok(Ok(Err(e))) => {
+                    tracing::warn!("{hostport}: cannot resolve ({e}); keeping its servers");
+                    continue;
+                }
+                Ok(Err(e)) => {
+                    tracing::warn!("{hostport}: resolver failed ({e}); keeping its servers");
+                    continue;
+                }
+                Err(_) => {
+                    tracing::warn!("{hostport}: no answer within 10 s; keeping its servers");
+                    continue;
+                }
+            };
+            for m in members.iter_mut().filter(|m| m.entry == i) {
+                if m.stop.is_some() && !found.contains(&m.addr) {
+                    tracing::info!("{hostport}: {} is gone; removing it", m.addr);
+                    if let Some(stop) = m.stop.take() {
+                        let _ = stop.send(());
+                    }
+                }
+            }
+            for addr in found {
+                let present = members
+                    .iter()
+                    .any(|m| m.entry == i && m.stop.is_some() && m.addr == addr);
+                if !present {
+                    tracing::info!("{hostport}: new address {addr}; adding it");
+                    let (_, stop) = spawner.spawn(&rt, addr.clone(), true);
+                    members.push(Member {
+                        entry: i,
+                        addr,
+                        stop: Some(stop),
+                    });
+                }
+            }
+        }
+    }
+}
+
+/// One server's task: connect, close the sessions of earlier connections it could not close,
+/// open, reset, then step on command; on failure report Down, ask for the names to be resolved
+/// again and reconnect with exponential backoff (a step is never retried: it may have run).
+struct ServerTask {
     server: usize,
     addr: String,
     opts: SessionOptions,
     copts: ClientOptions,
-    mut commands: mpsc::UnboundedReceiver<Command>,
+    epoch: u64,
     events: mpsc::UnboundedSender<Event>,
-) {
-    let mut backoff = Duration::from_millis(250);
-    let mut down_reported = false;
-    for generation in 0u64.. {
-        // Each (re)opened session gets its own seed, so a reconnect does not replay episodes.
-        let seed = opts
-            .seed
-            .wrapping_add(server as u64 * 10_007)
-            .wrapping_add(generation * 1_000_003);
-        let opened = async {
-            let mut conn = Connection::connect(&addr, &copts).await?;
-            let session = conn
-                .open(&opts, seed)
-                .await
-                .map_err(|s| CallError::status(&addr, "OpenSession", s))?;
-            let first = conn
-                .reset(&session.session_id)
-                .await
-                .map_err(|s| CallError::status(&addr, "Reset", s))?;
-            Ok::<_, CallError>((conn, session, first))
-        }
-        .await;
-        let (mut conn, session, first) = match opened {
-            Ok(v) => v,
-            Err(e) => {
-                if !down_reported || e.fatal {
-                    let _ = events.send(Event::Down {
-                        server,
-                        error: e.message,
-                        fatal: e.fatal,
-                    });
-                    down_reported = true;
-                }
-                if e.fatal {
-                    return;
-                }
-                // Keep draining commands while down so none piles up.
-                while commands.try_recv().is_ok() {}
-                tokio::time::sleep(backoff).await;
-                backoff = (backoff * 2).min(copts.max_backoff);
-                continue;
-            }
+    resolve_now: Arc<Notify>,
+    _alive: mpsc::Sender<()>,
+}
+
+type Opened = (Connection, OpenSessionResponse, Vec<Timestep>);
+
+impl ServerTask {
+    fn removed(&self) {
+        let _ = self.events.send(Event::Removed {
+            server: self.server,
+            addr: self.addr.clone(),
+        });
+    }
+
+    /// Connects, closes `orphans` (sessions of earlier connections) and opens a new session.
+    /// Returns the orphans still to close.
+    async fn open(
+        &self,
+        seed: u64,
+        mut orphans: Vec<String>,
+    ) -> (Result<Opened, CallError>, Vec<String>) {
+        let addr = &self.addr;
+        let mut conn = match Connection::connect(addr, &self.copts).await {
+            Ok(c) => c,
+            Err(e) => return (Err(e), orphans),
         };
-        backoff = Duration::from_millis(250);
-        let sid = session.session_id.clone();
-        while commands.try_recv().is_ok() {}
-        if events
-            .send(Event::Ready {
-                server,
-                session: Box::new(session),
-                first,
-            })
-            .is_err()
-        {
-            return;
+        // The server is reachable again: free what the lost connection left there, before
+        // opening (a server at --max-sessions would refuse the new session otherwise).
+        let mut kept = Vec::new();
+        for sid in orphans.drain(..) {
+            match conn.close(&sid).await {
+                Ok(()) => {
+                    tracing::info!(server = %addr, "closed the session of the lost connection")
+                }
+                Err(s) if s.code() == Code::NotFound => {}
+                Err(s) if matches!(s.code(), Code::Unavailable | Code::DeadlineExceeded) => {
+                    kept.push(sid)
+                }
+                Err(s) => tracing::warn!(server = %addr, "could not close old session {sid}: {s}"),
+            }
         }
-        loop {
-            match commands.recv().await {
-                Some(Command::Step(actions)) => match conn.step(&sid, vec![], actions).await {
-                    Ok(timesteps) => {
-                        if events.send(Event::Stepped { server, timesteps }).is_err() {
+        let session = match conn.open(&self.opts, seed).await {
+            Ok(s) => s,
+            Err(s) => return (Err(CallError::status(addr, "OpenSession", s)), kept),
+        };
+        let seeds = (0..session.num_envs.max(1) as u64)
+            .map(|env| env_seed(seed, env))
+            .collect();
+        match conn.reset_seeded(&session.session_id, seeds).await {
+            Ok(first) => (Ok((conn, session, first)), kept),
+            Err(s) => {
+                kept.push(session.session_id.clone());
+                (Err(CallError::status(addr, "Reset", s)), kept)
+            }
+        }
+    }
+
+    async fn run(
+        self,
+        mut commands: mpsc::UnboundedReceiver<Command>,
+        mut stop: oneshot::Receiver<()>,
+    ) {
+        let server = self.server;
+        let mut backoff = Duration::from_millis(250);
+        let mut down_reported = false;
+        let mut orphans: Vec<String> = Vec::new();
+        for generation in 0u64.. {
+            // Each (re)opened session gets its own seed, so a reconnect does not replay episodes.
+            let seed = session_seed(self.opts.seed, server as u64, generation, self.epoch);
+            let opened = tokio::select! {
+                r = self.open(seed, std::mem::take(&mut orphans)) => Some(r),
+                _ = &mut stop => None,
+            };
+            let Some((opened, left)) = opened else {
+                self.removed();
+                return;
+            };
+            orphans = left;
+            let (mut conn, session, first) = match opened {
+                Ok(v) => v,
+                Err(e) => {
+                    if !down_reported || e.fatal {
+                        let _ = self.events.send(Event::Down {
+                            server,
+                            error: e.message,
+                            fatal: e.fatal,
+                        });
+                        down_reported = true;
+                    }
+                    if e.fatal {
+                        return;
+                    }
+                    self.resolve_now.notify_one();
+                    // Keep draining commands while down so none piles up.
+                    while let Ok(c) = commands.try_recv() {
+                        if matches!(c, Command::Close) {
                             return;
                         }
                     }
-                    Err(s) => {
-                        let e = CallError::status(&addr, "Step", s);
-                        let _ = events.send(Event::Down {
+                    tokio::select! {
+                        _ = tokio::time::sleep(backoff) => {}
+                        _ = &mut stop => {
+                            self.removed();
+                            return;
+                        }
+                    }
+                    backoff = (backoff * 2).min(self.copts.max_backoff);
+                    continue;
+                }
+            };
+            backoff = Duration::from_millis(250);
+            let sid = session.session_id.clone();
+            while let Ok(c) = commands.try_recv() {
+                if matches!(c, Command::Close) {
+                    let _ = conn.close(&sid).await;
+                    return;
+                }
+            }
+            if self
+                .events
+                .send(Event::Ready {
+                    server,
+                    session: Box::new(session),
+                    first,
+                })
+                .is_err()
+            {
+                let _ = conn.close(&sid).await;
+                return;
+            }
+            loop {
+                let command = tokio::select! {
+                    c = commands.recv() => Some(c),
+                    _ = &mut stop => None,
+                };
+                let actions = match command {
+                    None => {
+                        let _ =
+                            tokio::time::timeout(Duration::from_secs(2), conn.close(&sid)).await;
+                        self.removed();
+                        return;
+                    }
+                    Some(Some(Command::Step(actions))) => actions,
+                    Some(Some(Command::Close) | None) => {
+                        let _ = conn.close(&sid).await;
+                        return;
+                    }
+                };
+                let reply = tokio::select! {
+                    r = conn.step(&sid, vec![], actions) => Some(r),
+                    _ = &mut stop => None,
+                };
+                match reply {
+                    None => {
+                        let _ =
+                            tokio::time::timeout(Duration::from_secs(2), conn.close(&sid)).await;
+                        self.removed();
+                        return;
+                    }
+                    Some(Ok(timesteps)) => {
+                        if self
+                            .events
+                            .send(Event::Stepped { server, timesteps })
+                            .is_err()
+                        {
+                            let _ = conn.close(&sid).await;
+                            return;
+                        }
+                    }
+                    Some(Err(s)) => {
+                        let e = CallError::status(&self.addr, "Step", s);
+                        let _ = self.events.send(Event::Down {
                             server,
                             error: e.message,
                             fatal: e.fatal,
@@ -409,14 +859,16 @@ async fn serve(
                         // Reported: the reconnection attempts stay quiet until it is back.
                         down_reported = true;
                         if e.fatal {
+                            let _ = tokio::time::timeout(Duration::from_secs(2), conn.close(&sid))
+                                .await;
                             return;
                         }
+                        // The session may still live on the server (a lost reply, a deadline):
+                        // the next connection closes it.
+                        orphans.push(sid);
+                        self.resolve_now.notify_one();
                         break;
                     }
-                },
-                Some(Command::Close) | None => {
-                    let _ = conn.close(&sid).await;
-                    return;
                 }
             }
         }
@@ -426,33 +878,20 @@ async fn serve(
 /// Expands `--servers`: each entry is `host:port`; a host name that resolves to several
 /// addresses (a Kubernetes headless service) becomes one server per address.
 pub fn resolve_servers(list: &str) -> Result<Vec<String>> {
-    use std::net::ToSocketAddrs;
+    let resolver = system_resolver();
     let mut out = Vec::new();
-    for entry in list.split(',').map(str::trim).filter(|s| !s.is_empty()) {
-        let hostport = entry.strip_prefix("dns:///").unwrap_or(entry);
-        let Some((host, port)) = hostport.rsplit_once(':') else {
-            bail!("--servers: {entry:?} is not host:port (e.g. 127.0.0.1:50051 or envs.default.svc:50051)");
-        };
-        port.parse::<u16>()
-            .with_context(|| format!("--servers: port of {entry:?} must be a number 1..65535"))?;
-        if host.parse::<std::net::IpAddr>().is_ok() || host.starts_with('[') {
-            out.push(hostport.to_string());
-            continue;
+    for entry in parse_servers(list)? {
+        match entry {
+            ServerEntry::Addr(a) => out.push(a),
+            ServerEntry::Name(hp) => {
+                let v =
+                    resolver(&hp).with_context(|| format!("--servers: cannot resolve {hp:?}"))?;
+                if v.is_empty() {
+                    bail!("--servers: {hp:?} resolves to no address");
+                }
+                out.extend(v);
+            }
         }
-        let mut resolved: Vec<String> = hostport
-            .to_socket_addrs()
-            .with_context(|| format!("--servers: cannot resolve {host:?}"))?
-            .map(|a| a.to_string())
-            .collect();
-        resolved.sort();
-        resolved.dedup();
-        if resolved.is_empty() {
-            bail!("--servers: {host:?} resolves to no address");
-        }
-        out.extend(resolved);
-    }
-    if out.is_empty() {
-        bail!("--servers: give at least one host:port");
     }
     Ok(out)
 }
@@ -460,6 +899,9 @@ pub fn resolve_servers(list: &str) -> Result<Vec<String>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::local::LocalServer;
+    use std::collections::HashSet;
+    use std::time::Instant;
 
     #[test]
     fn resolves_lists_and_names() {
@@ -471,5 +913,315 @@ mod tests {
         assert!(resolve_servers("nohostport").is_err());
         assert!(resolve_servers("127.0.0.1:notaport").is_err());
         assert!(resolve_servers("").is_err());
+        assert_eq!(
+            parse_servers("dns:///envs.svc:50051,[::1]:7,10.0.0.1:8").unwrap(),
+            vec![
+                ServerEntry::Name("envs.svc:50051".into()),
+                ServerEntry::Addr("[::1]:7".into()),
+                ServerEntry::Addr("10.0.0.1:8".into()),
+            ]
+        );
+        assert!(parse_servers(":5000").is_err());
+    }
+
+    #[test]
+    fn nearby_run_seeds_share_no_session_or_env_seed() {
+        // Consecutive --seed values, 16 servers, 16 reconnections each, 8 envs per session:
+        // every session seed and every env seed is distinct (with the old `seed + server *
+        // 10007 + generation * 1000003` and the server's `seed + env`, seeds 1 and 2 overlapped
+        // at once).
+        let mut sessions = HashSet::new();
+        let mut envs = HashSet::new();
+        let mut n = 0;
+        for run_seed in 0..64u64 {
+            for server in 0..16 {
+                for generation in 0..16 {
+                    let s = session_seed(run_seed, server, generation, 0);
+                    assert!(sessions.insert(s), "session seed repeated");
+                    for env in 0..8 {
+                        envs.insert(env_seed(s, env));
+                        n += 1;
+                    }
+                }
+            }
+        }
+        assert_eq!(envs.len(), n, "an env seed repeated");
+        // A resumed run (another epoch) draws seeds the first run never used.
+        for run_seed in 0..64u64 {
+            for server in 0..16 {
+                for generation in 0..16 {
+                    let s = session_seed(run_seed, server, generation, 25_000);
+                    assert!(
+                        !sessions.contains(&s),
+                        "a resumed run replays a session seed"
+                    );
+                }
+            }
+        }
+        // Deterministic: the same inputs give the same seed (reproducible runs).
+        assert_eq!(session_seed(1, 2, 3, 4), session_seed(1, 2, 3, 4));
+        assert_ne!(session_seed(1, 2, 3, 4), session_seed(1, 3, 2, 4));
+    }
+
+    fn session_options() -> SessionOptions {
+        SessionOptions {
+            task: "dmc/cartpole_swingup".into(),
+            num_envs: 2,
+            seed: 7,
+            frame_stack: 1,
+            action_repeat: 2,
+            image_size: 84,
+            observations: ObservationKind::State,
+        }
+    }
+
+    fn client_options(call_timeout: Duration) -> ClientOptions {
+        ClientOptions {
+            call_timeout,
+            open_timeout: Duration::from_secs(60),
+            max_backoff: Duration::from_millis(500),
+            ..ClientOptions::default()
+        }
+    }
+
+    /// Events until one matches `want` (returned with those before it); panics after `secs`.
+    fn wait_for(
+        fleet: &mut Fleet,
+        secs: u64,
+        what: &str,
+        want: impl Fn(&Event) -> bool,
+    ) -> (Event, Vec<Event>) {
+        let deadline = Instant::now() + Duration::from_secs(secs);
+        let mut before = Vec::new();
+        while Instant::now() < deadline {
+            if let Some(e) = fleet.next_event(Duration::from_millis(200)) {
+                if want(&e) {
+                    return (e, before);
+                }
+                before.push(e);
+            }
+        }
+        panic!("no {what} within {secs} s; events: {before:?}");
+    }
+
+    fn ready(server: usize) -> impl Fn(&Event) -> bool {
+        move |e| matches!(e, Event::Ready { server: s, .. } if *s == server)
+    }
+
+    fn stepped(server: usize) -> impl Fn(&Event) -> bool {
+        move |e| matches!(e, Event::Stepped { server: s, timesteps } if *s == server && timesteps.len() == 2)
+    }
+
+    /// Opens (and closes) a session on `addr` directly: Ok only if the server has room for it.
+    fn open_direct(addr: &str) -> Result<(), String> {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async {
+            let mut c = Connection::connect(addr, &client_options(Duration::from_secs(20)))
+                .await
+                .map_err(|e| e.message)?;
+            let s = c
+                .open(&session_options(), 1)
+                .await
+                .map_err(|s| format!("{:?}: {}", s.code(), s.message()))?;
+            c.close(&s.session_id).await.map_err(|s| s.to_string())
+        })
+    }
+
+    #[test]
+    fn a_name_whose_addresses_change_moves_the_fleet_to_the_new_servers() {
+        // Two real servers, each with room for one session only: a session the fleet leaves
+        // open would block the direct opens below.
+        let one = ["--max-sessions".to_string(), "1".to_string()];
+        let a = LocalServer::start(&one, Duration::from_secs(120)).unwrap();
+        let b = LocalServer::start(&one, Duration::from_secs(120)).unwrap();
+        let answer = Arc::new(Mutex::new(vec![a.addr.clone()]));
+        let asked = Arc::new(Mutex::new(Vec::<String>::new()));
+        let (ans, log) = (answer.clone(), asked.clone());
+        let resolver: Resolver = Arc::new(move |hp: &str| {
+            lock(&log).push(hp.to_string());
+            Ok(lock(&ans).clone())
+        });
+        let mut fleet = Fleet::start_with_resolver(
+            "envs.farm.test:50051",
+            session_options(),
+            client_options(Duration::from_secs(20)),
+            FleetOptions {
+                refresh: Duration::from_millis(300),
+                epoch: 0,
+            },
+            resolver,
+        )
+        .unwrap();
+        assert_eq!(fleet.addrs(), vec![a.addr.clone()]);
+        wait_for(&mut fleet, 60, "Ready of server 0", ready(0));
+        fleet.step(0, vec![0.0; 2]);
+        wait_for(&mut fleet, 30, "Stepped of server 0", stepped(0));
+        assert!(lock(&asked).iter().all(|h| h == "envs.farm.test:50051"));
+
+        // The pod behind the name is replaced: a new address, the old one gone.
+        *lock(&answer) = vec![b.addr.clone()];
+        let (_, before) = wait_for(&mut fleet, 60, "Ready of server 1", ready(1));
+        let added = before
+            .iter()
+            .position(|e| matches!(e, Event::Added { server: 1, addr } if *addr == b.addr));
+        assert!(added.is_some(), "no Added before Ready: {before:?}");
+        let removed =
+            |e: &Event| matches!(e, Event::Removed { server: 0, addr } if *addr == a.addr);
+        if !before.iter().any(removed) {
+            wait_for(&mut fleet, 30, "Removed of server 0", removed);
+        }
+        assert_eq!(fleet.addrs(), vec![a.addr.clone(), b.addr.clone()]);
+        // Training goes on on the new server; the removed one takes no more steps.
+        fleet.step(1, vec![0.5; 2]);
+        fleet.step(0, vec![0.5; 2]);
+        let (_, before) = wait_for(&mut fleet, 30, "Stepped of server 1", stepped(1));
+        assert!(
+            before
+                .iter()
+                .all(|e| !matches!(e, Event::Stepped { server: 0, .. })),
+            "{before:?}"
+        );
+        // The fleet closed its session on the removed server: there is room for one again.
+        open_direct(&a.addr).expect("the removed server's session was left open");
+        // Both addresses now: the old one comes back as a new server (indices are not reused).
+        *lock(&answer) = vec![a.addr.clone(), b.addr.clone()];
+        let (_, before) = wait_for(&mut fleet, 60, "Ready of server 2", ready(2));
+        assert!(
+            before
+                .iter()
+                .any(|e| matches!(e, Event::Added { server: 2, addr } if *addr == a.addr)),
+            "{before:?}"
+        );
+        fleet.step(2, vec![0.0; 2]);
+        wait_for(&mut fleet, 30, "Stepped of server 2", stepped(2));
+        // A failed or empty resolution keeps the servers.
+        *lock(&answer) = vec![];
+        std::thread::sleep(Duration::from_millis(1500));
+        while let Some(e) = fleet.next_event(Duration::from_millis(100)) {
+            assert!(!matches!(e, Event::Removed { .. }), "{e:?}");
+        }
+        fleet.close();
+        // Closing the fleet closed its sessions.
+        open_direct(&a.addr).expect("server a keeps a session after close");
+        open_direct(&b.addr).expect("server b keeps a session after close");
+    }
+
+    /// A TCP proxy whose `freeze` stalls every connection open at that moment (bytes are held,
+    /// nothing is closed: a reply lost in the network) while new connections work.
+    struct FreezeProxy {
+        addr: String,
+        frozen_below: Arc<std::sync::atomic::AtomicU64>,
+        next_id: Arc<std::sync::atomic::AtomicU64>,
+    }
+
+    impl FreezeProxy {
+        fn start(rt: &tokio::runtime::Runtime, upstream: String) -> Self {
+            use std::sync::atomic::{AtomicU64, Ordering};
+            let listener = rt
+                .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+                .unwrap();
+            let addr = listener.local_addr().unwrap().to_string();
+            let frozen_below = Arc::new(AtomicU64::new(0));
+            let next_id = Arc::new(AtomicU64::new(0));
+            let (fb, ids) = (frozen_below.clone(), next_id.clone());
+            rt.spawn(async move {
+                while let Ok((client, _)) = listener.accept().await {
+                    let id = ids.fetch_add(1, Ordering::SeqCst);
+                    let Ok(server) = tokio::net::TcpStream::connect(&upstream).await else {
+                        continue;
+                    };
+                    let (cr, cw) = client.into_split();
+                    let (sr, sw) = server.into_split();
+                    for (mut r, mut w) in [
+                        (
+                            Box::new(cr) as Box<dyn tokio::io::AsyncRead + Send + Unpin>,
+                            Box::new(sw) as Box<dyn tokio::io::AsyncWrite + Send + Unpin>,
+                        ),
+                        (Box::new(sr), Box::new(cw)),
+                    ] {
+                        let fb = fb.clone();
+                        tokio::spawn(async move {
+                            use tokio::io::{AsyncReadExt, AsyncWriteExt};
+                            let mut buf = vec![0u8; 1 << 16];
+                            loop {
+                                let n = match r.read(&mut buf).await {
+                                    Ok(0) | Err(_) => return,
+                                    Ok(n) => n,
+                                };
+                                if id < fb.load(Ordering::SeqCst) {
+                                    // Hold the connection open, forwarding nothing more.
+                                    tokio::time::sleep(Duration::from_secs(3600)).await;
+                                    return;
+                                }
+                                if w.write_all(&buf[..n]).await.is_err() {
+                                    return;
+                                }
+                            }
+                        });
+                    }
+                }
+            });
+            FreezeProxy {
+                addr,
+                frozen_below,
+                next_id,
+            }
+        }
+
+        fn freeze(&self) {
+            use std::sync::atomic::Ordering;
+            let n = self.next_id.load(Ordering::SeqCst);
+            self.frozen_below.store(n, Ordering::SeqCst);
+        }
+    }
+
+    #[test]
+    fn a_reconnect_closes_the_session_it_left_behind() {
+        // One session at most: a new session after the reconnect is only admitted if the one
+        // the lost connection left on the server was closed first.
+        let one = ["--max-sessions".to_string(), "1".to_string()];
+        let server = LocalServer::start(&one, Duration::from_secs(120)).unwrap();
+        let proxy_rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .unwrap();
+        let proxy = FreezeProxy::start(&proxy_rt, server.addr.clone());
+        let mut fleet = Fleet::start(
+            &proxy.addr,
+            session_options(),
+            client_options(Duration::from_secs(2)),
+            FleetOptions::default(),
+        )
+        .unwrap();
+        wait_for(&mut fleet, 60, "Ready", ready(0));
+        fleet.step(0, vec![0.0; 2]);
+        wait_for(&mut fleet, 30, "Stepped", stepped(0));
+        // The reply of the next step is lost: the step runs on the server, the call hits its
+        // deadline, the session stays open there.
+        proxy.freeze();
+        fleet.step(0, vec![0.0; 2]);
+        let (down, _) = wait_for(&mut fleet, 30, "Down", |e| {
+            matches!(e, Event::Down { server: 0, .. })
+        });
+        assert!(
+            matches!(&down, Event::Down { fatal: false, error, .. } if error.contains("Timeout")),
+            "{down:?}"
+        );
+        let (_, before) = wait_for(&mut fleet, 30, "Ready after the reconnect", ready(0));
+        assert!(
+            before
+                .iter()
+                .all(|e| !matches!(e, Event::Down { fatal: true, .. })),
+            "{before:?}"
+        );
+        fleet.step(0, vec![0.0; 2]);
+        wait_for(&mut fleet, 30, "Stepped after the reconnect", stepped(0));
+        fleet.close();
+        // The server's session count is back to what it was before the run: zero of one.
+        open_direct(&server.addr).expect("a session of the fleet is still open");
     }
 }

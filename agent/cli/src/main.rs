@@ -8,6 +8,7 @@ mod fleet;
 mod local;
 mod plot;
 mod rundir;
+mod tensorboard;
 mod train;
 mod video;
 

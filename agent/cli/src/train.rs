@@ -3,7 +3,7 @@
 //! the replies. Seed frames, uniform exploration frames, evaluation and checkpoints come from
 //! the config; frames are agent steps x action repeat.
 use crate::eval::{eval_session, evaluate, obs_tensor, to_env_actions};
-use crate::fleet::{resolve_servers, Event, Fleet, SessionOptions};
+use crate::fleet::{Event, Fleet, FleetOptions, SessionOptions};
 use crate::local::LocalServer;
 use crate::rundir::{RunDir, RunInfo};
 use crate::{ObsChoice, TrainArgs};
@@ -208,13 +208,13 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         a.servers.servers.clone()
     };
     let mut local = None;
-    let addrs = if servers.is_empty() {
+    let server_list = if servers.is_empty() {
         let s = LocalServer::start(&[], Duration::from_secs(180))?;
         let addr = s.addr.clone();
         local = Some(s);
-        vec![addr]
+        addr
     } else {
-        resolve_servers(&servers)?
+        servers.clone()
     };
     let k = info.envs_per_server as usize;
     let session = SessionOptions {
@@ -227,8 +227,19 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         observations: crate::eval::observation_kind(info.obs, false),
     };
     let copts = a.servers.client_options()?;
+    // A resumed run draws new episode seeds: the fleet mixes the frame it resumes from into them.
+    let epoch = if resume {
+        RunDir::checkpoint_frame(&run_dir.latest())?
+    } else {
+        0
+    };
+    let fleet_opts = FleetOptions {
+        epoch,
+        ..FleetOptions::default()
+    };
+    let mut fleet = Fleet::start(&server_list, session, copts, fleet_opts)?;
+    let mut addrs = fleet.addrs();
     tracing::info!(task = %info.task, servers = ?addrs, envs_per_server = k, out = %out.display(), "starting");
-    let mut fleet = Fleet::start(addrs.clone(), session, copts)?;
     let server_timeout = Duration::from_secs_f64(a.server_timeout);
 
     // The first server that answers gives the specs.
@@ -268,7 +279,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                     bail!("{error}");
                 }
             }
-            Some(_) => {}
+            Some(e) => pending_ready.push(e),
             None => bail!("no env server answered within {server_timeout:?} ({addrs:?})"),
         }
     };
@@ -374,7 +385,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                 &mut run_dir,
                 &cfg,
                 k,
-                &addrs,
+                &mut addrs,
                 wall(&started),
                 &mut last_train,
                 &mut window,
@@ -466,7 +477,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                     &mut run_dir,
                     &cfg,
                     k,
-                    &addrs,
+                    &mut addrs,
                     wall(&started),
                     &mut last_train,
                     &mut window,
@@ -605,13 +616,13 @@ fn log_window(
 #[allow(clippy::too_many_arguments)]
 fn handle(
     e: Event,
-    slots: &mut [Slot],
+    slots: &mut Vec<Slot>,
     replay: &mut Replay,
     c: &mut Counters,
     run_dir: &mut RunDir,
     cfg: &Config,
     k: usize,
-    addrs: &[String],
+    addrs: &mut Vec<String>,
     wall: f64,
     last_train: &mut Option<f64>,
     window: &mut Window,
@@ -638,6 +649,31 @@ fn handle(
             slot.live = true;
             slot.in_flight = false;
             tracing::info!(server = %addrs[server], "env server ready");
+        }
+        Event::Added { server, addr } => {
+            // A new server of a --servers name: its slot is the next index (never reused).
+            debug_assert_eq!(server, slots.len());
+            addrs.push(addr);
+            slots.push(Slot {
+                live: false,
+                in_flight: false,
+                obs: vec![],
+                actions: vec![],
+                ep_return: vec![0.0; k],
+                ep_success: vec![false; k],
+            });
+            tracing::info!(server = %addrs[server], "env server added");
+        }
+        Event::Removed { server, addr } => {
+            // Gone for good: like Down, and no event comes from it again.
+            let slot = &mut slots[server];
+            for env in 0..k {
+                replay.abandon(server * k + env);
+            }
+            slot.live = false;
+            slot.in_flight = false;
+            slot.obs.clear();
+            tracing::info!(server = %addr, "env server removed (its address left --servers)");
         }
         Event::Down { server, error, .. } => {
             let slot = &mut slots[server];
