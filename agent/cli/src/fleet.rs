@@ -358,8 +358,8 @@ pub enum Event {
         fatal: bool,
     },
     /// A `--servers` name now resolves to a new address: a new server with index `server`,
-    /// which is always the number of servers so far (`Fleet::addrs().len()` before it; indices
-    /// are never reused). A `Ready` follows once its session is open.
+    /// which is always the number of servers so far (initial ones included; indices are never
+    /// reused). A `Ready` follows once its session is open.
     Added { server: usize, addr: String },
     /// The address of `server` left its name's resolution (the pod is gone or was replaced): its
     /// in-flight step, if any, is dropped, its session closed (best effort), and it sends
@@ -453,12 +453,15 @@ pub struct Fleet {
     supervisor: tokio::task::JoinHandle<()>,
     /// Closed once every server task has ended.
     alive: mpsc::Receiver<()>,
+    /// The servers of the first resolution: 0..initial.len().
+    initial: Vec<String>,
 }
 
 impl Fleet {
     /// Resolves `servers` (the `--servers` list) with the system's resolver and starts one task
     /// per address; each connects, opens a session and reports `Event::Ready`. Servers
-    /// `0..fleet.len()` exist from the start; later ones are announced by `Event::Added`.
+    /// `0..initial_addrs().len()` exist from the start; later ones are announced by
+    /// `Event::Added`.
     pub fn start(
         servers: &str,
         session: SessionOptions,
@@ -513,6 +516,7 @@ impl Fleet {
             shared: shared.clone(),
             resolve_now: Arc::new(Notify::new()),
         };
+        let initial_addrs: Vec<String> = initial.iter().map(|(_, a)| a.clone()).collect();
         let members: Vec<Member> = initial
             .into_iter()
             .map(|(entry, addr)| {
@@ -532,12 +536,15 @@ impl Fleet {
             client_opts: client,
             supervisor,
             alive,
+            initial: initial_addrs,
         })
     }
 
-    /// `host:port` of every server so far, index = server id.
-    pub fn addrs(&self) -> Vec<String> {
-        lock(&self.shared.addrs).clone()
+    /// `host:port` of the servers the fleet started with, index = server id. Every later server
+    /// is announced by `Event::Added` (`addr` may already know a server whose `Added` is still
+    /// queued).
+    pub fn initial_addrs(&self) -> Vec<String> {
+        self.initial.clone()
     }
 
     /// `host:port` of one server.
@@ -1055,7 +1062,8 @@ mod tests {
             resolver,
         )
         .unwrap();
-        assert_eq!(fleet.addrs(), vec![a.addr.clone()]);
+        assert_eq!(fleet.initial_addrs(), vec![a.addr.clone()]);
+        assert_eq!(fleet.addr(1), None);
         wait_for(&mut fleet, 60, "Ready of server 0", ready(0));
         fleet.step(0, vec![0.0; 2]);
         wait_for(&mut fleet, 30, "Stepped of server 0", stepped(0));
@@ -1073,7 +1081,8 @@ mod tests {
         if !before.iter().any(removed) {
             wait_for(&mut fleet, 30, "Removed of server 0", removed);
         }
-        assert_eq!(fleet.addrs(), vec![a.addr.clone(), b.addr.clone()]);
+        assert_eq!(fleet.addr(0), Some(a.addr.clone()));
+        assert_eq!(fleet.addr(1), Some(b.addr.clone()));
         // Training goes on on the new server; the removed one takes no more steps.
         fleet.step(1, vec![0.5; 2]);
         fleet.step(0, vec![0.5; 2]);

@@ -303,9 +303,10 @@ mod tests {
         d
     }
 
-    /// Not a test on its own: the child process of `a_second_writer_is_refused_with_the_pid`,
-    /// which holds the run directory in $CP3ER_TEST_HOLD until its stdin closes (60 s at most).
+    /// Not a test on its own: the child process of the test below, which holds the run
+    /// directory in $CP3ER_TEST_HOLD until its stdin closes (60 s at most).
     #[test]
+    #[ignore = "the helper process of a_second_writer_is_refused_..., started by it"]
     fn lock_holder_child() {
         let Some(dir) = std::env::var_os("CP3ER_TEST_HOLD") else {
             return;
@@ -326,7 +327,12 @@ mod tests {
     fn a_second_writer_is_refused_with_the_pid_and_a_dead_ones_lock_is_not_stale() {
         let dir = temp_dir("lock");
         let mut child = Command::new(std::env::current_exe().unwrap())
-            .args(["--exact", "rundir::tests::lock_holder_child", "--nocapture"])
+            .args([
+                "--exact",
+                "rundir::tests::lock_holder_child",
+                "--ignored",
+                "--nocapture",
+            ])
             .env("CP3ER_TEST_HOLD", &dir)
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())

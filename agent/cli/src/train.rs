@@ -238,7 +238,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         ..FleetOptions::default()
     };
     let mut fleet = Fleet::start(&server_list, session, copts, fleet_opts)?;
-    let mut addrs = fleet.addrs();
+    let mut addrs = fleet.initial_addrs();
     tracing::info!(task = %info.task, servers = ?addrs, envs_per_server = k, out = %out.display(), "starting");
     let server_timeout = Duration::from_secs_f64(a.server_timeout);
 
