@@ -274,7 +274,9 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                 error,
                 fatal,
             }) => {
-                tracing::warn!(server = %addrs[server], "{error}");
+                // (A server added by a re-resolution is not in `addrs` until its Added is handled.)
+                let addr = fleet.addr(server).unwrap_or_default();
+                tracing::warn!(server = %addr, "{error}");
                 if fatal && addrs.len() == 1 {
                     bail!("{error}");
                 }
