@@ -5,7 +5,7 @@
 //! on their schedules. Seed frames, uniform exploration frames, evaluation and checkpoints come
 //! from the config; frames are agent steps x action repeat.
 use crate::eval::{eval_session, evaluate, obs_tensor, to_env_actions};
-use crate::fleet::{resolve_servers, Event, Fleet, SessionOptions};
+use crate::fleet::{Event, Fleet, FleetOptions, SessionOptions};
 use crate::local::LocalServer;
 use crate::rundir::{RunDir, RunInfo};
 use crate::{ObsChoice, TrainArgs};
@@ -439,13 +439,13 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
         a.servers.servers.clone()
     };
     let mut local = None;
-    let addrs = if servers.is_empty() {
+    let server_list = if servers.is_empty() {
         let s = LocalServer::start(&[], Duration::from_secs(180))?;
         let addr = s.addr.clone();
         local = Some(s);
-        vec![addr]
+        addr
     } else {
-        resolve_servers(&servers)?
+        servers.clone()
     };
     let k = info.envs_per_server as usize;
     let session = SessionOptions {
@@ -458,8 +458,19 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
         observations: crate::eval::observation_kind(info.obs, false),
     };
     let copts = a.servers.client_options()?;
+    // A resumed run draws new episode seeds: the fleet mixes the frame it resumes from into them.
+    let epoch = if resume {
+        RunDir::checkpoint_frame(&run_dir.latest())?
+    } else {
+        0
+    };
+    let fleet_opts = FleetOptions {
+        epoch,
+        ..FleetOptions::default()
+    };
+    let mut fleet = Fleet::start(&server_list, session, copts, fleet_opts)?;
+    let addrs = fleet.initial_addrs();
     tracing::info!(task = %info.task, algo = cfg.algo.key(), servers = ?addrs, envs_per_server = k, out = %out.display(), "starting");
-    let mut fleet = Fleet::start(addrs.clone(), session, copts)?;
     let server_timeout = Duration::from_secs_f64(a.server_timeout);
 
     // The first server that answers gives the specs.
@@ -485,12 +496,14 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
                 error,
                 fatal,
             }) => {
-                tracing::warn!(server = %addrs[server], "{error}");
+                // (A server added by a re-resolution is not in `addrs` until its Added is handled.)
+                let addr = fleet.addr(server).unwrap_or_default();
+                tracing::warn!(server = %addr, "{error}");
                 if fatal && addrs.len() == 1 {
                     bail!("{error}");
                 }
             }
-            Some(_) => {}
+            Some(e) => events.push(e),
             None => bail!("no env server answered within {server_timeout:?} ({addrs:?})"),
         }
     };
@@ -572,7 +585,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         out,
         mut run_dir,
         local,
-        addrs,
+        mut addrs,
         mut fleet,
         mut slots,
         mut events,
@@ -620,7 +633,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                 &mut slots,
                 &mut l,
                 k,
-                &addrs,
+                &mut addrs,
                 wall(&started),
                 &mut run_dir,
                 &mut last_train,
@@ -677,7 +690,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                     &mut slots,
                     &mut l,
                     k,
-                    &addrs,
+                    &mut addrs,
                     wall(&started),
                     &mut run_dir,
                     &mut last_train,
@@ -785,10 +798,10 @@ fn log_window(
 #[allow(clippy::too_many_arguments)]
 fn handle(
     e: Event,
-    slots: &mut [Slot],
+    slots: &mut Vec<Slot>,
     l: &mut Learner,
     k: usize,
-    addrs: &[String],
+    addrs: &mut Vec<String>,
     wall: f64,
     run_dir: &mut RunDir,
     last_train: &mut Option<f64>,
@@ -813,6 +826,24 @@ fn handle(
             }
             slot.live = true;
             tracing::info!(server = %addrs[server], "env server ready");
+        }
+        Event::Added { server, addr } => {
+            // A new server of a --servers name: its slot is the next index (never reused).
+            debug_assert_eq!(server, slots.len());
+            addrs.push(addr);
+            slots.push(Slot::new(k));
+            tracing::info!(server = %addrs[server], "env server added");
+        }
+        Event::Removed { server, addr } => {
+            // Gone for good: like Down, and no event comes from it again.
+            let slot = &mut slots[server];
+            for env in 0..k {
+                l.replay.abandon(server * k + env);
+            }
+            slot.live = false;
+            slot.in_flight = false;
+            slot.obs.clear();
+            tracing::info!(server = %addr, "env server removed (its address left --servers)");
         }
         Event::Down { server, error, .. } => {
             let slot = &mut slots[server];
