@@ -27,6 +27,7 @@ from pathlib import Path
 
 import pytest
 import tomllib
+from packaging.requirements import Requirement
 from pyclient_server import REPO, Server
 
 import cp3er_client
@@ -176,6 +177,10 @@ def test_build_pins_and_runtime_floors_agree() -> None:
         assert "grpcio-tools" not in " ".join(deps), pyproject
         assert f"grpcio>={grpc}" in deps, pyproject
         assert f"protobuf>={protobuf},<{int(protobuf.split('.')[0]) + 1}" in deps, pyproject
+        # The versions this repository tests with satisfy every bound a package declares.
+        for dep in map(Requirement, deps):
+            if dep.name in pins:
+                assert dep.specifier.contains(pins[dep.name]), (pyproject.name, str(dep))
 
 
 def test_stale_generated_code_is_refused(tmp_path: Path) -> None:
