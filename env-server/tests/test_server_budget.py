@@ -23,7 +23,7 @@ PIXELS = pb2.OBSERVATION_KIND_PIXELS
 GiB = 1 << 30
 # The issue asks for 10,000 requests; CI runs fewer (see the README for the measured time of
 # 10,000). CP3ER_BUDGET_FUZZ_REQUESTS=10000 runs them all.
-BUDGET_FUZZ_REQUESTS = int(os.environ.get("CP3ER_BUDGET_FUZZ_REQUESTS", "1500"))
+BUDGET_FUZZ_REQUESTS = int(os.environ.get("CP3ER_BUDGET_FUZZ_REQUESTS", "2000"))
 
 
 class RssWatch:
@@ -208,7 +208,7 @@ def budget_requests(draw):
 
 
 def test_budget_fuzz_keeps_rss_under_budget(cache_dir):
-    budget = 1280 << 20
+    budget = 768 << 20
     srv = ServerProcess("--memory-budget", str(budget), "--max-envs", "256", "--test-tasks",
                         "--idle-timeout", "0", env={"XDG_CACHE_HOME": cache_dir})
     watch = RssWatch(srv.proc.pid)

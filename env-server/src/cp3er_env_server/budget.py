@@ -26,6 +26,9 @@ from pathlib import Path
 DEFAULT_MEMORY_FRACTION = 0.75
 # A task whose cost is not known yet is charged this much per env until it is measured.
 FLOOR_ENV_BYTES = 1 << 20
+# Admission charges the measured cost times this: the build's measurement does not see what the
+# first reset, render and steps allocate (about 5 MiB per DMC env with pixels).
+COST_MARGIN = 1.25
 # Headroom kept free of the memory budget (or 1% of the budget, whichever is larger): admission
 # leaves it free, and the readiness check reports NOT_SERVING when less is left.
 MIN_HEADROOM_BYTES = 32 << 20

@@ -244,7 +244,7 @@ class Servicer:
         return self._call(context, lambda: self._open(request, context))
 
     def _open(self, request, context=None):
-        from .budget import FLOOR_ENV_BYTES, BudgetError, fmt_bytes, rss_bytes
+        from .budget import COST_MARGIN, FLOOR_ENV_BYTES, BudgetError, fmt_bytes, rss_bytes
         from .session import Options, Session, SessionHandle, Worker
 
         session_error = self._SessionError
@@ -328,7 +328,7 @@ class Servicer:
             else:
                 m_lock.release()
         try:
-            per_env = known[0] if known else FLOOR_ENV_BYTES
+            per_env = int(known[0] * COST_MARGIN) if known else FLOOR_ENV_BYTES
             need = n * (per_env + extra)
             what = (f"{n} envs x {fmt_bytes(per_env + extra)} per env of {request.task}"
                     + ("" if known else ", not measured yet"))
@@ -374,6 +374,7 @@ class Servicer:
                     marks["measured"] = 1
                     self.registry.record_cost(request.task, pixels, cost, over)
                     measuring.release()
+                    cost = int(cost * COST_MARGIN)
                     est["per_env"] = cost
                     self.budget.resize(
                         sid, n * (cost + extra),

@@ -497,13 +497,22 @@ class Registry:
             return self._costs.get(self._cost_key(name, pixels))
 
     def record_cost(self, name: str, pixels: bool, per_env: int, measured_over: int) -> None:
-        """Keeps a measured cost unless one measured over more envs is already known."""
+        """Keeps the larger of the known and the new cost (an allocator that reuses freed memory
+        makes a build look cheaper than it is; the budget errs on the safe side). A cost
+        measured over 0 envs (a 1-env build, imports included) is provisional: any real
+        measurement replaces it."""
         key = self._cost_key(name, pixels)
+        new = (int(per_env), int(measured_over))
         with self._lock:
             old = self._costs.get(key)
-            if old is not None and old[1] > measured_over:
+            if old is not None:
+                if measured_over == 0:
+                    return
+                if old[1] > 0:
+                    new = (max(old[0], new[0]), max(old[1], new[1]))
+            if new == old:
                 return
-            self._costs[key] = (int(per_env), int(measured_over))
+            self._costs[key] = new
             self._save_cache()
 
     def _load_cache(self) -> None:
