@@ -12,7 +12,7 @@ step() { local name=$1; shift; echo "=== $name: $*"; "$@" || failed+=("$name"); 
 
 step rustfmt cargo fmt --all --check
 step clippy cargo clippy --release --workspace --all-targets --quiet -- -D warnings
-step ruff ruff check env-server clients tests
+step ruff ruff check env-server clients tests proto/python scripts
 if [ -f clients/node/package.json ]; then
   step node-tests bash -c 'cd clients/node && npm test --silent'
 fi

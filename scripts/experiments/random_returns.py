@@ -1,6 +1,7 @@
-"""Return distribution of uniformly random actions on DMC tasks (the floor the learning test's
-threshold must clear). Actions are uniform in the action box and repeated twice, as in the agent's
-exploration phase; episodes of 1000 environment steps.
+"""Return distribution of uniformly random actions on DMC tasks and `synthetic/point_reach` (the
+floor a learning test's threshold must clear). Actions are uniform in the action box and repeated
+twice, as in the agent's exploration phase; whole episodes (1000 environment steps on DMC, 100 on
+point_reach).
 
     .venv/bin/python scripts/experiments/random_returns.py dmc/cartpole_swingup --episodes 200
 """
@@ -20,6 +21,9 @@ def main() -> None:
     a = p.parse_args()
     rng = np.random.default_rng(a.seed)
     for task in a.tasks:
+        if task.startswith("synthetic/"):
+            report(task, point_reach_returns(a, rng))
+            continue
         # Domains may contain underscores (point_mass, ball_in_cup): match the suite's names.
         full = task.removeprefix("dmc/")
         domain, name = next((d, t) for d, t in suite.ALL_TASKS if f"{d}_{t}" == full)
@@ -37,12 +41,34 @@ def main() -> None:
                     if ts.last():
                         break
             returns.append(total)
-        r = np.array(returns)
-        q = np.percentile(r, [50, 90, 99])
-        print(
-            f"{task}: {len(r)} random episodes: mean {r.mean():.1f} ± {r.std():.1f}, "
-            f"median {q[0]:.1f}, p90 {q[1]:.1f}, p99 {q[2]:.1f}, max {r.max():.1f}"
-        )
+        report(task, returns)
+
+
+def point_reach_returns(a: argparse.Namespace, rng: np.random.Generator) -> list[float]:
+    """Random episodes of the server's own synthetic/point_reach env, seeded per episode."""
+    from cp3er_env_server.synthetic import EPISODE_ENV_STEPS, PointReachEnv
+
+    env = PointReachEnv()
+    returns = []
+    for ep in range(a.episodes):
+        env.reset(a.seed * 1_000_003 + ep)
+        total, t = 0.0, 0
+        while t < EPISODE_ENV_STEPS:
+            act = rng.uniform(-1.0, 1.0, size=2)
+            for _ in range(a.action_repeat):
+                total += env.step(act).reward
+                t += 1
+        returns.append(total)
+    return returns
+
+
+def report(task: str, returns: list[float]) -> None:
+    r = np.array(returns)
+    q = np.percentile(r, [50, 90, 99])
+    print(
+        f"{task}: {len(r)} random episodes: mean {r.mean():.1f} ± {r.std():.1f}, "
+        f"median {q[0]:.1f}, p90 {q[1]:.1f}, p99 {q[2]:.1f}, max {r.max():.1f}"
+    )
 
 
 if __name__ == "__main__":
