@@ -73,6 +73,11 @@ pub(crate) struct Window {
     update_s: f64,
     env_wait_s: f64,
     dormant: Option<f64>,
+    /// Action components the algorithm chose (not uniform exploration), and how many of them
+    /// were at a bound of the box (|a| >= 0.999): a saturated policy (the consistency
+    /// policy's clamp passes no gradient there) shows here.
+    acted: u64,
+    at_bound: u64,
 }
 
 impl Window {
@@ -102,6 +107,12 @@ impl Window {
         out.insert("updates_in_row".into(), json!(self.updates));
         out.insert("update_s".into(), json!(self.update_s));
         out.insert("env_wait_s".into(), json!(self.env_wait_s));
+        if self.acted > 0 {
+            out.insert(
+                "action_at_bound".into(),
+                json!(self.at_bound as f64 / self.acted as f64),
+            );
+        }
         if let Some(d) = self.dormant {
             out.insert("dormant_ratio".into(), json!(d));
         }
@@ -268,7 +279,10 @@ impl Learner {
         } else {
             self.agent.set_step(self.c.step);
             let x = obs_tensor(obs, self.spec)?.to_device(self.device);
-            Vec::<f32>::try_from(self.agent.act(&x, false).flatten(0, -1))?
+            let a = Vec::<f32>::try_from(self.agent.act(&x, false).flatten(0, -1))?;
+            self.window.acted += a.len() as u64;
+            self.window.at_bound += a.iter().filter(|x| x.abs() >= 0.999).count() as u64;
+            a
         };
         let mut env = policy.clone();
         to_env_actions(&mut env, low, high);

@@ -29,6 +29,19 @@ pub enum ActorInput {
     Raw,
 }
 
+/// How the denoiser's output is kept in the action box [-1, 1].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum DenoiserClamp {
+    /// clamp(D, -1, 1), as the paper and the consistency-policy releases: no gradient flows
+    /// through a saturated action, so a policy pushed onto a bound by the Q term stays there.
+    #[default]
+    Hard,
+    /// The same clamp forward, the identity backward (DrQ-v2's TruncatedNormal does this): the
+    /// Q term and L_c still move a saturated action. Not in the paper.
+    StraightThrough,
+}
+
 /// The network that gives the stop-gradient target of L_c (eq. 7).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -147,6 +160,9 @@ pub struct Config {
     pub proxy: Proxy,
     /// Consistency target: `ema` (default, the paper's pi_theta-bar) or `online` (the release).
     pub consistency_target: ConsistencyTarget,
+    /// Denoiser output clamp: `hard` (default, the paper) or `straight-through` (gradient passes
+    /// saturated actions; see docs/results.md on pixels).
+    pub denoiser_clamp: DenoiserClamp,
 
     // ---- DrQ-v2 (algo = drqv2 only) ----
     /// DrQ-v2's exploration std over agent steps: `linear(1.0,0.1,500000)` on DMC medium
@@ -226,6 +242,7 @@ impl Default for Config {
             eta: 0.05,
             proxy: Proxy::Ppe,
             consistency_target: ConsistencyTarget::Ema,
+            denoiser_clamp: DenoiserClamp::Hard,
             stddev_schedule: "linear(1.0,0.1,500000)".into(),
             stddev_clip: 0.3,
             replay_capacity: 1_000_000,

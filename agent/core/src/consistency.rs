@@ -2,7 +2,7 @@
 //! scalings, the denoiser D, one-step sampling, and the consistency loss L_c (eq. 7).
 use tch::{nn, Tensor};
 
-use crate::config::{ActorInput, Config};
+use crate::config::{ActorInput, Config, DenoiserClamp};
 
 /// Karras noise levels s_k = (smax^(1/rho) + k/(N-1) (smin^(1/rho) - smax^(1/rho)))^rho,
 /// k = 0..N-1: s_0 = sigma_max down to s_{N-1} = sigma_min.
@@ -82,6 +82,7 @@ pub struct ConsistencyPolicy {
     sigma_min: f64,
     sigma_max: f64,
     sigma_data: f64,
+    clamp: DenoiserClamp,
 }
 
 impl ConsistencyPolicy {
@@ -117,6 +118,7 @@ impl ConsistencyPolicy {
             sigma_min: cfg.sigma_min,
             sigma_max: cfg.sigma_max,
             sigma_data: cfg.sigma_data,
+            clamp: cfg.denoiser_clamp,
         }
     }
 
@@ -137,7 +139,8 @@ impl ConsistencyPolicy {
         Tensor::cat(&[arg.sin(), arg.cos()], 1)
     }
 
-    /// D(x, s | cond) = clamp(c_out F(c_in x, t(s), cond) + c_skip x, -1, 1), with `sigma` [B, 1].
+    /// D(x, s | cond) = clamp(c_out F(c_in x, t(s), cond) + c_skip x, -1, 1), with `sigma` [B, 1]
+    /// (the clamp's gradient as `denoiser_clamp` says).
     /// Also returns the activations of the three hidden layers (for the dormant ratio).
     pub fn denoise_with_hidden(
         &self,
@@ -162,8 +165,15 @@ impl ConsistencyPolicy {
             y = y.apply(l).mish();
             acts.push(y.shallow_clone());
         }
-        let f = y.apply(&self.out);
-        ((c_out * f + c_skip * x).clamp(-1.0, 1.0), acts)
+        let d = c_out * y.apply(&self.out) + c_skip * x;
+        let out = match self.clamp {
+            DenoiserClamp::Hard => d.clamp(-1.0, 1.0),
+            DenoiserClamp::StraightThrough => {
+                let clamped = d.clamp(-1.0, 1.0).detach();
+                &d - d.detach() + clamped
+            }
+        };
+        (out, acts)
     }
 
     /// The denoiser D(x, s | cond) with `sigma` [B, 1].

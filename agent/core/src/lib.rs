@@ -44,7 +44,7 @@ pub mod replay;
 
 pub use agent::{Agent, UpdateMetrics};
 pub use algo::{load_algorithm, new_algorithm, Algorithm};
-pub use config::{ActorInput, Algo, Config, ConsistencyTarget, Proxy};
+pub use config::{ActorInput, Algo, Config, ConsistencyTarget, DenoiserClamp, Proxy};
 pub use drqv2::DrqV2;
 pub use replay::{Batch, ObsRef, Replay, Sampler};
 

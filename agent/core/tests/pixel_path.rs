@@ -300,3 +300,42 @@ fn replay_rebuilds_the_stacks_it_was_given_oldest_frame_first() {
         );
     }
 }
+
+#[test]
+fn a_saturated_action_passes_gradient_only_with_the_straight_through_clamp() {
+    use cp3er_agent::consistency::ConsistencyPolicy;
+    use cp3er_agent::DenoiserClamp;
+    let mut grads = Vec::new();
+    let mut outs = Vec::new();
+    for clamp in [DenoiserClamp::Hard, DenoiserClamp::StraightThrough] {
+        let cfg = Config {
+            denoiser_clamp: clamp,
+            actor_input: cp3er_agent::ActorInput::Raw,
+            ..tiny()
+        };
+        let vs = tch::nn::VarStore::new(Device::Cpu);
+        let policy = ConsistencyPolicy::new(&vs.root(), &cfg, 3, 2);
+        let vars = vs.variables();
+        let bias = &vars["out.bias"];
+        // Push F's output far beyond the box: D = c_out F + c_skip x saturates at +1.
+        tch::no_grad(|| bias.shallow_clone().fill_(50.0));
+        let cond = Tensor::zeros([4, 3], (Kind::Float, Device::Cpu));
+        let z = Tensor::zeros([4, 2], (Kind::Float, Device::Cpu));
+        let a = policy.sample(&cond, &z);
+        let g = Tensor::run_backward(&[&a.sum(Kind::Float)], &[bias], false, false);
+        outs.push(a.detach());
+        grads.push(g[0].abs().sum(Kind::Float).double_value(&[]));
+    }
+    assert!(outs[0].equal(&outs[1]), "the forward clamp differs");
+    assert!(
+        outs[0].eq(1.0).all().int64_value(&[]) == 1,
+        "not saturated: {:?}",
+        outs[0]
+    );
+    assert_eq!(grads[0], 0.0, "the hard clamp passed gradient at the bound");
+    assert!(
+        grads[1] > 1.0,
+        "the straight-through clamp passed none: {}",
+        grads[1]
+    );
+}
