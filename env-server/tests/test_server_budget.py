@@ -21,9 +21,9 @@ C = grpc.StatusCode
 STATE = pb2.OBSERVATION_KIND_STATE
 PIXELS = pb2.OBSERVATION_KIND_PIXELS
 GiB = 1 << 30
-# The issue asks for 10,000 requests; CI runs fewer (see the README for the measured time of
-# 10,000). CP3ER_BUDGET_FUZZ_REQUESTS=10000 runs them all.
-BUDGET_FUZZ_REQUESTS = int(os.environ.get("CP3ER_BUDGET_FUZZ_REQUESTS", "2000"))
+# The issue's 10,000 requests (about 2.5 minutes on 2 busy cores); CP3ER_BUDGET_FUZZ_REQUESTS
+# sends fewer (or more).
+BUDGET_FUZZ_REQUESTS = int(os.environ.get("CP3ER_BUDGET_FUZZ_REQUESTS", "10000"))
 
 
 class RssWatch:
@@ -207,6 +207,7 @@ def budget_requests(draw):
     return (kind, draw(st.integers(0, 100)))
 
 
+@pytest.mark.timeout(900)
 def test_budget_fuzz_keeps_rss_under_budget(cache_dir):
     budget = 768 << 20
     srv = ServerProcess("--memory-budget", str(budget), "--max-envs", "256", "--test-tasks",

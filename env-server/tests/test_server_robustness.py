@@ -273,8 +273,10 @@ def test_readiness_not_serving_without_a_render_backend():
     from grpc_health.v1 import health_pb2
 
     # libglvnd finds no EGL vendor: the egl backend fails its probe, so nothing can render
+    # (MUJOCO_GL=egl as a deployment would set it: the server must still start)
     srv = ServerProcess("--render-backend", "egl",
-                        env={"__EGL_VENDOR_LIBRARY_FILENAMES": "/nonexistent/egl.json"})
+                        env={"__EGL_VENDOR_LIBRARY_FILENAMES": "/nonexistent/egl.json",
+                             "MUJOCO_GL": "egl"})
     try:
         if "none of egl works" not in srv.log():
             pytest.skip("could not disable EGL here")
@@ -284,6 +286,12 @@ def test_readiness_not_serving_without_a_render_backend():
         assert probe("--address", srv.address).returncode == 1
         i = srv.stub().GetServerInfo(pb2.GetServerInfoRequest())
         assert i.render_backend == "" and i.gl_renderer == "" and not i.usage.ready
+        # state-only sessions still work
+        stub = srv.stub()
+        s = open_session(stub, "dmc/cartpole_balance", observations=STATE)
+        assert len(stub.Reset(pb2.ResetRequest(session_id=s.session_id)).timesteps) == 1
+        code, msg = code_of(lambda: open_session(stub, "dmc/cartpole_balance"))
+        assert code == C.FAILED_PRECONDITION and "render backend" in msg
     finally:
         assert srv.stop() == 0
 

@@ -89,6 +89,10 @@ def configure_backend(requested: str = "auto") -> tuple[str | None, str]:
             cpu = any(s in renderer.lower() for s in ("llvmpipe", "softpipe", "swrast"))
             kind = "CPU software rendering" if cpu or backend == "osmesa" else "GPU rendering"
             return backend, f"{backend} ({how}; GL_RENDERER={renderer}; {kind})"
+    # No GL at all: tell dm_control so (an inherited MUJOCO_GL naming a broken backend would
+    # make importing it fail), so that state-only sessions still work.
+    os.environ["MUJOCO_GL"] = "disabled"
+    os.environ.pop("PYOPENGL_PLATFORM", None)
     return None, f"none of {', '.join(candidates)} works: pixel sessions will fail"
 
 
