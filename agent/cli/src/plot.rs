@@ -22,16 +22,28 @@ pub struct Curve {
 
 /// Reads a run's eval rows: `episode_return` (or `success_rate`) against `frame`.
 pub fn eval_curve(run: &Path, success: bool) -> Result<Curve> {
-    let rows = read_metrics(run)?;
     let key = if success {
         "success_rate"
     } else {
         "episode_return"
     };
+    curve(run, "eval", key)
+}
+
+/// The curve of `key` in a run's rows of `kind` against `frame`, labelled by task,
+/// observations, algorithm (with its proxy when not PPE) and preset.
+pub fn curve(run: &Path, kind: &str, key: &str) -> Result<Curve> {
+    let rows = read_metrics(run)?;
     let points: Vec<(f64, f64)> = rows
         .iter()
-        .filter(|r| r.get("kind").and_then(Value::as_str) == Some("eval"))
-        .filter_map(|r| Some((r.get("frame")?.as_f64()?, r.get(key)?.as_f64()?)))
+        .filter(|r| r.get("kind").and_then(Value::as_str) == Some(kind))
+        .filter_map(|r| {
+            let v = r.get(key)?;
+            let y = v
+                .as_f64()
+                .or_else(|| v.as_bool().map(|b| f64::from(u8::from(b))))?;
+            Some((r.get("frame")?.as_f64()?, y))
+        })
         .collect();
     let info = std::fs::read_to_string(run.join("run.json")).ok();
     let task = info
@@ -45,11 +57,18 @@ pub fn eval_curve(run: &Path, success: bool) -> Result<Curve> {
             ))
         })
         .unwrap_or_else(|| run.display().to_string());
-    let preset = cp3er_agent::Config::from_file(run.join("config.toml"))
-        .map(|c| c.name)
+    let method = cp3er_agent::Config::from_file(run.join("config.toml"))
+        .map(|c| {
+            let algo = match (c.algo, c.proxy) {
+                (cp3er_agent::Algo::Cp3er, cp3er_agent::Proxy::Ppe) => "cp3er".to_string(),
+                (cp3er_agent::Algo::Cp3er, p) => format!("cp3er proxy={p:?}"),
+                (a, _) => a.key().to_string(),
+            };
+            format!("{algo} {}", c.name)
+        })
         .unwrap_or_default();
     Ok(Curve {
-        label: format!("{task} {preset}").trim().to_string(),
+        label: format!("{task} {method}").trim().to_string(),
         points,
     })
 }
@@ -163,10 +182,35 @@ pub fn run_cmd(a: &crate::PlotArgs) -> Result<()> {
         .iter()
         .map(|r: &PathBuf| eval_curve(r, a.success))
         .collect::<Result<Vec<_>>>()?;
-    let ylabel = if a.success {
+    let mut ylabel = if a.success {
         "eval success rate"
     } else {
         "eval episode return"
+    };
+    let curves = if curves.iter().all(|c| c.points.is_empty()) {
+        // Before the first evaluation: the training episodes' returns are there already.
+        let key = if a.success {
+            "success"
+        } else {
+            "episode_return"
+        };
+        let train = a
+            .runs
+            .iter()
+            .map(|r: &PathBuf| curve(r, "train", key))
+            .collect::<Result<Vec<_>>>()?;
+        if train.iter().all(|c| c.points.is_empty()) {
+            bail!("no eval or train episode rows in the given runs yet");
+        }
+        eprintln!("no evaluation in these runs yet: plotting the training episodes' returns");
+        ylabel = if a.success {
+            "train episode success"
+        } else {
+            "train episode return"
+        };
+        train
+    } else {
+        curves
     };
     draw(&curves, &a.out, ylabel)?;
     println!("wrote {}", a.out.display());
