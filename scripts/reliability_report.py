@@ -33,7 +33,7 @@ def render(section: str, data: dict) -> str:
     lines = [f"## {data['title']}", ""]
     if data.get("intro"):
         lines += [data["intro"], ""]
-    lines += [f"Figures from the run of `{data['command']}` on {data.get('when', '?')} "
+    lines += [f"Figures from runs of `{data['command']}` on {data.get('when', '?')} "
               f"({data.get('machine', '?')}).", "",
               "| fault or bad input | how many | what happened |", "|---|---:|---|"]
     lines += [f"| {r['fault']} | {r['count']} | {r['outcome']} |" for r in rows]

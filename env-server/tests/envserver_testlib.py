@@ -105,7 +105,7 @@ def code_of(fn, allow_ok: bool = False) -> tuple[grpc.StatusCode, str]:
 
 
 # ----------------------------------------------------------------------------------------------
-# Reliability figures: what the reliability tests record goes to an ignored artifact file
+# Reliability figures: what the reliability tests record is merged into an ignored artifact file
 # (.cache/artifacts/reliability/server.json); scripts/reliability_report.py puts it into
 # docs/reliability.md when someone means to. Tests never rewrite committed files.
 
@@ -114,8 +114,9 @@ ARTIFACTS = ROOT / ".cache" / "artifacts" / "reliability"
 REPORT_ROWS: dict[str, tuple[str, str, str]] = {}
 # The rows a complete run records; the script refreshes the doc only from a complete run.
 REPORT_EXPECTED = ("fuzz", "sessions", "cancel", "kill", "memory", "loopback", "insecure", "tls",
-                   "budget_open", "budget_concurrent", "budget_fuzz", "env_fault",
-                   "cancel_slow", "deadline_open", "seeds")
+                   "budget_open", "budget_concurrent", "budget_fuzz", "env_fault_step",
+                   "env_fault_render", "env_fault_state", "env_fault_reset", "cancel_slow",
+                   "deadline_open", "seeds")
 
 
 def record(key: str, fault: str, count: str, outcome: str) -> None:
@@ -124,23 +125,34 @@ def record(key: str, fault: str, count: str, outcome: str) -> None:
 
 
 def write_report(path: Path | None = None) -> Path:
-    """Writes the recorded rows (expected ones first) as JSON for scripts/reliability_report.py."""
+    """Merges the recorded rows into the JSON for scripts/reliability_report.py: a row of this
+    run replaces the row of the same key, rows this run did not record (a `-k` subset) stay,
+    each with the date of the run that recorded it."""
     import json
     import platform
 
     path = path or ARTIFACTS / "server.json"
-    keys = [k for k in REPORT_EXPECTED if k in REPORT_ROWS]
-    keys += sorted(k for k in REPORT_ROWS if k not in REPORT_EXPECTED)
+    today = time.strftime("%Y-%m-%d", time.gmtime())
+    rows: dict[str, dict] = {}
+    try:
+        rows = {r["key"]: r for r in json.loads(path.read_text())["rows"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        rows = {}
+    for k, (fault, count, outcome) in REPORT_ROWS.items():
+        rows[k] = {"key": k, "fault": fault, "count": count, "outcome": outcome, "when": today}
+    keys = [k for k in REPORT_EXPECTED if k in rows]
+    keys += sorted(k for k in rows if k not in REPORT_EXPECTED)
+    dates = sorted({rows[k].get("when", today) for k in keys})
     data = {
         "title": "Environment server",
         "intro": "Recorded by `env-server/tests` (`test_server_reliability.py`, "
-                 "`test_server_budget.py`) from the counts and measurements of one run.",
+                 "`test_server_budget.py`, `test_server_robustness.py`) from the counts and "
+                 "measurements of their runs.",
         "command": ".venv/bin/python -m pytest -q env-server/tests",
-        "when": time.strftime("%Y-%m-%d", time.gmtime()),
+        "when": dates[0] if len(dates) == 1 else f"{dates[0]} to {dates[-1]}",
         "machine": f"{os.cpu_count()} CPUs, {platform.machine()}",
         "expected": list(REPORT_EXPECTED),
-        "rows": [dict(zip(("fault", "count", "outcome"), REPORT_ROWS[k], strict=True), key=k)
-                 for k in keys],
+        "rows": [rows[k] for k in keys],
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")

@@ -177,8 +177,8 @@ def test_open_whose_caller_gave_up_leaves_no_session():
         assert (u.sessions, u.envs, u.sessions_opened) == (1, 1, 1), u
         stub.CloseSession(pb2.CloseSessionRequest(session_id=s.session_id))
         record("deadline_open", "OpenSession whose build (3 s) outlives the caller's 1 s "
-               "deadline", "1", "DEADLINE_EXCEEDED; the build is abandoned, no session is left "
-               "(GetServerInfo: 0 sessions, 0 envs), its slot is reused")
+               "deadline", "1", "DEADLINE_EXCEEDED; the build is abandoned and no session is left: "
+               "the --max-sessions 1 slot takes a new session (GetServerInfo: 1 opened)")
     finally:
         assert srv.stop() == 0
 
