@@ -301,6 +301,7 @@ class Servicer:
                 f"over the server's --max-message-bytes {self.args.max_message_bytes}; "
                 "use fewer envs per session or a smaller image_size",
             )
+
         def gave_up() -> bool:
             return context is not None and not context.is_active()
 
