@@ -339,6 +339,13 @@ impl Learner {
                 return Ok(None);
             }
             self.c.owed -= 1.0;
+            if self.c.updates == 0 {
+                tracing::info!(
+                    frame = self.c.frame,
+                    transitions = self.replay.num_sampleable(),
+                    "first update"
+                );
+            }
             self.agent.set_step(self.c.step);
             let batch = self.replay.sample(self.cfg.batch_size, &mut self.rng)?;
             let m = self.agent.update(&batch);

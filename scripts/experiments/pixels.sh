@@ -1,0 +1,85 @@
+#!/usr/bin/env bash
+# Pixels (issue 14): CP3ER and DrQ-v2 from pixels on the same harness (encoder, augmentation,
+# frame stack, replay, loop, env server), several seeds each, then one curve plot and a table of
+# final eval returns (mean ± std over seeds) per task.
+#
+#   scripts/experiments/pixels.sh          # synthetic/point_reach at 32x32, the settings of
+#                                          # tests/test_pixel_learning.py (docs/results.md, 6.)
+#   TASKS="dmc/cartpole_swingup" PRESET=dmc-cpu IMAGE=64 FRAMES=100000 SMALL=0 \
+#     scripts/experiments/pixels.sh        # a DMC task with the CPU preset (hours per run)
+#
+# Environment knobs (defaults in brackets):
+#   TASKS ["synthetic/point_reach"]   ALGOS ["cp3er drqv2"]   SEEDS ["1 2 3"]
+#   FRAMES [16000]  IMAGE [32]  PRESET [dmc-medium]
+#   SMALL [1]       1: the pixel test's small settings (16 conv channels, hidden 128, batch 128,
+#                   lr 3e-4, 1000 seed / 2000 exploration frames, eval every 4000 frames x 10)
+#   PARALLEL [2]    runs at once, one torch thread each   OUT [runs/pixels]   EXTRA [""]
+#   DrQ-v2's noise schedule is linear(1.0,0.1,10000) steps with SMALL=1 (its easy-task schedule,
+#   shortened to the budget), its release's linear(1.0,0.1,500000) otherwise.
+set -uo pipefail
+ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
+cd "$ROOT"
+source scripts/env.sh
+TASKS=${TASKS:-"synthetic/point_reach"}
+ALGOS=${ALGOS:-"cp3er drqv2"}
+SEEDS=${SEEDS:-"1 2 3"}
+FRAMES=${FRAMES:-16000}
+IMAGE=${IMAGE:-32}
+PRESET=${PRESET:-dmc-medium}
+SMALL=${SMALL:-1}
+PARALLEL=${PARALLEL:-2}
+OUT=${OUT:-runs/pixels}
+EXTRA=${EXTRA:-}
+CP3ER=target/release/cp3er
+[ -x "$CP3ER" ] || cargo build --release -p cp3er || exit 1
+small=()
+if [ "$SMALL" = 1 ]; then
+  small=(--set encoder_channels=16 --set hidden_dim=128 --set batch_size=128 --set lr=3e-4
+    --set seed_frames=1000 --set exploration_frames=2000 --set eval_every_frames=4000
+    --set eval_episodes=10 --set 'stddev_schedule=linear(1.0,0.1,10000)')
+fi
+
+run_one() { # task algo seed
+  local dir="$OUT/${1//\//_}/$2-s$3"
+  if [ -f "$dir/.done" ]; then echo "skip $dir (done)"; return 0; fi
+  rm -rf "$dir"; mkdir -p "$(dirname "$dir")"
+  echo "$(date -u +%H:%M:%S) start $dir"
+  # shellcheck disable=SC2086
+  OMP_NUM_THREADS=1 "$CP3ER" train --algo "$2" --task "$1" --obs pixels --image-size "$IMAGE" \
+    --preset "$PRESET" --seed "$3" --frames "$FRAMES" "${small[@]}" $EXTRA --out "$dir" \
+    --log warn > "$dir.log" 2>&1
+  local rc=$?
+  [ $rc = 0 ] && touch "$dir/.done"
+  echo "$(date -u +%H:%M:%S) done  $dir (rc $rc)"
+}
+
+jobs_running() { jobs -rp | wc -l; }
+for seed in $SEEDS; do
+  for task in $TASKS; do
+    for algo in $ALGOS; do
+      while [ "$(jobs_running)" -ge "$PARALLEL" ]; do sleep 2; done
+      run_one "$task" "$algo" "$seed" &
+    done
+  done
+done
+wait
+
+for task in $TASKS; do
+  t=${task//\//_}
+  "$CP3ER" plot "$OUT/$t"/*-s* --out "$OUT/$t/curves.png"
+  echo "$task: final eval return, mean ± std over seeds"
+  for algo in $ALGOS; do
+    python3 - "$algo" "$OUT/$t/$algo"-s* <<'PY'
+import json, statistics, sys
+finals = []
+for run in sys.argv[2:]:
+    rows = [json.loads(l) for l in open(f"{run}/metrics.jsonl") if l.strip()]
+    ev = [r for r in rows if r.get("kind") == "eval"]
+    if ev:
+        finals.append(ev[-1]["episode_return"])
+        print(f"  {run}: " + ", ".join(f"{r['episode_return']:.1f}@{r['frame']}" for r in ev))
+sd = statistics.pstdev(finals) if len(finals) > 1 else 0.0
+print(f"{sys.argv[1]}: {statistics.mean(finals):.1f} ± {sd:.1f} over {len(finals)} seeds" if finals else f"{sys.argv[1]}: no runs")
+PY
+  done
+done
