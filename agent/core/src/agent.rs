@@ -3,11 +3,11 @@
 //! detached), then the soft update of the targets.
 use tch::{nn, Device, Kind, Tensor};
 
-use crate::adam::Adam;
+use crate::adam::{foreach_lerp_, Adam};
 use crate::augment::random_shift;
 use crate::config::{Config, ConsistencyTarget, Proxy};
-use crate::consistency::{consistency_loss, ConsistencyPolicy, Schedule};
-use crate::critic::{critic_loss, MogCritic};
+use crate::consistency::{consistency_loss_at, loss_weight, ConsistencyPolicy, Schedule};
+use crate::critic::MogCritic;
 use crate::dormant::dormant_ratio;
 use crate::encoder::Encoder;
 use crate::noise::{self, AgentRng};
@@ -98,6 +98,11 @@ pub struct Agent {
     pub(crate) updates: u64,
     pub(crate) skipped: u64,
     pub(crate) skipped_in_a_row: u64,
+    /// Device-to-host reads done by updates so far (each one a host sync on a GPU).
+    host_syncs: u64,
+    /// Time the phases of each update (see [`Agent::set_profiling`]).
+    profiling: bool,
+    phases: Vec<(&'static str, f64)>,
 }
 
 fn sorted_vars(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
@@ -106,26 +111,87 @@ fn sorted_vars(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
     v
 }
 
-/// Soft update target <- (1 - tau) target + tau online, variable by variable (Algorithms 2 and 3).
+/// Soft update target <- (1 - tau) target + tau online, every variable the two stores share,
+/// in one multi-tensor lerp (Algorithms 2 and 3).
 pub fn soft_update(target: &nn::VarStore, online: &nn::VarStore, tau: f64) {
     let on = online.variables();
-    tch::no_grad(|| {
-        for (name, mut t) in target.variables() {
-            if let Some(o) = on.get(&name) {
-                t.copy_(&(&t * (1.0 - tau) + o * tau));
-            }
-        }
-    });
-}
-
-fn all_finite(loss: &Tensor, grads: &[Tensor]) -> bool {
-    let mut ok = loss.isfinite().all();
-    for g in grads {
-        if g.defined() {
-            ok = ok.logical_and(&g.isfinite().all());
+    let (mut ts, mut os) = (Vec::new(), Vec::new());
+    for (name, t) in target.variables() {
+        if let Some(o) = on.get(&name) {
+            ts.push(t);
+            os.push(o.shallow_clone());
         }
     }
-    bool::try_from(ok).unwrap_or(false)
+    foreach_lerp_(&ts, &os, tau);
+}
+
+/// (target, online) variable pairs of two stores with the same names, for [`foreach_lerp_`].
+fn lerp_pairs(target: &nn::VarStore, online: &nn::VarStore) -> (Vec<Tensor>, Vec<Tensor>) {
+    let on = online.variables();
+    let mut pairs: Vec<(String, Tensor, Tensor)> = target
+        .variables()
+        .into_iter()
+        .filter_map(|(n, t)| on.get(&n).map(|o| (n, t, o.shallow_clone())))
+        .collect();
+    pairs.sort_by(|a, b| a.0.cmp(&b.0));
+    pairs.into_iter().map(|(_, t, o)| (t, o)).unzip()
+}
+
+/// Wall time per phase of the last update (when profiling is on; see [`Agent::set_profiling`]).
+struct PhaseClock {
+    on: bool,
+    device: Device,
+    t: std::time::Instant,
+    times: Vec<(&'static str, f64)>,
+}
+
+impl PhaseClock {
+    fn new(on: bool, device: Device) -> PhaseClock {
+        let c = PhaseClock {
+            on,
+            device,
+            t: std::time::Instant::now(),
+            times: Vec::new(),
+        };
+        c.sync();
+        c
+    }
+    fn sync(&self) {
+        if let (true, Device::Cuda(i)) = (self.on, self.device) {
+            tch::Cuda::synchronize(i as i64);
+        }
+    }
+    /// Ends phase `name` (on CUDA after waiting for the device, so profiling adds syncs).
+    fn mark(&mut self, name: &'static str) {
+        if self.on {
+            self.sync();
+            let now = std::time::Instant::now();
+            self.times.push((name, (now - self.t).as_secs_f64()));
+            self.t = now;
+        }
+    }
+}
+
+/// A batch and its update noise on the agent's device and kind: everything the update reads
+/// from the host, moved once.
+struct Inputs {
+    obs: Tensor,
+    next_obs: Tensor,
+    shift_obs: Option<Tensor>,
+    shift_next: Option<Tensor>,
+    action: Tensor,
+    reward: Tensor,
+    discount: Tensor,
+    next_action_z: Tensor,
+    target_u: Tensor,
+    target_eps: Tensor,
+    actor_z: Tensor,
+    consistency_z: Tensor,
+    proxy_action: Option<Tensor>,
+    /// s_k, s_{k+1} and w(s_k) of L_c, [B, 1].
+    s_k: Tensor,
+    s_k1: Tensor,
+    w_k: Tensor,
 }
 
 impl Agent {
@@ -213,6 +279,9 @@ impl Agent {
             updates: 0,
             skipped: 0,
             skipped_in_a_row: 0,
+            host_syncs: 0,
+            profiling: false,
+            phases: Vec::new(),
         })
     }
 
@@ -248,6 +317,34 @@ impl Agent {
     /// checkpoint and stop.
     pub fn should_stop(&self) -> bool {
         self.cfg.max_skipped_in_a_row > 0 && self.skipped_in_a_row >= self.cfg.max_skipped_in_a_row
+    }
+
+    /// Device-to-host reads done by the updates so far: one per update (its metrics, read
+    /// together), plus the dormant ratio's reads on the updates that compute it. Each is a host
+    /// sync on a GPU; host-to-device copies are non-blocking from pinned memory there.
+    pub fn host_syncs(&self) -> u64 {
+        self.host_syncs
+    }
+
+    /// Turns the per-phase timing of updates on or off (on CUDA, timing waits for the device at
+    /// the end of every phase, which adds syncs: leave it off outside benchmarks).
+    pub fn set_profiling(&mut self, on: bool) {
+        self.profiling = on;
+    }
+
+    /// Seconds per phase of the last update when profiling was on: `upload`, `augment`,
+    /// `encoder`, `critic_target`, `critic_forward`, `critic_backward`, `critic_step`,
+    /// `actor_forward`, `actor_backward`, `actor_step`, `target_update`, `readback`.
+    pub fn phase_times(&self) -> &[(&'static str, f64)] {
+        &self.phases
+    }
+
+    /// Uses channels-last (NHWC) tensors in the encoder's convolutions (the same values; only
+    /// the memory layout and so the speed change).
+    pub fn set_channels_last(&mut self, on: bool) {
+        if let Some(e) = self.encoder.as_mut() {
+            e.channels_last = on;
+        }
     }
 
     /// Switches every network and optimizer state to `kind` (Float by default; Double for
@@ -294,20 +391,26 @@ impl Agent {
 
     /// Float tensor on the agent's device and kind.
     fn dev(&self, t: &Tensor) -> Tensor {
-        t.to_device(self.device).to_kind(self.kind)
+        self.upload(t, self.kind)
     }
 
-    /// The encoder output h: conv features of (optionally shifted) pixels, or the state itself.
-    fn features(&self, obs: &Tensor, shift: Option<&Tensor>) -> Tensor {
-        let x = self.dev(obs);
+    /// `t` on the agent's device as `kind`. On a GPU the copy is non-blocking from pinned host
+    /// memory (no host sync); the conversion runs on the device.
+    fn upload(&self, t: &Tensor, kind: Kind) -> Tensor {
+        match self.device {
+            Device::Cpu => t.to_kind(kind),
+            d => t
+                .pin_memory(d)
+                .to_device_(d, t.kind(), true, false)
+                .to_kind(kind),
+        }
+    }
+
+    /// The encoder output h of pixels or a state already on the device (no shift).
+    fn features(&self, obs: &Tensor) -> Tensor {
+        let x = self.upload(obs, self.kind);
         match &self.encoder {
-            Some(e) => {
-                let x = match shift {
-                    Some(s) => random_shift(&x, s),
-                    None => x,
-                };
-                e.forward(&x)
-            }
+            Some(e) => e.forward(&x),
             None => x,
         }
     }
@@ -321,7 +424,7 @@ impl Agent {
         let z = noise::normals(&mut self.rng, (b as usize) * self.action_dim);
         let z = noise::to_tensor(&z, &[b, self.action_dim as i64], self.kind, self.device);
         tch::no_grad(|| {
-            let h = self.features(obs, None);
+            let h = self.features(obs);
             let cond = self.actor.condition(&h);
             self.actor
                 .sample(&cond, &z)
@@ -367,64 +470,111 @@ impl Agent {
         }
     }
 
-    /// Eq. 9 for the batch with encoder output `h` (with gradient): returns (loss, mean Q).
-    fn critic_objective(&self, batch: &Batch, noise: &UpdateNoise, h: &Tensor) -> (Tensor, Tensor) {
-        let targets = tch::no_grad(|| {
-            let next_h = self.features(&batch.next_obs, noise.shift_next.as_ref());
-            let next_a = self.actor.sample(
-                &self.actor.condition(&next_h),
-                &self.dev(&noise.next_action_z),
-            );
-            let z = self.critic_target.forward(&next_h, &next_a);
-            z.sample(&self.dev(&noise.target_u), &self.dev(&noise.target_eps))
-        });
-        let z = self.critic.forward(h, &self.dev(&batch.action));
-        let loss = critic_loss(
-            &z,
-            &self.dev(&batch.reward),
-            &self.dev(&batch.discount),
-            &targets,
-        );
+    /// The batch and noise of one update on the device: one upload per host tensor, the
+    /// noise levels of L_c looked up on the host.
+    fn inputs(&self, batch: &Batch, noise: &UpdateNoise) -> Inputs {
+        let pixels = self.encoder.is_some();
+        // Pixels travel as uint8 and become floats on the device.
+        let obs_up = |t: &Tensor| {
+            if pixels {
+                self.upload(t, Kind::Uint8).to_kind(self.kind)
+            } else {
+                self.dev(t)
+            }
+        };
+        let shift = |t: &Option<Tensor>| {
+            t.as_ref()
+                .filter(|_| pixels)
+                .map(|t| self.upload(t, Kind::Int64))
+        };
+        let b = noise.k.len() as i64;
+        let sched = &self.sched;
+        let col = |f: &dyn Fn(usize) -> f64| {
+            let v: Vec<f64> = noise.k.iter().map(|&i| f(i as usize)).collect();
+            self.dev(&Tensor::from_slice(&v).view([b, 1]))
+        };
+        let proxy_action = match (&noise.proxy_action, self.cfg.proxy) {
+            (Some(p), Proxy::UniformAction) => Some(self.dev(p)),
+            _ => None,
+        };
+        Inputs {
+            obs: obs_up(&batch.obs),
+            next_obs: obs_up(&batch.next_obs),
+            shift_obs: shift(&noise.shift_obs),
+            shift_next: shift(&noise.shift_next),
+            action: self.dev(&batch.action),
+            reward: self.dev(&batch.reward),
+            discount: self.dev(&batch.discount),
+            next_action_z: self.dev(&noise.next_action_z),
+            target_u: self.dev(&noise.target_u),
+            target_eps: self.dev(&noise.target_eps),
+            actor_z: self.dev(&noise.actor_z),
+            consistency_z: self.dev(&noise.consistency_z),
+            proxy_action,
+            s_k: col(&|i| sched.sigmas[i]),
+            s_k1: col(&|i| sched.sigmas[i + 1]),
+            w_k: col(&|i| loss_weight(sched.sigmas[i], sched.sigma_data)),
+        }
+    }
+
+    /// The shifted obs and next_obs (pixel mode), or the inputs themselves.
+    fn augment(&self, inp: &Inputs) -> (Tensor, Tensor) {
+        match (&inp.shift_obs, &inp.shift_next) {
+            (Some(s), Some(n)) => (random_shift(&inp.obs, s), random_shift(&inp.next_obs, n)),
+            _ => (inp.obs.shallow_clone(), inp.next_obs.shallow_clone()),
+        }
+    }
+
+    /// h (with gradient) and next_h (without) of the augmented observations.
+    fn encode(&self, obs: &Tensor, next_obs: &Tensor) -> (Tensor, Tensor) {
+        match &self.encoder {
+            Some(e) => (e.forward(obs), tch::no_grad(|| e.forward(next_obs))),
+            None => (obs.shallow_clone(), next_obs.shallow_clone()),
+        }
+    }
+
+    /// The M target samples y of eq. 9 (no gradient): one next action a' from the policy on
+    /// next_h, then the target critic's mixture sampled.
+    fn critic_targets(&self, inp: &Inputs, next_h: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            let next_a = self
+                .actor
+                .sample(&self.actor.condition(next_h), &inp.next_action_z);
+            let z = self.critic_target.forward(next_h, &next_a);
+            let samples = z.sample(&inp.target_u, &inp.target_eps);
+            (&inp.reward + &inp.discount * samples).detach()
+        })
+    }
+
+    /// Eq. 9 with encoder output `h` (with gradient) and targets y: returns (loss, mean Q).
+    fn critic_objective(&self, inp: &Inputs, h: &Tensor, y: &Tensor) -> (Tensor, Tensor) {
+        let z = self.critic.forward(h, &inp.action);
+        let loss = -z.log_prob(y).mean(self.kind);
         (loss, z.mean().mean(self.kind))
     }
 
     /// Eq. 6 on the detached encoder output `h`: returns (loss, mean Q of pi(h), L_c, hidden
     /// activations of the policy MLP).
-    fn actor_objective(
-        &self,
-        batch: &Batch,
-        noise: &UpdateNoise,
-        h: &Tensor,
-    ) -> (Tensor, Tensor, Tensor, Vec<Tensor>) {
+    fn actor_objective(&self, inp: &Inputs, h: &Tensor) -> (Tensor, Tensor, Tensor, Vec<Tensor>) {
         let cond = self.actor.condition(h);
-        let (a_hat, acts) = self
-            .actor
-            .sample_with_hidden(&cond, &self.dev(&noise.actor_z));
+        let (a_hat, acts) = self.actor.sample_with_hidden(&cond, &inp.actor_z);
         let q = self.critic.forward(h, &a_hat).mean().mean(self.kind);
-        let proxy = match (&noise.proxy_action, self.cfg.proxy) {
-            (Some(p), Proxy::UniformAction) => self.dev(p),
-            _ => self.dev(&batch.action),
-        };
-        let z = self.dev(&noise.consistency_z);
+        let proxy = inp.proxy_action.as_ref().unwrap_or(&inp.action);
+        let (s_k, s_k1, w) = (&inp.s_k, &inp.s_k1, &inp.w_k);
+        let z = &inp.consistency_z;
         let lc = |cond: &Tensor| match (&self.actor_target, self.cfg.consistency_target) {
             (Some(target), ConsistencyTarget::Ema) => {
                 let tc = tch::no_grad(|| target.condition(h));
-                consistency_loss(
-                    (&self.actor, cond),
-                    (target, &tc),
-                    &self.sched,
-                    &proxy,
-                    &noise.k,
-                    &z,
-                )
+                consistency_loss_at((&self.actor, cond), (target, &tc), proxy, s_k, s_k1, w, z)
             }
-            _ => consistency_loss(
+            _ => consistency_loss_at(
                 (&self.actor, cond),
                 (&self.actor, cond),
-                &self.sched,
-                &proxy,
-                &noise.k,
-                &z,
+                proxy,
+                s_k,
+                s_k1,
+                w,
+                z,
             ),
         };
         let eta = self.cfg.effective_eta();
@@ -441,17 +591,61 @@ impl Agent {
     /// The losses of an update on `batch` with `noise`, at the current weights, without a step.
     pub fn losses(&self, batch: &Batch, noise: &UpdateNoise) -> Losses {
         tch::no_grad(|| {
-            let h = self.features(&batch.obs, noise.shift_obs.as_ref());
-            let (cl, mq) = self.critic_objective(batch, noise, &h);
-            let (al, aq, lc, _) = self.actor_objective(batch, noise, &h);
+            let inp = self.inputs(batch, noise);
+            let (obs, next_obs) = self.augment(&inp);
+            let (h, next_h) = self.encode(&obs, &next_obs);
+            let y = self.critic_targets(&inp, &next_h);
+            let (cl, mq) = self.critic_objective(&inp, &h, &y);
+            let (al, aq, lc, _) = self.actor_objective(&inp, &h);
+            let v = Vec::<f64>::try_from(
+                Tensor::stack(&[cl, mq, aq, lc, al], 0)
+                    .to_kind(Kind::Double)
+                    .to_device(Device::Cpu),
+            )
+            .unwrap_or_default();
             Losses {
-                critic: cl.double_value(&[]),
-                mean_q: mq.double_value(&[]),
-                actor_q: aq.double_value(&[]),
-                consistency: lc.double_value(&[]),
-                actor: al.double_value(&[]),
+                critic: v[0],
+                mean_q: v[1],
+                actor_q: v[2],
+                consistency: v[3],
+                actor: v[4],
             }
         })
+    }
+
+    /// The gradients of one update at the current weights, without a step: the critic loss's
+    /// (eq. 9) for `encoder.*` and `critic.*`, and the actor loss's (eq. 6, encoder output
+    /// detached) for `actor.*`, named as in [`Agent::named_weights`]. Undefined gradients (a
+    /// variable the loss does not reach) come back as zeros.
+    pub fn gradients(&self, batch: &Batch, noise: &UpdateNoise) -> Vec<(String, Tensor)> {
+        let inp = self.inputs(batch, noise);
+        let (obs, next_obs) = self.augment(&inp);
+        let (h, next_h) = self.encode(&obs, &next_obs);
+        let y = self.critic_targets(&inp, &next_h);
+        let (cl, _) = self.critic_objective(&inp, &h, &y);
+        let mut named: Vec<(String, Tensor)> = Vec::new();
+        let mut params = Vec::new();
+        for (prefix, opt) in [("encoder", &self.enc_opt), ("critic", &self.critic_opt)] {
+            for (n, p) in &opt.params {
+                named.push((format!("{prefix}.{n}"), p.shallow_clone()));
+                params.push(p.shallow_clone());
+            }
+        }
+        let mut grads = Tensor::run_backward(&[&cl], &params, false, false);
+        let (al, _, _, _) = self.actor_objective(&inp, &h.detach());
+        let actor_params = self.actor_opt.tensors();
+        for (n, p) in &self.actor_opt.params {
+            named.push((format!("actor.{n}"), p.shallow_clone()));
+        }
+        grads.extend(Tensor::run_backward(&[&al], &actor_params, false, false));
+        named
+            .into_iter()
+            .zip(grads)
+            .map(|((n, p), g)| {
+                let g = if g.defined() { g } else { p.zeros_like() };
+                (n, g)
+            })
+            .collect()
     }
 
     /// One update on `batch`, with noise from the agent's RNG.
@@ -461,71 +655,97 @@ impl Agent {
         self.update_with_noise(batch, &noise)
     }
 
-    /// Algorithm 2: encoder and critic step on eq. 9. Returns (h, loss, mean Q, skipped).
-    fn update_critic(&mut self, batch: &Batch, noise: &UpdateNoise) -> (Tensor, f64, f64, bool) {
-        let h = self.features(&batch.obs, noise.shift_obs.as_ref());
-        let (loss, mean_q) = self.critic_objective(batch, noise, &h);
+    /// One update with given noise (Algorithms 2 and 3): encoder and critic step on eq. 9, then
+    /// the actor step on eq. 6 with the encoder output detached, then the soft updates. The
+    /// non-finite checks and the skipping of a step happen on the device; the metrics are read
+    /// back together at the end, the update's one host sync.
+    pub fn update_with_noise(&mut self, batch: &Batch, noise: &UpdateNoise) -> UpdateMetrics {
+        let mut clock = PhaseClock::new(self.profiling, self.device);
+        let inp = self.inputs(batch, noise);
+        clock.mark("upload");
+        let (obs, next_obs) = self.augment(&inp);
+        clock.mark("augment");
+        let (h, next_h) = self.encode(&obs, &next_obs);
+        clock.mark("encoder");
+
+        // Algorithm 2: encoder and critic.
+        let y = self.critic_targets(&inp, &next_h);
+        clock.mark("critic_target");
+        let (critic_loss, mean_q) = self.critic_objective(&inp, &h, &y);
+        clock.mark("critic_forward");
         let n_enc = self.enc_opt.params.len();
         let mut params = self.enc_opt.tensors();
         params.extend(self.critic_opt.tensors());
-        let grads = Tensor::run_backward(&[&loss], &params, false, false);
-        let ok = all_finite(&loss, &grads);
-        if ok {
-            self.enc_opt.step(&grads[..n_enc]);
-            self.critic_opt.step(&grads[n_enc..]);
-        }
-        (
-            h.detach(),
-            loss.double_value(&[]),
-            mean_q.double_value(&[]),
-            !ok,
-        )
-    }
+        let grads = Tensor::run_backward(&[&critic_loss], &params, false, false);
+        clock.mark("critic_backward");
+        let critic_inf = Adam::found_inf(&critic_loss, &grads);
+        self.enc_opt.step_unless(&grads[..n_enc], &critic_inf);
+        self.critic_opt.step_unless(&grads[n_enc..], &critic_inf);
+        drop(grads);
+        clock.mark("critic_step");
 
-    /// Algorithm 3: actor step on eq. 6 with the encoder output detached.
-    fn update_actor(
-        &mut self,
-        batch: &Batch,
-        noise: &UpdateNoise,
-        h: &Tensor,
-        m: &mut UpdateMetrics,
-    ) {
-        let (loss, q, lc, acts) = self.actor_objective(batch, noise, h);
-        let params = self.actor_opt.tensors();
-        let grads = Tensor::run_backward(&[&loss], &params, false, false);
-        let ok = all_finite(&loss, &grads);
-        if ok {
-            self.actor_opt.step(&grads);
+        // Algorithm 3: the actor on the detached h from before the critic step.
+        let h = h.detach();
+        let (actor_loss, actor_q, lc, acts) = self.actor_objective(&inp, &h);
+        clock.mark("actor_forward");
+        let grads = Tensor::run_backward(&[&actor_loss], &self.actor_opt.tensors(), false, false);
+        clock.mark("actor_backward");
+        let actor_inf = Adam::found_inf(&actor_loss, &grads);
+        self.actor_opt.step_unless(&grads, &actor_inf);
+        drop(grads);
+        clock.mark("actor_step");
+
+        let tau = self.cfg.tau;
+        let (mut ts, mut os) = lerp_pairs(&self.critic_target_vs, &self.critic_vs);
+        if let Some(vs) = &self.actor_target_vs {
+            let (t, o) = lerp_pairs(vs, &self.actor_vs);
+            ts.extend(t);
+            os.extend(o);
         }
-        m.actor_skipped = !ok;
-        m.actor_loss = loss.double_value(&[]);
-        m.actor_q = q.double_value(&[]);
-        m.consistency_loss = lc.double_value(&[]);
+        foreach_lerp_(&ts, &os, tau);
+        clock.mark("target_update");
+
+        // The one read-back: every metric and both skip flags together.
+        let v = tch::no_grad(|| {
+            let all = Tensor::stack(
+                &[
+                    critic_loss.detach(),
+                    mean_q.detach(),
+                    critic_inf.to_kind(self.kind),
+                    actor_loss.detach(),
+                    actor_q.detach(),
+                    lc.detach(),
+                    actor_inf.to_kind(self.kind),
+                ],
+                0,
+            );
+            Vec::<f64>::try_from(all.to_kind(Kind::Double).to_device(Device::Cpu))
+        })
+        .unwrap_or_else(|_| vec![f64::NAN, f64::NAN, 1.0, f64::NAN, f64::NAN, f64::NAN, 1.0]);
+        self.host_syncs += 1;
+        let (critic_skipped, actor_skipped) = (v[2] != 0.0, v[6] != 0.0);
+        self.enc_opt.commit(!critic_skipped);
+        self.critic_opt.commit(!critic_skipped);
+        self.actor_opt.commit(!actor_skipped);
+        let mut m = UpdateMetrics {
+            critic_loss: v[0],
+            mean_q: v[1],
+            critic_skipped,
+            actor_loss: v[3],
+            actor_q: v[4],
+            consistency_loss: v[5],
+            actor_skipped,
+            ..Default::default()
+        };
         let every = self.cfg.dormant_every;
         if every > 0 && (self.updates + 1).is_multiple_of(every) {
             m.dormant_ratio = Some(dormant_ratio(&acts, self.cfg.dormant_tau));
+            // dormant_ratio reads two scalars per layer.
+            self.host_syncs += 2 * acts.len() as u64;
         }
-    }
+        clock.mark("readback");
+        self.phases = clock.times;
 
-    /// Soft update of the target critic (and of the EMA policy), rate tau.
-    fn update_targets(&mut self) {
-        soft_update(&self.critic_target_vs, &self.critic_vs, self.cfg.tau);
-        if let Some(vs) = &self.actor_target_vs {
-            soft_update(vs, &self.actor_vs, self.cfg.tau);
-        }
-    }
-
-    /// One update with given noise: critic, actor, soft update (Algorithms 2 and 3).
-    pub fn update_with_noise(&mut self, batch: &Batch, noise: &UpdateNoise) -> UpdateMetrics {
-        let (h, critic_loss, mean_q, critic_skipped) = self.update_critic(batch, noise);
-        let mut m = UpdateMetrics {
-            critic_loss,
-            mean_q,
-            critic_skipped,
-            ..Default::default()
-        };
-        self.update_actor(batch, noise, &h, &mut m);
-        self.update_targets();
         self.updates += 1;
         if m.critic_skipped || m.actor_skipped {
             self.skipped += 1;

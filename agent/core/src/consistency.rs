@@ -211,10 +211,25 @@ pub fn consistency_loss(
         .iter()
         .map(|&i| loss_weight(sched.sigmas[i as usize], sched.sigma_data))
         .collect());
-    let x_k = a + &s_k * z;
-    let x_k1 = &x_k + (&x_k - a) / &s_k * (&s_k1 - &s_k);
-    let d_target = tch::no_grad(|| target.denoise(target_cond, &x_k1, &s_k1));
-    let d = policy.denoise(cond, &x_k, &s_k);
+    consistency_loss_at((policy, cond), (target, target_cond), a, &s_k, &s_k1, &w, z)
+}
+
+/// L_c of [`consistency_loss`] with the per-sample noise levels given as tensors: `s_k`,
+/// `s_k1` = s_{k+1} and `w` = w(s_k), each [B, 1] on the device of `a`.
+pub fn consistency_loss_at(
+    (policy, cond): (&ConsistencyPolicy, &Tensor),
+    (target, target_cond): (&ConsistencyPolicy, &Tensor),
+    a: &Tensor,
+    s_k: &Tensor,
+    s_k1: &Tensor,
+    w: &Tensor,
+    z: &Tensor,
+) -> Tensor {
+    let kind = a.kind();
+    let x_k = a + s_k * z;
+    let x_k1 = &x_k + (&x_k - a) / s_k * (s_k1 - s_k);
+    let d_target = tch::no_grad(|| target.denoise(target_cond, &x_k1, s_k1));
+    let d = policy.denoise(cond, &x_k, s_k);
     let per_sample = (d - d_target).square().mean_dim(1, true, kind);
     (w * per_sample).mean(kind)
 }

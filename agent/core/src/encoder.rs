@@ -22,6 +22,8 @@ pub struct Encoder {
     convs: Vec<nn::Conv2D>,
     /// Length of the flattened output (32 * 35 * 35 = 39200 for 9x84x84).
     pub repr_dim: i64,
+    /// Run the convolutions on channels-last (NHWC) tensors: the same values, another layout.
+    pub channels_last: bool,
 }
 
 /// Side of the encoder's output map for an input side `s`: (s - 3) / 2 + 1, then minus 2 three times.
@@ -39,12 +41,19 @@ impl Encoder {
             conv3x3(p / "conv3", channels, channels, 1),
         ];
         let repr_dim = channels * output_side(height) * output_side(width);
-        Encoder { convs, repr_dim }
+        Encoder {
+            convs,
+            repr_dim,
+            channels_last: false,
+        }
     }
 
     /// Encodes float pixels in [0, 255] of shape [B, C, H, W] to [B, repr_dim].
     pub fn forward(&self, obs: &Tensor) -> Tensor {
         let mut x = obs / 255.0 - 0.5;
+        if self.channels_last {
+            x = crate::adam::channels_last(&x);
+        }
         for c in &self.convs {
             x = x.apply(c).relu();
         }
