@@ -103,6 +103,9 @@ pub struct Agent {
     /// Time the phases of each update (see [`Agent::set_profiling`]).
     profiling: bool,
     phases: Vec<(&'static str, f64)>,
+    /// Keep the gradients of each update (see [`Agent::set_recording_gradients`]).
+    recording: bool,
+    grads: Vec<(String, Tensor)>,
 }
 
 fn sorted_vars(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
@@ -135,6 +138,14 @@ fn lerp_pairs(target: &nn::VarStore, online: &nn::VarStore) -> (Vec<Tensor>, Vec
         .collect();
     pairs.sort_by(|a, b| a.0.cmp(&b.0));
     pairs.into_iter().map(|(_, t, o)| (t, o)).unzip()
+}
+
+/// Which optimizer a list of gradients belongs to.
+#[derive(Clone, Copy)]
+enum Which {
+    Encoder,
+    Critic,
+    Actor,
 }
 
 /// Wall time per phase of the last update (when profiling is on; see [`Agent::set_profiling`]).
@@ -282,6 +293,8 @@ impl Agent {
             host_syncs: 0,
             profiling: false,
             phases: Vec::new(),
+            recording: false,
+            grads: Vec::new(),
         })
     }
 
@@ -337,6 +350,45 @@ impl Agent {
     /// `actor_forward`, `actor_backward`, `actor_step`, `target_update`, `readback`.
     pub fn phase_times(&self) -> &[(&'static str, f64)] {
         &self.phases
+    }
+
+    /// Keeps the gradients of every update for [`Agent::last_gradients`] (for reference checks).
+    pub fn set_recording_gradients(&mut self, on: bool) {
+        self.recording = on;
+        self.grads.clear();
+    }
+
+    /// The gradients the last update stepped with, when recording: the critic loss's (eq. 9)
+    /// for `encoder.*` and `critic.*`, then the actor loss's (eq. 6, after the critic step) for
+    /// `actor.*`, named as in [`Agent::named_weights`]; an undefined gradient (a variable the
+    /// loss does not reach) comes back as zeros.
+    pub fn last_gradients(&self) -> &[(String, Tensor)] {
+        &self.grads
+    }
+
+    fn record(&mut self, prefix: &str, which: Which, grads: &[Tensor]) {
+        if !self.recording {
+            return;
+        }
+        let opt = match which {
+            Which::Encoder => &self.enc_opt,
+            Which::Critic => &self.critic_opt,
+            Which::Actor => &self.actor_opt,
+        };
+        let named: Vec<(String, Tensor)> = opt
+            .params
+            .iter()
+            .zip(grads)
+            .map(|((n, p), g)| {
+                let g = if g.defined() {
+                    g.detach().copy()
+                } else {
+                    p.zeros_like()
+                };
+                (format!("{prefix}.{n}"), g)
+            })
+            .collect();
+        self.grads.extend(named);
     }
 
     /// Uses channels-last (NHWC) tensors in the encoder's convolutions (the same values; only
@@ -613,41 +665,6 @@ impl Agent {
         })
     }
 
-    /// The gradients of one update at the current weights, without a step: the critic loss's
-    /// (eq. 9) for `encoder.*` and `critic.*`, and the actor loss's (eq. 6, encoder output
-    /// detached) for `actor.*`, named as in [`Agent::named_weights`]. Undefined gradients (a
-    /// variable the loss does not reach) come back as zeros.
-    pub fn gradients(&self, batch: &Batch, noise: &UpdateNoise) -> Vec<(String, Tensor)> {
-        let inp = self.inputs(batch, noise);
-        let (obs, next_obs) = self.augment(&inp);
-        let (h, next_h) = self.encode(&obs, &next_obs);
-        let y = self.critic_targets(&inp, &next_h);
-        let (cl, _) = self.critic_objective(&inp, &h, &y);
-        let mut named: Vec<(String, Tensor)> = Vec::new();
-        let mut params = Vec::new();
-        for (prefix, opt) in [("encoder", &self.enc_opt), ("critic", &self.critic_opt)] {
-            for (n, p) in &opt.params {
-                named.push((format!("{prefix}.{n}"), p.shallow_clone()));
-                params.push(p.shallow_clone());
-            }
-        }
-        let mut grads = Tensor::run_backward(&[&cl], &params, false, false);
-        let (al, _, _, _) = self.actor_objective(&inp, &h.detach());
-        let actor_params = self.actor_opt.tensors();
-        for (n, p) in &self.actor_opt.params {
-            named.push((format!("actor.{n}"), p.shallow_clone()));
-        }
-        grads.extend(Tensor::run_backward(&[&al], &actor_params, false, false));
-        named
-            .into_iter()
-            .zip(grads)
-            .map(|((n, p), g)| {
-                let g = if g.defined() { g } else { p.zeros_like() };
-                (n, g)
-            })
-            .collect()
-    }
-
     /// One update on `batch`, with noise from the agent's RNG.
     pub fn update(&mut self, batch: &Batch) -> UpdateMetrics {
         let b = batch.action.size()[0] as usize;
@@ -678,6 +695,11 @@ impl Agent {
         params.extend(self.critic_opt.tensors());
         let grads = Tensor::run_backward(&[&critic_loss], &params, false, false);
         clock.mark("critic_backward");
+        if self.recording {
+            self.grads.clear();
+            self.record("encoder", Which::Encoder, &grads[..n_enc]);
+            self.record("critic", Which::Critic, &grads[n_enc..]);
+        }
         let critic_inf = Adam::found_inf(&critic_loss, &grads);
         self.enc_opt.step_unless(&grads[..n_enc], &critic_inf);
         self.critic_opt.step_unless(&grads[n_enc..], &critic_inf);
@@ -690,6 +712,7 @@ impl Agent {
         clock.mark("actor_forward");
         let grads = Tensor::run_backward(&[&actor_loss], &self.actor_opt.tensors(), false, false);
         clock.mark("actor_backward");
+        self.record("actor", Which::Actor, &grads);
         let actor_inf = Adam::found_inf(&actor_loss, &grads);
         self.actor_opt.step_unless(&grads, &actor_inf);
         drop(grads);

@@ -1,6 +1,12 @@
-//! The Rust losses and one update against an independent PyTorch reference
+//! The Rust losses, gradients and three updates against an independent PyTorch reference
 //! (tests/reference/reference.py, written from the spec), for the same weights and noise, in
-//! float64. Losses agree within 1e-5 relative; weights after the update within 1e-8.
+//! float64. Losses agree within 1e-5 relative; every gradient of every update within 1e-6 of
+//! its tensor's largest magnitude; weights after the three updates within 1e-8.
+//!
+//! Adam's first steps are about plus or minus the learning rate whatever the gradient's size
+//! (its update is invariant to scaling the loss), so the weights alone cannot see a loss that is
+//! off by a constant factor: the gradients can, and each case checks that a doubled loss (its
+//! gradients doubled) fails the gradient comparison.
 use cp3er_agent::checkpoint::write_file;
 use cp3er_agent::{ActorInput, Agent, Batch, Config, ConsistencyTarget, ObsSpec, Proxy};
 use std::collections::BTreeMap;
@@ -26,6 +32,43 @@ fn values(st: &safetensors::SafeTensors, name: &str) -> Vec<f64> {
         .chunks_exact(8)
         .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
         .collect()
+}
+
+/// Updates compared per case.
+const UPDATES: usize = 3;
+
+/// Compares the gradients of update `u` with the reference's: every element within 1e-6 of the
+/// largest magnitude of its tensor (1e-12 absolute for an all-zero tensor). Returns the worst
+/// difference relative to that scale, or which tensor failed.
+fn compare_gradients(
+    st: &safetensors::SafeTensors,
+    u: usize,
+    grads: &[(String, Tensor)],
+) -> Result<f64, String> {
+    let mut worst = 0f64;
+    for (name, g) in grads {
+        let rust = Vec::<f64>::try_from(g.to_kind(Kind::Double).flatten(0, -1)).unwrap();
+        let py = values(st, &format!("grad{u}.{name}"));
+        if rust.len() != py.len() {
+            return Err(format!(
+                "grad{u}.{name}: {} values vs {}",
+                rust.len(),
+                py.len()
+            ));
+        }
+        let scale = py.iter().fold(0f64, |m, p| m.max(p.abs()));
+        for (r, p) in rust.iter().zip(&py) {
+            let d = (r - p).abs();
+            let rel = d / scale.max(1e-12);
+            worst = worst.max(rel);
+            if d > 1e-6 * scale + 1e-12 {
+                return Err(format!(
+                    "gradient of {name} in update {u}: rust {r} vs torch {p} (tensor scale {scale:.3e})"
+                ));
+            }
+        }
+    }
+    Ok(worst)
 }
 
 fn run_case(tag: &str, cfg: Config, spec: ObsSpec, action_dim: usize) {
@@ -57,7 +100,9 @@ fn run_case(tag: &str, cfg: Config, spec: ObsSpec, action_dim: usize) {
         reward: Tensor::rand([b, 1], (Kind::Float, Device::Cpu)),
         discount: Tensor::rand([b, 1], (Kind::Float, Device::Cpu)),
     };
-    let noise = agent.draw_noise(cfg.batch_size);
+    let noises: Vec<_> = (0..UPDATES)
+        .map(|_| agent.draw_noise(cfg.batch_size))
+        .collect();
 
     let mut tensors: Vec<(String, Tensor)> = agent.named_weights();
     let f64t = |t: &Tensor| t.to_kind(Kind::Double);
@@ -73,18 +118,21 @@ fn run_case(tag: &str, cfg: Config, spec: ObsSpec, action_dim: usize) {
     tensors.push(("batch.action".into(), f64t(&batch.action)));
     tensors.push(("batch.reward".into(), f64t(&batch.reward)));
     tensors.push(("batch.discount".into(), f64t(&batch.discount)));
-    if let (Some(s), Some(n)) = (&noise.shift_obs, &noise.shift_next) {
-        tensors.push(("noise.shift_obs".into(), s.shallow_clone()));
-        tensors.push(("noise.shift_next".into(), n.shallow_clone()));
-    }
-    tensors.push(("noise.next_action_z".into(), f64t(&noise.next_action_z)));
-    tensors.push(("noise.target_u".into(), f64t(&noise.target_u)));
-    tensors.push(("noise.target_eps".into(), f64t(&noise.target_eps)));
-    tensors.push(("noise.actor_z".into(), f64t(&noise.actor_z)));
-    tensors.push(("noise.consistency_z".into(), f64t(&noise.consistency_z)));
-    tensors.push(("noise.k".into(), Tensor::from_slice(&noise.k)));
-    if let Some(p) = &noise.proxy_action {
-        tensors.push(("noise.proxy_action".into(), f64t(p)));
+    for (u, noise) in noises.iter().enumerate() {
+        let mut put = |name: &str, t: Tensor| tensors.push((format!("noise{u}.{name}"), t));
+        if let (Some(s), Some(n)) = (&noise.shift_obs, &noise.shift_next) {
+            put("shift_obs", s.shallow_clone());
+            put("shift_next", n.shallow_clone());
+        }
+        put("next_action_z", f64t(&noise.next_action_z));
+        put("target_u", f64t(&noise.target_u));
+        put("target_eps", f64t(&noise.target_eps));
+        put("actor_z", f64t(&noise.actor_z));
+        put("consistency_z", f64t(&noise.consistency_z));
+        put("k", Tensor::from_slice(&noise.k));
+        if let Some(p) = &noise.proxy_action {
+            put("proxy_action", f64t(p));
+        }
     }
     let settings = serde_json::json!({
         "pixels": spec.pixels.is_some(),
@@ -95,6 +143,7 @@ fn run_case(tag: &str, cfg: Config, spec: ObsSpec, action_dim: usize) {
         "rho": cfg.rho, "num_noise_levels": cfg.num_noise_levels, "time_embed_dim": cfg.time_embed_dim,
         "critic_init_scale": cfg.critic_init_scale, "eta": cfg.eta, "tau": cfg.tau,
         "lr": cfg.lr, "beta1": cfg.adam_beta1, "beta2": cfg.adam_beta2, "eps": cfg.adam_eps,
+        "updates": UPDATES,
     });
     let dir = std::env::temp_dir().join(format!("cp3er-ref-{}-{tag}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -117,8 +166,17 @@ fn run_case(tag: &str, cfg: Config, spec: ObsSpec, action_dim: usize) {
         String::from_utf8_lossy(&out.stderr)
     );
 
-    let losses = agent.losses(&batch, &noise);
-    agent.update_with_noise(&batch, &noise);
+    let losses = agent.losses(&batch, &noises[0]);
+    let mut rust_grads = Vec::new();
+    agent.set_recording_gradients(true);
+    for noise in &noises {
+        agent.update_with_noise(&batch, noise);
+        let g = agent.last_gradients().iter();
+        rust_grads.push(
+            g.map(|(n, t)| (n.clone(), t.shallow_clone()))
+                .collect::<Vec<_>>(),
+        );
+    }
     let bytes = std::fs::read(&output).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let close = |name: &str, rust: f64| {
@@ -135,6 +193,25 @@ fn run_case(tag: &str, cfg: Config, spec: ObsSpec, action_dim: usize) {
     close("loss.consistency", losses.consistency);
     close("loss.actor", losses.actor);
     close("loss.actor_q", losses.actor_q);
+    for (u, grads) in rust_grads.iter().enumerate() {
+        assert_eq!(
+            grads.len(),
+            agent
+                .named_weights()
+                .iter()
+                .filter(|(n, _)| !n.contains("target"))
+                .count()
+        );
+        let worst = compare_gradients(&st, u, grads).unwrap_or_else(|e| panic!("{tag}: {e}"));
+        println!("{tag}: update {u}: worst gradient difference {worst:.2e} of the tensor's scale");
+        // The check sees a gradient's size: the same loss scaled by 2 (gradients doubled) fails.
+        let doubled: Vec<(String, Tensor)> =
+            grads.iter().map(|(n, g)| (n.clone(), g * 2.0)).collect();
+        assert!(
+            compare_gradients(&st, u, &doubled).is_err(),
+            "{tag}: a doubled loss passed the gradient comparison"
+        );
+    }
     let mut worst = 0f64;
     for (name, t) in agent.named_weights() {
         let rust = Vec::<f64>::try_from(t.flatten(0, -1)).unwrap();
@@ -144,11 +221,11 @@ fn run_case(tag: &str, cfg: Config, spec: ObsSpec, action_dim: usize) {
             worst = worst.max((r - p).abs());
             assert!(
                 (r - p).abs() <= 1e-8,
-                "{tag} {name} after one update: rust {r} vs torch {p}"
+                "{tag} {name} after {UPDATES} updates: rust {r} vs torch {p}"
             );
         }
     }
-    println!("{tag}: worst weight difference after one update {worst:.2e}");
+    println!("{tag}: worst weight difference after {UPDATES} updates {worst:.2e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

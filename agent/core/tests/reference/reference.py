@@ -1,11 +1,17 @@
-"""Independent PyTorch reference for the CP3ER losses and one update, written from the spec
+"""Independent PyTorch reference for the CP3ER losses and updates, written from the spec
 (/work/shared/spec/cp3er.md), not from the Rust crate.
 
 Usage: reference.py IN.safetensors OUT.safetensors
 IN holds the weights (prefixes encoder., critic., critic_target., actor., actor_target.), the
-batch (batch.*), the noise (noise.*) and the settings in the metadata. OUT gets the three losses
-before the step (loss.critic, loss.consistency, loss.actor, loss.actor_q, loss.mean_q) and every
-weight after one update (after.<name>). Everything runs in float64 on the CPU.
+batch (batch.*), the noise of each update (noise0.*, noise1.*, ...) and the settings (with
+"updates", the number of updates) in the metadata. OUT gets the losses at the initial weights
+with the first update's noise (loss.critic, loss.consistency, loss.actor, loss.actor_q,
+loss.mean_q), the gradients of every update (grad<u>.<name>: the critic loss's for encoder.* and
+critic.*, the actor loss's for actor.*) and every weight after the last update (after.<name>).
+Everything runs in float64 on the CPU.
+
+reference.py bench [options] serves the same update at full size in float32 for
+scripts/bench_update.py (see bench_reference.py).
 """
 import json
 import math
@@ -174,58 +180,81 @@ def actor_losses(w, s, batch, noise, h):
     return loss, q, lc
 
 
+def step_groups(w):
+    """The trainable weights by optimizer: encoder, critic, actor (sorted names)."""
+    return {g: sorted(k for k in w if k.startswith(g + ".")) for g in ("encoder", "critic", "actor")}
+
+
+def soft_update(w, tau):
+    with torch.no_grad():
+        for k in list(w):
+            for tgt, onl in (("critic_target.", "critic."), ("actor_target.", "actor.")):
+                if k.startswith(tgt):
+                    w[k].mul_(1 - tau).add_(tau * w[onl + k[len(tgt):]])
+
+
 def main():
     src, dst = sys.argv[1], sys.argv[2]
     t, meta = load(src)
     s = json.loads(meta["settings"])
-    w = {k: v.clone() for k, v in t.items() if not k.startswith(("batch.", "noise."))}
+    n_updates = int(s.get("updates", 1))
+    w = {k: v.clone() for k, v in t.items() if not k.startswith(("batch.", "noise"))}
     batch = {k[6:]: v for k, v in t.items() if k.startswith("batch.")}
-    noise = {k[6:]: v for k, v in t.items() if k.startswith("noise.")}
+    noises = [{k[len(f"noise{u}."):]: v for k, v in t.items() if k.startswith(f"noise{u}.")}
+              for u in range(n_updates)]
     if s["pixels"]:
         batch["obs"] = batch["obs"].double()
         batch["next_obs"] = batch["next_obs"].double()
 
-    groups = {g: sorted(k for k in w if k.startswith(g + ".")) for g in ("encoder", "critic", "actor")}
+    groups = step_groups(w)
     for g in groups.values():
         for k in g:
             w[k].requires_grad_(True)
     opt = {g: torch.optim.Adam([w[k] for k in ks], lr=s["lr"], betas=(s["beta1"], s["beta2"]), eps=s["eps"])
            for g, ks in groups.items() if ks}
 
-    # Losses at the initial weights.
-    h, cl, mq = losses(w, s, batch, noise)
-    al, aq, lc = actor_losses(w, s, batch, noise, h.detach())
-    out = {
-        "loss.critic": cl.detach().reshape(1),
-        "loss.mean_q": mq.detach().reshape(1),
-        "loss.actor": al.detach().reshape(1),
-        "loss.actor_q": aq.detach().reshape(1),
-        "loss.consistency": lc.detach().reshape(1),
-    }
-
-    # One update: critic + encoder on eq. 9, then actor on eq. 6 (h detached, from before the
-    # critic step), then soft updates.
-    for o in opt.values():
-        o.zero_grad()
-    cl.backward()
-    if "encoder" in opt:
-        opt["encoder"].step()
-    opt["critic"].step()
-    for o in opt.values():
-        o.zero_grad()
-    al, _, _ = actor_losses(w, s, batch, noise, h.detach())
-    al.backward()
-    opt["actor"].step()
-    tau = s["tau"]
-    with torch.no_grad():
-        for k in list(w):
-            for tgt, onl in (("critic_target.", "critic."), ("actor_target.", "actor.")):
-                if k.startswith(tgt):
-                    w[k].mul_(1 - tau).add_(tau * w[onl + k[len(tgt):]])
+    out = {}
+    # n_updates updates, each: critic + encoder on eq. 9, then actor on eq. 6 (h detached, from
+    # before the critic step), then soft updates. The losses at the initial weights (with the
+    # first update's noise) and every update's gradients are written out.
+    for u, noise in enumerate(noises):
+        h, cl, mq = losses(w, s, batch, noise)
+        if u == 0:
+            al, aq, lc = actor_losses(w, s, batch, noise, h.detach())
+            out.update({
+                "loss.critic": cl.detach().reshape(1),
+                "loss.mean_q": mq.detach().reshape(1),
+                "loss.actor": al.detach().reshape(1),
+                "loss.actor_q": aq.detach().reshape(1),
+                "loss.consistency": lc.detach().reshape(1),
+            })
+        for o in opt.values():
+            o.zero_grad()
+        cl.backward()
+        for k in groups["encoder"] + groups["critic"]:
+            g = w[k].grad
+            out[f"grad{u}.{k}"] = (torch.zeros_like(w[k]) if g is None else g).detach().clone()
+        if "encoder" in opt:
+            opt["encoder"].step()
+        opt["critic"].step()
+        for o in opt.values():
+            o.zero_grad()
+        al, _, _ = actor_losses(w, s, batch, noise, h.detach())
+        al.backward()
+        for k in groups["actor"]:
+            g = w[k].grad
+            out[f"grad{u}.{k}"] = (torch.zeros_like(w[k]) if g is None else g).detach().clone()
+        opt["actor"].step()
+        soft_update(w, s["tau"])
     for k, v in w.items():
         out["after." + k] = v.detach().contiguous()
     save_file(out, dst)
 
 
 if __name__ == "__main__":
-    main()
+    if len(sys.argv) > 1 and sys.argv[1] == "bench":
+        import bench_reference
+
+        bench_reference.serve(sys.argv[2:])
+    else:
+        main()
