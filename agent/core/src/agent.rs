@@ -72,6 +72,9 @@ pub struct Losses {
     pub actor: f64,
 }
 
+/// The smallest image height and width the encoder takes: side 15 gives a 1x1 output map.
+pub const MIN_IMAGE_SIDE: usize = 15;
+
 /// The CP3ER agent: encoder, MoG critic and target, consistency policy (and EMA copy), Adam
 /// states, update counter and RNG.
 pub struct Agent {
@@ -228,9 +231,11 @@ impl Agent {
         let enc_vs = nn::VarStore::new(device);
         let (encoder, repr_dim) = match (spec.pixels, spec.state_dim) {
             (Some((c, h, w)), _) => {
-                if h < 11 || w < 11 {
+                // The stride-2 conv and three 3x3 convs leave (s - 3) / 2 - 5 pixels per side.
+                if h < MIN_IMAGE_SIDE || w < MIN_IMAGE_SIDE || c == 0 {
                     return Err(Error::ObsSpec(format!(
-                        "images of {h}x{w} are too small (>= 11)"
+                        "pixels of {c}x{h}x{w}: height and width must be >= {MIN_IMAGE_SIDE} \
+                         (the encoder's output would be empty) and channels >= 1"
                     )));
                 }
                 let e = Encoder::new(
@@ -785,5 +790,43 @@ impl Agent {
         m.update = self.updates;
         m.skipped_in_a_row = self.skipped_in_a_row;
         m
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn images_too_small_for_the_encoder_are_an_error_not_a_panic() {
+        let cfg = Config::preset("tiny").unwrap();
+        for side in [1, 10, 11, 12, 13, 14] {
+            let e = Agent::new(&cfg, ObsSpec::pixels(9, side, 20), 2, Device::Cpu, 0)
+                .err()
+                .unwrap_or_else(|| panic!("height {side} was accepted"))
+                .to_string();
+            assert!(
+                e.contains(&format!("9x{side}x20")) && e.contains(">= 15"),
+                "{e}"
+            );
+            assert!(Agent::new(&cfg, ObsSpec::pixels(9, 20, side), 2, Device::Cpu, 0).is_err());
+        }
+        assert!(Agent::new(&cfg, ObsSpec::pixels(0, 20, 20), 2, Device::Cpu, 0).is_err());
+        // The smallest side works end to end.
+        let mut a = Agent::new(&cfg, ObsSpec::pixels(9, 15, 15), 2, Device::Cpu, 0).unwrap();
+        let obs = Tensor::zeros([1, 9, 15, 15], (Kind::Uint8, Device::Cpu));
+        assert_eq!(a.act(&obs, false).size(), [1, 2]);
+    }
+
+    #[test]
+    fn an_invalid_config_is_refused_by_agent_new() {
+        let cfg = Config {
+            update_every_steps: 0,
+            ..Config::preset("tiny").unwrap()
+        };
+        let e = Agent::new(&cfg, ObsSpec::state(3), 2, Device::Cpu, 0)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("update_every_steps"), "{e}");
     }
 }

@@ -279,33 +279,382 @@ impl Config {
         }
     }
 
-    /// Checks ranges that would otherwise fail deep inside the update.
+    /// Checks the range of every numeric field, so that a bad value is an error naming the
+    /// field and its allowed range here rather than a panic deep inside the update or a
+    /// training loop that never ends (`update_every_steps = 0` owes infinitely many updates,
+    /// `action_repeat = 0` never advances a frame).
     pub fn validate(&self) -> Result<(), Error> {
-        let bad = |m: &str| Err(Error::Config(m.into()));
-        if self.batch_size == 0 {
-            return bad("batch_size must be > 0");
+        fn bad(field: &str, range: &str, got: impl std::fmt::Display) -> Result<(), Error> {
+            Err(Error::Config(format!("{field} must be {range}, got {got}")))
         }
-        if self.num_noise_levels < 2 {
-            return bad("num_noise_levels must be >= 2");
+        // Floats: finite and inside an interval (NaN fails every comparison below).
+        let positive = |field: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                bad(field, "a finite number > 0", v)
+            }
+        };
+        let non_negative = |field: &str, v: f64| {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                bad(field, "a finite number >= 0", v)
+            }
+        };
+        let unit_closed = |field: &str, v: f64| {
+            if (0.0..=1.0).contains(&v) {
+                Ok(())
+            } else {
+                bad(field, "in [0, 1]", v)
+            }
+        };
+        let unit_open = |field: &str, v: f64| {
+            if (0.0..1.0).contains(&v) {
+                Ok(())
+            } else {
+                bad(field, "in [0, 1)", v)
+            }
+        };
+        let at_least = |field: &str, v: u64, min: u64| {
+            if v >= min {
+                Ok(())
+            } else {
+                bad(field, &format!(">= {min}"), v)
+            }
+        };
+        // Loop counters are sent to the env server as uint32.
+        let u32_at_least = |field: &str, v: u64, min: u64| {
+            if (min..=u32::MAX as u64).contains(&v) {
+                Ok(())
+            } else {
+                bad(field, &format!("in [{min}, {}]", u32::MAX), v)
+            }
+        };
+
+        positive("lr", self.lr)?;
+        unit_open("adam_beta1", self.adam_beta1)?;
+        unit_open("adam_beta2", self.adam_beta2)?;
+        positive("adam_eps", self.adam_eps)?;
+        at_least("batch_size", self.batch_size as u64, 1)?;
+        unit_closed("tau", self.tau)?;
+
+        at_least("feature_dim", self.feature_dim as u64, 1)?;
+        at_least("hidden_dim", self.hidden_dim as u64, 1)?;
+        at_least("encoder_channels", self.encoder_channels as u64, 1)?;
+
+        at_least("num_mixtures", self.num_mixtures as u64, 1)?;
+        at_least("num_target_samples", self.num_target_samples as u64, 1)?;
+        positive("critic_init_scale", self.critic_init_scale)?;
+
+        at_least("num_noise_levels", self.num_noise_levels as u64, 2)?;
+        positive("sigma_min", self.sigma_min)?;
+        if !(self.sigma_max.is_finite() && self.sigma_max > self.sigma_min) {
+            return bad(
+                "sigma_max",
+                &format!("finite and > sigma_min = {}", self.sigma_min),
+                self.sigma_max,
+            );
         }
-        if !(self.sigma_min > 0.0 && self.sigma_max > self.sigma_min) {
-            return bad("need 0 < sigma_min < sigma_max");
-        }
-        if self.num_mixtures == 0 || self.num_target_samples == 0 {
-            return bad("num_mixtures and num_target_samples must be > 0");
-        }
-        if self.nstep == 0 || self.frame_stack == 0 || self.replay_capacity == 0 {
-            return bad("nstep, frame_stack and replay_capacity must be > 0");
-        }
+        positive("rho", self.rho)?;
+        positive("sigma_data", self.sigma_data)?;
         if self.time_embed_dim < 4 || !self.time_embed_dim.is_multiple_of(2) {
-            return bad("time_embed_dim must be even and >= 4");
+            return bad("time_embed_dim", "even and >= 4", self.time_embed_dim);
         }
-        if !(0.0..=1.0).contains(&self.tau) || !(0.0..=1.0).contains(&self.gamma) {
-            return bad("tau and gamma must be in [0, 1]");
-        }
+        non_negative("eta", self.eta)?;
+
+        at_least("replay_capacity", self.replay_capacity as u64, 1)?;
+        at_least("nstep", self.nstep as u64, 1)?;
+        unit_closed("gamma", self.gamma)?;
+        // eq. 8's rejection sampler is exact for alpha >= 0 (beta >= 1/2 inside the buffer).
+        non_negative("ppe_alpha", self.ppe_alpha)?;
+
         if self.shift_pad < 0 {
-            return bad("shift_pad must be >= 0");
+            return bad("shift_pad", ">= 0 pixels", self.shift_pad);
         }
+
+        non_negative("dormant_tau", self.dormant_tau)?;
+
+        at_least("update_every_steps", self.update_every_steps, 1)?;
+        at_least("eval_every_frames", self.eval_every_frames, 1)?;
+        at_least("checkpoint_every_frames", self.checkpoint_every_frames, 1)?;
+        u32_at_least("action_repeat", self.action_repeat, 1)?;
+        u32_at_least("frame_stack", self.frame_stack as u64, 1)?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The error for `cfg`, which must name `field` and `range`.
+    fn refused(cfg: Config, field: &str, range: &str) {
+        let e = cfg
+            .validate()
+            .expect_err(&format!("{field}: a bad value was accepted"))
+            .to_string();
+        assert!(e.contains(field) && e.contains(range), "{field}: {e}");
+    }
+
+    #[test]
+    fn presets_and_defaults_are_valid() {
+        for name in Config::PRESETS {
+            Config::preset(name).unwrap().validate().unwrap();
+        }
+    }
+
+    #[test]
+    fn loop_counters_that_would_hang_or_divide_by_zero_are_refused() {
+        let d = Config::default;
+        refused(
+            Config {
+                update_every_steps: 0,
+                ..d()
+            },
+            "update_every_steps",
+            ">= 1",
+        );
+        refused(
+            Config {
+                action_repeat: 0,
+                ..d()
+            },
+            "action_repeat",
+            "[1, 4294967295]",
+        );
+        refused(
+            Config {
+                action_repeat: 1 << 32,
+                ..d()
+            },
+            "action_repeat",
+            "[1, 4294967295]",
+        );
+        refused(
+            Config {
+                eval_every_frames: 0,
+                ..d()
+            },
+            "eval_every_frames",
+            ">= 1",
+        );
+        refused(
+            Config {
+                checkpoint_every_frames: 0,
+                ..d()
+            },
+            "checkpoint_every_frames",
+            ">= 1",
+        );
+        refused(
+            Config {
+                frame_stack: 0,
+                ..d()
+            },
+            "frame_stack",
+            "[1, 4294967295]",
+        );
+        // The same through a config file.
+        let e = Config::from_toml("update_every_steps = 0")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("update_every_steps must be >= 1, got 0"), "{e}");
+    }
+
+    #[test]
+    fn sizes_and_counts_below_their_minimum_are_refused() {
+        let d = Config::default;
+        refused(
+            Config {
+                batch_size: 0,
+                ..d()
+            },
+            "batch_size",
+            ">= 1",
+        );
+        refused(
+            Config {
+                feature_dim: 0,
+                ..d()
+            },
+            "feature_dim",
+            ">= 1",
+        );
+        refused(
+            Config {
+                hidden_dim: 0,
+                ..d()
+            },
+            "hidden_dim",
+            ">= 1",
+        );
+        refused(
+            Config {
+                encoder_channels: 0,
+                ..d()
+            },
+            "encoder_channels",
+            ">= 1",
+        );
+        refused(
+            Config {
+                num_mixtures: 0,
+                ..d()
+            },
+            "num_mixtures",
+            ">= 1",
+        );
+        refused(
+            Config {
+                num_target_samples: 0,
+                ..d()
+            },
+            "num_target_samples",
+            ">= 1",
+        );
+        refused(
+            Config {
+                num_noise_levels: 1,
+                ..d()
+            },
+            "num_noise_levels",
+            ">= 2",
+        );
+        refused(
+            Config {
+                replay_capacity: 0,
+                ..d()
+            },
+            "replay_capacity",
+            ">= 1",
+        );
+        refused(Config { nstep: 0, ..d() }, "nstep", ">= 1");
+        refused(
+            Config {
+                time_embed_dim: 7,
+                ..d()
+            },
+            "time_embed_dim",
+            "even and >= 4",
+        );
+        refused(
+            Config {
+                time_embed_dim: 2,
+                ..d()
+            },
+            "time_embed_dim",
+            "even and >= 4",
+        );
+        refused(
+            Config {
+                shift_pad: -1,
+                ..d()
+            },
+            "shift_pad",
+            ">= 0",
+        );
+    }
+
+    #[test]
+    fn rates_and_scales_outside_their_interval_are_refused() {
+        let d = Config::default;
+        for lr in [0.0, -1e-4, f64::NAN, f64::INFINITY] {
+            refused(Config { lr, ..d() }, "lr", "a finite number > 0");
+        }
+        refused(
+            Config {
+                adam_eps: 0.0,
+                ..d()
+            },
+            "adam_eps",
+            "> 0",
+        );
+        refused(
+            Config {
+                adam_beta1: 1.0,
+                ..d()
+            },
+            "adam_beta1",
+            "in [0, 1)",
+        );
+        refused(
+            Config {
+                adam_beta2: -0.1,
+                ..d()
+            },
+            "adam_beta2",
+            "in [0, 1)",
+        );
+        refused(Config { tau: 1.5, ..d() }, "tau", "in [0, 1]");
+        refused(
+            Config {
+                gamma: f64::NAN,
+                ..d()
+            },
+            "gamma",
+            "in [0, 1]",
+        );
+        refused(
+            Config {
+                critic_init_scale: 0.0,
+                ..d()
+            },
+            "critic_init_scale",
+            "> 0",
+        );
+        refused(
+            Config {
+                sigma_min: 0.0,
+                ..d()
+            },
+            "sigma_min",
+            "> 0",
+        );
+        refused(
+            Config {
+                sigma_max: 0.001,
+                ..d()
+            },
+            "sigma_max",
+            "> sigma_min = 0.002",
+        );
+        refused(Config { rho: -7.0, ..d() }, "rho", "> 0");
+        refused(
+            Config {
+                sigma_data: 0.0,
+                ..d()
+            },
+            "sigma_data",
+            "> 0",
+        );
+        refused(Config { eta: -0.05, ..d() }, "eta", ">= 0");
+        refused(
+            Config {
+                ppe_alpha: -2.0,
+                ..d()
+            },
+            "ppe_alpha",
+            ">= 0",
+        );
+        refused(
+            Config {
+                dormant_tau: -0.1,
+                ..d()
+            },
+            "dormant_tau",
+            ">= 0",
+        );
+        // The edges of the ranges are allowed.
+        Config {
+            tau: 1.0,
+            gamma: 0.0,
+            ppe_alpha: 0.0,
+            eta: 0.0,
+            adam_beta1: 0.0,
+            ..d()
+        }
+        .validate()
+        .unwrap();
     }
 }
