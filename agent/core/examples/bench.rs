@@ -5,9 +5,20 @@
 //! cargo run --release -p cp3er-agent --example bench -- [--device auto|cpu|cuda] [--quick] [--no-write]
 //!
 //! Rewrites only its own section of docs/benchmarks.md (between the agent markers).
-use cp3er_agent::{Agent, Config, ObsRef, ObsSpec, Replay};
+//!
+//! `bench --serve [--device cpu|cuda] [--threads N]` instead serves timed updates to
+//! scripts/bench_update.py, which runs the PyTorch reference beside it: one JSON object per
+//! line on stdin, one reply per line on stdout.
+//! - `{"cmd": "case", "actor_input": "raw"|"trunk", "target": "online"|"ema", "batch": B,
+//!   "channels_last": false}`: a fresh agent (dmc-medium config otherwise: 9x84x84, action dim
+//!   6, hidden 1024, feature 50) and a random batch; replies `{"init_s": ...}`.
+//! - `{"cmd": "run", "updates": N}`: N updates on that batch; replies `{"times": [s, ...],
+//!   "phases": [{"phase": s, ...}, ...], "host_syncs_per_update": x}`.
+//! - `{"cmd": "quit"}`.
+use cp3er_agent::{ActorInput, Agent, Batch, Config, ConsistencyTarget, ObsRef, ObsSpec, Replay};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use std::io::BufRead;
 use std::path::PathBuf;
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
@@ -75,8 +86,126 @@ fn write_section(text: &str) -> std::io::Result<PathBuf> {
     Ok(path)
 }
 
+/// A timed update case of `--serve`.
+struct Case {
+    agent: Agent,
+    batch: Batch,
+}
+
+fn serve(device: Device) -> Result<(), Box<dyn std::error::Error>> {
+    let mut case: Option<Case> = None;
+    let stdin = std::io::stdin();
+    for line in stdin.lock().lines() {
+        let line = line?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let cmd: serde_json::Value = serde_json::from_str(&line)?;
+        let reply = match cmd["cmd"].as_str().unwrap_or("") {
+            "case" => {
+                drop(case.take()); // free the previous agent first
+                let t = Instant::now();
+                let actor_input = match cmd["actor_input"].as_str() {
+                    Some("raw") => ActorInput::Raw,
+                    Some("trunk") => ActorInput::Trunk,
+                    other => return Err(format!("actor_input {other:?}: raw or trunk").into()),
+                };
+                let consistency_target = match cmd["target"].as_str() {
+                    Some("online") => ConsistencyTarget::Online,
+                    Some("ema") => ConsistencyTarget::Ema,
+                    other => return Err(format!("target {other:?}: online or ema").into()),
+                };
+                let b = cmd["batch"].as_u64().ok_or("batch: a positive integer")? as i64;
+                let cfg = Config {
+                    actor_input,
+                    consistency_target,
+                    batch_size: b as usize,
+                    dormant_every: 0,
+                    ..Config::preset("dmc-medium")?
+                };
+                let mut agent = Agent::new(&cfg, ObsSpec::pixels(9, 84, 84), 6, device, 0)?;
+                agent.set_channels_last(cmd["channels_last"].as_bool().unwrap_or(false));
+                tch::manual_seed(1);
+                let cpu = Device::Cpu;
+                let px = [b, 9, 84, 84];
+                let batch = Batch {
+                    obs: Tensor::randint(256, px, (Kind::Uint8, cpu)),
+                    next_obs: Tensor::randint(256, px, (Kind::Uint8, cpu)),
+                    action: Tensor::rand([b, 6], (Kind::Float, cpu)) * 2.0 - 1.0,
+                    reward: Tensor::rand([b, 1], (Kind::Float, cpu)),
+                    discount: Tensor::rand([b, 1], (Kind::Float, cpu)) * 0.99,
+                };
+                case = Some(Case { agent, batch });
+                serde_json::json!({ "init_s": t.elapsed().as_secs_f64() })
+            }
+            "run" => {
+                let c = case.as_mut().ok_or("run before case")?;
+                let n = cmd["updates"].as_u64().unwrap_or(1);
+                // On a GPU the per-phase marks wait for the device: time the updates without
+                // them, then one more update with them for the breakdown.
+                let profile_all = device == Device::Cpu;
+                c.agent.set_profiling(profile_all);
+                let syncs0 = c.agent.host_syncs();
+                let (mut times, mut phases) = (Vec::new(), Vec::new());
+                for _ in 0..n {
+                    let t = Instant::now();
+                    let m = c.agent.update(&c.batch);
+                    times.push(t.elapsed().as_secs_f64());
+                    if m.critic_skipped || m.actor_skipped {
+                        return Err("a benchmark update was skipped (non-finite)".into());
+                    }
+                    if profile_all {
+                        phases.push(phase_map(c.agent.phase_times()));
+                    }
+                }
+                let syncs = (c.agent.host_syncs() - syncs0) as f64 / n.max(1) as f64;
+                if !profile_all {
+                    c.agent.set_profiling(true);
+                    c.agent.update(&c.batch);
+                    phases.push(phase_map(c.agent.phase_times()));
+                    c.agent.set_profiling(false);
+                }
+                serde_json::json!({
+                    "times": times,
+                    "phases": phases,
+                    "host_syncs_per_update": syncs,
+                })
+            }
+            "quit" => break,
+            other => return Err(format!("unknown command {other:?}").into()),
+        };
+        println!("{reply}");
+    }
+    Ok(())
+}
+
+fn phase_map(p: &[(&'static str, f64)]) -> serde_json::Value {
+    serde_json::Value::Object(
+        p.iter()
+            .map(|(k, v)| (k.to_string(), serde_json::json!(v)))
+            .collect(),
+    )
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.iter().any(|a| a == "--serve") {
+        let arg = |name: &str| {
+            args.iter()
+                .position(|a| a == name)
+                .and_then(|i| args.get(i + 1))
+                .cloned()
+        };
+        if let Some(n) = arg("--threads") {
+            tch::set_num_threads(n.parse()?);
+        }
+        let device = match arg("--device").as_deref() {
+            Some("cuda") => Device::Cuda(0),
+            Some("cpu") | None => Device::Cpu,
+            Some(other) => return Err(format!("--device {other}: cpu or cuda").into()),
+        };
+        return serve(device);
+    }
     let quick = args.iter().any(|a| a == "--quick");
     let no_write = args.iter().any(|a| a == "--no-write");
     let dev_arg = args

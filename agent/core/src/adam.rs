@@ -177,9 +177,17 @@ impl Adam {
             self.params.len(),
             "Adam::step: one gradient per parameter"
         );
+        // The CPU kernel walks parameter, gradient and moments in step, so each must have the
+        // parameter's (contiguous) layout: a conv on channels-last input gives channels-last
+        // weight gradients.
+        let dense: Vec<Option<Tensor>> = grads
+            .iter()
+            .map(|g| (g.defined() && !g.is_contiguous()).then(|| g.contiguous()))
+            .collect();
         let (mut p, mut g, mut m, mut v) = (vec![], vec![], vec![], vec![]);
         for (i, grad) in grads.iter().enumerate() {
             if grad.defined() {
+                let grad = dense[i].as_ref().unwrap_or(grad);
                 p.push(self.params[i].1.as_ptr() as *mut _);
                 g.push(grad.as_ptr() as *mut _);
                 m.push(self.m[i].as_ptr() as *mut _);

@@ -238,13 +238,16 @@ impl Agent {
                          (the encoder's output would be empty) and channels >= 1"
                     )));
                 }
-                let e = Encoder::new(
+                let mut e = Encoder::new(
                     &enc_vs.root(),
                     c as i64,
                     h as i64,
                     w as i64,
                     cfg.encoder_channels as i64,
                 );
+                // Channels-last convs measured about 30% faster on the CPU (docs/benchmarks.md);
+                // on CUDA the layout stays NCHW until a GPU measurement says otherwise.
+                e.channels_last = device == Device::Cpu;
                 let r = e.repr_dim;
                 (Some(e), r)
             }
@@ -531,10 +534,10 @@ impl Agent {
     /// noise levels of L_c looked up on the host.
     fn inputs(&self, batch: &Batch, noise: &UpdateNoise) -> Inputs {
         let pixels = self.encoder.is_some();
-        // Pixels travel as uint8 and become floats on the device.
+        // Pixels stay uint8 through the shift and become floats in `encode`.
         let obs_up = |t: &Tensor| {
             if pixels {
-                self.upload(t, Kind::Uint8).to_kind(self.kind)
+                self.upload(t, Kind::Uint8)
             } else {
                 self.dev(t)
             }
@@ -585,7 +588,10 @@ impl Agent {
     /// h (with gradient) and next_h (without) of the augmented observations.
     fn encode(&self, obs: &Tensor, next_obs: &Tensor) -> (Tensor, Tensor) {
         match &self.encoder {
-            Some(e) => (e.forward(obs), tch::no_grad(|| e.forward(next_obs))),
+            Some(e) => (
+                e.forward(&obs.to_kind(self.kind)),
+                tch::no_grad(|| e.forward(&next_obs.to_kind(self.kind))),
+            ),
             None => (obs.shallow_clone(), next_obs.shallow_clone()),
         }
     }
@@ -594,9 +600,8 @@ impl Agent {
     /// next_h, then the target critic's mixture sampled.
     fn critic_targets(&self, inp: &Inputs, next_h: &Tensor) -> Tensor {
         tch::no_grad(|| {
-            let next_a = self
-                .actor
-                .sample(&self.actor.condition(next_h), &inp.next_action_z);
+            let proj = self.actor.project(&self.actor.condition(next_h));
+            let next_a = self.actor.sample_projected(&proj, &inp.next_action_z).0;
             let z = self.critic_target.forward(next_h, &next_a);
             let samples = z.sample(&inp.target_u, &inp.target_eps);
             (&inp.reward + &inp.discount * samples).detach()
@@ -613,20 +618,22 @@ impl Agent {
     /// Eq. 6 on the detached encoder output `h`: returns (loss, mean Q of pi(h), L_c, hidden
     /// activations of the policy MLP).
     fn actor_objective(&self, inp: &Inputs, h: &Tensor) -> (Tensor, Tensor, Tensor, Vec<Tensor>) {
-        let cond = self.actor.condition(h);
-        let (a_hat, acts) = self.actor.sample_with_hidden(&cond, &inp.actor_z);
+        // The state's share of the first layer, once for the Q term and L_c.
+        let proj = self.actor.project(&self.actor.condition(h));
+        let (a_hat, acts) = self.actor.sample_projected(&proj, &inp.actor_z);
         let q = self.critic.forward(h, &a_hat).mean().mean(self.kind);
         let proxy = inp.proxy_action.as_ref().unwrap_or(&inp.action);
         let (s_k, s_k1, w) = (&inp.s_k, &inp.s_k1, &inp.w_k);
         let z = &inp.consistency_z;
-        let lc = |cond: &Tensor| match (&self.actor_target, self.cfg.consistency_target) {
+        let lc = |proj: &Tensor| match (&self.actor_target, self.cfg.consistency_target) {
             (Some(target), ConsistencyTarget::Ema) => {
-                let tc = tch::no_grad(|| target.condition(h));
-                consistency_loss_at((&self.actor, cond), (target, &tc), proxy, s_k, s_k1, w, z)
+                let tp = tch::no_grad(|| target.project(&target.condition(h)));
+                consistency_loss_at((&self.actor, proj), (target, &tp), proxy, s_k, s_k1, w, z)
             }
+            // The online network is its own stop-gradient target: the same projection.
             _ => consistency_loss_at(
-                (&self.actor, cond),
-                (&self.actor, cond),
+                (&self.actor, proj),
+                (&self.actor, &proj.detach()),
                 proxy,
                 s_k,
                 s_k1,
@@ -636,10 +643,10 @@ impl Agent {
         };
         let eta = self.cfg.effective_eta();
         let (loss, lc) = if eta > 0.0 {
-            let l = lc(&cond);
+            let l = lc(&proj);
             (-&q + &l * eta, l)
         } else {
-            let l = tch::no_grad(|| lc(&cond));
+            let l = tch::no_grad(|| lc(&proj));
             (-&q, l)
         };
         (loss, q, lc, acts)

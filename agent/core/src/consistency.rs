@@ -79,6 +79,7 @@ pub struct ConsistencyPolicy {
     hidden: Vec<nn::Linear>,
     out: nn::Linear,
     time_dim: i64,
+    action_dim: i64,
     sigma_min: f64,
     sigma_max: f64,
     sigma_data: f64,
@@ -114,6 +115,7 @@ impl ConsistencyPolicy {
             hidden,
             out,
             time_dim: td,
+            action_dim,
             sigma_min: cfg.sigma_min,
             sigma_max: cfg.sigma_max,
             sigma_data: cfg.sigma_data,
@@ -137,11 +139,38 @@ impl ConsistencyPolicy {
         Tensor::cat(&[arg.sin(), arg.cos()], 1)
     }
 
+    /// The conditioning's share of the first hidden layer, cond W_c^T with W_c the columns of
+    /// `hidden0.weight` that multiply the state ([B, hidden], no bias). Every denoiser
+    /// evaluation on the same state adds it to its own [c_in x, t_emb] W_xt^T + b, so it is
+    /// computed once per state (the first layer has 40M weights for the raw encoder output), and
+    /// its backward is one weight-gradient product: no gradient is formed for the (detached)
+    /// state. It is computed as [0, cond] W^T so that W's gradient needs no scatter.
+    pub fn project(&self, cond: &Tensor) -> Tensor {
+        let w = &self.hidden[0].ws;
+        let b = cond.size()[0];
+        let pad = Tensor::zeros(
+            [b, self.action_dim + self.time_dim],
+            (cond.kind(), cond.device()),
+        );
+        Tensor::cat(&[pad, cond.shallow_clone()], 1).matmul(&w.tr())
+    }
+
     /// D(x, s | cond) = clamp(c_out F(c_in x, t(s), cond) + c_skip x, -1, 1), with `sigma` [B, 1].
     /// Also returns the activations of the three hidden layers (for the dormant ratio).
     pub fn denoise_with_hidden(
         &self,
         cond: &Tensor,
+        x: &Tensor,
+        sigma: &Tensor,
+    ) -> (Tensor, Vec<Tensor>) {
+        self.denoise_projected(&self.project(cond), x, sigma)
+    }
+
+    /// [`ConsistencyPolicy::denoise_with_hidden`] with the conditioning already projected by
+    /// [`ConsistencyPolicy::project`].
+    pub fn denoise_projected(
+        &self,
+        proj: &Tensor,
         x: &Tensor,
         sigma: &Tensor,
     ) -> (Tensor, Vec<Tensor>) {
@@ -156,9 +185,17 @@ impl ConsistencyPolicy {
             .apply(&self.time1)
             .mish()
             .apply(&self.time2);
-        let mut y = Tensor::cat(&[x * &c_in, temb, cond.shallow_clone()], 1);
+        // hidden0([c_in x, t_emb, cond]) = [c_in x, t_emb] W_xt^T + cond W_c^T + b.
+        let first = &self.hidden[0];
+        let w_xt = first.ws.narrow(1, 0, self.action_dim + self.time_dim);
+        let mut y = Tensor::cat(&[x * &c_in, temb], 1).matmul(&w_xt.tr()) + proj;
+        if let Some(bias) = &first.bs {
+            y += bias;
+        }
+        let mut y = y.mish();
         let mut acts = Vec::with_capacity(self.hidden.len());
-        for l in &self.hidden {
+        acts.push(y.shallow_clone());
+        for l in &self.hidden[1..] {
             y = y.apply(l).mish();
             acts.push(y.shallow_clone());
         }
@@ -176,6 +213,13 @@ impl ConsistencyPolicy {
         let b = z.size()[0];
         let sigma = Tensor::full([b, 1], self.sigma_max, (z.kind(), z.device()));
         self.denoise_with_hidden(cond, &(z * self.sigma_max), &sigma)
+    }
+
+    /// One-step sampling from a projected conditioning (see [`ConsistencyPolicy::project`]).
+    pub fn sample_projected(&self, proj: &Tensor, z: &Tensor) -> (Tensor, Vec<Tensor>) {
+        let b = z.size()[0];
+        let sigma = Tensor::full([b, 1], self.sigma_max, (z.kind(), z.device()));
+        self.denoise_projected(proj, &(z * self.sigma_max), &sigma)
     }
 
     /// One-step sampling (see [`ConsistencyPolicy::sample_with_hidden`]).
@@ -211,14 +255,25 @@ pub fn consistency_loss(
         .iter()
         .map(|&i| loss_weight(sched.sigmas[i as usize], sched.sigma_data))
         .collect());
-    consistency_loss_at((policy, cond), (target, target_cond), a, &s_k, &s_k1, &w, z)
+    let proj = policy.project(cond);
+    let target_proj = tch::no_grad(|| target.project(target_cond));
+    consistency_loss_at(
+        (policy, &proj),
+        (target, &target_proj),
+        a,
+        &s_k,
+        &s_k1,
+        &w,
+        z,
+    )
 }
 
-/// L_c of [`consistency_loss`] with the per-sample noise levels given as tensors: `s_k`,
-/// `s_k1` = s_{k+1} and `w` = w(s_k), each [B, 1] on the device of `a`.
+/// L_c of [`consistency_loss`] with the conditionings projected ([`ConsistencyPolicy::project`])
+/// and the per-sample noise levels given as tensors: `s_k`, `s_k1` = s_{k+1} and `w` = w(s_k),
+/// each [B, 1] on the device of `a`.
 pub fn consistency_loss_at(
-    (policy, cond): (&ConsistencyPolicy, &Tensor),
-    (target, target_cond): (&ConsistencyPolicy, &Tensor),
+    (policy, proj): (&ConsistencyPolicy, &Tensor),
+    (target, target_proj): (&ConsistencyPolicy, &Tensor),
     a: &Tensor,
     s_k: &Tensor,
     s_k1: &Tensor,
@@ -228,8 +283,8 @@ pub fn consistency_loss_at(
     let kind = a.kind();
     let x_k = a + s_k * z;
     let x_k1 = &x_k + (&x_k - a) / s_k * (s_k1 - s_k);
-    let d_target = tch::no_grad(|| target.denoise(target_cond, &x_k1, s_k1));
-    let d = policy.denoise(cond, &x_k, s_k);
+    let d_target = tch::no_grad(|| target.denoise_projected(target_proj, &x_k1, s_k1).0);
+    let d = policy.denoise_projected(proj, &x_k, s_k).0;
     let per_sample = (d - d_target).square().mean_dim(1, true, kind);
     (w * per_sample).mean(kind)
 }

@@ -55,7 +55,9 @@ impl Encoder {
             x = crate::adam::channels_last(&x);
         }
         for c in &self.convs {
-            x = x.apply(c).relu();
+            // In place: a conv's backward needs its input, not its output, and ReLU's backward
+            // needs only its output.
+            x = x.apply(c).relu_();
         }
         x.flatten(1, -1)
     }
