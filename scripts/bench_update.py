@@ -159,8 +159,15 @@ def main() -> int:
     wall = time.time() - t_start
     load1 = os.getloadavg()[0]
 
-    cmd = "python scripts/bench_update.py " + " ".join(
-        x for x in sys.argv[1:] if x not in ("--write",) and not x.startswith("--json"))
+    shown, skip = [], False
+    for x in sys.argv[1:]:  # the command as run, less the output options
+        if skip or x == "--write" or x.startswith("--json="):
+            skip = False
+        elif x == "--json":
+            skip = True
+        else:
+            shown.append(x)
+    cmd = "python scripts/bench_update.py " + " ".join(shown)
     lines = [
         "## Update step: ours against PyTorch at the same shapes",
         "",

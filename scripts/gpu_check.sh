@@ -1,14 +1,19 @@
 #!/usr/bin/env bash
-# GPU check (issue 6, part 4): on a machine with CUDA, checks that the agent trains on the GPU,
-# times the paper-config update, and trains CP3ER from pixels on one DMC task for a fixed budget
-# that fits in about 9 minutes, printing frames per second and the eval returns.
+# GPU check (issues 6 and 16): on a machine with CUDA, checks that the agent trains on the GPU,
+# times the paper-config update, runs the update against PyTorch at the same shapes
+# (scripts/bench_update.py: ours / PyTorch per case, and host syncs per update of each), and
+# trains CP3ER from pixels on one DMC task for a fixed budget that fits in about 9 minutes,
+# printing frames per second and the eval returns.
 #
-#   scripts/gpu_check.sh            # full check (needs CUDA; about 11 minutes with the build done)
-#   scripts/gpu_check.sh --quick    # shortened (tiny nets; the update benchmark dominates)
+#   scripts/gpu_check.sh            # full check (needs CUDA; about 15 minutes with the build done)
+#   scripts/gpu_check.sh --quick    # shortened (tiny nets; one comparison case)
 #
 # Without CUDA it always runs the shortened version (so it cannot rot) and says so.
 # Knobs: TASK [dmc/cartpole_swingup]  FRAMES [60000, the full budget]  OUT [runs/gpu_check]
-#        TRAIN_TIMEOUT [540 s, the hard cap of the pixel run]  SKIP_BENCH [0]
+#        TRAIN_TIMEOUT [540 s, the hard cap of the pixel run]  SKIP_BENCH [0: 1 skips both
+#        update benchmarks]  SKIP_TRAIN [0: 1 skips the pixel run]
+#        COMPARE_ARGS [bench_update.py's arguments; full: all 8 cases, 3 rounds of 3 updates;
+#        quick: trunk-online-32, 1 round of 1 update, 1 thread each]
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$ROOT"
@@ -17,7 +22,7 @@ QUICK=0
 for arg in "$@"; do
   case $arg in
     --quick) QUICK=1 ;;
-    -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
     *) echo "unknown argument $arg" >&2; exit 2 ;;
   esac
 done
@@ -54,6 +59,29 @@ elif [ -f agent/core/examples/bench.rs ]; then
   cargo run --release --quiet -p cp3er-agent --example bench -- "${BENCH_ARGS[@]}"
 else
   echo "agent/core/examples/bench.rs not found: skipping the update benchmark"
+fi
+
+echo "=== update against PyTorch at the same shapes ($DEVICE)"
+if [ "${SKIP_BENCH:-0}" = 1 ]; then
+  echo "SKIP_BENCH=1: skipping the comparison with PyTorch"
+else
+  cargo build --release --quiet -p cp3er-agent --example bench
+  if [ -n "${COMPARE_ARGS:-}" ]; then
+    read -r -a CMP <<<"$COMPARE_ARGS"
+  elif [ $QUICK = 1 ]; then
+    CMP=(--cases trunk-online-32 --rounds 1 --updates 1 --threads 1)
+  else
+    CMP=(--rounds 3 --updates 3 --threads 0)
+  fi
+  # Prints one line per case: both medians, ours/pytorch and host syncs per update (ours are
+  # the agent's own device-to-host reads; PyTorch's are counted by torch's sync debug mode on
+  # CUDA), then the tables with the time of each phase.
+  python scripts/bench_update.py --device "$DEVICE" "${CMP[@]}"
+fi
+
+if [ "${SKIP_TRAIN:-0}" = 1 ]; then
+  echo "SKIP_TRAIN=1: skipping the pixel run"
+  exit 0
 fi
 
 echo "=== pixel training on $DEVICE: $TASK"

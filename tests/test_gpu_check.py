@@ -42,3 +42,30 @@ def test_gpu_check_cpu_path_prints_its_figures(tmp_path: Path) -> None:
     printed = [round(float(r), 1) for _, r in evals]
     logged = [round(r["episode_return"], 1) for r in rows if r["kind"] == "eval"]
     assert printed == logged
+
+
+def test_gpu_check_compares_the_update_with_pytorch(tmp_path: Path) -> None:
+    """The comparison section (issue 16) on the CPU: one small case, both sides run, and the
+    line it prints has both medians, the ratio and our one host sync per update."""
+    if os.path.exists("/dev/nvidia0"):
+        pytest.skip("a CUDA machine runs the full check: scripts/gpu_check.sh")
+    env = dict(os.environ, SKIP_TRAIN="1", OUT=str(tmp_path / "gpu_check"))
+    proc = subprocess.run(
+        ["bash", str(ROOT / "scripts" / "gpu_check.sh"), "--quick"],
+        capture_output=True, text=True, timeout=900, env=env, cwd=ROOT,
+    )
+    text = proc.stdout + proc.stderr
+    assert proc.returncode == 0, text
+    m = re.search(
+        r"^trunk-online-32: ours ([0-9,]+) ms \[.*\], pytorch ([0-9,]+) ms \[.*\], ours/pytorch ([0-9.]+), "
+        r"host syncs per update: ours ([0-9.]+), pytorch None$",
+        text, re.M,
+    )
+    assert m, text
+    ours, theirs, ratio = (float(m.group(i).replace(",", "")) for i in (1, 2, 3))
+    assert ours > 0 and theirs > 0
+    assert abs(ratio - ours / theirs) <= 0.01 + 0.01 * ratio, (ratio, ours, theirs)
+    assert float(m.group(4)) == 1.0
+    # The phase table names every phase for the case.
+    assert re.search(r"^\| trunk-online-32 \|( [0-9,]+ / [0-9,]+ \|){12}$", text, re.M), text
+    assert "SKIP_TRAIN=1: skipping the pixel run" in text

@@ -6,7 +6,9 @@ use tch::{nn, Device, Kind, Tensor};
 use crate::adam::{foreach_lerp_, Adam};
 use crate::augment::random_shift;
 use crate::config::{Config, ConsistencyTarget, Proxy};
-use crate::consistency::{consistency_loss_at, loss_weight, ConsistencyPolicy, Schedule};
+use crate::consistency::{
+    consistency_loss_at, loss_weight, ConsistencyPolicy, Projected, Schedule,
+};
 use crate::critic::MogCritic;
 use crate::dormant::dormant_ratio;
 use crate::encoder::Encoder;
@@ -625,7 +627,7 @@ impl Agent {
         let proxy = inp.proxy_action.as_ref().unwrap_or(&inp.action);
         let (s_k, s_k1, w) = (&inp.s_k, &inp.s_k1, &inp.w_k);
         let z = &inp.consistency_z;
-        let lc = |proj: &Tensor| match (&self.actor_target, self.cfg.consistency_target) {
+        let lc = |proj: &Projected| match (&self.actor_target, self.cfg.consistency_target) {
             (Some(target), ConsistencyTarget::Ema) => {
                 let tp = tch::no_grad(|| target.project(&target.condition(h)));
                 consistency_loss_at((&self.actor, proj), (target, &tp), proxy, s_k, s_k1, w, z)

@@ -70,6 +70,31 @@ impl Schedule {
     }
 }
 
+/// A conditioning's share of the policy's first hidden layer: `proj` = cond W_c^T ([B, hidden],
+/// no bias), W_c the columns of hidden0's weight W that multiply the state. Every denoiser
+/// evaluation on the same state adds it to its own [c_in x, t_emb] W_xt^T + b, so the product
+/// with the state (40M weights for the raw encoder output) is done once per state, and its
+/// backward is one weight-gradient product, with no gradient formed for a detached state. It is
+/// computed as [0, cond] W^T, whose weight gradient lands in W's without a scatter (measured
+/// faster than splitting W, whose backward copies the whole gradient again).
+#[derive(Debug)]
+pub struct Projected {
+    /// cond W_c^T, [B, hidden].
+    pub proj: Tensor,
+    /// The [c_in x, t_emb] columns of hidden0's weight (a view of it).
+    w_xt: Tensor,
+}
+
+impl Projected {
+    /// The same projection cut from the graph (for a stop-gradient target).
+    pub fn detach(&self) -> Projected {
+        Projected {
+            proj: self.proj.detach(),
+            w_xt: self.w_xt.detach(),
+        }
+    }
+}
+
 /// The consistency policy pi_theta: optional DrQ-v2 trunk, time MLP, and the MLP F.
 #[derive(Debug)]
 pub struct ConsistencyPolicy {
@@ -139,20 +164,15 @@ impl ConsistencyPolicy {
         Tensor::cat(&[arg.sin(), arg.cos()], 1)
     }
 
-    /// The conditioning's share of the first hidden layer, cond W_c^T with W_c the columns of
-    /// `hidden0.weight` that multiply the state ([B, hidden], no bias). Every denoiser
-    /// evaluation on the same state adds it to its own [c_in x, t_emb] W_xt^T + b, so it is
-    /// computed once per state (the first layer has 40M weights for the raw encoder output), and
-    /// its backward is one weight-gradient product: no gradient is formed for the (detached)
-    /// state. It is computed as [0, cond] W^T so that W's gradient needs no scatter.
-    pub fn project(&self, cond: &Tensor) -> Tensor {
+    /// The conditioning's share of the first hidden layer (see [`Projected`]).
+    pub fn project(&self, cond: &Tensor) -> Projected {
         let w = &self.hidden[0].ws;
-        let b = cond.size()[0];
-        let pad = Tensor::zeros(
-            [b, self.action_dim + self.time_dim],
-            (cond.kind(), cond.device()),
-        );
-        Tensor::cat(&[pad, cond.shallow_clone()], 1).matmul(&w.tr())
+        let xt = self.action_dim + self.time_dim;
+        let pad = Tensor::zeros([cond.size()[0], xt], (cond.kind(), cond.device()));
+        Projected {
+            proj: Tensor::cat(&[pad, cond.shallow_clone()], 1).matmul(&w.tr()),
+            w_xt: w.narrow(1, 0, xt),
+        }
     }
 
     /// D(x, s | cond) = clamp(c_out F(c_in x, t(s), cond) + c_skip x, -1, 1), with `sigma` [B, 1].
@@ -170,7 +190,7 @@ impl ConsistencyPolicy {
     /// [`ConsistencyPolicy::project`].
     pub fn denoise_projected(
         &self,
-        proj: &Tensor,
+        proj: &Projected,
         x: &Tensor,
         sigma: &Tensor,
     ) -> (Tensor, Vec<Tensor>) {
@@ -187,8 +207,7 @@ impl ConsistencyPolicy {
             .apply(&self.time2);
         // hidden0([c_in x, t_emb, cond]) = [c_in x, t_emb] W_xt^T + cond W_c^T + b.
         let first = &self.hidden[0];
-        let w_xt = first.ws.narrow(1, 0, self.action_dim + self.time_dim);
-        let mut y = Tensor::cat(&[x * &c_in, temb], 1).matmul(&w_xt.tr()) + proj;
+        let mut y = Tensor::cat(&[x * &c_in, temb], 1).matmul(&proj.w_xt.tr()) + &proj.proj;
         if let Some(bias) = &first.bs {
             y += bias;
         }
@@ -216,7 +235,7 @@ impl ConsistencyPolicy {
     }
 
     /// One-step sampling from a projected conditioning (see [`ConsistencyPolicy::project`]).
-    pub fn sample_projected(&self, proj: &Tensor, z: &Tensor) -> (Tensor, Vec<Tensor>) {
+    pub fn sample_projected(&self, proj: &Projected, z: &Tensor) -> (Tensor, Vec<Tensor>) {
         let b = z.size()[0];
         let sigma = Tensor::full([b, 1], self.sigma_max, (z.kind(), z.device()));
         self.denoise_projected(proj, &(z * self.sigma_max), &sigma)
@@ -272,8 +291,8 @@ pub fn consistency_loss(
 /// and the per-sample noise levels given as tensors: `s_k`, `s_k1` = s_{k+1} and `w` = w(s_k),
 /// each [B, 1] on the device of `a`.
 pub fn consistency_loss_at(
-    (policy, proj): (&ConsistencyPolicy, &Tensor),
-    (target, target_proj): (&ConsistencyPolicy, &Tensor),
+    (policy, proj): (&ConsistencyPolicy, &Projected),
+    (target, target_proj): (&ConsistencyPolicy, &Projected),
     a: &Tensor,
     s_k: &Tensor,
     s_k1: &Tensor,
