@@ -106,8 +106,12 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch threads of each side (0: torch's default)")
     ap.add_argument("--cpus", default=None, help="taskset CPU list for both sides (default: none)")
     ap.add_argument("--cases", default=",".join(ALL_CASES))
-    ap.add_argument("--channels-last", action="store_true",
-                    help="channels-last convs for ours (PyTorch stays NCHW, as users run it)")
+    ap.add_argument("--channels-last", action="store_true", default=None,
+                    help="channels-last convs for ours (the agent's default on the CPU)")
+    ap.add_argument("--no-channels-last", dest="channels_last", action="store_false",
+                    help="NCHW convs for ours")
+    ap.add_argument("--pytorch-channels-last", action="store_true",
+                    help="channels-last input and conv weights for PyTorch (default NCHW, as users run it)")
     ap.add_argument("--bench-bin", default=str(ROOT / "target" / "release" / "examples" / "bench"))
     ap.add_argument("--python", default=sys.executable)
     ap.add_argument("--timeout", type=float, default=600, help="seconds to wait for any one reply")
@@ -139,7 +143,8 @@ def main() -> int:
             r = {"case": case, "times": {"ours": [], "pytorch": []}, "phases": {"ours": [], "pytorch": []},
                  "syncs": {}}
             for side in (ours, torch_):
-                side.ask(dict(spec, channels_last=a.channels_last and side is ours))
+                cl = a.channels_last if side is ours else a.pytorch_channels_last
+                side.ask(dict(spec) if cl is None else dict(spec, channels_last=cl))
                 side.ask({"cmd": "run", "updates": 1})  # warm-up, not counted
             for rnd in range(a.rounds):
                 for side in ((ours, torch_) if rnd % 2 == 0 else (torch_, ours)):
@@ -176,7 +181,9 @@ def main() -> int:
         f"Machine: {machine(a.device, a.threads, a.cpus)}; device {a.device}. 1-min load average "
         f"{load0:.2f} at the start, {load1:.2f} at the end (the cores are shared with other work).",
         "",
-        "Ours: `cp3er-agent`'s `Agent::update` (fused Adam, one metrics read-back). PyTorch: "
+        "Ours: `cp3er-agent`'s `Agent::update` (fused Adam, one metrics read-back, "
+        f"{'the agent default conv layout (channels-last on the CPU)' if a.channels_last is None else ('channels-last' if a.channels_last else 'NCHW') + ' convs'}). "
+        f"PyTorch ({'channels-last' if a.pytorch_channels_last else 'NCHW'} convs): "
         "`agent/core/tests/reference/reference.py bench`, the same update written from the spec, "
         "run as users run it (torch.optim.Adam defaults, zero_grad/backward/step, DrQ-v2's "
         "grid_sample shift and soft_update_params, `.item()` per metric). Both in float32 on the "
@@ -207,9 +214,10 @@ def main() -> int:
             t = statistics.median(p.get(ph, 0.0) for p in r["phases"]["pytorch"]) * 1e3
             cells.append(f"{o:,.0f} / {t:,.0f}")
         lines.append(f"| {r['case']} | " + " | ".join(cells) + " |")
-    lines += ["", "Phases: upload = batch to the device (and uint8 to float); critic_target = the next "
-              "action and target critic samples; *_step = the optimizer steps (ours with the "
-              "non-finite check); readback = the metrics to the host.", ""]
+    lines += ["", "Phases: upload = the batch to the device (PyTorch's includes uint8 to float; ours "
+              "shifts the uint8 pixels and converts them in the encoder phase); critic_target = "
+              "the next action and the target critic's samples; *_step = the optimizer steps "
+              "(ours with the non-finite check); readback = the metrics to the host.", ""]
     text = "\n".join(lines)
     print()
     print(text)

@@ -10,7 +10,7 @@
 //! scripts/bench_update.py, which runs the PyTorch reference beside it: one JSON object per
 //! line on stdin, one reply per line on stdout.
 //! - `{"cmd": "case", "actor_input": "raw"|"trunk", "target": "online"|"ema", "batch": B,
-//!   "channels_last": false}`: a fresh agent (dmc-medium config otherwise: 9x84x84, action dim
+//!   "channels_last": bool (optional)}`: a fresh agent (dmc-medium config otherwise: 9x84x84, action dim
 //!   6, hidden 1024, feature 50) and a random batch; replies `{"init_s": ...}`.
 //! - `{"cmd": "run", "updates": N}`: N updates on that batch; replies `{"times": [s, ...],
 //!   "phases": [{"phase": s, ...}, ...], "host_syncs_per_update": x}`.
@@ -124,7 +124,10 @@ fn serve(device: Device) -> Result<(), Box<dyn std::error::Error>> {
                     ..Config::preset("dmc-medium")?
                 };
                 let mut agent = Agent::new(&cfg, ObsSpec::pixels(9, 84, 84), 6, device, 0)?;
-                agent.set_channels_last(cmd["channels_last"].as_bool().unwrap_or(false));
+                // Absent: the agent's default layout (channels-last on the CPU).
+                if let Some(cl) = cmd["channels_last"].as_bool() {
+                    agent.set_channels_last(cl);
+                }
                 tch::manual_seed(1);
                 let cpu = Device::Cpu;
                 let px = [b, 9, 84, 84];

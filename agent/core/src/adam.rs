@@ -222,3 +222,83 @@ impl Adam {
         });
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn store(init: &[f64]) -> (nn::VarStore, Tensor) {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let w = vs
+            .root()
+            .var_copy("w", &Tensor::from_slice(init).to_kind(Kind::Float));
+        (vs, w)
+    }
+
+    #[test]
+    fn fused_steps_follow_the_textbook_formula_and_skip_on_found_inf() {
+        let init = [0.5, -1.0, 2.0];
+        let (vs, w) = store(&init);
+        let (lr, b1, b2, eps) = (0.1, 0.9, 0.999, 1e-8);
+        let mut opt = Adam::new(&vs, lr, b1, b2, eps);
+        let grads = [[1.0, -2.0, 0.5], [0.3, 0.1, -4.0]];
+        let (mut p, mut m, mut v) = (init.to_vec(), [0.0; 3], [0.0; 3]);
+        for (t, g) in grads.iter().enumerate() {
+            opt.step(&[Tensor::from_slice(g).to_kind(Kind::Float)]);
+            let t = (t + 1) as i32;
+            for i in 0..3 {
+                m[i] = b1 * m[i] + (1.0 - b1) * g[i];
+                v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
+                let (mh, vh) = (m[i] / (1.0 - b1.powi(t)), v[i] / (1.0 - b2.powi(t)));
+                p[i] -= lr * mh / (vh.sqrt() + eps);
+            }
+        }
+        let got = Vec::<f64>::try_from(w.to_kind(Kind::Double)).unwrap();
+        for (g, want) in got.iter().zip(&p) {
+            assert!((g - want).abs() < 1e-6, "{got:?} vs {p:?}");
+        }
+        assert_eq!(opt.step, 2);
+        // A non-zero found_inf leaves weights and moments as they were, and the counter too.
+        let before = w.copy();
+        let m_before = opt.m[0].copy();
+        let g = Tensor::from_slice(&[f32::NAN, 1.0, 1.0]);
+        let inf = Adam::found_inf(&Tensor::from(1.0f32), &[g.shallow_clone()]);
+        assert_eq!(f64::try_from(&inf).unwrap(), 1.0);
+        opt.step_unless(&[g], &inf);
+        opt.commit(false);
+        assert!(w.equal(&before) && opt.m[0].equal(&m_before));
+        assert_eq!(opt.step, 2);
+        // A finite step through step_unless takes the third step.
+        let g = Tensor::from_slice(&[1.0f32, 1.0, 1.0]);
+        let ok = Adam::found_inf(&Tensor::from(1.0f32), &[g.shallow_clone()]);
+        assert_eq!(f64::try_from(&ok).unwrap(), 0.0);
+        opt.step_unless(&[g], &ok);
+        opt.commit(true);
+        assert!(!w.equal(&before));
+        assert_eq!(opt.step, 3);
+    }
+
+    #[test]
+    fn a_channels_last_gradient_steps_like_a_contiguous_one() {
+        let x = Tensor::randn([2, 3, 4, 5], (Kind::Float, Device::Cpu));
+        let cl = channels_last(&x);
+        assert!(is_channels_last(&cl) && !cl.is_contiguous() && cl.equal(&x));
+        let (vs_a, a) = store(&[0.0; 120]);
+        let (vs_b, b) = store(&[0.0; 120]);
+        let (mut oa, mut ob) = (
+            Adam::new(&vs_a, 0.1, 0.9, 0.999, 1e-8),
+            Adam::new(&vs_b, 0.1, 0.9, 0.999, 1e-8),
+        );
+        // The same values in two layouts, as a [120] view of a 4-d gradient of each layout.
+        let (pa, pb) = (a.view([2, 3, 4, 5]), b.view([2, 3, 4, 5]));
+        oa.params[0].1 = pa;
+        oa.m[0] = oa.m[0].view([2, 3, 4, 5]);
+        oa.v[0] = oa.v[0].view([2, 3, 4, 5]);
+        ob.params[0].1 = pb;
+        ob.m[0] = ob.m[0].view([2, 3, 4, 5]);
+        ob.v[0] = ob.v[0].view([2, 3, 4, 5]);
+        oa.step(&[x.shallow_clone()]);
+        ob.step(&[cl]);
+        assert!(a.allclose(&b, 0.0, 0.0, false), "{a} vs {b}");
+    }
+}
