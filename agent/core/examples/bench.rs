@@ -47,8 +47,16 @@ fn machine(device: Device) -> String {
         .unwrap_or(0);
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let load = load.split_whitespace().next().unwrap_or("?").to_string();
+    let allowed = std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("Cpus_allowed_list"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "?".into());
     let mut m = format!(
-        "{cpu}, {cores} cores available, torch threads {}, 1-min load average {load} at the end of the run (the cores are shared)",
+        "{cpu}, {cores} cores available (CPUs {allowed}), torch threads {}, 1-min load average {load} at the end of the run (the cores are shared)",
         tch::get_num_threads()
     );
     if let Device::Cuda(_) = device {
@@ -332,10 +340,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         Device::Cpu => "cpu",
         _ => "cuda",
     };
+    let env = match std::env::var("OMP_NUM_THREADS") {
+        Ok(n) => format!("OMP_NUM_THREADS={n} "),
+        Err(_) => String::new(),
+    };
     let text = format!(
         "## Agent (`cp3er-agent`)\n\n\
          Machine: {}.\n\n\
-         Command: `cargo run --release -p cp3er-agent --example bench -- --device {dev_flag}{mode}`\n\
+         Command: `{env}cargo run --release -p cp3er-agent --example bench -- --device {dev_flag}{mode}`\n\
          (DMC-medium config: batch 256, 9x84x84 pixels, action dim 6, hidden 1024, feature 50,\n\
          trunk actor input, EMA consistency target, PPE replay of capacity 1e6).\n\n\
          | measure | value |\n|---|---|\n\
