@@ -194,15 +194,17 @@ class Case:
         self.opt["critic"].zero_grad(set_to_none=True)
         critic_loss.backward()
         clock.mark("critic_backward")
-        self.opt["critic"].step()
-        self.opt["encoder"].step()
+        with torch.device("cpu"):  # the optimizers' own tensors where a user's would be
+            self.opt["critic"].step()
+            self.opt["encoder"].step()
         clock.mark("critic_step")
         actor_loss, actor_q, lc = R.actor_losses(w, s, batch, noise, h.detach())
         clock.mark("actor_forward")
         self.opt["actor"].zero_grad(set_to_none=True)
         actor_loss.backward()
         clock.mark("actor_backward")
-        self.opt["actor"].step()
+        with torch.device("cpu"):
+            self.opt["actor"].step()
         clock.mark("actor_step")
         with torch.no_grad():
             for online, target in self.pairs:
@@ -225,6 +227,8 @@ def serve(argv: list[str]) -> None:
         torch.set_num_threads(a.threads)
     torch.set_default_dtype(torch.float32)
     cuda = a.device.startswith("cuda")
+    # reference.py's functions make their constants without a device: make them on the device.
+    # Weights, batch and optimizer state are made where a user's would be (see Case).
     torch.set_default_device(a.device)
     case = None
     for line in sys.stdin:
