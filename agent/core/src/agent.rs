@@ -10,7 +10,6 @@ use crate::consistency::{
     consistency_loss_at, loss_weight, ConsistencyPolicy, Projected, Schedule,
 };
 use crate::critic::MogCritic;
-use crate::dormant::dormant_ratio;
 use crate::encoder::Encoder;
 use crate::noise::{self, AgentRng};
 use crate::replay::Batch;
@@ -143,6 +142,34 @@ fn lerp_pairs(target: &nn::VarStore, online: &nn::VarStore) -> (Vec<Tensor>, Vec
         .collect();
     pairs.sort_by(|a, b| a.0.cmp(&b.0));
     pairs.into_iter().map(|(_, t, o)| (t, o)).unzip()
+}
+
+/// [`crate::dormant::dormant_ratio`] computed on the device, with nothing read back: a Double
+/// scalar tensor.
+fn dormant_ratio_on_device(layers: &[Tensor], tau: f64) -> Tensor {
+    let mut dormant: Option<Tensor> = None;
+    let mut total = 0i64;
+    for h in layers {
+        let e = h.detach().abs().mean_dim(0, false, Kind::Double);
+        let n = e.size()[0];
+        total += n;
+        let avg = e.mean(Kind::Double);
+        // A layer whose mean activation is zero or not finite counts as wholly dormant.
+        let ok = avg
+            .gt(0.0)
+            .logical_and(&avg.isfinite())
+            .to_kind(Kind::Double);
+        let count = (&e / &avg).le(tau).sum(Kind::Double);
+        let d = &count * &ok + (1.0 - &ok) * n as f64;
+        dormant = Some(match dormant {
+            Some(acc) => acc + d,
+            None => d,
+        });
+    }
+    match dormant {
+        Some(d) if total > 0 => d / total as f64,
+        _ => Tensor::zeros([], (Kind::Double, Device::Cpu)),
+    }
 }
 
 /// Which optimizer a list of gradients belongs to.
@@ -342,9 +369,9 @@ impl Agent {
         self.cfg.max_skipped_in_a_row > 0 && self.skipped_in_a_row >= self.cfg.max_skipped_in_a_row
     }
 
-    /// Device-to-host reads done by the updates so far: one per update (its metrics, read
-    /// together), plus the dormant ratio's reads on the updates that compute it. Each is a host
-    /// sync on a GPU; host-to-device copies are non-blocking from pinned memory there.
+    /// Device-to-host reads done by the updates so far: one per update (its metrics, skip flags
+    /// and dormant ratio, read together). Each is a host sync on a GPU; host-to-device copies are
+    /// non-blocking from pinned memory there.
     pub fn host_syncs(&self) -> u64 {
         self.host_syncs
     }
@@ -742,21 +769,26 @@ impl Agent {
         foreach_lerp_(&ts, &os, tau);
         clock.mark("target_update");
 
-        // The one read-back: every metric and both skip flags together.
+        // The one read-back: every metric, both skip flags and (on its updates) the dormant
+        // ratio together.
+        let every = self.cfg.dormant_every;
+        let dormant = every > 0 && (self.updates + 1).is_multiple_of(every);
         let v = tch::no_grad(|| {
-            let all = Tensor::stack(
-                &[
-                    critic_loss.detach(),
-                    mean_q.detach(),
-                    critic_inf.to_kind(self.kind),
-                    actor_loss.detach(),
-                    actor_q.detach(),
-                    lc.detach(),
-                    actor_inf.to_kind(self.kind),
-                ],
-                0,
-            );
-            Vec::<f64>::try_from(all.to_kind(Kind::Double).to_device(Device::Cpu))
+            let mut all = vec![
+                critic_loss.detach(),
+                mean_q.detach(),
+                critic_inf.to_kind(self.kind),
+                actor_loss.detach(),
+                actor_q.detach(),
+                lc.detach(),
+                actor_inf.to_kind(self.kind),
+            ];
+            all.iter_mut()
+                .for_each(|t| *t = t.to_kind(Kind::Double).reshape([1]));
+            if dormant {
+                all.push(dormant_ratio_on_device(&acts, self.cfg.dormant_tau).reshape([1]));
+            }
+            Vec::<f64>::try_from(Tensor::cat(&all, 0).to_device(Device::Cpu))
         })
         .unwrap_or_else(|_| vec![f64::NAN, f64::NAN, 1.0, f64::NAN, f64::NAN, f64::NAN, 1.0]);
         self.host_syncs += 1;
@@ -774,11 +806,8 @@ impl Agent {
             actor_skipped,
             ..Default::default()
         };
-        let every = self.cfg.dormant_every;
-        if every > 0 && (self.updates + 1).is_multiple_of(every) {
-            m.dormant_ratio = Some(dormant_ratio(&acts, self.cfg.dormant_tau));
-            // dormant_ratio reads two scalars per layer.
-            self.host_syncs += 2 * acts.len() as u64;
+        if dormant {
+            m.dormant_ratio = v.get(7).copied();
         }
         clock.mark("readback");
         self.phases = clock.times;
@@ -825,6 +854,58 @@ mod tests {
         let mut a = Agent::new(&cfg, ObsSpec::pixels(9, 15, 15), 2, Device::Cpu, 0).unwrap();
         let obs = Tensor::zeros([1, 9, 15, 15], (Kind::Uint8, Device::Cpu));
         assert_eq!(a.act(&obs, false).size(), [1, 2]);
+    }
+
+    #[test]
+    fn the_dormant_ratio_on_the_device_is_the_host_one() {
+        tch::manual_seed(3);
+        let opts = (Kind::Float, Device::Cpu);
+        let mut layers = vec![
+            Tensor::randn([16, 32], opts).relu(),
+            Tensor::zeros([16, 8], opts),
+            Tensor::randn([16, 24], opts) * Tensor::rand([1, 24], opts).lt(0.3),
+        ];
+        for tau in [0.0, 0.025, 0.5, 1.0] {
+            let host = crate::dormant::dormant_ratio(&layers, tau);
+            let dev = f64::try_from(dormant_ratio_on_device(&layers, tau)).unwrap();
+            assert!((host - dev).abs() < 1e-12, "tau {tau}: {host} vs {dev}");
+        }
+        // One layer with some dead columns alone: a ratio strictly between 0 and 1.
+        layers.drain(..2);
+        let host = crate::dormant::dormant_ratio(&layers, 0.1);
+        assert!(host > 0.0 && host < 1.0, "{host}");
+        let dev = f64::try_from(dormant_ratio_on_device(&layers, 0.1)).unwrap();
+        assert!((host - dev).abs() < 1e-12);
+        assert_eq!(
+            f64::try_from(dormant_ratio_on_device(&[], 0.1)).unwrap(),
+            0.0
+        );
+    }
+
+    #[test]
+    fn an_update_reads_back_once_with_or_without_the_dormant_ratio() {
+        let cfg = Config {
+            dormant_every: 2,
+            ..Config::preset("tiny").unwrap()
+        };
+        let mut a = Agent::new(&cfg, ObsSpec::pixels(9, 16, 16), 2, Device::Cpu, 0).unwrap();
+        let b = 4i64;
+        let batch = Batch {
+            obs: Tensor::randint(256, [b, 9, 16, 16], (Kind::Uint8, Device::Cpu)),
+            next_obs: Tensor::randint(256, [b, 9, 16, 16], (Kind::Uint8, Device::Cpu)),
+            action: Tensor::zeros([b, 2], (Kind::Float, Device::Cpu)),
+            reward: Tensor::ones([b, 1], (Kind::Float, Device::Cpu)),
+            discount: Tensor::ones([b, 1], (Kind::Float, Device::Cpu)) * 0.99,
+        };
+        let ratios: Vec<Option<f64>> = (0..4).map(|_| a.update(&batch).dormant_ratio).collect();
+        assert!(ratios[0].is_none() && ratios[2].is_none(), "{ratios:?}");
+        assert!(
+            ratios[1].is_some_and(|r| (0.0..=1.0).contains(&r)),
+            "{ratios:?}"
+        );
+        assert!(ratios[3].is_some(), "{ratios:?}");
+        assert_eq!(a.host_syncs(), 4);
+        assert_eq!(a.enc_opt.step, 4);
     }
 
     #[test]
