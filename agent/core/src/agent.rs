@@ -3,12 +3,13 @@
 //! detached), then the soft update of the targets.
 use tch::{nn, Device, Kind, Tensor};
 
-use crate::adam::Adam;
+use crate::adam::{foreach_lerp_, Adam};
 use crate::augment::random_shift;
 use crate::config::{Config, ConsistencyTarget, Proxy};
-use crate::consistency::{consistency_loss, ConsistencyPolicy, Schedule};
-use crate::critic::{critic_loss, MogCritic};
-use crate::dormant::dormant_ratio;
+use crate::consistency::{
+    consistency_loss_at, loss_weight, ConsistencyPolicy, Projected, Schedule,
+};
+use crate::critic::MogCritic;
 use crate::encoder::Encoder;
 use crate::noise::{self, AgentRng};
 use crate::replay::Batch;
@@ -72,6 +73,9 @@ pub struct Losses {
     pub actor: f64,
 }
 
+/// The smallest image height and width the encoder takes: side 15 gives a 1x1 output map.
+pub const MIN_IMAGE_SIDE: usize = 15;
+
 /// The CP3ER agent: encoder, MoG critic and target, consistency policy (and EMA copy), Adam
 /// states, update counter and RNG.
 pub struct Agent {
@@ -98,6 +102,14 @@ pub struct Agent {
     pub(crate) updates: u64,
     pub(crate) skipped: u64,
     pub(crate) skipped_in_a_row: u64,
+    /// Device-to-host reads done by updates so far (each one a host sync on a GPU).
+    host_syncs: u64,
+    /// Time the phases of each update (see [`Agent::set_profiling`]).
+    profiling: bool,
+    phases: Vec<(&'static str, f64)>,
+    /// Keep the gradients of each update (see [`Agent::set_recording_gradients`]).
+    recording: bool,
+    grads: Vec<(String, Tensor)>,
 }
 
 fn sorted_vars(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
@@ -106,26 +118,123 @@ fn sorted_vars(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
     v
 }
 
-/// Soft update target <- (1 - tau) target + tau online, variable by variable (Algorithms 2 and 3).
+/// Soft update target <- (1 - tau) target + tau online, every variable the two stores share,
+/// in one multi-tensor lerp (Algorithms 2 and 3).
 pub fn soft_update(target: &nn::VarStore, online: &nn::VarStore, tau: f64) {
     let on = online.variables();
-    tch::no_grad(|| {
-        for (name, mut t) in target.variables() {
-            if let Some(o) = on.get(&name) {
-                t.copy_(&(&t * (1.0 - tau) + o * tau));
-            }
-        }
-    });
-}
-
-fn all_finite(loss: &Tensor, grads: &[Tensor]) -> bool {
-    let mut ok = loss.isfinite().all();
-    for g in grads {
-        if g.defined() {
-            ok = ok.logical_and(&g.isfinite().all());
+    let (mut ts, mut os) = (Vec::new(), Vec::new());
+    for (name, t) in target.variables() {
+        if let Some(o) = on.get(&name) {
+            ts.push(t);
+            os.push(o.shallow_clone());
         }
     }
-    bool::try_from(ok).unwrap_or(false)
+    foreach_lerp_(&ts, &os, tau);
+}
+
+/// (target, online) variable pairs of two stores with the same names, for [`foreach_lerp_`].
+fn lerp_pairs(target: &nn::VarStore, online: &nn::VarStore) -> (Vec<Tensor>, Vec<Tensor>) {
+    let on = online.variables();
+    let mut pairs: Vec<(String, Tensor, Tensor)> = target
+        .variables()
+        .into_iter()
+        .filter_map(|(n, t)| on.get(&n).map(|o| (n, t, o.shallow_clone())))
+        .collect();
+    pairs.sort_by(|a, b| a.0.cmp(&b.0));
+    pairs.into_iter().map(|(_, t, o)| (t, o)).unzip()
+}
+
+/// [`crate::dormant::dormant_ratio`] computed on the device, with nothing read back: a Double
+/// scalar tensor.
+fn dormant_ratio_on_device(layers: &[Tensor], tau: f64) -> Tensor {
+    let mut dormant: Option<Tensor> = None;
+    let mut total = 0i64;
+    for h in layers {
+        let e = h.detach().abs().mean_dim(0, false, Kind::Double);
+        let n = e.size()[0];
+        total += n;
+        let avg = e.mean(Kind::Double);
+        // A layer whose mean activation is zero or not finite counts as wholly dormant.
+        let ok = avg
+            .gt(0.0)
+            .logical_and(&avg.isfinite())
+            .to_kind(Kind::Double);
+        let count = (&e / &avg).le(tau).sum(Kind::Double);
+        let d = &count * &ok + (1.0 - &ok) * n as f64;
+        dormant = Some(match dormant {
+            Some(acc) => acc + d,
+            None => d,
+        });
+    }
+    match dormant {
+        Some(d) if total > 0 => d / total as f64,
+        _ => Tensor::zeros([], (Kind::Double, Device::Cpu)),
+    }
+}
+
+/// Which optimizer a list of gradients belongs to.
+#[derive(Clone, Copy)]
+enum Which {
+    Encoder,
+    Critic,
+    Actor,
+}
+
+/// Wall time per phase of the last update (when profiling is on; see [`Agent::set_profiling`]).
+struct PhaseClock {
+    on: bool,
+    device: Device,
+    t: std::time::Instant,
+    times: Vec<(&'static str, f64)>,
+}
+
+impl PhaseClock {
+    fn new(on: bool, device: Device) -> PhaseClock {
+        let c = PhaseClock {
+            on,
+            device,
+            t: std::time::Instant::now(),
+            times: Vec::new(),
+        };
+        c.sync();
+        c
+    }
+    fn sync(&self) {
+        if let (true, Device::Cuda(i)) = (self.on, self.device) {
+            tch::Cuda::synchronize(i as i64);
+        }
+    }
+    /// Ends phase `name` (on CUDA after waiting for the device, so profiling adds syncs).
+    fn mark(&mut self, name: &'static str) {
+        if self.on {
+            self.sync();
+            let now = std::time::Instant::now();
+            self.times.push((name, (now - self.t).as_secs_f64()));
+            self.t = now;
+        }
+    }
+}
+
+/// A batch and its update noise on the agent's device and kind: everything the update reads
+/// from the host, moved once.
+struct Inputs {
+    obs: Tensor,
+    next_obs: Tensor,
+    shift_obs: Option<Tensor>,
+    shift_next: Option<Tensor>,
+    action: Tensor,
+    reward: Tensor,
+    discount: Tensor,
+    next_action_z: Tensor,
+    target_u: Tensor,
+    target_eps: Tensor,
+    actor_z: Tensor,
+    consistency_z: Tensor,
+    proxy_action: Option<Tensor>,
+    /// s_k, s_{k+1} and w(s_k) of L_c, [B, 1].
+    s_k: Tensor,
+    s_k1: Tensor,
+    w_k: Tensor,
 }
 
 impl Agent {
@@ -150,18 +259,23 @@ impl Agent {
         let enc_vs = nn::VarStore::new(device);
         let (encoder, repr_dim) = match (spec.pixels, spec.state_dim) {
             (Some((c, h, w)), _) => {
-                if h < 11 || w < 11 {
+                // The stride-2 conv and three 3x3 convs leave (s - 3) / 2 - 5 pixels per side.
+                if h < MIN_IMAGE_SIDE || w < MIN_IMAGE_SIDE || c == 0 {
                     return Err(Error::ObsSpec(format!(
-                        "images of {h}x{w} are too small (>= 11)"
+                        "pixels of {c}x{h}x{w}: height and width must be >= {MIN_IMAGE_SIDE} \
+                         (the encoder's output would be empty) and channels >= 1"
                     )));
                 }
-                let e = Encoder::new(
+                let mut e = Encoder::new(
                     &enc_vs.root(),
                     c as i64,
                     h as i64,
                     w as i64,
                     cfg.encoder_channels as i64,
                 );
+                // Channels-last convs measured about 30% faster on the CPU (docs/benchmarks.md);
+                // on CUDA the layout stays NCHW until a GPU measurement says otherwise.
+                e.channels_last = device == Device::Cpu;
                 let r = e.repr_dim;
                 (Some(e), r)
             }
@@ -212,6 +326,11 @@ impl Agent {
             updates: 0,
             skipped: 0,
             skipped_in_a_row: 0,
+            host_syncs: 0,
+            profiling: false,
+            phases: Vec::new(),
+            recording: false,
+            grads: Vec::new(),
         })
     }
 
@@ -247,6 +366,73 @@ impl Agent {
     /// checkpoint and stop.
     pub fn should_stop(&self) -> bool {
         self.cfg.max_skipped_in_a_row > 0 && self.skipped_in_a_row >= self.cfg.max_skipped_in_a_row
+    }
+
+    /// Device-to-host reads done by the updates so far: one per update (its metrics, skip flags
+    /// and dormant ratio, read together). Each is a host sync on a GPU; host-to-device copies are
+    /// non-blocking from pinned memory there.
+    pub fn host_syncs(&self) -> u64 {
+        self.host_syncs
+    }
+
+    /// Turns the per-phase timing of updates on or off (on CUDA, timing waits for the device at
+    /// the end of every phase, which adds syncs: leave it off outside benchmarks).
+    pub fn set_profiling(&mut self, on: bool) {
+        self.profiling = on;
+    }
+
+    /// Seconds per phase of the last update when profiling was on: `upload`, `augment`,
+    /// `encoder`, `critic_target`, `critic_forward`, `critic_backward`, `critic_step`,
+    /// `actor_forward`, `actor_backward`, `actor_step`, `target_update`, `readback`.
+    pub fn phase_times(&self) -> &[(&'static str, f64)] {
+        &self.phases
+    }
+
+    /// Keeps the gradients of every update for [`Agent::last_gradients`] (for reference checks).
+    pub fn set_recording_gradients(&mut self, on: bool) {
+        self.recording = on;
+        self.grads.clear();
+    }
+
+    /// The gradients the last update stepped with, when recording: the critic loss's (eq. 9)
+    /// for `encoder.*` and `critic.*`, then the actor loss's (eq. 6, after the critic step) for
+    /// `actor.*`, named as in [`Agent::named_weights`]; an undefined gradient (a variable the
+    /// loss does not reach) comes back as zeros.
+    pub fn last_gradients(&self) -> &[(String, Tensor)] {
+        &self.grads
+    }
+
+    fn record(&mut self, prefix: &str, which: Which, grads: &[Tensor]) {
+        if !self.recording {
+            return;
+        }
+        let opt = match which {
+            Which::Encoder => &self.enc_opt,
+            Which::Critic => &self.critic_opt,
+            Which::Actor => &self.actor_opt,
+        };
+        let named: Vec<(String, Tensor)> = opt
+            .params
+            .iter()
+            .zip(grads)
+            .map(|((n, p), g)| {
+                let g = if g.defined() {
+                    g.detach().copy()
+                } else {
+                    p.zeros_like()
+                };
+                (format!("{prefix}.{n}"), g)
+            })
+            .collect();
+        self.grads.extend(named);
+    }
+
+    /// Uses channels-last (NHWC) tensors in the encoder's convolutions (the same values; only
+    /// the memory layout and so the speed change).
+    pub fn set_channels_last(&mut self, on: bool) {
+        if let Some(e) = self.encoder.as_mut() {
+            e.channels_last = on;
+        }
     }
 
     /// Switches every network and optimizer state to `kind` (Float by default; Double for
@@ -293,20 +479,26 @@ impl Agent {
 
     /// Float tensor on the agent's device and kind.
     fn dev(&self, t: &Tensor) -> Tensor {
-        t.to_device(self.device).to_kind(self.kind)
+        self.upload(t, self.kind)
     }
 
-    /// The encoder output h: conv features of (optionally shifted) pixels, or the state itself.
-    fn features(&self, obs: &Tensor, shift: Option<&Tensor>) -> Tensor {
-        let x = self.dev(obs);
+    /// `t` on the agent's device as `kind`. On a GPU the copy is non-blocking from pinned host
+    /// memory (no host sync); the conversion runs on the device.
+    fn upload(&self, t: &Tensor, kind: Kind) -> Tensor {
+        match self.device {
+            Device::Cpu => t.to_kind(kind),
+            d => t
+                .pin_memory(d)
+                .to_device_(d, t.kind(), true, false)
+                .to_kind(kind),
+        }
+    }
+
+    /// The encoder output h of pixels or a state already on the device (no shift).
+    fn features(&self, obs: &Tensor) -> Tensor {
+        let x = self.upload(obs, self.kind);
         match &self.encoder {
-            Some(e) => {
-                let x = match shift {
-                    Some(s) => random_shift(&x, s),
-                    None => x,
-                };
-                e.forward(&x)
-            }
+            Some(e) => e.forward(&x),
             None => x,
         }
     }
@@ -320,7 +512,7 @@ impl Agent {
         let z = noise::normals(&mut self.rng, (b as usize) * self.action_dim);
         let z = noise::to_tensor(&z, &[b, self.action_dim as i64], self.kind, self.device);
         tch::no_grad(|| {
-            let h = self.features(obs, None);
+            let h = self.features(obs);
             let cond = self.actor.condition(&h);
             self.actor
                 .sample(&cond, &z)
@@ -366,72 +558,123 @@ impl Agent {
         }
     }
 
-    /// Eq. 9 for the batch with encoder output `h` (with gradient): returns (loss, mean Q).
-    fn critic_objective(&self, batch: &Batch, noise: &UpdateNoise, h: &Tensor) -> (Tensor, Tensor) {
-        let targets = tch::no_grad(|| {
-            let next_h = self.features(&batch.next_obs, noise.shift_next.as_ref());
-            let next_a = self.actor.sample(
-                &self.actor.condition(&next_h),
-                &self.dev(&noise.next_action_z),
-            );
-            let z = self.critic_target.forward(&next_h, &next_a);
-            z.sample(&self.dev(&noise.target_u), &self.dev(&noise.target_eps))
-        });
-        let z = self.critic.forward(h, &self.dev(&batch.action));
-        let loss = critic_loss(
-            &z,
-            &self.dev(&batch.reward),
-            &self.dev(&batch.discount),
-            &targets,
-        );
+    /// The batch and noise of one update on the device: one upload per host tensor, the
+    /// noise levels of L_c looked up on the host.
+    fn inputs(&self, batch: &Batch, noise: &UpdateNoise) -> Inputs {
+        let pixels = self.encoder.is_some();
+        // Pixels stay uint8 through the shift and become floats in `encode`.
+        let obs_up = |t: &Tensor| {
+            if pixels {
+                self.upload(t, Kind::Uint8)
+            } else {
+                self.dev(t)
+            }
+        };
+        let shift = |t: &Option<Tensor>| {
+            t.as_ref()
+                .filter(|_| pixels)
+                .map(|t| self.upload(t, Kind::Int64))
+        };
+        let b = noise.k.len() as i64;
+        let sched = &self.sched;
+        let col = |f: &dyn Fn(usize) -> f64| {
+            let v: Vec<f64> = noise.k.iter().map(|&i| f(i as usize)).collect();
+            self.dev(&Tensor::from_slice(&v).view([b, 1]))
+        };
+        let proxy_action = match (&noise.proxy_action, self.cfg.proxy) {
+            (Some(p), Proxy::UniformAction) => Some(self.dev(p)),
+            _ => None,
+        };
+        Inputs {
+            obs: obs_up(&batch.obs),
+            next_obs: obs_up(&batch.next_obs),
+            shift_obs: shift(&noise.shift_obs),
+            shift_next: shift(&noise.shift_next),
+            action: self.dev(&batch.action),
+            reward: self.dev(&batch.reward),
+            discount: self.dev(&batch.discount),
+            next_action_z: self.dev(&noise.next_action_z),
+            target_u: self.dev(&noise.target_u),
+            target_eps: self.dev(&noise.target_eps),
+            actor_z: self.dev(&noise.actor_z),
+            consistency_z: self.dev(&noise.consistency_z),
+            proxy_action,
+            s_k: col(&|i| sched.sigmas[i]),
+            s_k1: col(&|i| sched.sigmas[i + 1]),
+            w_k: col(&|i| loss_weight(sched.sigmas[i], sched.sigma_data)),
+        }
+    }
+
+    /// The shifted obs and next_obs (pixel mode), or the inputs themselves.
+    fn augment(&self, inp: &Inputs) -> (Tensor, Tensor) {
+        match (&inp.shift_obs, &inp.shift_next) {
+            (Some(s), Some(n)) => (random_shift(&inp.obs, s), random_shift(&inp.next_obs, n)),
+            _ => (inp.obs.shallow_clone(), inp.next_obs.shallow_clone()),
+        }
+    }
+
+    /// h (with gradient) and next_h (without) of the augmented observations.
+    fn encode(&self, obs: &Tensor, next_obs: &Tensor) -> (Tensor, Tensor) {
+        match &self.encoder {
+            Some(e) => (
+                e.forward(&obs.to_kind(self.kind)),
+                tch::no_grad(|| e.forward(&next_obs.to_kind(self.kind))),
+            ),
+            None => (obs.shallow_clone(), next_obs.shallow_clone()),
+        }
+    }
+
+    /// The M target samples y of eq. 9 (no gradient): one next action a' from the policy on
+    /// next_h, then the target critic's mixture sampled.
+    fn critic_targets(&self, inp: &Inputs, next_h: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            let proj = self.actor.project(&self.actor.condition(next_h));
+            let next_a = self.actor.sample_projected(&proj, &inp.next_action_z).0;
+            let z = self.critic_target.forward(next_h, &next_a);
+            let samples = z.sample(&inp.target_u, &inp.target_eps);
+            (&inp.reward + &inp.discount * samples).detach()
+        })
+    }
+
+    /// Eq. 9 with encoder output `h` (with gradient) and targets y: returns (loss, mean Q).
+    fn critic_objective(&self, inp: &Inputs, h: &Tensor, y: &Tensor) -> (Tensor, Tensor) {
+        let z = self.critic.forward(h, &inp.action);
+        let loss = -z.log_prob(y).mean(self.kind);
         (loss, z.mean().mean(self.kind))
     }
 
     /// Eq. 6 on the detached encoder output `h`: returns (loss, mean Q of pi(h), L_c, hidden
     /// activations of the policy MLP).
-    fn actor_objective(
-        &self,
-        batch: &Batch,
-        noise: &UpdateNoise,
-        h: &Tensor,
-    ) -> (Tensor, Tensor, Tensor, Vec<Tensor>) {
-        let cond = self.actor.condition(h);
-        let (a_hat, acts) = self
-            .actor
-            .sample_with_hidden(&cond, &self.dev(&noise.actor_z));
+    fn actor_objective(&self, inp: &Inputs, h: &Tensor) -> (Tensor, Tensor, Tensor, Vec<Tensor>) {
+        // The state's share of the first layer, once for the Q term and L_c.
+        let proj = self.actor.project(&self.actor.condition(h));
+        let (a_hat, acts) = self.actor.sample_projected(&proj, &inp.actor_z);
         let q = self.critic.forward(h, &a_hat).mean().mean(self.kind);
-        let proxy = match (&noise.proxy_action, self.cfg.proxy) {
-            (Some(p), Proxy::UniformAction) => self.dev(p),
-            _ => self.dev(&batch.action),
-        };
-        let z = self.dev(&noise.consistency_z);
-        let lc = |cond: &Tensor| match (&self.actor_target, self.cfg.consistency_target) {
+        let proxy = inp.proxy_action.as_ref().unwrap_or(&inp.action);
+        let (s_k, s_k1, w) = (&inp.s_k, &inp.s_k1, &inp.w_k);
+        let z = &inp.consistency_z;
+        let lc = |proj: &Projected| match (&self.actor_target, self.cfg.consistency_target) {
             (Some(target), ConsistencyTarget::Ema) => {
-                let tc = tch::no_grad(|| target.condition(h));
-                consistency_loss(
-                    (&self.actor, cond),
-                    (target, &tc),
-                    &self.sched,
-                    &proxy,
-                    &noise.k,
-                    &z,
-                )
+                let tp = tch::no_grad(|| target.project(&target.condition(h)));
+                consistency_loss_at((&self.actor, proj), (target, &tp), proxy, s_k, s_k1, w, z)
             }
-            _ => consistency_loss(
-                (&self.actor, cond),
-                (&self.actor, cond),
-                &self.sched,
-                &proxy,
-                &noise.k,
-                &z,
+            // The online network is its own stop-gradient target: the same projection.
+            _ => consistency_loss_at(
+                (&self.actor, proj),
+                (&self.actor, &proj.detach()),
+                proxy,
+                s_k,
+                s_k1,
+                w,
+                z,
             ),
         };
         let eta = self.cfg.effective_eta();
         let (loss, lc) = if eta > 0.0 {
-            let l = lc(&cond);
+            let l = lc(&proj);
             (-&q + &l * eta, l)
         } else {
-            let l = tch::no_grad(|| lc(&cond));
+            let l = tch::no_grad(|| lc(&proj));
             (-&q, l)
         };
         (loss, q, lc, acts)
@@ -440,15 +683,24 @@ impl Agent {
     /// The losses of an update on `batch` with `noise`, at the current weights, without a step.
     pub fn losses(&self, batch: &Batch, noise: &UpdateNoise) -> Losses {
         tch::no_grad(|| {
-            let h = self.features(&batch.obs, noise.shift_obs.as_ref());
-            let (cl, mq) = self.critic_objective(batch, noise, &h);
-            let (al, aq, lc, _) = self.actor_objective(batch, noise, &h);
+            let inp = self.inputs(batch, noise);
+            let (obs, next_obs) = self.augment(&inp);
+            let (h, next_h) = self.encode(&obs, &next_obs);
+            let y = self.critic_targets(&inp, &next_h);
+            let (cl, mq) = self.critic_objective(&inp, &h, &y);
+            let (al, aq, lc, _) = self.actor_objective(&inp, &h);
+            let v = Vec::<f64>::try_from(
+                Tensor::stack(&[cl, mq, aq, lc, al], 0)
+                    .to_kind(Kind::Double)
+                    .to_device(Device::Cpu),
+            )
+            .unwrap_or_default();
             Losses {
-                critic: cl.double_value(&[]),
-                mean_q: mq.double_value(&[]),
-                actor_q: aq.double_value(&[]),
-                consistency: lc.double_value(&[]),
-                actor: al.double_value(&[]),
+                critic: v[0],
+                mean_q: v[1],
+                actor_q: v[2],
+                consistency: v[3],
+                actor: v[4],
             }
         })
     }
@@ -460,71 +712,105 @@ impl Agent {
         self.update_with_noise(batch, &noise)
     }
 
-    /// Algorithm 2: encoder and critic step on eq. 9. Returns (h, loss, mean Q, skipped).
-    fn update_critic(&mut self, batch: &Batch, noise: &UpdateNoise) -> (Tensor, f64, f64, bool) {
-        let h = self.features(&batch.obs, noise.shift_obs.as_ref());
-        let (loss, mean_q) = self.critic_objective(batch, noise, &h);
+    /// One update with given noise (Algorithms 2 and 3): encoder and critic step on eq. 9, then
+    /// the actor step on eq. 6 with the encoder output detached, then the soft updates. The
+    /// non-finite checks and the skipping of a step happen on the device; the metrics are read
+    /// back together at the end, the update's one host sync.
+    pub fn update_with_noise(&mut self, batch: &Batch, noise: &UpdateNoise) -> UpdateMetrics {
+        let mut clock = PhaseClock::new(self.profiling, self.device);
+        let inp = self.inputs(batch, noise);
+        clock.mark("upload");
+        let (obs, next_obs) = self.augment(&inp);
+        clock.mark("augment");
+        let (h, next_h) = self.encode(&obs, &next_obs);
+        clock.mark("encoder");
+
+        // Algorithm 2: encoder and critic.
+        let y = self.critic_targets(&inp, &next_h);
+        clock.mark("critic_target");
+        let (critic_loss, mean_q) = self.critic_objective(&inp, &h, &y);
+        clock.mark("critic_forward");
         let n_enc = self.enc_opt.params.len();
         let mut params = self.enc_opt.tensors();
         params.extend(self.critic_opt.tensors());
-        let grads = Tensor::run_backward(&[&loss], &params, false, false);
-        let ok = all_finite(&loss, &grads);
-        if ok {
-            self.enc_opt.step(&grads[..n_enc]);
-            self.critic_opt.step(&grads[n_enc..]);
+        let grads = Tensor::run_backward(&[&critic_loss], &params, false, false);
+        clock.mark("critic_backward");
+        if self.recording {
+            self.grads.clear();
+            self.record("encoder", Which::Encoder, &grads[..n_enc]);
+            self.record("critic", Which::Critic, &grads[n_enc..]);
         }
-        (
-            h.detach(),
-            loss.double_value(&[]),
-            mean_q.double_value(&[]),
-            !ok,
-        )
-    }
+        let critic_inf = Adam::found_inf(&critic_loss, &grads);
+        self.enc_opt.step_unless(&grads[..n_enc], &critic_inf);
+        self.critic_opt.step_unless(&grads[n_enc..], &critic_inf);
+        drop(grads);
+        clock.mark("critic_step");
 
-    /// Algorithm 3: actor step on eq. 6 with the encoder output detached.
-    fn update_actor(
-        &mut self,
-        batch: &Batch,
-        noise: &UpdateNoise,
-        h: &Tensor,
-        m: &mut UpdateMetrics,
-    ) {
-        let (loss, q, lc, acts) = self.actor_objective(batch, noise, h);
-        let params = self.actor_opt.tensors();
-        let grads = Tensor::run_backward(&[&loss], &params, false, false);
-        let ok = all_finite(&loss, &grads);
-        if ok {
-            self.actor_opt.step(&grads);
-        }
-        m.actor_skipped = !ok;
-        m.actor_loss = loss.double_value(&[]);
-        m.actor_q = q.double_value(&[]);
-        m.consistency_loss = lc.double_value(&[]);
-        let every = self.cfg.dormant_every;
-        if every > 0 && (self.updates + 1).is_multiple_of(every) {
-            m.dormant_ratio = Some(dormant_ratio(&acts, self.cfg.dormant_tau));
-        }
-    }
+        // Algorithm 3: the actor on the detached h from before the critic step.
+        let h = h.detach();
+        let (actor_loss, actor_q, lc, acts) = self.actor_objective(&inp, &h);
+        clock.mark("actor_forward");
+        let grads = Tensor::run_backward(&[&actor_loss], &self.actor_opt.tensors(), false, false);
+        clock.mark("actor_backward");
+        self.record("actor", Which::Actor, &grads);
+        let actor_inf = Adam::found_inf(&actor_loss, &grads);
+        self.actor_opt.step_unless(&grads, &actor_inf);
+        drop(grads);
+        clock.mark("actor_step");
 
-    /// Soft update of the target critic (and of the EMA policy), rate tau.
-    fn update_targets(&mut self) {
-        soft_update(&self.critic_target_vs, &self.critic_vs, self.cfg.tau);
+        let tau = self.cfg.tau;
+        let (mut ts, mut os) = lerp_pairs(&self.critic_target_vs, &self.critic_vs);
         if let Some(vs) = &self.actor_target_vs {
-            soft_update(vs, &self.actor_vs, self.cfg.tau);
+            let (t, o) = lerp_pairs(vs, &self.actor_vs);
+            ts.extend(t);
+            os.extend(o);
         }
-    }
+        foreach_lerp_(&ts, &os, tau);
+        clock.mark("target_update");
 
-    /// One update with given noise: critic, actor, soft update (Algorithms 2 and 3).
-    pub fn update_with_noise(&mut self, batch: &Batch, noise: &UpdateNoise) -> UpdateMetrics {
-        let (h, critic_loss, mean_q, critic_skipped) = self.update_critic(batch, noise);
+        // The one read-back: every metric, both skip flags and (on its updates) the dormant
+        // ratio together.
+        let every = self.cfg.dormant_every;
+        let dormant = every > 0 && (self.updates + 1).is_multiple_of(every);
+        let v = tch::no_grad(|| {
+            let mut all = vec![
+                critic_loss.detach(),
+                mean_q.detach(),
+                critic_inf.to_kind(self.kind),
+                actor_loss.detach(),
+                actor_q.detach(),
+                lc.detach(),
+                actor_inf.to_kind(self.kind),
+            ];
+            all.iter_mut()
+                .for_each(|t| *t = t.to_kind(Kind::Double).reshape([1]));
+            if dormant {
+                all.push(dormant_ratio_on_device(&acts, self.cfg.dormant_tau).reshape([1]));
+            }
+            Vec::<f64>::try_from(Tensor::cat(&all, 0).to_device(Device::Cpu))
+        })
+        .unwrap_or_else(|_| vec![f64::NAN, f64::NAN, 1.0, f64::NAN, f64::NAN, f64::NAN, 1.0]);
+        self.host_syncs += 1;
+        let (critic_skipped, actor_skipped) = (v[2] != 0.0, v[6] != 0.0);
+        self.enc_opt.commit(!critic_skipped);
+        self.critic_opt.commit(!critic_skipped);
+        self.actor_opt.commit(!actor_skipped);
         let mut m = UpdateMetrics {
-            critic_loss,
-            mean_q,
+            critic_loss: v[0],
+            mean_q: v[1],
             critic_skipped,
+            actor_loss: v[3],
+            actor_q: v[4],
+            consistency_loss: v[5],
+            actor_skipped,
             ..Default::default()
         };
-        self.update_actor(batch, noise, &h, &mut m);
-        self.update_targets();
+        if dormant {
+            m.dormant_ratio = v.get(7).copied();
+        }
+        clock.mark("readback");
+        self.phases = clock.times;
+
         self.updates += 1;
         if m.critic_skipped || m.actor_skipped {
             self.skipped += 1;
@@ -541,5 +827,95 @@ impl Agent {
         m.update = self.updates;
         m.skipped_in_a_row = self.skipped_in_a_row;
         m
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn images_too_small_for_the_encoder_are_an_error_not_a_panic() {
+        let cfg = Config::preset("tiny").unwrap();
+        for side in [1, 10, 11, 12, 13, 14] {
+            let e = Agent::new(&cfg, ObsSpec::pixels(9, side, 20), 2, Device::Cpu, 0)
+                .err()
+                .unwrap_or_else(|| panic!("height {side} was accepted"))
+                .to_string();
+            assert!(
+                e.contains(&format!("9x{side}x20")) && e.contains(">= 15"),
+                "{e}"
+            );
+            assert!(Agent::new(&cfg, ObsSpec::pixels(9, 20, side), 2, Device::Cpu, 0).is_err());
+        }
+        assert!(Agent::new(&cfg, ObsSpec::pixels(0, 20, 20), 2, Device::Cpu, 0).is_err());
+        // The smallest side works end to end.
+        let mut a = Agent::new(&cfg, ObsSpec::pixels(9, 15, 15), 2, Device::Cpu, 0).unwrap();
+        let obs = Tensor::zeros([1, 9, 15, 15], (Kind::Uint8, Device::Cpu));
+        assert_eq!(a.act(&obs, false).size(), [1, 2]);
+    }
+
+    #[test]
+    fn the_dormant_ratio_on_the_device_is_the_host_one() {
+        tch::manual_seed(3);
+        let opts = (Kind::Float, Device::Cpu);
+        let mut layers = vec![
+            Tensor::randn([16, 32], opts).relu(),
+            Tensor::zeros([16, 8], opts),
+            Tensor::randn([16, 24], opts) * Tensor::rand([1, 24], opts).lt(0.3),
+        ];
+        for tau in [0.0, 0.025, 0.5, 1.0] {
+            let host = crate::dormant::dormant_ratio(&layers, tau);
+            let dev = f64::try_from(dormant_ratio_on_device(&layers, tau)).unwrap();
+            assert!((host - dev).abs() < 1e-12, "tau {tau}: {host} vs {dev}");
+        }
+        // One layer with some dead columns alone: a ratio strictly between 0 and 1.
+        layers.drain(..2);
+        let host = crate::dormant::dormant_ratio(&layers, 0.1);
+        assert!(host > 0.0 && host < 1.0, "{host}");
+        let dev = f64::try_from(dormant_ratio_on_device(&layers, 0.1)).unwrap();
+        assert!((host - dev).abs() < 1e-12);
+        assert_eq!(
+            f64::try_from(dormant_ratio_on_device(&[], 0.1)).unwrap(),
+            0.0
+        );
+    }
+
+    #[test]
+    fn an_update_reads_back_once_with_or_without_the_dormant_ratio() {
+        let cfg = Config {
+            dormant_every: 2,
+            ..Config::preset("tiny").unwrap()
+        };
+        let mut a = Agent::new(&cfg, ObsSpec::pixels(9, 16, 16), 2, Device::Cpu, 0).unwrap();
+        let b = 4i64;
+        let batch = Batch {
+            obs: Tensor::randint(256, [b, 9, 16, 16], (Kind::Uint8, Device::Cpu)),
+            next_obs: Tensor::randint(256, [b, 9, 16, 16], (Kind::Uint8, Device::Cpu)),
+            action: Tensor::zeros([b, 2], (Kind::Float, Device::Cpu)),
+            reward: Tensor::ones([b, 1], (Kind::Float, Device::Cpu)),
+            discount: Tensor::ones([b, 1], (Kind::Float, Device::Cpu)) * 0.99,
+        };
+        let ratios: Vec<Option<f64>> = (0..4).map(|_| a.update(&batch).dormant_ratio).collect();
+        assert!(ratios[0].is_none() && ratios[2].is_none(), "{ratios:?}");
+        assert!(
+            ratios[1].is_some_and(|r| (0.0..=1.0).contains(&r)),
+            "{ratios:?}"
+        );
+        assert!(ratios[3].is_some(), "{ratios:?}");
+        assert_eq!(a.host_syncs(), 4);
+        assert_eq!(a.enc_opt.step, 4);
+    }
+
+    #[test]
+    fn an_invalid_config_is_refused_by_agent_new() {
+        let cfg = Config {
+            update_every_steps: 0,
+            ..Config::preset("tiny").unwrap()
+        };
+        let e = Agent::new(&cfg, ObsSpec::state(3), 2, Device::Cpu, 0)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("update_every_steps"), "{e}");
     }
 }

@@ -70,6 +70,31 @@ impl Schedule {
     }
 }
 
+/// A conditioning's share of the policy's first hidden layer: `proj` = cond W_c^T ([B, hidden],
+/// no bias), W_c the columns of hidden0's weight W that multiply the state. Every denoiser
+/// evaluation on the same state adds it to its own [c_in x, t_emb] W_xt^T + b, so the product
+/// with the state (40M weights for the raw encoder output) is done once per state, and its
+/// backward is one weight-gradient product, with no gradient formed for a detached state. It is
+/// computed as [0, cond] W^T, whose weight gradient lands in W's without a scatter (measured
+/// faster than splitting W, whose backward copies the whole gradient again).
+#[derive(Debug)]
+pub struct Projected {
+    /// cond W_c^T, [B, hidden].
+    pub proj: Tensor,
+    /// The [c_in x, t_emb] columns of hidden0's weight (a view of it).
+    w_xt: Tensor,
+}
+
+impl Projected {
+    /// The same projection cut from the graph (for a stop-gradient target).
+    pub fn detach(&self) -> Projected {
+        Projected {
+            proj: self.proj.detach(),
+            w_xt: self.w_xt.detach(),
+        }
+    }
+}
+
 /// The consistency policy pi_theta: optional DrQ-v2 trunk, time MLP, and the MLP F.
 #[derive(Debug)]
 pub struct ConsistencyPolicy {
@@ -79,6 +104,7 @@ pub struct ConsistencyPolicy {
     hidden: Vec<nn::Linear>,
     out: nn::Linear,
     time_dim: i64,
+    action_dim: i64,
     sigma_min: f64,
     sigma_max: f64,
     sigma_data: f64,
@@ -115,6 +141,7 @@ impl ConsistencyPolicy {
             hidden,
             out,
             time_dim: td,
+            action_dim,
             sigma_min: cfg.sigma_min,
             sigma_max: cfg.sigma_max,
             sigma_data: cfg.sigma_data,
@@ -139,12 +166,34 @@ impl ConsistencyPolicy {
         Tensor::cat(&[arg.sin(), arg.cos()], 1)
     }
 
+    /// The conditioning's share of the first hidden layer (see [`Projected`]).
+    pub fn project(&self, cond: &Tensor) -> Projected {
+        let w = &self.hidden[0].ws;
+        let xt = self.action_dim + self.time_dim;
+        let pad = Tensor::zeros([cond.size()[0], xt], (cond.kind(), cond.device()));
+        Projected {
+            proj: Tensor::cat(&[pad, cond.shallow_clone()], 1).matmul(&w.tr()),
+            w_xt: w.narrow(1, 0, xt),
+        }
+    }
+
     /// D(x, s | cond) = clamp(c_out F(c_in x, t(s), cond) + c_skip x, -1, 1), with `sigma` [B, 1]
     /// (the clamp's gradient as `denoiser_clamp` says).
     /// Also returns the activations of the three hidden layers (for the dormant ratio).
     pub fn denoise_with_hidden(
         &self,
         cond: &Tensor,
+        x: &Tensor,
+        sigma: &Tensor,
+    ) -> (Tensor, Vec<Tensor>) {
+        self.denoise_projected(&self.project(cond), x, sigma)
+    }
+
+    /// [`ConsistencyPolicy::denoise_with_hidden`] with the conditioning already projected by
+    /// [`ConsistencyPolicy::project`].
+    pub fn denoise_projected(
+        &self,
+        proj: &Projected,
         x: &Tensor,
         sigma: &Tensor,
     ) -> (Tensor, Vec<Tensor>) {
@@ -159,9 +208,16 @@ impl ConsistencyPolicy {
             .apply(&self.time1)
             .mish()
             .apply(&self.time2);
-        let mut y = Tensor::cat(&[x * &c_in, temb, cond.shallow_clone()], 1);
+        // hidden0([c_in x, t_emb, cond]) = [c_in x, t_emb] W_xt^T + cond W_c^T + b.
+        let first = &self.hidden[0];
+        let mut y = Tensor::cat(&[x * &c_in, temb], 1).matmul(&proj.w_xt.tr()) + &proj.proj;
+        if let Some(bias) = &first.bs {
+            y += bias;
+        }
+        let mut y = y.mish();
         let mut acts = Vec::with_capacity(self.hidden.len());
-        for l in &self.hidden {
+        acts.push(y.shallow_clone());
+        for l in &self.hidden[1..] {
             y = y.apply(l).mish();
             acts.push(y.shallow_clone());
         }
@@ -186,6 +242,13 @@ impl ConsistencyPolicy {
         let b = z.size()[0];
         let sigma = Tensor::full([b, 1], self.sigma_max, (z.kind(), z.device()));
         self.denoise_with_hidden(cond, &(z * self.sigma_max), &sigma)
+    }
+
+    /// One-step sampling from a projected conditioning (see [`ConsistencyPolicy::project`]).
+    pub fn sample_projected(&self, proj: &Projected, z: &Tensor) -> (Tensor, Vec<Tensor>) {
+        let b = z.size()[0];
+        let sigma = Tensor::full([b, 1], self.sigma_max, (z.kind(), z.device()));
+        self.denoise_projected(proj, &(z * self.sigma_max), &sigma)
     }
 
     /// One-step sampling (see [`ConsistencyPolicy::sample_with_hidden`]).
@@ -221,10 +284,36 @@ pub fn consistency_loss(
         .iter()
         .map(|&i| loss_weight(sched.sigmas[i as usize], sched.sigma_data))
         .collect());
-    let x_k = a + &s_k * z;
-    let x_k1 = &x_k + (&x_k - a) / &s_k * (&s_k1 - &s_k);
-    let d_target = tch::no_grad(|| target.denoise(target_cond, &x_k1, &s_k1));
-    let d = policy.denoise(cond, &x_k, &s_k);
+    let proj = policy.project(cond);
+    let target_proj = tch::no_grad(|| target.project(target_cond));
+    consistency_loss_at(
+        (policy, &proj),
+        (target, &target_proj),
+        a,
+        &s_k,
+        &s_k1,
+        &w,
+        z,
+    )
+}
+
+/// L_c of [`consistency_loss`] with the conditionings projected ([`ConsistencyPolicy::project`])
+/// and the per-sample noise levels given as tensors: `s_k`, `s_k1` = s_{k+1} and `w` = w(s_k),
+/// each [B, 1] on the device of `a`.
+pub fn consistency_loss_at(
+    (policy, proj): (&ConsistencyPolicy, &Projected),
+    (target, target_proj): (&ConsistencyPolicy, &Projected),
+    a: &Tensor,
+    s_k: &Tensor,
+    s_k1: &Tensor,
+    w: &Tensor,
+    z: &Tensor,
+) -> Tensor {
+    let kind = a.kind();
+    let x_k = a + s_k * z;
+    let x_k1 = &x_k + (&x_k - a) / s_k * (s_k1 - s_k);
+    let d_target = tch::no_grad(|| target.denoise_projected(target_proj, &x_k1, s_k1).0);
+    let d = policy.denoise_projected(proj, &x_k, s_k).0;
     let per_sample = (d - d_target).square().mean_dim(1, true, kind);
     (w * per_sample).mean(kind)
 }

@@ -8,7 +8,7 @@ use std::path::Path;
 use tch::{nn, Device, Kind, Tensor};
 
 use crate::adam::Adam;
-use crate::agent::{soft_update, UpdateMetrics};
+use crate::agent::{soft_update, UpdateMetrics, MIN_IMAGE_SIDE};
 use crate::augment::random_shift;
 use crate::checkpoint::{read_file, write_file};
 use crate::config::{parse_schedule, Config};
@@ -182,9 +182,9 @@ impl DrqV2 {
         let enc_vs = nn::VarStore::new(device);
         let (encoder, repr) = match (spec.pixels, spec.state_dim) {
             (Some((c, h, w)), _) => {
-                if h < 15 || w < 15 {
+                if h < MIN_IMAGE_SIDE || w < MIN_IMAGE_SIDE {
                     return Err(Error::ObsSpec(format!(
-                        "images of {h}x{w} are too small for the encoder (>= 15x15)"
+                        "pixels of {h}x{w}: height and width must be >= {MIN_IMAGE_SIDE}"
                     )));
                 }
                 let e = Encoder::new(

@@ -110,7 +110,8 @@ impl Error {
 
 /// Held while a network is seeded and initialized: weight init draws from torch's process-wide
 /// generator, so agents built on several threads at once would otherwise get each other's draws.
-pub(crate) fn init_lock() -> std::sync::MutexGuard<'static, ()> {
+/// Code that builds networks outside [`Agent::new`] and [`DrqV2::new`] takes it too.
+pub fn init_lock() -> std::sync::MutexGuard<'static, ()> {
     static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
     INIT.lock().unwrap_or_else(|e| e.into_inner())
 }

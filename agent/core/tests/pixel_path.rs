@@ -50,8 +50,12 @@ fn group(w: Vec<(String, Tensor)>, prefix: &str) -> Vec<Tensor> {
         .collect()
 }
 
+/// Equal up to float reduction order (1e-8; an Adam step of a leaked gradient is ~lr = 1e-4).
 fn equal(a: &[Tensor], b: &[Tensor]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.equal(y))
+    a.len() == b.len()
+        && a.iter()
+            .zip(b)
+            .all(|(x, y)| x.allclose(y, 0.0, 1e-8, false))
 }
 
 #[test]
@@ -314,11 +318,15 @@ fn a_saturated_action_passes_gradient_only_with_the_straight_through_clamp() {
             ..tiny()
         };
         let vs = tch::nn::VarStore::new(Device::Cpu);
-        let policy = ConsistencyPolicy::new(&vs.root(), &cfg, 3, 2);
+        // Weight init draws from torch's global generator: not while another test seeds it.
+        let policy = {
+            let _init = cp3er_agent::init_lock();
+            ConsistencyPolicy::new(&vs.root(), &cfg, 3, 2)
+        };
         let vars = vs.variables();
         let bias = &vars["out.bias"];
         // Push F's output far beyond the box: D = c_out F + c_skip x saturates at +1.
-        tch::no_grad(|| bias.shallow_clone().fill_(50.0));
+        let _ = tch::no_grad(|| bias.shallow_clone().fill_(50.0));
         let cond = Tensor::zeros([4, 3], (Kind::Float, Device::Cpu));
         let z = Tensor::zeros([4, 2], (Kind::Float, Device::Cpu));
         let a = policy.sample(&cond, &z);
