@@ -191,3 +191,90 @@ def test_kubernetes_env_farm(server_flags: set[str], train_flags: set[str],
     agent_args = shlex.split(m.group(1))
     assert used_flags(agent_args) <= train_flags
     assert agent_args[agent_args.index("--servers") + 1] == f"{name}.default.svc.cluster.local:{port}"
+
+
+# ------------------------------------------------------------------------------------------
+# Where a container engine is present: build the env-server image and run it.
+
+
+def _engine() -> str | None:
+    import shutil
+
+    for name in ("podman", "docker"):
+        path = shutil.which(name)
+        if path and subprocess.run([path, "image", "exists" if name == "podman" else "inspect",
+                                    "docker.io/library/python:3.11-slim-bookworm"],
+                                   capture_output=True, timeout=60).returncode == 0:
+            return path
+    return None
+
+
+@pytest.mark.timeout(1500)
+def test_env_server_image_builds_and_serves_unprivileged() -> None:
+    """Builds docker/env-server.Dockerfile (base image already present: no registry is needed;
+    ../shared/tools/container-base.sh makes one here) and runs it read-only, without
+    capabilities, under a 3 GiB memory limit: the probe answers, the server runs as uid 10001,
+    its memory budget follows the cgroup limit, and pixel sessions (Gymnasium's renderer needs
+    `packaging`) and a 256-env refusal work."""
+    import sys
+    import time
+
+    engine = _engine()
+    if engine is None:
+        pytest.skip("no container engine with the python:3.11-slim-bookworm base image here")
+    tag = "localhost/cp3er-env-server:test"
+    build = [engine, "build", "--network", "host", "--pull=never", "-t", tag,
+             "-f", str(DOCKER / "env-server.Dockerfile")]
+    if engine.endswith("podman"):
+        build[2:2] = ["--format", "docker"]  # keep the HEALTHCHECK
+    out = subprocess.run([*build, str(ROOT)], capture_output=True, text=True, timeout=1200)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    name = f"cp3er-env-test-{port}"
+    run = [engine, "run", "-d", "--rm", "--name", name, "--network", "host", "--memory", "3g",
+           "--read-only", "--tmpfs", "/tmp", "--tmpfs", "/home/cp3er/.cache:mode=1777",
+           "--cap-drop", "ALL", "--security-opt", "no-new-privileges", tag,
+           "--listen", "127.0.0.1", "--port", str(port), "--max-envs", "16"]
+    subprocess.run(run, check=True, capture_output=True, timeout=120)
+    try:
+        probe = [engine, "exec", name, "cp3er-env-server", "probe", "--address",
+                 f"127.0.0.1:{port}"]
+        deadline = time.monotonic() + 120
+        while subprocess.run(probe, capture_output=True, timeout=60).returncode != 0:
+            assert time.monotonic() < deadline, "the container's probe never said SERVING"
+            time.sleep(1)
+        uid = subprocess.run([engine, "exec", name, "id", "-u"], capture_output=True, text=True,
+                             timeout=60).stdout.strip()
+        assert uid == "10001"
+        client = f"""
+import grpc, sys
+sys.path.insert(0, {str(ROOT / "env-server" / "src")!r})
+from cp3er_env_server.proto import load
+pb2, g = load()
+stub = g.EnvServiceStub(grpc.insecure_channel("127.0.0.1:{port}"))
+i = stub.GetServerInfo(pb2.GetServerInfoRequest(), timeout=30)
+assert i.limits.memory_budget_bytes == int(0.75 * 3 * 2**30), i.limits
+assert "cgroup" in i.limits.memory_budget_source, i.limits
+assert i.render_backend in ("egl", "osmesa") and i.package_versions["mujoco"]
+for task in ("gym/Hopper-v5", "dmc/cartpole_balance"):
+    s = stub.OpenSession(pb2.OpenSessionRequest(task=task, num_envs=2, image_size=32), timeout=120)
+    stub.Reset(pb2.ResetRequest(session_id=s.session_id), timeout=60)
+    n = s.action_spec.shape[0]
+    ts = stub.Step(pb2.StepRequest(session_id=s.session_id, actions=[0.0] * 2 * n), timeout=60)
+    assert len(ts.timesteps) == 2 and len(ts.timesteps[0].observation.pixels) == 9 * 32 * 32
+try:
+    stub.OpenSession(pb2.OpenSessionRequest(task="dmc/cartpole_balance", num_envs=256), timeout=60)
+    raise SystemExit("a 256-env open was admitted")
+except grpc.RpcError as e:
+    assert e.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, e
+print("ok")
+"""
+        out = subprocess.run([sys.executable, "-c", client], capture_output=True, text=True,
+                             timeout=300)
+        assert out.returncode == 0 and "ok" in out.stdout, out.stdout + out.stderr
+    finally:
+        subprocess.run([engine, "rm", "-f", name], capture_output=True, timeout=120)
