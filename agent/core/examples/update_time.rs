@@ -1,0 +1,73 @@
+//! Seconds per update of candidate CPU presets for pixels (both algorithms), the measurement
+//! behind the `dmc-cpu` preset (docs/results.md). Each candidate: median, min and max of
+//! `--rounds` timed updates after one warm-up, one torch thread unless OMP_NUM_THREADS says.
+//!
+//! cargo run --release -p cp3er-agent --example update_time -- [--rounds 5]
+use cp3er_agent::{new_algorithm, Algo, Batch, Config, ObsSpec};
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let rounds: usize = args
+        .iter()
+        .position(|a| a == "--rounds")
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(5);
+    if std::env::var_os("OMP_NUM_THREADS").is_none() {
+        tch::set_num_threads(1);
+    }
+    // (image side, encoder channels, hidden, batch): the paper's config first, then smaller.
+    let candidates = [
+        (84, 32, 1024, 256),
+        (84, 32, 256, 128),
+        (64, 32, 256, 128),
+        (64, 16, 256, 128),
+        (64, 16, 256, 64),
+        (48, 16, 256, 128),
+    ];
+    println!(
+        "| image | channels | hidden | batch | algo | s/update median (min-max) | h per 100k frames |"
+    );
+    println!("|---:|---:|---:|---:|---|---|---:|");
+    for (side, ch, hid, b) in candidates {
+        for algo in [Algo::Cp3er, Algo::Drqv2] {
+            let cfg = Config {
+                algo,
+                encoder_channels: ch,
+                hidden_dim: hid,
+                batch_size: b,
+                ..Config::default()
+            };
+            let spec = ObsSpec::pixels(9, side, side);
+            let mut agent = new_algorithm(&cfg, spec, 6, Device::Cpu, 0).expect("agent");
+            let shape = [b as i64, 9, side as i64, side as i64];
+            let batch = Batch {
+                obs: Tensor::randint(256, shape, (Kind::Uint8, Device::Cpu)),
+                next_obs: Tensor::randint(256, shape, (Kind::Uint8, Device::Cpu)),
+                action: Tensor::rand([b as i64, 6], (Kind::Float, Device::Cpu)) * 2.0 - 1.0,
+                reward: Tensor::rand([b as i64, 1], (Kind::Float, Device::Cpu)),
+                discount: Tensor::full([b as i64, 1], 0.99, (Kind::Float, Device::Cpu)),
+            };
+            agent.update(&batch);
+            let mut t: Vec<f64> = (0..rounds)
+                .map(|_| {
+                    let s = Instant::now();
+                    agent.update(&batch);
+                    s.elapsed().as_secs_f64()
+                })
+                .collect();
+            t.sort_by(f64::total_cmp);
+            let med = t[t.len() / 2];
+            // 100k frames = 50k agent steps = 25k updates (action repeat 2, one per 2 steps).
+            println!(
+                "| {side} | {ch} | {hid} | {b} | {} | {med:.3} ({:.3}-{:.3}) | {:.1} |",
+                algo.key(),
+                t[0],
+                t[t.len() - 1],
+                med * 25_000.0 / 3600.0
+            );
+        }
+    }
+}
