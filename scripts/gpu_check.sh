@@ -2,14 +2,15 @@
 # GPU check (issues 6 and 16): on a machine with CUDA, checks that the agent trains on the GPU,
 # times the paper-config update, runs the update against PyTorch at the same shapes
 # (scripts/bench_update.py: ours / PyTorch per case, and host syncs per update of each), and
-# trains CP3ER from pixels on one DMC task for a fixed budget that fits in about 9 minutes,
-# printing frames per second and the eval returns.
+# trains CP3ER and then the DrQ-v2 baseline from pixels on one DMC task, each for a fixed budget
+# that fits in about 9 minutes, printing frames per second and the eval returns of each.
 #
 #   scripts/gpu_check.sh            # full check (needs CUDA; about 15 minutes with the build done)
 #   scripts/gpu_check.sh --quick    # shortened (tiny nets; one comparison case)
 #
 # Without CUDA it always runs the shortened version (so it cannot rot) and says so.
 # Knobs: TASK [dmc/cartpole_swingup]  FRAMES [60000, the full budget]  OUT [runs/gpu_check]
+#        ALGOS ["cp3er drqv2": one pixel run each, in $OUT/<algo>]
 #        TRAIN_TIMEOUT [540 s, the hard cap of the pixel run]  SKIP_BENCH [0: 1 skips both
 #        update benchmarks]  SKIP_TRAIN [0: 1 skips the pixel run]
 #        COMPARE_ARGS [bench_update.py's arguments; full: all 8 cases, 3 rounds of 3 updates;
@@ -22,7 +23,7 @@ QUICK=0
 for arg in "$@"; do
   case $arg in
     --quick) QUICK=1 ;;
-    -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,18p' "$0"; exit 0 ;;
     *) echo "unknown argument $arg" >&2; exit 2 ;;
   esac
 done
@@ -84,7 +85,6 @@ if [ "${SKIP_TRAIN:-0}" = 1 ]; then
   exit 0
 fi
 
-echo "=== pixel training on $DEVICE: $TASK"
 if [ $QUICK = 1 ]; then
   # Shortened: the `tiny` preset (hidden 32, batch 8, 4 conv channels) on 32x32 pixels, 450
   # updates and two one-episode evaluations; checks the pixel loop on the device, not learning.
@@ -94,21 +94,23 @@ else
   # The paper's dmc-medium config (hidden 1024, batch 256, 84x84x9) on a budget that fits in
   # 9 minutes on one recent GPU; evaluation every 10000 frames, 5 episodes.
   FRAMES=${FRAMES:-60000}
-  ARGS=(--set eval_every_frames=10000 --set eval_episodes=5)
+  ARGS=(--preset dmc-medium --set eval_every_frames=10000 --set eval_episodes=5)
 fi
 rm -rf "$OUT"
+for ALGO in ${ALGOS:-cp3er drqv2}; do
+echo "=== pixel training on $DEVICE: $TASK, $ALGO"
 rc=0
-timeout --signal=TERM "$TRAIN_TIMEOUT" $CP3ER train --task "$TASK" --obs pixels --device "$DEVICE" \
-  --frames "$FRAMES" --seed 1 "${ARGS[@]}" --out "$OUT" --log warn || rc=$?
+timeout --signal=TERM "$TRAIN_TIMEOUT" $CP3ER train --algo "$ALGO" --task "$TASK" --obs pixels \
+  --device "$DEVICE" --frames "$FRAMES" --seed 1 "${ARGS[@]}" --out "$OUT/$ALGO" --log warn || rc=$?
 if [ $rc = 124 ]; then
   echo "the pixel run hit the ${TRAIN_TIMEOUT}s cap before $FRAMES frames (see the rows below)"
 elif [ $rc != 0 ]; then
-  echo "cp3er train failed with status $rc" >&2
+  echo "cp3er train --algo $ALGO failed with status $rc" >&2
   exit $rc
 fi
 
-echo "=== result"
-python - "$OUT/metrics.jsonl" "$DEVICE" "$FRAMES" <<'EOF'
+echo "=== result: $ALGO"
+python - "$OUT/$ALGO/metrics.jsonl" "$DEVICE" "$FRAMES" <<'EOF'
 import json
 import sys
 
@@ -129,3 +131,4 @@ for r in evals:
 if not evals:
     sys.exit("no eval rows: the run did not reach its first evaluation")
 EOF
+done

@@ -30,18 +30,22 @@ def test_gpu_check_cpu_path_prints_its_figures(tmp_path: Path) -> None:
     )
     text = proc.stdout + proc.stderr
     assert proc.returncode == 0, text
-    assert re.search(rf"^device cpu: {FRAMES} of {FRAMES} frames in \d+ s = \d+ fps overall$", text, re.M), text
-    m = re.search(r"^updates: (\d+), ([0-9.]+) ms per update", text, re.M)
-    assert m and int(m.group(1)) > 0 and float(m.group(2)) > 0, text
-    evals = re.findall(r"^eval at frame (\d+): return (-?[0-9.]+)", text, re.M)
-    # The shortened run evaluates every 1000 frames, and once more at the end of the budget.
-    assert [int(f) for f, _ in evals][:1] == [1000], text
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
-    assert max(r["frame"] for r in rows) == FRAMES
-    # The printed returns are the metrics' eval rows, not numbers of the script's own.
-    printed = [round(float(r), 1) for _, r in evals]
-    logged = [round(r["episode_return"], 1) for r in rows if r["kind"] == "eval"]
-    assert printed == logged
+    # One pixel run per algorithm (issue 14: CP3ER and DrQ-v2 side by side), each its own section.
+    sections = re.split(r"^=== result: (\w+)$", text, flags=re.M)
+    assert sections[1::2] == ["cp3er", "drqv2"], text
+    for algo, part in zip(sections[1::2], sections[2::2]):
+        assert re.search(rf"^device cpu: {FRAMES} of {FRAMES} frames in \d+ s = \d+ fps overall$", part, re.M), part
+        m = re.search(r"^updates: (\d+), ([0-9.]+) ms per update", part, re.M)
+        assert m and int(m.group(1)) > 0 and float(m.group(2)) > 0, part
+        evals = re.findall(r"^eval at frame (\d+): return (-?[0-9.]+)", part, re.M)
+        # The shortened run evaluates every 1000 frames, and once more at the end of the budget.
+        assert [int(f) for f, _ in evals][:1] == [1000], part
+        rows = [json.loads(line) for line in (out / algo / "metrics.jsonl").read_text().splitlines() if line.strip()]
+        assert max(r["frame"] for r in rows) == FRAMES
+        # The printed returns are the metrics' eval rows, not numbers of the script's own.
+        printed = [round(float(r), 1) for _, r in evals]
+        logged = [round(r["episode_return"], 1) for r in rows if r["kind"] == "eval"]
+        assert printed == logged, algo
 
 
 def test_gpu_check_compares_the_update_with_pytorch(tmp_path: Path) -> None:
