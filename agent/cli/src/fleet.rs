@@ -260,7 +260,7 @@ pub fn session_seed(run_seed: u64, server: u64, generation: u64, epoch: u64) -> 
 }
 
 /// The seed of env `env` of a session seeded `session_seed` (sent with the session's first Reset,
-/// replacing the server's `seed + env`).
+/// so the fleet, not the server's own per-env hash, decides every env's stream).
 pub fn env_seed(session_seed: u64, env: u64) -> u64 {
     hash_seed(&[session_seed, env])
 }
@@ -935,7 +935,7 @@ mod tests {
     fn nearby_run_seeds_share_no_session_or_env_seed() {
         // Consecutive --seed values, 16 servers, 16 reconnections each, 8 envs per session:
         // every session seed and every env seed is distinct (with the old `seed + server *
-        // 10007 + generation * 1000003` and the server's `seed + env`, seeds 1 and 2 overlapped
+        // 10007 + generation * 1000003` and the hashed per-env seeds, seeds 1 and 2 overlapped
         // at once).
         let mut sessions = HashSet::new();
         let mut envs = HashSet::new();
