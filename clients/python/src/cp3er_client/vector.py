@@ -51,8 +51,8 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
 
     Arguments are those of :class:`~cp3er_client.RemoteEnv`, plus ``num_envs`` (1..256) and
     ``autoreset_mode`` (an ``AutoresetMode`` or its value or name, e.g. ``"SameStep"`` or
-    ``"same_step"``). Env ``i`` of a session opened with ``seed`` is seeded with a hash of (``seed``, ``i``)
-    (``env_seed`` in env.proto), so sessions with nearby seeds share no env seed.
+    ``"same_step"``). Env ``i`` of a session opened with ``seed`` is seeded with a hash of
+    (``seed``, ``i``) (``env_seed`` in env.proto), so nearby seeds share no env seed.
     """
 
     metadata: dict[str, Any] = {
