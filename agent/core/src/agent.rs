@@ -73,8 +73,7 @@ pub struct Losses {
     pub actor: f64,
 }
 
-/// The smallest image height and width the encoder takes: side 15 gives a 1x1 output map.
-pub const MIN_IMAGE_SIDE: usize = 15;
+pub use crate::encoder::MIN_IMAGE_SIDE;
 
 /// The CP3ER agent: encoder, MoG critic and target, consistency policy (and EMA copy), Adam
 /// states, update counter and RNG.
@@ -257,31 +256,8 @@ impl Agent {
         tch::manual_seed(seed as i64);
         let a = action_dim as i64;
         let enc_vs = nn::VarStore::new(device);
-        let (encoder, repr_dim) = match (spec.pixels, spec.state_dim) {
-            (Some((c, h, w)), _) => {
-                // The stride-2 conv and three 3x3 convs leave (s - 3) / 2 - 5 pixels per side.
-                if h < MIN_IMAGE_SIDE || w < MIN_IMAGE_SIDE || c == 0 {
-                    return Err(Error::ObsSpec(format!(
-                        "pixels of {c}x{h}x{w}: height and width must be >= {MIN_IMAGE_SIDE} \
-                         (the encoder's output would be empty) and channels >= 1"
-                    )));
-                }
-                let mut e = Encoder::new(
-                    &enc_vs.root(),
-                    c as i64,
-                    h as i64,
-                    w as i64,
-                    cfg.encoder_channels as i64,
-                );
-                // Channels-last convs measured about 30% faster on the CPU (docs/benchmarks.md);
-                // on CUDA the layout stays NCHW until a GPU measurement says otherwise.
-                e.channels_last = device == Device::Cpu;
-                let r = e.repr_dim;
-                (Some(e), r)
-            }
-            (None, Some(d)) if d > 0 => (None, d as i64),
-            _ => return Err(Error::ObsSpec("need pixels or a state_dim > 0".into())),
-        };
+        let (encoder, repr_dim) =
+            Encoder::for_spec(&enc_vs.root(), spec, cfg.encoder_channels, device)?;
         let critic_vs = nn::VarStore::new(device);
         let critic = MogCritic::new(&critic_vs.root(), cfg, repr_dim, a);
         let mut critic_target_vs = nn::VarStore::new(device);

@@ -8,7 +8,7 @@ use std::path::Path;
 use tch::{nn, Device, Kind, Tensor};
 
 use crate::adam::Adam;
-use crate::agent::{soft_update, UpdateMetrics, MIN_IMAGE_SIDE};
+use crate::agent::{soft_update, UpdateMetrics};
 use crate::augment::random_shift;
 use crate::checkpoint::{read_file, write_file};
 use crate::config::{parse_schedule, Config};
@@ -180,26 +180,8 @@ impl DrqV2 {
         tch::manual_seed(seed as i64);
         let a = action_dim as i64;
         let enc_vs = nn::VarStore::new(device);
-        let (encoder, repr) = match (spec.pixels, spec.state_dim) {
-            (Some((c, h, w)), _) => {
-                if h < MIN_IMAGE_SIDE || w < MIN_IMAGE_SIDE {
-                    return Err(Error::ObsSpec(format!(
-                        "pixels of {h}x{w}: height and width must be >= {MIN_IMAGE_SIDE}"
-                    )));
-                }
-                let e = Encoder::new(
-                    &enc_vs.root(),
-                    c as i64,
-                    h as i64,
-                    w as i64,
-                    cfg.encoder_channels as i64,
-                );
-                let r = e.repr_dim;
-                (Some(e), r)
-            }
-            (None, Some(d)) if d > 0 => (None, d as i64),
-            _ => return Err(Error::ObsSpec("need pixels or a state_dim > 0".into())),
-        };
+        let (encoder, repr) =
+            Encoder::for_spec(&enc_vs.root(), spec, cfg.encoder_channels, device)?;
         let actor_vs = nn::VarStore::new(device);
         let actor = Actor::new(&actor_vs.root(), cfg, repr, a);
         let critic_vs = nn::VarStore::new(device);

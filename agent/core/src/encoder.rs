@@ -1,6 +1,11 @@
 //! The DrQ-v2 encoder: x/255 - 0.5, conv 3x3 stride 2, then three conv 3x3 stride 1, ReLU after
 //! each, flattened. Its output size is computed from the observation shape.
-use tch::{nn, Tensor};
+use tch::{nn, Device, Tensor};
+
+use crate::{Error, ObsSpec, Result};
+
+/// The smallest image height and width the encoder takes: side 15 gives a 1x1 output map.
+pub const MIN_IMAGE_SIDE: usize = 15;
 
 /// A 3x3 conv with DrQ-v2's `weight_init`: orthogonal weights with ReLU gain, zero biases.
 /// (tch's `Init::Orthogonal` as a creation init returns the flattened matrix, so the weight is
@@ -32,6 +37,36 @@ pub fn output_side(s: i64) -> i64 {
 }
 
 impl Encoder {
+    /// The encoder of an observation spec and the length of what the networks after it see:
+    /// for pixels an encoder (channels-last on the CPU) and its `repr_dim`, for states none and
+    /// the state's length. Images under [`MIN_IMAGE_SIDE`] are an error, not an empty output.
+    pub fn for_spec(
+        p: &nn::Path,
+        spec: ObsSpec,
+        channels: usize,
+        device: Device,
+    ) -> Result<(Option<Encoder>, i64)> {
+        match (spec.pixels, spec.state_dim) {
+            (Some((c, h, w)), _) => {
+                // The stride-2 conv and three 3x3 convs leave (s - 3) / 2 - 5 pixels per side.
+                if h < MIN_IMAGE_SIDE || w < MIN_IMAGE_SIDE || c == 0 {
+                    return Err(Error::ObsSpec(format!(
+                        "pixels of {c}x{h}x{w}: height and width must be >= {MIN_IMAGE_SIDE} \
+                         (the encoder's output would be empty) and channels >= 1"
+                    )));
+                }
+                let mut e = Encoder::new(p, c as i64, h as i64, w as i64, channels as i64);
+                // Channels-last convs measured about 30% faster on the CPU (docs/benchmarks.md);
+                // on CUDA the layout stays NCHW until a GPU measurement says otherwise.
+                e.channels_last = device == Device::Cpu;
+                let r = e.repr_dim;
+                Ok((Some(e), r))
+            }
+            (None, Some(d)) if d > 0 => Ok((None, d as i64)),
+            _ => Err(Error::ObsSpec("need pixels or a state_dim > 0".into())),
+        }
+    }
+
     /// An encoder for `in_channels` x `height` x `width` inputs with `channels` filters per conv.
     pub fn new(p: &nn::Path, in_channels: i64, height: i64, width: i64, channels: i64) -> Encoder {
         let convs = vec![
