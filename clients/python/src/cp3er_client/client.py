@@ -182,6 +182,28 @@ class EnvClient:
         self.close()
 
 
+def connect_session(
+    address: str | None,
+    task: str,
+    *,
+    timeout: float = DEFAULT_TIMEOUT_S,
+    token: str | None = None,
+    tls: bool = False,
+    root_certificates: bytes | str | os.PathLike[str] | None = None,
+    **session_options: Any,
+) -> tuple[EnvClient, Session]:
+    """A new client and one session opened on it (options as :meth:`EnvClient.open_session`);
+    the client is closed again when the open fails, so no channel is left behind."""
+    client = EnvClient(
+        address, timeout=timeout, token=token, tls=tls, root_certificates=root_certificates
+    )
+    try:
+        return client, client.open_session(task, **session_options)
+    except BaseException:
+        client.close()
+        raise
+
+
 class Session:
     """An open session: ``num_envs`` envs of one task, stepped together."""
 

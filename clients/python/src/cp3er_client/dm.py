@@ -12,7 +12,7 @@ import numpy as np
 from dm_env import specs
 
 from . import spaces as _spaces
-from .client import DEFAULT_TIMEOUT_S, EnvClient, Observation, Session, Timestep
+from .client import DEFAULT_TIMEOUT_S, Observation, Timestep, connect_session
 from .env import observation_names, to_obs
 
 
@@ -64,23 +64,21 @@ class RemoteDmEnv(dm_env.Environment):
         if not task:
             raise ValueError("RemoteDmEnv needs a task, e.g. task='dmc/cheetah_run'")
         self._names = observation_names(observations)
-        self._client = EnvClient(
-            address, timeout=timeout, token=token, tls=tls, root_certificates=root_certificates
+        self._client, self.session = connect_session(
+            address,
+            task,
+            timeout=timeout,
+            token=token,
+            tls=tls,
+            root_certificates=root_certificates,
+            num_envs=1,
+            seed=seed,
+            frame_stack=frame_stack,
+            action_repeat=action_repeat,
+            image_size=image_size,
+            camera=camera,
+            observations=observations
         )
-        try:
-            self.session: Session = self._client.open_session(
-                task,
-                num_envs=1,
-                seed=seed,
-                frame_stack=frame_stack,
-                action_repeat=action_repeat,
-                image_size=image_size,
-                camera=camera,
-                observations=observations,
-            )
-        except BaseException:
-            self._client.close()
-            raise
         self.task: str = self.session.task.name
         self.task_info = self.session.task
         self.max_episode_steps: int = self.session.max_episode_steps

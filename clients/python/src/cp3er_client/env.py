@@ -10,10 +10,9 @@ import numpy as np
 from . import spaces as _spaces
 from .client import (
     DEFAULT_TIMEOUT_S,
-    EnvClient,
     Observation,
-    Session,
     Timestep,
+    connect_session,
     observation_kind,
     pb,
 )
@@ -112,23 +111,21 @@ class RemoteEnv(gym.Env[Any, np.ndarray]):
         self.render_mode = render_mode
         self.metadata = {**type(self).metadata, "render_fps": render_fps or DEFAULT_RENDER_FPS}
         self._names = observation_names(observations)
-        self._client = EnvClient(
-            address, timeout=timeout, token=token, tls=tls, root_certificates=root_certificates
+        self._client, self.session = connect_session(
+            address,
+            task,
+            timeout=timeout,
+            token=token,
+            tls=tls,
+            root_certificates=root_certificates,
+            num_envs=1,
+            seed=seed,
+            frame_stack=frame_stack,
+            action_repeat=action_repeat,
+            image_size=image_size,
+            camera=camera,
+            observations=session_kind(self._names, render_mode)
         )
-        try:
-            self.session: Session = self._client.open_session(
-                task,
-                num_envs=1,
-                seed=seed,
-                frame_stack=frame_stack,
-                action_repeat=action_repeat,
-                image_size=image_size,
-                camera=camera,
-                observations=session_kind(self._names, render_mode),
-            )
-        except BaseException:
-            self._client.close()
-            raise
         self.task: str = self.session.task.name
         self.task_info = self.session.task
         self.max_episode_steps: int = self.session.max_episode_steps

@@ -11,7 +11,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from . import spaces as _spaces
-from .client import DEFAULT_TIMEOUT_S, EnvClient, Observation, Session, Timestep
+from .client import DEFAULT_TIMEOUT_S, Observation, Timestep, connect_session
 from .env import DEFAULT_RENDER_FPS, latest_frame, observation_names, session_kind, to_info, to_obs
 
 
@@ -93,23 +93,21 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
             "autoreset_mode": self.autoreset_mode,
         }
         self._names = observation_names(observations)
-        self._client = EnvClient(
-            address, timeout=timeout, token=token, tls=tls, root_certificates=root_certificates
+        self._client, self.session = connect_session(
+            address,
+            task,
+            timeout=timeout,
+            token=token,
+            tls=tls,
+            root_certificates=root_certificates,
+            num_envs=num_envs,
+            seed=seed,
+            frame_stack=frame_stack,
+            action_repeat=action_repeat,
+            image_size=image_size,
+            camera=camera,
+            observations=session_kind(self._names, render_mode)
         )
-        try:
-            self.session: Session = self._client.open_session(
-                task,
-                num_envs=num_envs,
-                seed=seed,
-                frame_stack=frame_stack,
-                action_repeat=action_repeat,
-                image_size=image_size,
-                camera=camera,
-                observations=session_kind(self._names, render_mode),
-            )
-        except BaseException:
-            self._client.close()
-            raise
         self.num_envs = self.session.num_envs
         self.task: str = self.session.task.name
         self.task_info = self.session.task
