@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -54,3 +55,16 @@ def run(cmd: list[str], timeout: float = 600, **kw: object) -> subprocess.Comple
     env.setdefault("PYTHONUNBUFFERED", "1")
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, **kw)  # type: ignore[call-overload]
 
+
+
+def train_evals(cmd: list[str], config: dict[str, str], out: Path, timeout: float) -> tuple[list[tuple[int, float]], float]:
+    """Runs `cp3er train` (`cmd`, plus `--set k=v` for each of `config`) writing to `out`; returns
+    the eval rows as (frame, mean return) and the wall time. The run must exit 0."""
+    for k, v in config.items():
+        cmd = [*cmd, "--set", f"{k}={v}"]
+    started = time.time()
+    p = run(cmd, timeout=timeout)
+    wall = time.time() - started
+    assert p.returncode == 0, p.stderr[-3000:]
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line]
+    return [(r["frame"], r["episode_return"]) for r in rows if r.get("kind") == "eval"], wall

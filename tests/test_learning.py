@@ -12,13 +12,11 @@ shows up in every test run's summary, passed or failed.
 
 from __future__ import annotations
 
-import json
-import time
 import warnings
 from pathlib import Path
 
 import pytest
-from cli_support import run
+from cli_support import train_evals
 
 TASK = "dmc/point_mass_easy"
 SEED = 1
@@ -57,14 +55,7 @@ def test_learning_point_mass_easy_from_states_beats_random(
         str(cp3er), "train", "--task", TASK, "--obs", "state", "--seed", str(SEED),
         "--frames", str(FRAMES), "--out", str(out), "--log", "warn",
     ]
-    for k, v in CONFIG.items():
-        cmd += ["--set", f"{k}={v}"]
-    started = time.time()
-    p = run(cmd, timeout=TIMEOUT_S)
-    wall = time.time() - started
-    assert p.returncode == 0, p.stderr[-3000:]
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line]
-    evals = [(r["frame"], r["episode_return"]) for r in rows if r.get("kind") == "eval"]
+    evals, wall = train_evals(cmd, CONFIG, out, TIMEOUT_S)
     assert evals, "no evaluation rows"
     best = max(evals, key=lambda e: e[1])
     final = evals[-1]

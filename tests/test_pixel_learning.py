@@ -19,13 +19,11 @@ Run alone: .venv/bin/python -m pytest tests/test_pixel_learning.py
 
 from __future__ import annotations
 
-import json
-import time
 import warnings
 from pathlib import Path
 
 import pytest
-from cli_support import run
+from cli_support import train_evals
 
 TASK = "synthetic/point_reach"
 SEED = 1
@@ -64,14 +62,7 @@ def test_drqv2_learns_point_reach_from_pixels(
         "--preset", "dmc-medium", "--seed", str(SEED), "--frames", str(FRAMES),
         "--out", str(out), "--log", "warn",
     ]
-    for k, v in CONFIG.items():
-        cmd += ["--set", f"{k}={v}"]
-    started = time.time()
-    p = run(cmd, timeout=TIMEOUT_S)
-    wall = time.time() - started
-    assert p.returncode == 0, p.stderr[-3000:]
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line]
-    evals = [(r["frame"], r["episode_return"]) for r in rows if r.get("kind") == "eval"]
+    evals, wall = train_evals(cmd, CONFIG, out, TIMEOUT_S)
     assert evals and evals[-1][0] == FRAMES, f"no final evaluation: {evals}"
     warnings.warn(
         PixelLearningResult(
