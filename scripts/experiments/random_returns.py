@@ -1,9 +1,11 @@
-"""Return distribution of uniformly random actions on DMC tasks and `synthetic/point_reach` (the
-floor a learning test's threshold must clear). Actions are uniform in the action box and repeated
-twice, as in the agent's exploration phase; whole episodes (1000 environment steps on DMC, 100 on
-point_reach).
+"""Return distribution of uniformly random actions on DMC tasks, `synthetic/point_reach` and
+Meta-World (the floor a learning test's threshold must clear). Actions are uniform in the action
+box and repeated twice, as in the agent's exploration phase; whole episodes (1000 environment
+steps on DMC, 100 on point_reach, 500 on Meta-World). On Meta-World it also prints the success
+rate, an episode counting as a success when any step reports `success`, as `cp3er train` counts it.
 
     .venv/bin/python scripts/experiments/random_returns.py dmc/cartpole_swingup --episodes 200
+    .venv/bin/python scripts/experiments/random_returns.py metaworld/reach-v3 --episodes 100
 """
 
 import argparse
@@ -23,6 +25,11 @@ def main() -> None:
     for task in a.tasks:
         if task.startswith("synthetic/"):
             report(task, point_reach_returns(a, rng))
+            continue
+        if task.startswith("metaworld/"):
+            returns, successes = metaworld_returns(task.removeprefix("metaworld/"), a, rng)
+            report(task, returns)
+            print(f"{task}: success rate {np.mean(successes):.3f} over {len(successes)} episodes")
             continue
         # Domains may contain underscores (point_mass, ball_in_cup): match the suite's names.
         full = task.removeprefix("dmc/")
@@ -60,6 +67,31 @@ def point_reach_returns(a: argparse.Namespace, rng: np.random.Generator) -> list
                 t += 1
         returns.append(total)
     return returns
+
+
+def metaworld_returns(
+    name: str, a: argparse.Namespace, rng: np.random.Generator
+) -> tuple[list[float], list[bool]]:
+    """Random episodes of the server's own Meta-World env (same camera, episode length, resets)."""
+    from cp3er_env_server.tasks import METAWORLD_EPISODE_ENV_STEPS, MetaWorldEnv
+
+    env = MetaWorldEnv(name)
+    low, high = np.array(env.spec.action_low), np.array(env.spec.action_high)
+    returns, successes = [], []
+    for ep in range(a.episodes):
+        env.reset(a.seed * 1_000_003 + ep)
+        total, t, success = 0.0, 0, False
+        while t < METAWORLD_EPISODE_ENV_STEPS:
+            act = rng.uniform(low, high)
+            for _ in range(a.action_repeat):
+                r = env.step(act)
+                total += r.reward
+                success |= r.info.get("success", 0.0) > 0.5
+                t += 1
+        returns.append(total)
+        successes.append(success)
+    env.close()
+    return returns, successes
 
 
 def report(task: str, returns: list[float]) -> None:

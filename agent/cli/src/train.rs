@@ -78,9 +78,41 @@ pub(crate) struct Window {
     /// policy's clamp passes no gradient there) shows here.
     acted: u64,
     at_bound: u64,
+    /// Per action component: the sum and the sum of squares of the algorithm's actions, for
+    /// `action_std` (a policy collapsed onto one action for every state shows a std near 0).
+    act_sum: Vec<f64>,
+    act_sq: Vec<f64>,
 }
 
 impl Window {
+    /// Records the algorithm's actions `a` (rows of `dims` components).
+    fn add_actions(&mut self, a: &[f32], dims: usize) {
+        self.acted += a.len() as u64;
+        self.at_bound += a.iter().filter(|x| x.abs() >= 0.999).count() as u64;
+        if self.act_sum.len() != dims {
+            self.act_sum = vec![0.0; dims];
+            self.act_sq = vec![0.0; dims];
+        }
+        for row in a.chunks_exact(dims) {
+            for (j, &x) in row.iter().enumerate() {
+                self.act_sum[j] += f64::from(x);
+                self.act_sq[j] += f64::from(x) * f64::from(x);
+            }
+        }
+    }
+
+    /// The standard deviation of each action component over the window's actions (all envs and
+    /// states), averaged over components; None before the policy acts.
+    fn action_std(&self) -> Option<f64> {
+        let dims = self.act_sum.len();
+        let n = self.acted as f64 / dims.max(1) as f64;
+        if dims == 0 || n < 1.0 {
+            return None;
+        }
+        let var = |j: usize| (self.act_sq[j] / n - (self.act_sum[j] / n).powi(2)).max(0.0);
+        Some((0..dims).map(|j| var(j).sqrt()).sum::<f64>() / dims as f64)
+    }
+
     fn add(&mut self, m: &UpdateMetrics) {
         self.updates += 1;
         let scalars = [
@@ -112,6 +144,9 @@ impl Window {
                 "action_at_bound".into(),
                 json!(self.at_bound as f64 / self.acted as f64),
             );
+        }
+        if let Some(std) = self.action_std() {
+            out.insert("action_std".into(), json!(std));
         }
         if let Some(d) = self.dormant {
             out.insert("dormant_ratio".into(), json!(d));
@@ -280,8 +315,7 @@ impl Learner {
             self.agent.set_step(self.c.step);
             let x = obs_tensor(obs, self.spec)?.to_device(self.device);
             let a = Vec::<f32>::try_from(self.agent.act(&x, false).flatten(0, -1))?;
-            self.window.acted += a.len() as u64;
-            self.window.at_bound += a.iter().filter(|x| x.abs() >= 0.999).count() as u64;
+            self.window.add_actions(&a, self.action_dim);
             a
         };
         let mut env = policy.clone();
@@ -1023,6 +1057,27 @@ mod tests {
 
     const LOW: [f64; 2] = [0.0, -5.0];
     const HIGH: [f64; 2] = [10.0, -3.0];
+
+    #[test]
+    fn window_action_std_and_bounds_match_their_formulas() {
+        let mut w = Window::default();
+        assert!(w.action_std().is_none() && !w.row().contains_key("action_std"));
+        // Component 0: 1, -1, 1, -1 (std 1, all at a bound); component 1: 0.5 always (std 0).
+        w.add_actions(&[1.0, 0.5, -1.0, 0.5], 2);
+        w.add_actions(&[1.0, 0.5, -1.0, 0.5], 2);
+        assert!((w.action_std().unwrap() - 0.5).abs() < 1e-9);
+        let row = w.row();
+        assert_eq!(row["action_at_bound"], json!(0.5));
+        // A policy collapsed onto one corner for every state: std 0, every component at a bound.
+        let mut c = Window::default();
+        c.add_actions(&[1.0, -1.0, 1.0, -1.0, 1.0, -1.0], 2);
+        assert!(c.action_std().unwrap().abs() < 1e-9);
+        assert_eq!(c.row()["action_at_bound"], json!(1.0));
+        // Three values 0, 0.3, 0.6 in one component: population std 0.3 * sqrt(2/3).
+        let mut t = Window::default();
+        t.add_actions(&[0.0, 0.3, 0.6], 1);
+        assert!((t.action_std().unwrap() - 0.3 * (2.0f64 / 3.0).sqrt()).abs() < 1e-6);
+    }
 
     fn cfg(algo: Algo) -> Config {
         Config {
