@@ -165,14 +165,13 @@ class Servicer:
 
     def _task_info(self, spec):
         pb2 = self.pb2
-        n = len(spec.action_low)
         return pb2.TaskInfo(
             name=spec.name,
             suite=spec.suite,
             action=pb2.TensorSpec(
                 name="action",
-                shape=[n],
-                dtype=pb2.DTYPE_FLOAT32,
+                shape=spec.action_shape_list(),
+                dtype=pb2.DTYPE_INT64 if spec.integer_actions else pb2.DTYPE_FLOAT32,
                 minimum=spec.action_low,
                 maximum=spec.action_high,
             ),
@@ -198,10 +197,21 @@ class Servicer:
             raise SessionError("INVALID_ARGUMENT", f"env_ids: repeated id in {ids}")
         return ids
 
-    def _check_actions(self, h, env_ids: list[int], raw) -> np.ndarray:
+    def _check_actions(self, h, env_ids: list[int], request) -> np.ndarray:
+        """The request's actions as [len(env_ids), action_dim]: float32 for a float32 action
+        spec, int64 for an int64 one (see StepRequest.actions and int_actions)."""
         session_error = self._SessionError
         dim = len(h.action_low)
         n = len(env_ids)
+        if h.spec.integer_actions:
+            return self._check_int_actions(h, env_ids, request)
+        raw = request.actions
+        if len(request.int_actions):
+            raise session_error(
+                "INVALID_ARGUMENT",
+                f"int_actions: task {h.spec.name} has float32 actions (action spec dtype "
+                "DTYPE_FLOAT32); send them in `actions`",
+            )
         if len(raw) != n * dim:
             raise session_error(
                 "INVALID_ARGUMENT",
@@ -225,9 +235,55 @@ class Servicer:
                 f"actions: element [{r}, {c}] = {a[r, c]} is outside the bounds "
                 f"[{h.action_low[c]}, {h.action_high[c]}]",
             )
-        if h.spec.discrete and not np.all(a == np.round(a)):
-            raise session_error("INVALID_ARGUMENT", "actions: a discrete action must be an integer")
         return a
+
+    def _check_int_actions(self, h, env_ids: list[int], request) -> np.ndarray:
+        """Integer actions from `int_actions`, or from `actions` holding integer values."""
+        session_error = self._SessionError
+        dim = len(h.action_low)
+        n = len(env_ids)
+        if len(request.int_actions) and len(request.actions):
+            raise session_error(
+                "INVALID_ARGUMENT",
+                f"actions: both actions ({len(request.actions)} values) and int_actions "
+                f"({len(request.int_actions)} values) are set; task {h.spec.name} has integer "
+                "actions (DTYPE_INT64): send them in int_actions only",
+            )
+        field = "actions" if len(request.actions) else "int_actions"
+        raw = request.actions if field == "actions" else request.int_actions
+        if len(raw) != n * dim:
+            raise session_error(
+                "INVALID_ARGUMENT",
+                f"{field}: got {len(raw)} values, expected shape [{n}, {dim}] "
+                f"(len(env_ids)={n} x action_dim={dim} = {n * dim} int64 values)",
+            )
+        if field == "actions":
+            f = np.asarray(raw, dtype=np.float64).reshape(n, dim)
+            bad = ~np.isfinite(f) | (f != np.round(f))
+            if bad.any():
+                r, c = np.argwhere(bad)[0]
+                raise session_error(
+                    "INVALID_ARGUMENT",
+                    f"actions: env {env_ids[r]}: element {c} is {f[r, c]}, not an integer; "
+                    f"task {h.spec.name} has integer actions (DTYPE_INT64) in "
+                    f"[{h.action_low[c]:.0f}, {h.action_high[c]:.0f}]",
+                )
+            # Bounds in float64 (exact for these integers), then convert in range.
+            vals, out = f, (f < h.action_low) | (f > h.action_high)
+        else:
+            vals = np.asarray(raw, dtype=np.int64).reshape(n, dim)
+            out = (vals < h.action_low_int) | (vals > h.action_high_int)
+        if out.any():
+            r, c = np.argwhere(out)[0]
+            v = int(vals[r, c]) if field == "int_actions" else vals[r, c]
+            where = f"element {c} " if len(h.spec.action_shape_list()) else ""
+            raise session_error(
+                "INVALID_ARGUMENT",
+                f"{field}: env {env_ids[r]}: action {where}= {v} is outside the allowed range "
+                f"[{h.action_low_int[c]}, {h.action_high_int[c]}] (integer actions of task "
+                f"{h.spec.name})",
+            )
+        return vals.astype(np.int64)
 
     # -- RPCs ------------------------------------------------------------------------------
 
@@ -435,6 +491,9 @@ class Servicer:
         handle.spec = spec
         handle.action_low = np.asarray(spec.action_low, dtype=np.float64)
         handle.action_high = np.asarray(spec.action_high, dtype=np.float64)
+        if spec.integer_actions:  # finite integer bounds (Discrete / MultiDiscrete)
+            handle.action_low_int = handle.action_low.astype(np.int64)
+            handle.action_high_int = handle.action_high.astype(np.int64)
         with self.lock:
             self.reserved -= 1
             self.sessions[sid] = handle
@@ -553,7 +612,7 @@ class Servicer:
     def _submit_step(self, request, stream_failed: threading.Event | None = None):
         h = self._handle(request.session_id)
         ids = self._env_ids(request.env_ids, h.opts.num_envs)
-        actions = self._check_actions(h, ids, request.actions)
+        actions = self._check_actions(h, ids, request)
 
         def job(s):
             if stream_failed is not None and stream_failed.is_set():

@@ -395,6 +395,9 @@ class SessionHandle:
         self.spec: TaskSpec | None = None
         self.action_low: np.ndarray | None = None
         self.action_high: np.ndarray | None = None
+        # The same bounds as int64, for integer (DTYPE_INT64) action specs.
+        self.action_low_int: np.ndarray | None = None
+        self.action_high_int: np.ndarray | None = None
         self.closed = False
         self.busy = 0
         self.last_used = time.monotonic()

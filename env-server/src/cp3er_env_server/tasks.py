@@ -66,8 +66,19 @@ class TaskSpec:
     max_episode_env_steps: int
     default_camera: str
     info_keys: list[str]
-    # Discrete Gymnasium action spaces: actions are one float holding an integer index.
-    discrete: bool = False
+    # "float32" (continuous actions) or "int64" (Gymnasium Discrete / MultiDiscrete: integer
+    # actions, every integer of [action_low[i], action_high[i]] allowed).
+    action_dtype: str = "float32"
+    # The action's shape; None means [len(action_low)]. Discrete: [] (a scalar);
+    # MultiDiscrete: the shape of its nvec.
+    action_shape: list[int] | None = None
+
+    @property
+    def integer_actions(self) -> bool:
+        return self.action_dtype == "int64"
+
+    def action_shape_list(self) -> list[int]:
+        return list(self.action_shape) if self.action_shape is not None else [len(self.action_low)]
 
 
 class EnvAdapter:
@@ -297,18 +308,27 @@ class GymEnv(EnvAdapter):
             self._env = gym.make(env_id, disable_env_checker=True, **kwargs)
         env = self._env
         aspace = env.action_space
+        dtype, shape = "float32", None
         if isinstance(aspace, gym.spaces.Box):
             low = np.broadcast_to(aspace.low, aspace.shape).astype(float).ravel().tolist()
             high = np.broadcast_to(aspace.high, aspace.shape).astype(float).ravel().tolist()
-            discrete = False
         elif isinstance(aspace, gym.spaces.Discrete):
-            low, high, discrete = [float(aspace.start)], [float(aspace.start + aspace.n - 1)], True
+            # A scalar in [start, start + n - 1].
+            low, high = [float(aspace.start)], [float(aspace.start + aspace.n - 1)]
+            dtype, shape = "int64", []
+        elif isinstance(aspace, gym.spaces.MultiDiscrete):
+            # Element i in [start[i], start[i] + nvec[i] - 1].
+            start = np.broadcast_to(aspace.start, aspace.shape).astype(np.int64)
+            low = start.astype(float).ravel().tolist()
+            high = (start + aspace.nvec.astype(np.int64) - 1).astype(float).ravel().tolist()
+            dtype, shape = "int64", [int(d) for d in aspace.shape]
         else:
             raise TaskError(
                 "INVALID_ARGUMENT",
                 f"task: gym/{env_id} has a {type(aspace).__name__} action space; "
-                "supported: Box, Discrete",
+                "supported: Box, Discrete, MultiDiscrete",
             )
+        self._action_space = aspace
         self._action_shape = aspace.shape
         try:
             state_dim = int(gym.spaces.flatdim(env.observation_space))
@@ -326,7 +346,8 @@ class GymEnv(EnvAdapter):
             max_episode_env_steps=int(limit or 0),
             default_camera="",
             info_keys=[],
-            discrete=discrete,
+            action_dtype=dtype,
+            action_shape=shape,
         )
         self._obs = None
 
@@ -334,9 +355,13 @@ class GymEnv(EnvAdapter):
         self._obs, _ = self._env.reset(seed=seed)
 
     def step(self, action: np.ndarray) -> StepResult:
-        a = round(float(action[0])) if self.spec.discrete else action.reshape(
-            self._action_shape
-        )
+        space = self._action_space
+        if isinstance(space, self._gym.spaces.Discrete):
+            a = int(action[0])  # a Python int, as Gymnasium's own Discrete envs expect
+        elif isinstance(space, self._gym.spaces.MultiDiscrete):  # integers of its dtype
+            a = np.asarray(action).astype(space.dtype).reshape(self._action_shape)
+        else:  # Box: the float32 action as sent
+            a = action.reshape(self._action_shape)
         try:
             obs, reward, terminated, truncated, info = self._env.step(a)
         except Exception as e:
@@ -405,8 +430,9 @@ class Registry:
         for gid in self._gym_ids:
             self._add(f"gym/{gid}", "gym", self._gym(gid))
         if test_tasks:  # failure injection for the tests only (--test-tasks)
-            from .testtasks import TEST_TASKS
+            from .testtasks import TEST_TASKS, register_gym_test_ids
 
+            register_gym_test_ids()
             for name, factory in TEST_TASKS.items():
                 self._add(name, "test", factory)
         self._specs: dict[str, TaskSpec] = {}
@@ -551,4 +577,4 @@ def _spec_cache_path() -> Path | None:
     except Exception:
         return None
     cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
-    return cache / "cp3er-env-server" / f"task-specs-{tag}-v2.json"
+    return cache / "cp3er-env-server" / f"task-specs-{tag}-v3.json"

@@ -14,12 +14,20 @@ picks which env fails (Reset with explicit seeds) and when:
   the memory budget's tests).
 * `test/slow_open`: building an env takes SLOW_BUILD_S seconds (an OpenSession that outlives
   its caller's deadline).
+
+`--test-tasks` also registers two Gymnasium ids with integer actions, opened as `gym/<id>`
+through the same Gymnasium adapter as every `gym/...` task (Gymnasium ships no MultiDiscrete
+env): `Cp3erTestMultiDiscrete-v0` (`MultiDiscrete([3, 4], start=[1, -2])`, int32) and
+`Cp3erTestDiscreteStart-v0` (`Discrete(3, start=-1)`). Each raises unless its action is in its
+space with the space's own type, and its state echoes the last action it got (then the step
+count), so a test sees exactly what reached the env.
 """
 
 from __future__ import annotations
 
 import time
 
+import gymnasium as gym
 import numpy as np
 
 from .tasks import DmcEnv, EnvAdapter, StepResult, TaskSpec
@@ -132,6 +140,60 @@ class SlowOpenEnv(DmcEnv):
     def __init__(self) -> None:
         time.sleep(SLOW_BUILD_S)
         super().__init__("cartpole", "balance", name="test/slow_open")
+
+
+class IntActionEchoEnv(gym.Env):
+    """A Gymnasium env whose state is [last action..., steps]; it raises on an action outside
+    its space or not of the space's own type (a Python int for Discrete, an array of its dtype
+    for MultiDiscrete)."""
+
+    metadata: dict = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, space: str = "multi", render_mode: str | None = None, **_: object):
+        self.action_space: gym.spaces.Space
+        if space == "multi":
+            self.action_space = gym.spaces.MultiDiscrete([3, 4], start=[1, -2], dtype=np.int32)
+        else:
+            self.action_space = gym.spaces.Discrete(3, start=-1)
+        dim = int(np.prod(self.action_space.shape, dtype=np.int64))
+        self.observation_space = gym.spaces.Box(-10, 1000, (dim + 1,), np.float32)
+        self.render_mode = render_mode
+        self._obs = np.zeros(dim + 1, np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._obs[:] = 0
+        return self._obs.copy(), {}
+
+    def step(self, action):
+        if isinstance(self.action_space, gym.spaces.Discrete):
+            ok_type = type(action) is int
+        else:
+            ok_type = isinstance(action, np.ndarray) and action.dtype == self.action_space.dtype
+        if not ok_type or not self.action_space.contains(action):
+            raise TypeError(f"action {action!r} ({type(action).__name__}) is not an element "
+                            f"of {self.action_space} of its own type")
+        self._obs[:-1] = np.asarray(action, np.float32).ravel()
+        self._obs[-1] += 1
+        return self._obs.copy(), 1.0, False, False, {}
+
+    def render(self):
+        return np.zeros((16, 16, 3), np.uint8)
+
+
+GYM_TEST_IDS = {
+    "Cp3erTestMultiDiscrete-v0": {"space": "multi"},
+    "Cp3erTestDiscreteStart-v0": {"space": "discrete"},
+}
+
+
+def register_gym_test_ids() -> None:
+    """Registers GYM_TEST_IDS with Gymnasium (once per process)."""
+    import gymnasium as gym
+
+    for gid, kwargs in GYM_TEST_IDS.items():
+        if gid not in gym.registry:
+            gym.register(gid, entry_point=IntActionEchoEnv, kwargs=kwargs, max_episode_steps=50)
 
 
 TEST_TASKS = {
