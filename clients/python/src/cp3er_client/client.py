@@ -204,6 +204,17 @@ def connect_session(
         raise
 
 
+def _integers(values: np.ndarray) -> list[int] | None:
+    """The values as int64s when they are integers (or floats holding integer values)."""
+    if values.dtype.kind in "biu":
+        return values.astype(np.int64).tolist()
+    if values.dtype.kind == "f":
+        whole = np.isfinite(values) & (values == np.round(values)) & (np.abs(values) < 2.0**62)
+        if bool(np.all(whole)):
+            return values.astype(np.int64).tolist()
+    return None
+
+
 class Session:
     """An open session: ``num_envs`` envs of one task, stepped together."""
 
@@ -216,6 +227,8 @@ class Session:
         self.action_spec = response.action_spec
         self.specs = {spec.name: spec for spec in response.observation_specs}
         self.action_dim = int(np.prod(self.action_spec.shape, dtype=np.int64))
+        # Discrete / MultiDiscrete tasks: int64 actions, sent in StepRequest.int_actions.
+        self.integer_actions = self.action_spec.dtype == pb.DTYPE_INT64
         self._pixels_shape = tuple(self.specs["pixels"].shape) if "pixels" in self.specs else None
         self._state_shape = tuple(self.specs["state"].shape) if "state" in self.specs else None
         self.closed = False
@@ -233,9 +246,19 @@ class Session:
         return self._decode(response.timesteps, len(env_ids) or self.num_envs, "Reset")
 
     def step(self, actions: np.ndarray, env_ids: Sequence[int] = ()) -> list[Timestep]:
-        """Steps the chosen envs (all when empty) with row-major actions [len(env_ids), dim]."""
-        flat = np.asarray(actions, dtype=np.float32).reshape(-1)
-        request = pb.StepRequest(session_id=self.id, env_ids=list(env_ids), actions=flat.tolist())
+        """Steps the chosen envs (all when empty) with row-major actions [len(env_ids), dim].
+
+        With integer actions (``integer_actions``), integers (or floats holding integer values)
+        go in ``int_actions``; other values are sent as they are, for the server to refuse
+        with its message (``InvalidArgumentError`` naming the env, the value and the range).
+        """
+        request = pb.StepRequest(session_id=self.id, env_ids=list(env_ids))
+        values = np.asarray(actions).reshape(-1)
+        ints = _integers(values) if self.integer_actions else None
+        if ints is not None:
+            request.int_actions.extend(ints)
+        else:
+            request.actions.extend(values.astype(np.float32).tolist())
         response = self.client.call("Step", request)
         return self._decode(response.timesteps, len(env_ids) or self.num_envs, "Step")
 

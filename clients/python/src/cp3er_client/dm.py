@@ -10,15 +10,28 @@ from typing import Any
 import dm_env
 import numpy as np
 from dm_env import specs
+from gymnasium import spaces as gym_spaces
 
 from . import spaces as _spaces
-from .client import DEFAULT_TIMEOUT_S, Observation, Timestep, connect_session
+from .client import DEFAULT_TIMEOUT_S, Observation, Timestep, connect_session, pb
 from .env import observation_names, to_obs
 
 
 def _spec(spec: Any) -> specs.Array:
     """A TensorSpec as a dm_env spec: a BoundedArray where the server gives bounds (with the
-    float32 rounding of the Gymnasium Box, so every value in it is within the server's)."""
+    float32 rounding of the Gymnasium Box, so every value in it is within the server's). Integer
+    actions: a ``DiscreteArray`` (int64) for a scalar in [0, n - 1] (Gymnasium ``Discrete(n)``),
+    an int64 ``BoundedArray`` otherwise (a ``start`` offset, or ``MultiDiscrete``)."""
+    if spec.dtype == pb.DTYPE_INT64:
+        space = _spaces.action_space(spec)
+        if isinstance(space, gym_spaces.Discrete):
+            if int(space.start) == 0:
+                return specs.DiscreteArray(int(space.n), dtype=np.int64, name=spec.name)
+            low, high = np.int64(space.start), np.int64(space.start + space.n - 1)
+            return specs.BoundedArray((), np.int64, minimum=low, maximum=high, name=spec.name)
+        low = np.asarray(space.start, dtype=np.int64)
+        high = low + np.asarray(space.nvec, dtype=np.int64) - 1
+        return specs.BoundedArray(space.shape, np.int64, minimum=low, maximum=high, name=spec.name)
     box = _spaces.box(spec)
     if np.isfinite(box.low).any() or np.isfinite(box.high).any():
         return specs.BoundedArray(
@@ -35,7 +48,9 @@ class RemoteDmEnv(dm_env.Environment):
     ``timeout``, ``token``, ``tls``, ``root_certificates``); there is no ``render_mode``.
 
     * ``observation_spec()`` / ``action_spec()`` are the server's TensorSpecs (uint8 pixels
-      ``[3 * frame_stack, H, W]`` in [0, 255], float32 state, the action's bounds); a dict of
+      ``[3 * frame_stack, H, W]`` in [0, 255], float32 state, the action's bounds; integer
+      actions: a ``DiscreteArray`` for ``Discrete(n)``, an int64 ``BoundedArray`` for
+      ``MultiDiscrete`` or a ``start`` offset); a dict of
       ``pixels`` and ``state`` for ``observations="pixels_and_state"``.
     * Each ``TimeStep`` has the server's step type, reward and discount (``None`` on FIRST, as
       dm_env wants): a time limit ends an episode with discount 1, a termination with the
@@ -106,7 +121,9 @@ class RemoteDmEnv(dm_env.Environment):
     def step(self, action: Any) -> dm_env.TimeStep:
         if self._needs_reset:
             return self.reset()
-        action = np.asarray(action, dtype=np.float32)
+        action = np.asarray(action)
+        if not self.session.integer_actions:
+            action = action.astype(np.float32, copy=False)
         if action.shape != self._action_shape:
             raise ValueError(f"action must have shape {self._action_shape}, got {action.shape}")
         (ts,) = self.session.step(action)

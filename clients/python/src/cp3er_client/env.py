@@ -130,7 +130,7 @@ class RemoteEnv(gym.Env[Any, np.ndarray]):
         self.task_info = self.session.task
         self.max_episode_steps: int = self.session.max_episode_steps
         self.observation_space = _spaces.observation_space(self.session.specs, self._names)
-        self.action_space = _spaces.box(self.session.action_spec)
+        self.action_space = _spaces.action_space(self.session.action_spec)
         self._last: Observation | None = None
         self._pending_reset: Timestep | None = None
 
@@ -151,7 +151,7 @@ class RemoteEnv(gym.Env[Any, np.ndarray]):
         return to_obs(ts.observation, self._names), to_info(ts)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        (ts,) = self.session.step(np.asarray(action, dtype=np.float32))
+        (ts,) = self.session.step(np.asarray(action))
         self._last = ts.observation
         self._pending_reset = ts if ts.reset_observation is not None else None
         return (

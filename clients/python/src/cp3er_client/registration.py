@@ -61,6 +61,10 @@ GYM_TASKS = (
     ),
     "Pendulum-v1",
     "MountainCarContinuous-v0",
+    # Discrete actions (Gymnasium spaces.Discrete): classic control, no extra download.
+    "CartPole-v1",
+    "Acrobot-v1",
+    "MountainCar-v0",
 )  # fmt: skip
 
 #: The server tasks registered on import.

@@ -41,6 +41,29 @@ def box(spec: Any) -> spaces.Box:
     raise ValueError(f"spec {spec.name!r} has an unsupported dtype {spec.dtype}")
 
 
+def action_space(spec: Any) -> spaces.Space[Any]:
+    """The Gymnasium space of an action TensorSpec: ``Discrete(n, start)`` for an int64 scalar
+    (bounds [start, start + n - 1]), ``MultiDiscrete(nvec, start)`` for an int64 array
+    (per-element bounds [start[i], start[i] + nvec[i] - 1]), the Box of :func:`box` for
+    float32."""
+    if spec.dtype != pb.DTYPE_INT64:
+        return box(spec)
+    shape = tuple(int(d) for d in spec.shape)
+    size = int(np.prod(shape, dtype=np.int64))
+    if len(spec.minimum) != size or len(spec.maximum) != size:
+        raise ValueError(
+            f"spec {spec.name!r}: an int64 action spec needs {size} minimum and maximum values, "
+            f"got {len(spec.minimum)} and {len(spec.maximum)}"
+        )
+    low = np.asarray(spec.minimum, dtype=np.float64).astype(np.int64).reshape(shape)
+    high = np.asarray(spec.maximum, dtype=np.float64).astype(np.int64).reshape(shape)
+    if (high < low).any():
+        raise ValueError(f"spec {spec.name!r}: maximum below minimum in {spec}")
+    if shape == ():
+        return spaces.Discrete(int(high - low + 1), start=int(low))
+    return spaces.MultiDiscrete(high - low + 1, dtype=np.int64, start=low)
+
+
 def observation_space(specs: dict[str, Any], names: tuple[str, ...]) -> spaces.Space[Any]:
     """One Box for a single observation, a Dict of Boxes when both pixels and state are asked."""
     if len(names) == 1:

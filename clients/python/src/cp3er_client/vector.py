@@ -113,7 +113,7 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
         self.task_info = self.session.task
         self.max_episode_steps: int = self.session.max_episode_steps
         self.single_observation_space = _spaces.observation_space(self.session.specs, self._names)
-        self.single_action_space = _spaces.box(self.session.action_spec)
+        self.single_action_space = _spaces.action_space(self.session.action_spec)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._last: list[Observation | None] = [None] * self.num_envs
@@ -178,7 +178,9 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
         return self._batch(), infos
 
     def step(self, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        actions = np.asarray(actions, dtype=np.float32)
+        actions = np.asarray(actions)
+        if not self.session.integer_actions:
+            actions = actions.astype(np.float32, copy=False)
         if actions.shape[:1] != (self.num_envs,):
             raise ValueError(
                 f"actions must have shape ({self.num_envs}, ...) (one row per env), "
