@@ -6,7 +6,15 @@ import type { Metadata } from '@grpc/grpc-js';
 /** A uint64 seed: a BigInt, a decimal string, or a Number up to Number.MAX_SAFE_INTEGER. */
 export type Seed = bigint | string | number;
 
-export type DType = 'DTYPE_INVALID' | 'DTYPE_UINT8' | 'DTYPE_FLOAT32' | (string & {});
+/** DTYPE_INT64: the integer actions of a Discrete / MultiDiscrete task (sent as `int_actions`). */
+export type DType = 'DTYPE_INVALID' | 'DTYPE_UINT8' | 'DTYPE_FLOAT32' | 'DTYPE_INT64' | (string & {});
+
+/**
+ * Row-major actions [envs * action_dim]: Numbers for float32 action specs; safe integer Numbers
+ * or BigInts (or an integer typed array) for int64 ones, whose every element lies in
+ * [minimum[i], maximum[i]] (Discrete(n): a scalar in [0, n - 1]).
+ */
+export type Actions = ArrayLike<number> | ArrayLike<bigint> | ArrayLike<number | bigint>;
 export type ObservationKind =
   | 'OBSERVATION_KIND_UNSPECIFIED'
   | 'OBSERVATION_KIND_PIXELS'
@@ -16,9 +24,10 @@ export type StepType = 'STEP_TYPE_INVALID' | 'STEP_TYPE_FIRST' | 'STEP_TYPE_MID'
 
 export interface TensorSpec {
   name: string;
-  /** int64 dimensions, as decimal strings. */
+  /** int64 dimensions, as decimal strings; [] for a scalar (a Discrete action). */
   shape: string[];
   dtype: DType;
+  /** Inclusive bounds per element; integers for a DTYPE_INT64 action spec. */
   minimum: number[];
   maximum: number[];
   [field: string]: unknown;
@@ -113,7 +122,7 @@ export class EnvClient {
   reset(sessionId: string, options?: { envIds?: number[]; seeds?: Seed[] }): Promise<Timestep[]>;
   step(
     sessionId: string,
-    actions: ArrayLike<number>,
+    actions: Actions,
     options?: { envIds?: number[] },
   ): Promise<Timestep[]>;
   stepStream(options?: { timeoutMs?: number }): StepStream;
@@ -125,7 +134,7 @@ export class EnvClient {
 export class StepStream {
   step(
     sessionId: string,
-    actions: ArrayLike<number>,
+    actions: Actions,
     options?: { envIds?: number[] },
   ): Promise<Timestep[]>;
   /** Half-closes the stream and waits for the server to finish it. */
@@ -147,7 +156,17 @@ export function runEpisode(
   task: string,
   options?: OpenSessionOptions & { random?: () => number; stream?: boolean },
 ): Promise<EpisodeResult>;
+/** Uniform within the spec's bounds; uniform integers for a DTYPE_INT64 spec. */
 export function randomAction(spec: TensorSpec, random?: () => number): number[];
+/**
+ * The StepRequest fields of `actions`: `{ actions }` (float32) or, when `integer` (default: an
+ * integer typed array or BigInts), `{ int_actions }` as decimal strings. Throws a
+ * TypeError/RangeError naming the index of a value that is not a safe integer or BigInt.
+ */
+export function encodeActions(
+  actions: Actions,
+  integer?: boolean,
+): { actions: number[] } | { int_actions: string[] };
 export function seededRandom(seed: number): () => number;
 /** The decimal string of a uint64 seed; throws RangeError/TypeError naming `field`. */
 export function toSeed(value: Seed, field?: string): string;

@@ -59,6 +59,42 @@ function toSeed(value, field = 'seed') {
   return big.toString();
 }
 
+const INT_ARRAYS = [Int8Array, Int16Array, Int32Array, Uint8Array, Uint8ClampedArray, Uint16Array,
+  Uint32Array, BigInt64Array, BigUint64Array];
+const INT64_MIN = -(1n << 63n);
+const INT64_MAX = (1n << 63n) - 1n;
+
+/**
+ * The StepRequest fields of row-major actions: `{ actions }` (float32) for a float32 action
+ * spec, `{ int_actions }` (int64, as decimal strings) for an int64 one (Discrete /
+ * MultiDiscrete tasks). `integer` says which; when it is not known (a session this client did
+ * not open), integer typed arrays (Int32Array, BigInt64Array, ...) and BigInts are taken as
+ * integer actions. An integer action must be a BigInt or a safe integer Number; anything else
+ * throws a TypeError/RangeError naming its index (nothing is sent).
+ */
+function encodeActions(actions, integer) {
+  const values = Array.from(actions);
+  const isInt = integer ?? (INT_ARRAYS.some((T) => actions instanceof T) || values.some((v) => typeof v === 'bigint'));
+  if (!isInt) return { actions: values.map(Number) };
+  return {
+    int_actions: values.map((v, i) => {
+      let big;
+      if (typeof v === 'bigint') big = v;
+      else if (typeof v === 'number' && Number.isSafeInteger(v)) big = BigInt(v);
+      else {
+        throw new (typeof v === 'number' ? RangeError : TypeError)(
+          `actions[${i}] = ${String(v)} is not an integer; this task has integer actions ` +
+            '(DTYPE_INT64): pass safe integer Numbers or BigInts',
+        );
+      }
+      if (big < INT64_MIN || big > INT64_MAX) {
+        throw new RangeError(`actions[${i}] = ${big} is outside int64`);
+      }
+      return big.toString();
+    }),
+  };
+}
+
 let cachedService = null;
 
 /** The EnvService client constructor, from the proto (loaded once). */
@@ -117,6 +153,8 @@ class EnvClient {
     } else {
       credentials = grpc.credentials.createInsecure();
     }
+    // session id -> whether its action spec is int64 (sessions opened by this client).
+    this.integerActions = new Map();
     this.stub = new Service(address, credentials, {
       'grpc.max_receive_message_length': MAX_MESSAGE_BYTES,
       'grpc.max_send_message_length': MAX_MESSAGE_BYTES,
@@ -142,11 +180,13 @@ class EnvClient {
    * Opens a session; options are the OpenSessionRequest fields (0 or '' for the default).
    * `seed`: a BigInt, a decimal string or a safe integer (uint64).
    */
-  openSession(task, options = {}) {
+  async openSession(task, options = {}) {
     const request = { task, ...options };
     if (request.seed === undefined || request.seed === null) delete request.seed;
     else request.seed = toSeed(request.seed);
-    return this.call('OpenSession', request);
+    const response = await this.call('OpenSession', request);
+    this.integerActions.set(response.session_id, response.action_spec.dtype === 'DTYPE_INT64');
+    return response;
   }
 
   /** Resets the envs (all when `envIds` is empty), with one seed each (BigInt/string) or none. */
@@ -159,9 +199,14 @@ class EnvClient {
     return (await this.call('Reset', request)).timesteps;
   }
 
-  /** Steps the envs (all when `envIds` is empty) with row-major actions [envs * action_dim]. */
+  /**
+   * Steps the envs (all when `envIds` is empty) with row-major actions [envs * action_dim]:
+   * Numbers for float32 actions; safe integer Numbers or BigInts for the int64 actions of a
+   * Discrete / MultiDiscrete task (sent as `int_actions`, see encodeActions).
+   */
   async step(sessionId, actions, { envIds = [] } = {}) {
-    const request = { session_id: sessionId, env_ids: envIds, actions: Array.from(actions) };
+    const encoded = encodeActions(actions, this.integerActions.get(sessionId));
+    const request = { session_id: sessionId, env_ids: envIds, ...encoded };
     return (await this.call('Step', request)).timesteps;
   }
 
@@ -172,6 +217,7 @@ class EnvClient {
 
   async closeSession(sessionId) {
     await this.call('CloseSession', { session_id: sessionId });
+    this.integerActions.delete(sessionId);
   }
 
   close() {
@@ -189,6 +235,7 @@ class EnvClient {
 class StepStream {
   constructor(client, { timeoutMs = client.timeoutMs } = {}) {
     this.timeoutMs = timeoutMs;
+    this.client = client;
     this.pending = [];
     this.error = null;
     this.call = client.stub.StepStream(client.metadata);
@@ -220,13 +267,19 @@ class StepStream {
 
   step(sessionId, actions, { envIds = [] } = {}) {
     if (this.error) return Promise.reject(this.error);
+    let encoded;
+    try {
+      encoded = encodeActions(actions, this.client.integerActions.get(sessionId));
+    } catch (error) {
+      return Promise.reject(error);
+    }
     return new Promise((resolve, reject) => {
       const timer = setTimeout(() => {
         this.fail(new RemoteError('StepStream', { code: grpc.status.DEADLINE_EXCEEDED, details: `no answer in ${this.timeoutMs} ms` }));
         this.call.cancel();
       }, this.timeoutMs);
       this.pending.push({ resolve, reject, timer });
-      this.call.write({ session_id: sessionId, env_ids: envIds, actions: Array.from(actions) });
+      this.call.write({ session_id: sessionId, env_ids: envIds, ...encoded });
     });
   }
 
@@ -236,14 +289,20 @@ class StepStream {
   }
 }
 
-/** A uniform random action within the spec's bounds ([-1, 1] where a bound is missing). */
+/**
+ * A uniform random action within the spec's bounds ([-1, 1] where a bound is missing); for an
+ * int64 spec (Discrete / MultiDiscrete), uniform integers of [minimum, maximum].
+ */
 function randomAction(spec, random = Math.random) {
   const size = spec.shape.reduce((a, d) => a * Number(d), 1);
+  const integer = spec.dtype === 'DTYPE_INT64';
   const action = new Array(size);
   for (let i = 0; i < size; i++) {
     const lo = spec.minimum.length ? spec.minimum[i] : -1;
     const hi = spec.maximum.length ? spec.maximum[i] : 1;
-    action[i] = Math.min(hi, Math.max(lo, lo + random() * (hi - lo)));
+    action[i] = integer
+      ? Math.min(hi, lo + Math.floor(random() * (hi - lo + 1)))
+      : Math.min(hi, Math.max(lo, lo + random() * (hi - lo)));
   }
   return action;
 }
@@ -301,6 +360,7 @@ module.exports = {
   PROTO_ROOT,
   RemoteError,
   StepStream,
+  encodeActions,
   loadService,
   randomAction,
   runEpisode,

@@ -4,6 +4,7 @@
 import {
   EnvClient,
   RemoteError,
+  encodeActions,
   runEpisode,
   toSeed,
   type EpisodeResult,
@@ -20,6 +21,13 @@ async function use(): Promise<number> {
   const first: Timestep[] = await client.reset(session.session_id, { seeds: ['1', 2n, 3] });
   const stream = client.stepStream({ timeoutMs: 500 });
   const [ts] = await stream.step(session.session_id, new Float32Array(6));
+  // Integer actions (a Discrete / MultiDiscrete task): Numbers, BigInts or integer arrays.
+  const isInt: boolean = session.action_spec.dtype === 'DTYPE_INT64';
+  await client.step(session.session_id, [1n, 2n], { envIds: [0, 1] });
+  await client.step(session.session_id, new Int32Array([0, 1]));
+  const wire = encodeActions([1, 2], isInt);
+  // @ts-expect-error: actions are numbers or BigInts, not strings
+  await client.step(session.session_id, ['1']);
   await stream.end();
   const kind: 'STEP_TYPE_FIRST' | 'STEP_TYPE_MID' | 'STEP_TYPE_LAST' | 'STEP_TYPE_INVALID' = ts.step_type;
   const pixels: Buffer = first[0].observation.pixels;
@@ -39,7 +47,7 @@ async function use(): Promise<number> {
   // @ts-expect-error: timeoutMs is a number
   new EnvClient('localhost:1', { timeoutMs: '5' });
   client.close();
-  return result.steps + pixels.length + seed.length + kind.length;
+  return result.steps + pixels.length + seed.length + kind.length + Object.keys(wire).length;
 }
 
 void use;
