@@ -167,6 +167,17 @@ def test_unknown_task_is_a_clear_error(cp3er: Path, tmp_path: Path) -> None:
     assert "NotFound" in p.stderr and "dmc/cheetah_run" in p.stderr
 
 
+def test_integer_action_task_is_refused_by_name(cp3er: Path, tmp_path: Path) -> None:
+    """gym/CartPole-v1 has Discrete actions (DTYPE_INT64): refused at start, naming the task, the
+    dtype and why (CP3ER / DrQ-v2 act in continuous spaces), with exit code 1 and no panic."""
+    p = run(train_cmd(cp3er, tmp_path / "run", task="gym/CartPole-v1"), timeout=300)
+    assert p.returncode == 1, p.stderr[-3000:]
+    for needle in ("gym/CartPole-v1", "DTYPE_INT64", "Discrete(2): a scalar in [0, 1]",
+                   "CP3ER and DrQ-v2 need continuous actions"):
+        assert needle in p.stderr, (needle, p.stderr[-3000:])
+    assert "panicked" not in p.stderr
+
+
 def test_eval_command_and_plot(cp3er: Path, tmp_path: Path) -> None:
     runs = []
     for seed in (1, 2):

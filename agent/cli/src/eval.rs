@@ -1,6 +1,6 @@
 //! Evaluation: a separate session of `episodes` envs (its data never enters the replay), one
 //! episode each, actions from the policy's one-step sample; DMC return, Meta-World success.
-use crate::fleet::{Connection, SessionOptions};
+use crate::fleet::{continuous_action_spec, Connection, SessionOptions};
 use crate::rundir::RunInfo;
 use crate::video::Video;
 use anyhow::{anyhow, bail, Context, Result};
@@ -122,7 +122,7 @@ async fn run_episodes(
 ) -> Result<EvalResult> {
     let sid = &session.session_id;
     let n = session.num_envs as usize;
-    let action = session.action_spec.clone().unwrap_or_default();
+    let action = continuous_action_spec(session)?;
     let spec = agent.obs_spec();
     let side = session.image_size as usize;
     let first = conn

@@ -5,7 +5,7 @@
 //! on their schedules. Seed frames, uniform exploration frames, evaluation and checkpoints come
 //! from the config; frames are agent steps x action repeat.
 use crate::eval::{eval_session, evaluate, obs_tensor, to_env_actions};
-use crate::fleet::{Event, Fleet, FleetOptions, SessionOptions};
+use crate::fleet::{continuous_action_spec, Event, Fleet, FleetOptions, SessionOptions};
 use crate::local::LocalServer;
 use crate::rundir::{RunDir, RunInfo};
 use crate::{ObsChoice, TrainArgs};
@@ -528,8 +528,9 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
             None => bail!("no env server answered within {server_timeout:?} ({addrs:?})"),
         }
     };
+    // Refuse integer (Discrete / MultiDiscrete) actions before anything is built for them.
+    let action_spec = continuous_action_spec(&first_session)?;
     let spec = obs_spec(&first_session, info.obs)?;
-    let action_spec = first_session.action_spec.clone().unwrap_or_default();
     let action_dim = action_spec.shape.iter().product::<i64>() as usize;
 
     // ---- Algorithm, replay, counters ----

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import dm_env
@@ -162,3 +163,12 @@ class CartPoleDmEnvTest(test_utils.EnvironmentTestMixin, absltest.TestCase):
         rng = np.random.default_rng(0)
         for _ in range(60):
             yield spec.generate_value() + rng.integers(0, spec.num_values)
+
+
+def test_readme_discrete_example_runs(address: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """The Python block of clients/README.md's "Discrete actions" section, as it is."""
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    section = readme.split("### Discrete actions", 1)[1]
+    code = section.split("```python\n", 1)[1].split("```", 1)[0]
+    exec(compile(code, "clients/README.md", "exec"), {"address": address})
+    assert capsys.readouterr().out.strip() == "Discrete(2)"
