@@ -200,11 +200,11 @@ class Servicer:
     def _check_actions(self, h, env_ids: list[int], request) -> np.ndarray:
         """The request's actions as [len(env_ids), action_dim]: float32 for a float32 action
         spec, int64 for an int64 one (see StepRequest.actions and int_actions)."""
+        if h.spec.integer_actions:
+            return self._check_int_actions(h, env_ids, request)
         session_error = self._SessionError
         dim = len(h.action_low)
         n = len(env_ids)
-        if h.spec.integer_actions:
-            return self._check_int_actions(h, env_ids, request)
         raw = request.actions
         if len(request.int_actions):
             raise session_error(
@@ -250,6 +250,12 @@ class Servicer:
                 "actions (DTYPE_INT64): send them in int_actions only",
             )
         field = "actions" if len(request.actions) else "int_actions"
+        multi = bool(h.spec.action_shape_list())
+
+        def where(c: int) -> str:
+            # Discrete: a scalar ("action = 2"); MultiDiscrete: the element ("action element 1").
+            return f"element {c} " if multi else ""
+
         raw = request.actions if field == "actions" else request.int_actions
         if len(raw) != n * dim:
             raise session_error(
@@ -264,9 +270,9 @@ class Servicer:
                 r, c = np.argwhere(bad)[0]
                 raise session_error(
                     "INVALID_ARGUMENT",
-                    f"actions: env {env_ids[r]}: element {c} is {f[r, c]}, not an integer; "
+                    f"actions: env {env_ids[r]}: action {where(c)}= {f[r, c]} is not an integer; "
                     f"task {h.spec.name} has integer actions (DTYPE_INT64) in "
-                    f"[{h.action_low[c]:.0f}, {h.action_high[c]:.0f}]",
+                    f"[{h.action_low_int[c]}, {h.action_high_int[c]}]",
                 )
             # Bounds in float64 (exact for these integers), then convert in range.
             vals, out = f, (f < h.action_low) | (f > h.action_high)
@@ -276,10 +282,9 @@ class Servicer:
         if out.any():
             r, c = np.argwhere(out)[0]
             v = int(vals[r, c]) if field == "int_actions" else vals[r, c]
-            where = f"element {c} " if len(h.spec.action_shape_list()) else ""
             raise session_error(
                 "INVALID_ARGUMENT",
-                f"{field}: env {env_ids[r]}: action {where}= {v} is outside the allowed range "
+                f"{field}: env {env_ids[r]}: action {where(c)}= {v} is outside the allowed range "
                 f"[{h.action_low_int[c]}, {h.action_high_int[c]}] (integer actions of task "
                 f"{h.spec.name})",
             )
