@@ -13,6 +13,8 @@ tmp=$(mktemp -d "${TMPDIR:-/tmp}/cp3er-compose-cold.XXXXXX")
 cleanup() {
   # Images only live in this storage; remove them through podman (it unmounts its layers).
   CONTAINERS_STORAGE_CONF="$tmp/storage.conf" timeout 300 podman rmi -a -f >/dev/null 2>&1 || true
+  # podman may leave its overlay folder bind-mounted onto itself.
+  if mountpoint -q "$tmp/storage/overlay" 2>/dev/null; then umount "$tmp/storage/overlay" || true; fi
   rm -rf "$tmp"
 }
 trap cleanup EXIT

@@ -5,7 +5,9 @@ The tests never touch the committed doc: each writes what it measured to
 `.cache/artifacts/reliability/<section>.json` (ignored by git):
 
 * `server.json`: env-server/tests (`.venv/bin/python -m pytest env-server/tests`);
-* `agent.json`: tests/test_failover.py (`.venv/bin/python -m pytest tests/test_failover.py`).
+* `agent.json`: tests/test_failover.py (`.venv/bin/python -m pytest tests/test_failover.py`);
+* `compose.json`: tests/test_compose.py (`.venv/bin/python -m pytest tests/test_compose.py`, and
+  `bash scripts/compose_cold.sh` for its cold-start row).
 
 Run this script when you mean to refresh the doc from those figures:
 
@@ -61,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     text = args.doc.read_text() if args.doc.is_file() else "# Reliability\n"
     new = text
-    for section in ("server", "agent"):
+    for section in ("server", "agent", "compose"):
         path = args.artifacts / f"{section}.json"
         if not path.is_file():
             print(f"{section}: no figures at {path} (run its tests first); section kept")

@@ -266,6 +266,9 @@ def test_two_server_containers_one_stopped_mid_run(topology, cp3er: Path, tmp_pa
     assert info["max_envs"] == int(command[command.index("--max-envs") + 1]), info
     assert info["max_sessions"] == int(command[command.index("--max-sessions") + 1]), info
     assert info["sessions_opened"] >= 1 and info["sessions"] == 0, info
+    # On the read-only root, the spec/cost cache went to the compose file's tmpfs.
+    cache = engine.run("exec", kept, "ls", "/home/cp3er/.cache/cp3er-env-server", timeout=60)
+    assert "task-specs-" in cache.stdout, cache.stdout + cache.stderr
 
     timings = dict(engine.timings, setup_s=setup_s, healthy_s=max(healthy_s), stop_s=stop_s,
                    train_and_stop_s=run_s)
@@ -296,12 +299,12 @@ def record(kind: str, t: dict[str, float], grace: float, frame_at_stop: int, aft
                    f"{len(after)} evaluations after the stop and a checkpoint",
     }
     timing_rows = []
-    for k in ("cold", "build", "warm"):
+    for k in ("cold", "warm"):  # a "build" run (image rebuilt on a present base) is kept, not shown
         if k not in timing:
             continue
         v = timing[k]
         what = {"cold": "cold: empty container storage (base stand-in made, image built)",
-                "build": "image built on a present base", "warm": "warm: base and image present"}[k]
+                "warm": "warm: base and image present"}[k]
         timing_rows.append({
             "key": f"time_{k}", "fault": f"time of the test, {what}", "count": "1",
             "outcome": f"{total[k]:.0f} s on {v['when']}: base image {v['base_s']:.0f} s, image build "
