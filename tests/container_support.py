@@ -100,9 +100,9 @@ def ensure_base_or_skip(engine: Engine) -> None:
         pytest.skip(f"base image {BASE_IMAGE} is missing and {BASE_SCRIPT} must run as root")
     started = time.monotonic()
     try:
-        p = subprocess.run(["bash", str(script)], capture_output=True, text=True, timeout=1200)
+        p = subprocess.run(["bash", str(script)], capture_output=True, text=True, timeout=900)
     except subprocess.TimeoutExpired:
-        pytest.skip(f"{script} did not make the base image within 1200 s")
+        pytest.skip(f"{script} did not make the base image within 900 s")
     if p.returncode != 0 or not engine.image_exists(BASE_IMAGE):
         pytest.skip(f"{script} could not make the base image {BASE_IMAGE} "
                     f"(exit {p.returncode}): {_tail(p)}")
@@ -171,7 +171,7 @@ def env_server_image(engine: Engine) -> str:
     if engine.name == "podman":
         build[1:1] = ["--format", "docker"]  # podman's OCI format drops HEALTHCHECK
     started = time.monotonic()
-    engine.run(*build, str(ROOT), timeout=1500, check=True)
+    engine.run(*build, str(ROOT), timeout=900, check=True)
     engine.timings["build_s"] = time.monotonic() - started
     listed = engine.run("images", "--format", "{{.Repository}}:{{.Tag}}", IMAGE_REPO, timeout=60)
     for ref in listed.stdout.split():

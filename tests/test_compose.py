@@ -195,7 +195,7 @@ def rows(out: Path) -> list[dict]:
     return [json.loads(x) for x in text.splitlines() if x.strip().endswith("}")]
 
 
-@pytest.mark.timeout(2400)
+@pytest.mark.timeout(1800)  # cold here: about 320 s (base 131 s, build 143 s)
 def test_two_server_containers_one_stopped_mid_run(topology, cp3er: Path, tmp_path: Path) -> None:
     engine, topo, setup_s = topology
     healthy_s = [topo.wait_healthy(n) for n in topo.names]
@@ -270,7 +270,7 @@ def test_two_server_containers_one_stopped_mid_run(topology, cp3er: Path, tmp_pa
     cache = engine.run("exec", kept, "ls", "/home/cp3er/.cache/cp3er-env-server", timeout=60)
     assert "task-specs-" in cache.stdout, cache.stdout + cache.stderr
 
-    timings = dict(engine.timings, setup_s=setup_s, healthy_s=max(healthy_s), stop_s=stop_s,
+    timings = dict(engine.timings, setup_s=setup_s, healthy_s=sum(healthy_s), stop_s=stop_s,
                    train_and_stop_s=run_s)
     kind = "cold" if timings["base_s"] > 0 and timings["build_s"] > 0 else (
         "build" if timings["build_s"] > 0 else "warm")
