@@ -746,9 +746,12 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         // single server is not (its run stays a function of its seed: every action is taken
         // after the same updates).
         let t_update = Instant::now();
+        // Time spent storing and acting between updates (not counted as update time).
+        let mut between_s = 0.0;
         stop_reason = if slots.len() > 1 {
             let wall_now = wall(&started);
             let mut between = |l: &mut Learner| -> Result<()> {
+                let t = Instant::now();
                 let mut any = false;
                 while let Some(e) = fleet.next_event(Duration::ZERO) {
                     any = true;
@@ -769,13 +772,14 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                         .collect();
                     act_for(&idle, &fleet, &mut slots, l, &low, &high, k)?;
                 }
+                between_s += t.elapsed().as_secs_f64();
                 Ok(())
             };
             l.update_with(&stop, &mut between)?
         } else {
             l.update(&stop)?
         };
-        l.window.update_s += t_update.elapsed().as_secs_f64();
+        l.window.update_s += t_update.elapsed().as_secs_f64() - between_s;
         if stop_reason.is_some() {
             break;
         }
