@@ -1751,6 +1751,125 @@ mod tests {
         fleet.close();
     }
 
+    /// An env server in front of a real one that answers every call but `StepStream`, which it
+    /// refuses with UNIMPLEMENTED (a server or proxy from before the stream); counts the calls.
+    struct NoStream {
+        up: EnvServiceClient<Channel>,
+        streams: Arc<std::sync::atomic::AtomicU64>,
+        steps: Arc<std::sync::atomic::AtomicU64>,
+    }
+
+    #[tonic::async_trait]
+    impl cp3er_proto::env_service_server::EnvService for NoStream {
+        async fn list_tasks(
+            &self,
+            r: tonic::Request<cp3er_proto::ListTasksRequest>,
+        ) -> Result<tonic::Response<cp3er_proto::ListTasksResponse>, tonic::Status> {
+            self.up.clone().list_tasks(r.into_inner()).await
+        }
+        async fn open_session(
+            &self,
+            r: tonic::Request<OpenSessionRequest>,
+        ) -> Result<tonic::Response<OpenSessionResponse>, tonic::Status> {
+            self.up.clone().open_session(r.into_inner()).await
+        }
+        async fn close_session(
+            &self,
+            r: tonic::Request<CloseSessionRequest>,
+        ) -> Result<tonic::Response<cp3er_proto::CloseSessionResponse>, tonic::Status> {
+            self.up.clone().close_session(r.into_inner()).await
+        }
+        async fn reset(
+            &self,
+            r: tonic::Request<ResetRequest>,
+        ) -> Result<tonic::Response<cp3er_proto::ResetResponse>, tonic::Status> {
+            self.up.clone().reset(r.into_inner()).await
+        }
+        async fn step(
+            &self,
+            r: tonic::Request<StepRequest>,
+        ) -> Result<tonic::Response<StepResponse>, tonic::Status> {
+            self.steps.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            self.up.clone().step(r.into_inner()).await
+        }
+        type StepStreamStream = std::pin::Pin<
+            Box<dyn tokio_stream::Stream<Item = Result<StepResponse, tonic::Status>> + Send>,
+        >;
+        async fn step_stream(
+            &self,
+            _r: tonic::Request<tonic::Streaming<StepRequest>>,
+        ) -> Result<tonic::Response<Self::StepStreamStream>, tonic::Status> {
+            self.streams
+                .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            Err(tonic::Status::unimplemented("no StepStream on this server"))
+        }
+        async fn get_server_info(
+            &self,
+            r: tonic::Request<cp3er_proto::GetServerInfoRequest>,
+        ) -> Result<tonic::Response<cp3er_proto::GetServerInfoResponse>, tonic::Status> {
+            self.up.clone().get_server_info(r.into_inner()).await
+        }
+    }
+
+    #[test]
+    fn a_server_that_refuses_the_stream_is_stepped_with_unary_step() {
+        use std::sync::atomic::{AtomicU64, Ordering};
+        let server = LocalServer::start(&[], Duration::from_secs(120)).unwrap();
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .unwrap();
+        let (streams, steps) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
+        let listener = rt
+            .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+            .unwrap();
+        let addr = listener.local_addr().unwrap().to_string();
+        let up = rt
+            .block_on(Connection::connect(
+                &server.addr,
+                &client_options(Duration::from_secs(20)),
+            ))
+            .unwrap()
+            .client;
+        let svc = NoStream {
+            up,
+            streams: streams.clone(),
+            steps: steps.clone(),
+        };
+        rt.spawn(
+            tonic::transport::Server::builder()
+                .add_service(cp3er_proto::env_service_server::EnvServiceServer::new(svc))
+                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+        );
+        let mut fleet = Fleet::start(
+            &addr,
+            session_options(),
+            client_options(Duration::from_secs(20)),
+            FleetOptions::default(),
+        )
+        .unwrap();
+        wait_for(&mut fleet, 60, "Ready", ready(0));
+        // Two steps queued before the refusal is known: both are sent again over Step, in order.
+        fleet.step(0, vec![0.0; 2]);
+        fleet.step(0, vec![0.0; 2]);
+        for i in 0..2 {
+            wait_for(&mut fleet, 30, &format!("Stepped {i}"), stepped(0));
+        }
+        for i in 2..5 {
+            fleet.step(0, vec![0.0; 2]);
+            let (_, before) = wait_for(&mut fleet, 30, &format!("Stepped {i}"), stepped(0));
+            assert!(
+                before.iter().all(|e| !matches!(e, Event::Down { .. })),
+                "{before:?}"
+            );
+        }
+        fleet.close();
+        // The stream was tried once, then every step went over Step.
+        assert_eq!(streams.load(Ordering::SeqCst), 1);
+        assert_eq!(steps.load(Ordering::SeqCst), 5);
+    }
+
     #[test]
     fn a_reconnect_closes_the_session_it_left_behind() {
         // One session at most: a new session after the reconnect is only admitted if the one
