@@ -728,6 +728,12 @@ impl Fleet {
         }
     }
 
+    /// The next event if one has arrived, without waiting (nor the ~1 ms a zero timeout on
+    /// the runtime's timer can take).
+    pub fn try_event(&mut self) -> Option<Event> {
+        self.events.try_recv().ok()
+    }
+
     /// The next event, or None after `timeout`.
     pub fn next_event(&mut self, timeout: Duration) -> Option<Event> {
         let events = &mut self.events;

@@ -370,8 +370,10 @@ impl Learner {
 
     /// `update`, calling `between` before each update but the first (a multi-server loop
     /// stores the replies that arrived and acts for their servers there, so no server waits
-    /// for the whole batch of updates). Does at most the updates owed on entry, so replies
-    /// stored meanwhile cannot keep it from returning.
+    /// for the whole batch of updates). The updates the transitions stored by `between` owe
+    /// are done too, so the updates per transition stay those of `update`; `between` must
+    /// bound what it stores (the loop acts at most once per server in one call), or this may
+    /// not return.
     pub fn update_with(
         &mut self,
         stop: &AtomicBool,
@@ -381,9 +383,8 @@ impl Learner {
             self.c.owed = self.c.owed.min(1.0);
             return Ok(None);
         }
-        let mut budget = self.c.owed.floor() as u64;
         let mut first = true;
-        while self.c.owed >= 1.0 && budget > 0 {
+        while self.c.owed >= 1.0 {
             if stop.load(Ordering::Relaxed) {
                 return Ok(None);
             }
@@ -391,7 +392,6 @@ impl Learner {
                 between(self)?;
             }
             first = false;
-            budget -= 1;
             self.c.owed -= 1.0;
             if self.c.updates == 0 {
                 tracing::info!(
@@ -700,7 +700,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             break;
         }
         // Events that arrived meanwhile (reconnections, failures).
-        while let Some(e) = fleet.next_event(Duration::ZERO) {
+        while let Some(e) = fleet.try_event() {
             events.push(e);
         }
         for e in events.drain(..) {
@@ -750,10 +750,14 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         let mut between_s = 0.0;
         stop_reason = if slots.len() > 1 {
             let wall_now = wall(&started);
+            // Each server is sent at most one step between updates of one phase: the
+            // transitions stored meanwhile stay bounded, and the updates they owe are done
+            // in this phase (the updates per transition are those of a lockstep loop).
+            let mut acted = vec![false; slots.len()];
             let mut between = |l: &mut Learner| -> Result<()> {
                 let t = Instant::now();
                 let mut any = false;
-                while let Some(e) = fleet.next_event(Duration::ZERO) {
+                while let Some(e) = fleet.try_event() {
                     any = true;
                     handle(
                         e,
@@ -767,9 +771,13 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                     )?;
                 }
                 if any && l.c.frame < cfg.num_train_frames {
+                    acted.resize(slots.len(), false); // servers added meanwhile
                     let idle: Vec<usize> = (0..slots.len())
-                        .filter(|&s| slots[s].live && !slots[s].in_flight)
+                        .filter(|&s| slots[s].live && !slots[s].in_flight && !acted[s])
                         .collect();
+                    for &s in &idle {
+                        acted[s] = true;
+                    }
                     act_for(&idle, &fleet, &mut slots, l, &low, &high, k)?;
                 }
                 between_s += t.elapsed().as_secs_f64();
@@ -1450,6 +1458,30 @@ mod tests {
             .filter_map(|r| r["frame"].as_u64())
             .max();
         assert!(last >= Some(frames), "{rows}");
+        // Acting between updates does not skip updates: every transition past the gates owes
+        // its 1 / update_every_steps (the loop ends with at most a few transitions' worth
+        // undone, as the lockstep loop did).
+        let rows: Vec<Value> = rows
+            .lines()
+            .filter_map(|r| serde_json::from_str::<Value>(r).ok())
+            .filter(|r| r["kind"] == "train")
+            .collect();
+        let done: u64 = rows
+            .iter()
+            .filter_map(|r| r["updates_in_row"].as_u64())
+            .sum::<u64>()
+            + rows
+                .last()
+                .and_then(|r| r["skipped_updates"].as_u64())
+                .unwrap_or(0);
+        let steps = rows.last().and_then(|r| r["step"].as_u64()).unwrap_or(0);
+        let cfg = Config::preset("tiny").unwrap();
+        let gate = cfg.seed_frames / cfg.action_repeat + 4 * cfg.nstep as u64 + 4;
+        let owed = steps.saturating_sub(gate) / cfg.update_every_steps;
+        assert!(
+            done + 10 >= owed && done <= owed + 10,
+            "{done} updates for {steps} agent steps: {owed} owed"
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
