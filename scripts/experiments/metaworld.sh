@@ -56,9 +56,9 @@ done
 wait
 
 for task in $TASKS; do
-  "$CP3ER" plot --success "$OUT/$task"/cp3er-s* --out "$OUT/$task/success.png"
+  "$CP3ER" plot --success "$OUT/$task"/cp3er-s*/ --out "$OUT/$task/success.png"
   echo "metaworld/$task: eval success rate per run"
-  python3 - "$OUT/$task"/cp3er-s* <<'PY'
+  python3 - "$OUT/$task"/cp3er-s*/ <<'PY'
 import json, statistics, sys
 finals = []
 for run in sys.argv[1:]:
@@ -66,7 +66,7 @@ for run in sys.argv[1:]:
     ev = [r for r in rows if r.get("kind") == "eval"]
     if ev:
         finals.append(ev[-1]["success_rate"])
-        print(f"  {run}: " + ", ".join(f"{r['success_rate']:.1f}@{r['frame']}" for r in ev))
+        print(f"  {run.rstrip('/')}: " + ", ".join(f"{r['success_rate']:.1f}@{r['frame']}" for r in ev))
 if finals:
     sd = statistics.pstdev(finals) if len(finals) > 1 else 0.0
     print(f"final success rate: {statistics.mean(finals):.2f} ± {sd:.2f} over {len(finals)} seeds")

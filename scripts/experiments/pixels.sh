@@ -66,10 +66,10 @@ wait
 
 for task in $TASKS; do
   t=${task//\//_}
-  "$CP3ER" plot "$OUT/$t"/*-s* --out "$OUT/$t/curves.png"
+  "$CP3ER" plot "$OUT/$t"/*-s*/ --out "$OUT/$t/curves.png"
   echo "$task: final eval return, mean ± std over seeds"
   for algo in $ALGOS; do
-    python3 - "$algo" "$OUT/$t/$algo"-s* <<'PY'
+    python3 - "$algo" "$OUT/$t/$algo"-s*/ <<'PY'
 import json, statistics, sys
 finals = []
 for run in sys.argv[2:]:
@@ -77,7 +77,7 @@ for run in sys.argv[2:]:
     ev = [r for r in rows if r.get("kind") == "eval"]
     if ev:
         finals.append(ev[-1]["episode_return"])
-        print(f"  {run}: " + ", ".join(f"{r['episode_return']:.1f}@{r['frame']}" for r in ev))
+        print(f"  {run.rstrip('/')}: " + ", ".join(f"{r['episode_return']:.1f}@{r['frame']}" for r in ev))
 sd = statistics.pstdev(finals) if len(finals) > 1 else 0.0
 print(f"{sys.argv[1]}: {statistics.mean(finals):.1f} ± {sd:.1f} over {len(finals)} seeds" if finals else f"{sys.argv[1]}: no runs")
 PY

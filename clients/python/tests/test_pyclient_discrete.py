@@ -42,9 +42,9 @@ def test_check_env_cartpole(address: str) -> None:
         assert env.action_space == spaces.Discrete(2)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            # Its render check re-makes the env with render_mode="rgb_array": CartPole's
-            # pixels need pygame, which the server does not install (state observations only).
-            check_env(env.unwrapped, skip_render_check=True)
+            # Gymnasium's whole check, its render check included (CartPole's frames are drawn
+            # by the server with pygame, pinned in env-server/requirements.txt).
+            check_env(env.unwrapped)
         # The state of the contract is unbounded; nothing else may be reported.
         messages = [str(w.message) for w in caught]
         assert [m for m in messages if "infinity" not in m] == [], messages
