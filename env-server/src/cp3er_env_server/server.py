@@ -100,11 +100,15 @@ class Servicer:
     ) -> None:
         import grpc
 
-        from .budget import Budget, default_budget
+        from .budget import Budget, BudgetError, default_budget
         from .session import SessionError
+        from .tasks import TaskError
 
         self._grpc = grpc
         self._SessionError = SessionError
+        # What _call maps to a status (looked up once, not on every call).
+        self._mapped = (SessionError, TaskError, BudgetError)
+        self._abort_error_types = (grpc.RpcError,)
         self.args = args
         self.pb2 = pb2
         self.registry = registry
@@ -141,15 +145,12 @@ class Servicer:
 
     def _call(self, context, fn):
         """Runs fn(); maps SessionError/TaskError to their status, anything else to INTERNAL."""
-        from .budget import BudgetError
-        from .tasks import TaskError
-
         try:
             return fn()
-        except (self._SessionError, TaskError, BudgetError) as e:
+        except self._mapped as e:
             self._abort(context, e.code, e.message)
         except Exception as e:
-            if isinstance(e, self._grpc.RpcError) or type(e).__name__ == "_AbortError":
+            if isinstance(e, self._abort_error_types) or type(e).__name__ == "_AbortError":
                 raise
             log.exception("internal error")
             self._abort(context, "INTERNAL", f"internal error: {type(e).__name__}: {e}")
@@ -182,20 +183,17 @@ class Servicer:
             info_keys=spec.info_keys,
         )
 
-    @staticmethod
-    def _env_ids(req_ids, n: int) -> list[int]:
-        from .session import SessionError
-
+    def _env_ids(self, req_ids, n: int) -> list[int]:
         if not req_ids:
             return list(range(n))
         ids = list(req_ids)
         for i in ids:
             if i >= n:
-                raise SessionError(
+                raise self._SessionError(
                     "INVALID_ARGUMENT", f"env_ids: {i} out of range; allowed 0..{n - 1}"
                 )
         if len(set(ids)) != len(ids):
-            raise SessionError("INVALID_ARGUMENT", f"env_ids: repeated id in {ids}")
+            raise self._SessionError("INVALID_ARGUMENT", f"env_ids: repeated id in {ids}")
         return ids
 
     def _check_actions(self, h, env_ids: list[int], raw) -> np.ndarray:
@@ -209,6 +207,14 @@ class Servicer:
                 f"(len(env_ids)={n} x action_dim={dim} = {n * dim} float32 values)",
             )
         a = np.asarray(raw, dtype=np.float32).reshape(n, dim)
+        # One pass for the valid case (NaN fails both comparisons; float32 against the float64
+        # bounds compares in float64); the checks below only name what is wrong.
+        ok = bool(np.logical_and(a >= h.action_low, a <= h.action_high).all())
+        if ok and h.finite_bounds:
+            if h.spec.discrete and not np.all(a == np.round(a)):
+                raise session_error(
+                    "INVALID_ARGUMENT", "actions: a discrete action must be an integer")
+            return a
         bad = ~np.isfinite(a)
         if bad.any():
             r, c = np.argwhere(bad)[0]
@@ -435,6 +441,8 @@ class Servicer:
         handle.spec = spec
         handle.action_low = np.asarray(spec.action_low, dtype=np.float64)
         handle.action_high = np.asarray(spec.action_high, dtype=np.float64)
+        handle.finite_bounds = bool(
+            np.isfinite(handle.action_low).all() and np.isfinite(handle.action_high).all())
         with self.lock:
             self.reserved -= 1
             self.sessions[sid] = handle
@@ -545,12 +553,14 @@ class Servicer:
                     f"seeds: got {len(seeds)} seeds for {len(ids)} envs; "
                     "give none or one per env reset",
                 )
-            ts = h.run(lambda s: s.reset(ids, seeds)).result()
-            return self.pb2.ResetResponse(timesteps=ts)
+            resp = self.pb2.ResetResponse()
+            h.run(lambda s: s.reset(ids, seeds, resp.timesteps), inline=True).result()
+            return resp
 
         return self._call(context, run)
 
-    def _submit_step(self, request, stream_failed: threading.Event | None = None):
+    def _submit_step(self, request, stream_failed: threading.Event | None = None,
+                     inline: bool = False):
         h = self._handle(request.session_id)
         ids = self._env_ids(request.env_ids, h.opts.num_envs)
         actions = self._check_actions(h, ids, request.actions)
@@ -559,16 +569,18 @@ class Servicer:
             if stream_failed is not None and stream_failed.is_set():
                 raise self._SessionError("ABORTED", "an earlier request of this stream failed")
             try:
-                return self.pb2.StepResponse(timesteps=s.step(ids, actions))
+                resp = self.pb2.StepResponse()
+                s.step(ids, actions, resp.timesteps)
+                return resp
             except BaseException:
                 if stream_failed is not None:
                     stream_failed.set()
                 raise
 
-        return h, h.run(job)
+        return h, h.run(job, inline=inline)
 
     def Step(self, request, context):
-        return self._call(context, lambda: self._submit_step(request)[1].result())
+        return self._call(context, lambda: self._submit_step(request, inline=True)[1].result())
 
     def StepStream(self, request_iterator, context):
         failed = threading.Event()

@@ -1,9 +1,15 @@
 """Sessions: N envs of one task, frame stacking, action repeat, seeding and autoreset.
 
 Placement: every session has one `Worker` thread. The session's envs, their renderers and its GL
-context are created, stepped, rendered and freed on that thread only; gRPC handler threads only
-validate requests and hand jobs to it. Jobs of one session therefore run one at a time, in the
+context are created, rendered and freed on that thread only; gRPC handler threads only validate
+requests and hand jobs to it. Jobs of one session run one at a time (the worker's lock), in the
 order they were submitted.
+
+One exception, for the fixed cost of a call: a state-only session (no renderer, no GL context)
+runs the unary `Step` and `Reset` of a caller on that caller's handler thread, under the same
+lock (`Worker.run_inline`), which saves two thread hand-offs per call. A caller waits for its
+unary call, so its own calls keep their order; calls of different callers to one session have
+no order anyway. Opening, closing and `StepStream` jobs still go through the worker's queue.
 """
 
 from __future__ import annotations
@@ -72,11 +78,27 @@ class SessionError(Exception):
         self.message = message
 
 
+class Done:
+    """The outcome of a job run inline: `result()` returns it or raises, as Future.result()."""
+
+    __slots__ = ("_error", "_value")
+
+    def __init__(self, value: object, error: BaseException | None) -> None:
+        self._value, self._error = value, error
+
+    def result(self, timeout: float | None = None) -> object:
+        if self._error is not None:
+            raise self._error
+        return self._value
+
+
 class Worker:
     """One thread that runs a session's jobs in submission order."""
 
     def __init__(self, name: str) -> None:
         self._q: queue.SimpleQueue = queue.SimpleQueue()
+        # Held while a job runs, on the thread or inline: one job of the session at a time.
+        self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -84,6 +106,16 @@ class Worker:
         fut: Future = Future()
         self._q.put((fn, fut))
         return fut
+
+    def run_inline(self, fn: Callable[[], object]) -> Done:
+        """Runs fn on the calling thread, never at the same time as another job of this worker;
+        returns its outcome (`.result()` as a future's). Only for jobs that need no thread of
+        their own (no GL context)."""
+        with self._lock:
+            try:
+                return Done(fn(), None)
+            except BaseException as e:  # delivered to the caller by .result()
+                return Done(None, e)
 
     def stop(self) -> None:
         self._q.put(None)
@@ -103,10 +135,11 @@ class Worker:
             fn, fut = item
             if not fut.set_running_or_notify_cancel():
                 continue
-            try:
-                fut.set_result(fn())
-            except BaseException as e:  # delivered to the waiting handler
-                fut.set_exception(e)
+            with self._lock:
+                try:
+                    fut.set_result(fn())
+                except BaseException as e:  # delivered to the waiting handler
+                    fut.set_exception(e)
 
 
 @dataclass
@@ -245,16 +278,24 @@ class Session:
         slot.episode_step = 0
         slot.env_steps = 0
 
-    def _observation(self, slot: EnvSlot):
-        obs = self.pb2.Observation()
+    def _fill_observation(self, obs, slot: EnvSlot) -> None:
+        """Writes the env's observation into `obs` (an Observation field of a Timestep, filled
+        in place: no message is built and copied per env)."""
+        obs.SetInParent()  # present even if empty, as an assigned message would be
         if self.opts.pixels:
             obs.pixels = np.concatenate(slot.frames, axis=0).tobytes()
         if self.opts.state:
             obs.state.extend(slot.state.tolist())
-        return obs
 
-    def reset(self, env_ids: list[int], seeds: list[int]) -> list:
-        out = []
+    def _timesteps(self, out):
+        """`out` (a repeated Timestep field, e.g. a StepResponse's `timesteps`) or a new one."""
+        return self.pb2.StepResponse().timesteps if out is None else out
+
+    def reset(self, env_ids: list[int], seeds: list[int], out=None) -> list:
+        """Resets the envs; their FIRST timesteps are appended to `out` (a repeated Timestep
+        field) when given. Returns the timesteps."""
+        out = self._timesteps(out)
+        first = self.pb2.STEP_TYPE_FIRST
         for k, i in enumerate(env_ids):
             slot = self.slots[i]
             if seeds:
@@ -273,17 +314,9 @@ class Session:
                     ok = self._rebuild(slot, i, f"reset failed: {error_reason(e)}", seed)
             if not ok:
                 raise SessionError("INTERNAL", f"env {i}: {slot.broken}")
-            out.append(
-                self.pb2.Timestep(
-                    env_id=i,
-                    step_type=self.pb2.STEP_TYPE_FIRST,
-                    observation=self._observation(slot),
-                    reward=0.0,
-                    discount=1.0,
-                    episode_step=0,
-                )
-            )
-        return out
+            ts = out.add(env_id=i, step_type=first, reward=0.0, discount=1.0, episode_step=0)
+            self._fill_observation(ts.observation, slot)
+        return list(out)
 
     def check_started(self, env_ids: list[int]) -> None:
         for i in env_ids:
@@ -300,14 +333,17 @@ class Session:
                     "call Reset first",
                 )
 
-    def step(self, env_ids: list[int], actions: np.ndarray) -> list:
+    def step(self, env_ids: list[int], actions: np.ndarray, out=None) -> list:
         """Steps each env; an exception in one env (step, state, render, autoreset) ends only
         that env's episode (truncated, `error: <type>: <message>`), and every env's timestep
-        is returned."""
+        is appended to `out` (a repeated Timestep field) when given, and returned."""
         self.check_started(env_ids)
-        return [self._step_one(i, actions[k]) for k, i in enumerate(env_ids)]
+        out = self._timesteps(out)
+        for k, i in enumerate(env_ids):
+            self._step_one(i, actions[k], out)
+        return list(out)
 
-    def _step_one(self, i: int, action: np.ndarray):
+    def _step_one(self, i: int, action: np.ndarray, out) -> None:
         pb2 = self.pb2
         limit = self.spec.max_episode_env_steps
         slot = self.slots[i]
@@ -339,7 +375,7 @@ class Session:
                     break
             if not failed:
                 state = slot.env.state()
-                if not np.all(np.isfinite(state)):
+                if not np.isfinite(state).all():
                     truncated, reason, failed = True, "physics: non-finite state", True
                 else:
                     frame = slot.env.render() if self.opts.pixels else None
@@ -354,9 +390,10 @@ class Session:
             info = dict(info)
             info["success"] = success
         slot.episode_step += 1
-        ts = pb2.Timestep(
+        ended = terminated or truncated
+        ts = out.add(
             env_id=i,
-            observation=self._observation(slot),
+            step_type=pb2.STEP_TYPE_LAST if ended else pb2.STEP_TYPE_MID,
             reward=reward,
             discount=discount,
             terminated=terminated,
@@ -364,13 +401,14 @@ class Session:
             episode_step=slot.episode_step,
             truncation_reason=reason if truncated else "",
         )
-        for key, v in info.items():
-            if math.isfinite(v):
-                ts.info[key] = v
-        if not (terminated or truncated):
-            ts.step_type = pb2.STEP_TYPE_MID
-            return ts
-        ts.step_type = pb2.STEP_TYPE_LAST
+        self._fill_observation(ts.observation, slot)
+        if info:
+            tinfo = ts.info
+            for key, v in info.items():
+                if math.isfinite(v):
+                    tinfo[key] = v
+        if not ended:
+            return
         if error is not None:
             ok = self._rebuild(slot, i, error)
         else:
@@ -380,8 +418,7 @@ class Session:
             except Exception as e:  # the autoreset failed: rebuild the env
                 ok = self._rebuild(slot, i, f"autoreset failed: {error_reason(e)}")
         if ok:
-            ts.reset_observation.CopyFrom(self._observation(slot))
-        return ts
+            self._fill_observation(ts.reset_observation, slot)
 
 
 class SessionHandle:
@@ -395,23 +432,28 @@ class SessionHandle:
         self.spec: TaskSpec | None = None
         self.action_low: np.ndarray | None = None
         self.action_high: np.ndarray | None = None
+        self.finite_bounds = False  # both bounds finite: the fast path of the action check
         self.closed = False
         self.busy = 0
         self.last_used = time.monotonic()
         self.lock = threading.Lock()
 
-    def run(self, fn: Callable[[Session], object]) -> Future:
-        """Submits fn(session) to the session's thread; NOT_FOUND once the session is closed."""
+    def run(self, fn: Callable[[Session], object], inline: bool = False) -> Future | Done:
+        """Submits fn(session) to the session's thread; NOT_FOUND once the session is closed.
+        `inline`: a state-only session runs it on this thread instead (see the module doc)."""
 
         def job():
-            if self.closed or self.session is None:
+            session = self.session
+            if self.closed or session is None:
                 raise SessionError("NOT_FOUND", f"session_id: session {self.id!r} is closed")
             try:
-                return fn(self.session)
+                return fn(session)
             finally:
                 self.touch()
 
         self.touch()
+        if inline and not self.opts.pixels:
+            return self.worker.run_inline(job)
         return self.worker.submit(job)
 
     def touch(self) -> None:
