@@ -24,9 +24,10 @@ answering the same client on this machine).
 
 Every measurement runs in a long-lived worker process (built once, measured every round);
 rounds interleave the paths, in an order that rotates from round to round, and each figure is
-the median with min and max over the rounds. With 2 or more CPUs the client side (in-process
-loops, the gRPC clients) is pinned with ``taskset`` to the first CPU the run may use and the
-servers to the second; EnvPool gets both. ``LP_NUM_THREADS=1`` for every process (llvmpipe
+the median with min and max over the rounds. With 2 or more CPUs, ``taskset`` pins the env work
+to the second CPU the run may use (our server, the echo server and the in-process loops, so that
+in-process and served envs step on the same core) and the gRPC clients to the first; EnvPool gets
+both. ``LP_NUM_THREADS=1`` for every process (llvmpipe
 would start a render thread per core). The machine (lscpu model, CPUs, load averages) is
 printed and written.
 
@@ -472,8 +473,9 @@ def main() -> int:
     client_cpu = str(allowed[0]) if can_pin else None
     server_cpu = str(allowed[1]) if can_pin else None
     both = ",".join(str(c) for c in allowed[:2]) if can_pin else None
-    pin_note = (f"client side (in-process loops, gRPC clients) pinned to CPU {client_cpu}, "
-                f"servers to CPU {server_cpu}, EnvPool to CPUs {both} (taskset)"
+    pin_note = (f"env work (our server, the echo server, the in-process loops) pinned to CPU "
+                f"{server_cpu}, the gRPC clients to CPU {client_cpu}, EnvPool to CPUs {both} "
+                "(taskset)"
                 if can_pin else "no pinning (fewer than 2 CPUs or no taskset)")
 
     envpool_ok, envpool_note = (False, "EnvPool left out (--no-envpool)")
@@ -492,7 +494,8 @@ def main() -> int:
                 cases.append({"path": path, "obs": "pixels", "size": size, "n": n})
 
     timeout = 600.0
-    workers = {p: Worker(p, client_cpu, [], timeout) for p in ("dm_control", "session", "client")}
+    workers = {p: Worker(p, server_cpu, [], timeout) for p in ("dm_control", "session")}
+    workers["client"] = Worker("client", client_cpu, [], timeout)
     workers["grpc"] = workers["client"]  # both gRPC clients in one process, one at a time
     if envpool_ok:
         workers["envpool"] = Worker("envpool", both, [str(ENVPOOL_DIR)], timeout)
