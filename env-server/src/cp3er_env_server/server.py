@@ -1,7 +1,8 @@
 """The gRPC server: `cp3er-env-server --help`.
 
 Contract: proto/cp3er/env/v1/env.proto. Handler threads validate requests (status codes as the
-proto lists them) and hand the work to the session's own worker thread (see session.py).
+proto lists them) and hand the work to the session's own worker thread (see session.py; a
+state-only session's unary Step and Reset run on the handler thread, under the worker's lock).
 Admission against the resource budget: budget.py. Nothing that can block runs on grpcio's own
 threads (its callbacks): closing the sessions of a cancelled stream is handed to a closer thread.
 

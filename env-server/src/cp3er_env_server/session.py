@@ -6,10 +6,11 @@ requests and hand jobs to it. Jobs of one session run one at a time (the worker'
 order they were submitted.
 
 One exception, for the fixed cost of a call: a state-only session (no renderer, no GL context)
-runs the unary `Step` and `Reset` of a caller on that caller's handler thread, under the same
-lock (`Worker.run_inline`), which saves two thread hand-offs per call. A caller waits for its
-unary call, so its own calls keep their order; calls of different callers to one session have
-no order anyway. Opening, closing and `StepStream` jobs still go through the worker's queue.
+runs the unary `Step` and `Reset` of a caller (and the env rebuilds they may do) on that
+caller's handler thread, under the same lock (`Worker.run_inline`), which saves two thread
+hand-offs per call. A caller waits for its unary call, so its own calls keep their order; calls
+of different callers to one session have no order anyway. Opening, closing and `StepStream`
+jobs still go through the worker's queue.
 """
 
 from __future__ import annotations
