@@ -79,15 +79,30 @@ def test_256_env_metaworld_open_is_refused_fast(cache_dir):
     watch = RssWatch(srv.proc.pid)
     try:
         stub = srv.stub()
-        # Cold: the cost of a Meta-World env is not known; the build measures it (two envs)
-        # and is abandoned.
+        # Cold: the cost of a Meta-World env is not known; even its lower bound (the MuJoCo
+        # model and data of one bare env) cannot fit 256 times: refused before any env is
+        # built, within the 2 s (it took 3.1 s when two envs were built to measure it).
         t0 = time.monotonic()
         code, msg = code_of(lambda: open_session(stub, "metaworld/hammer-v3", **req))
         cold = time.monotonic() - t0
-        assert code == C.RESOURCE_EXHAUSTED, msg
+        assert code == C.RESOURCE_EXHAUSTED and cold < 2.0, (cold, msg)
         f = figures(msg)
         assert f["budget"] == budget and f["needs"] > budget - f["in_use"] - (32 << 20), msg
         assert "metaworld/hammer-v3" in msg and "256 envs" in msg
+        assert "nothing was built" in msg and "at least" in msg, msg
+        floor = f["needs"] // 256
+        # What fits the lower bound but not the cost is still built, measured and refused:
+        # the lower bound only refuses earlier, it admits nothing the measurement would not.
+        n_mid = 32
+        assert f["in_use"] + n_mid * floor + (32 << 20) < budget, (floor, msg)
+        t0 = time.monotonic()
+        code, msg = code_of(lambda: open_session(stub, "metaworld/hammer-v3", **{
+            **req, "num_envs": n_mid}))
+        mid = time.monotonic() - t0
+        assert code == C.RESOURCE_EXHAUSTED and "measured while building it" in msg, msg
+        f = figures(msg)
+        assert f["needs"] // n_mid > floor and f["needs"] > budget - f["in_use"] - (32 << 20)
+        cost = f["needs"] // n_mid
         # Warm: refused at once, nothing built.
         t0 = time.monotonic()
         code, msg = code_of(lambda: open_session(stub, "metaworld/hammer-v3", **req))
@@ -98,7 +113,7 @@ def test_256_env_metaworld_open_is_refused_fast(cache_dir):
         stub.Reset(pb2.ResetRequest(session_id=s.session_id))
         stub.Step(pb2.StepRequest(session_id=s.session_id, actions=[0.0] * 8))
         u = info(stub).usage
-        assert u.sessions == 1 and u.envs == 2 and u.opens_refused_budget == 2
+        assert u.sessions == 1 and u.envs == 2 and u.opens_refused_budget == 3
         stub.CloseSession(pb2.CloseSessionRequest(session_id=s.session_id))
     finally:
         peak = watch.stop()
@@ -117,11 +132,13 @@ def test_256_env_metaworld_open_is_refused_fast(cache_dir):
         assert srv.stop() == 0
     assert peak2 < budget
     record("budget_open", "OpenSession(metaworld/hammer-v3, num_envs=256, 84 px) on a server "
-           f"with --memory-budget {budget >> 20} MiB", "3 (cold, warm, new process)",
-           f"RESOURCE_EXHAUSTED naming budget, use and need; cold (cost measured on 2 envs) "
-           f"{cold:.1f} s, known cost {warm * 1000:.0f} ms, new process with the cost cache "
-           f"{fresh * 1000:.0f} ms; peak RSS {peak / 2**20:.0f} MiB < budget; 2 envs still "
-           "served")
+           f"with --memory-budget {budget >> 20} MiB", "3 (cold, warm, new process) + 1 of 32 envs",
+           f"RESOURCE_EXHAUSTED naming budget, use and need; cold (cost not known: refused on "
+           f"its lower bound {floor / 2**20:.0f} MiB per env, one bare env's MuJoCo model and "
+           f"data, nothing built) {cold:.2f} s, known cost {warm * 1000:.0f} ms, new process "
+           f"with the cost cache {fresh * 1000:.0f} ms; peak RSS {peak / 2**20:.0f} MiB < "
+           f"budget; {n_mid} envs (fit the lower bound) built, measured "
+           f"({cost / 2**20:.0f} MiB per env) and refused in {mid:.1f} s; 2 envs still served")
 
 
 def test_20_concurrent_64_env_opens_admit_only_what_fits(cache_dir):

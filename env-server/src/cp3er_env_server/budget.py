@@ -10,7 +10,13 @@ to the OS (`release_free_memory`), so the RSS falls back after a close.
 
 Costs are measured while sessions are built (the growth of the RSS per env after the first one,
 which also carries one-time costs such as imports) and kept with the task specs in the
-registry's cache file, so a server learns them once per software version.
+registry's cache file, so a server learns them once per software version. Before a task's cost
+is measured, a session of it is admitted against a lower bound instead: the MuJoCo model and
+data buffers of one bare env of the task (`tasks.Registry.env_floor`), which every env holds a
+copy of; what cannot fit even at that is refused before any env is built (a cold 256-env
+Meta-World open in about 0.5 s instead of the 3 s that building and measuring two envs took).
+What fits the lower bound is built, measured on its envs 1 and 2 (not 1 alone: one DMC env with
+pixels grew up to 27% less than the mean of the next ones) and re-checked (`Budget.resize`).
 """
 
 from __future__ import annotations
@@ -204,9 +210,12 @@ class Budget:
                 )
             self._held[key] = Reservation(envs, need)
 
-    def resize(self, key: str, need: int, what: str) -> None:
-        """Re-checks a reservation with a better estimate; raises BudgetError (releasing it)
-        when it no longer fits."""
+    def resize(self, key: str, need: int, what: str,
+               basis: str = "measured while building it",
+               outcome: str = "the build was abandoned") -> None:
+        """Re-checks a reservation with a better estimate (`basis`: where it comes from); raises
+        BudgetError (releasing it) when it no longer fits; `outcome` says what became of the
+        build."""
         with self._lock:
             r = self._held.get(key)
             if r is None:
@@ -219,9 +228,9 @@ class Budget:
                 raise BudgetError(
                     f"num_envs: memory budget {fmt_bytes(self.budget_bytes)} "
                     f"({self.source}); in use {fmt_bytes(others)}; the request needs "
-                    f"{fmt_bytes(need)} ({what}, measured while building it) and "
-                    f"{fmt_bytes(self.headroom())} of headroom must stay free; the build was "
-                    "abandoned; use fewer envs or another server"
+                    f"{fmt_bytes(need)} ({what}, {basis}) and "
+                    f"{fmt_bytes(self.headroom())} of headroom must stay free; {outcome}; "
+                    "use fewer envs or another server"
                 )
             r.bytes = need
 

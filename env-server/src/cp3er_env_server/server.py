@@ -412,6 +412,32 @@ class Servicer:
         if gave_up():
             self._unreserve(sid, measuring)
             raise session_error("DEADLINE_EXCEEDED", "the caller gave up before the build")
+        if measuring is not None:
+            # Cost not measured yet: check a lower bound of it first (the MuJoCo model and data
+            # of one bare env, tasks.Registry.env_floor), so that what cannot fit even at that
+            # is refused before any env of the session is built.
+            try:
+                with self.lock:
+                    self._building += 1  # its RSS growth must not count as another build's
+                    self._build_gen += 1
+                try:
+                    floor = self.registry.env_floor(request.task)
+                finally:
+                    with self.lock:
+                        self._building -= 1
+                if floor > per_env:
+                    per_env = floor
+                    self.budget.resize(
+                        sid, n * (per_env + extra),
+                        f"{n} envs x {fmt_bytes(per_env + extra)} per env of {request.task}",
+                        basis="not measured yet: at least the MuJoCo model and data buffers "
+                        "of one env of the task, measured on a bare env",
+                        outcome="nothing was built")
+            except BaseException as e:
+                self._unreserve(sid, measuring)
+                if isinstance(e, BudgetError):
+                    log.warning("refused session of %s x%d: %s", request.task, n, e.message)
+                raise
         worker = Worker(f"session-{sid[:8]}")
         handle = SessionHandle(sid, opts, worker)
         marks: dict[str, int] = {"before": rss_bytes()}
@@ -921,8 +947,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="resident memory the server may hold, in bytes or with a K/M/G suffix "
                    "(default: 0.75 x the memory the process may use: the smallest of physical "
                    "memory, the cgroup limit and RLIMIT_AS). OpenSession is admitted against "
-                   "each task's measured memory per env; what would not fit gets "
-                   "RESOURCE_EXHAUSTED")
+                   "each task's measured memory per env (before it is measured: against a "
+                   "lower bound, the MuJoCo model and data of one bare env of the task); what "
+                   "would not fit gets RESOURCE_EXHAUSTED")
     p.add_argument("--render-backend", choices=("auto", "egl", "osmesa"), default="auto",
                    help="MuJoCo GL backend; auto tries egl then osmesa and logs the choice")
     p.add_argument("--idle-timeout", type=float, default=600.0,

@@ -11,6 +11,7 @@ Import this module only after `render.configure_backend()` has set MUJOCO_GL.
 from __future__ import annotations
 
 import difflib
+import functools
 import json
 import logging
 import os
@@ -409,6 +410,45 @@ class TaskEntry:
     suite: str
     # (render_size or None, camera) -> adapter
     factory: Callable[[int | None, str], EnvAdapter]
+    # () -> a lower bound of one env's memory, in bytes (see `Registry.env_floor`); None: 0
+    floor: Callable[[], int] | None = None
+
+
+def mujoco_buffer_bytes(model, data) -> int:
+    """Bytes of a MuJoCo model's and data's main buffers (`nbuffer`): allocated and written when
+    they are made, and never shared between envs, so every env holds at least this much."""
+    return int(model.nbuffer) + int(data.nbuffer)
+
+
+def _dmc_floor(domain: str, task: str) -> int:
+    from dm_control import suite
+
+    env = suite.load(domain, task, task_kwargs={"random": 0})
+    return mujoco_buffer_bytes(env.physics.model.ptr, env.physics.data.ptr)
+
+
+def _metaworld_floor(name: str) -> int:
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    env = ALL_V3_ENVIRONMENTS[name]()  # the model alone: no MT1 task, no renderer
+    try:
+        return mujoco_buffer_bytes(env.model, env.data)
+    finally:
+        env.close()
+
+
+def _gym_floor(env_id: str) -> int:
+    import gymnasium as gym
+
+    env = gym.make(env_id, disable_env_checker=True)
+    try:
+        u = env.unwrapped
+        model, data = getattr(u, "model", None), getattr(u, "data", None)
+        if model is None or data is None or not hasattr(model, "nbuffer"):
+            return 0  # not a MuJoCo env: no lower bound known
+        return mujoco_buffer_bytes(model, data)
+    finally:
+        env.close()
 
 
 class Registry:
@@ -422,13 +462,15 @@ class Registry:
         self._entries: dict[str, TaskEntry] = {}
         # The whole suite: the benchmarking set plus the "extra" tasks (dog, quadruped, ...).
         for domain, task in suite.ALL_TASKS:
-            self._add(f"dmc/{domain}_{task}", "dmc", self._dmc(domain, task))
+            self._add(f"dmc/{domain}_{task}", "dmc", self._dmc(domain, task),
+                      functools.partial(_dmc_floor, domain, task))
         for name in sorted(ALL_V3_ENVIRONMENTS):
-            self._add(f"metaworld/{name}", "metaworld", self._mw(name))
+            self._add(f"metaworld/{name}", "metaworld", self._mw(name),
+                      functools.partial(_metaworld_floor, name))
         self._add("synthetic/point_reach", "synthetic", self._point_reach)
         self._gym_ids = tuple(gym_ids)
         for gid in self._gym_ids:
-            self._add(f"gym/{gid}", "gym", self._gym(gid))
+            self._add(f"gym/{gid}", "gym", self._gym(gid), functools.partial(_gym_floor, gid))
         if test_tasks:  # failure injection for the tests only (--test-tasks)
             from .testtasks import TEST_TASKS, register_gym_test_ids
 
@@ -438,6 +480,9 @@ class Registry:
         self._specs: dict[str, TaskSpec] = {}
         # "<task>|pixels" or "<task>|state" -> (bytes per env, envs it was measured over)
         self._costs: dict[str, tuple[int, int]] = {}
+        # task -> lower bound of one env's memory (bytes), see env_floor; kept in memory only
+        self._floors: dict[str, int] = {}
+        self._floor_lock = threading.Lock()  # one bare env built at a time
         self._lock = threading.Lock()
         self._cache_path = _spec_cache_path()
         self._load_cache()
@@ -460,8 +505,8 @@ class Registry:
     def _gym(gid):
         return lambda size, cam: GymEnv(gid, size, cam)
 
-    def _add(self, name: str, suite: str, factory) -> None:
-        self._entries[name] = TaskEntry(name, suite, factory)
+    def _add(self, name: str, suite: str, factory, floor=None) -> None:
+        self._entries[name] = TaskEntry(name, suite, factory, floor)
 
     def names(self) -> list[str]:
         return sorted(self._entries)
@@ -475,7 +520,7 @@ class Registry:
             import gymnasium as gym
 
             if gid in gym.registry:
-                entry = TaskEntry(name, "gym", self._gym(gid))
+                entry = TaskEntry(name, "gym", self._gym(gid), functools.partial(_gym_floor, gid))
                 return entry
             close = difflib.get_close_matches(gid, list(gym.registry), n=3, cutoff=0.6)
             close = [f"gym/{c}" for c in close]
@@ -516,6 +561,34 @@ class Registry:
     @staticmethod
     def _cost_key(name: str, pixels: bool) -> str:
         return f"{name}|{'pixels' if pixels else 'state'}"
+
+    def env_floor(self, name: str) -> int:
+        """A lower bound of the memory one env of the task holds, in bytes, for admitting a
+        task whose cost is not measured yet: the MuJoCo model and data buffers of one bare env
+        (the model alone: for Meta-World no MT1 task, for every suite no renderer), which every
+        env of the task has its own copy of. Renderers, frames and the simulator's other
+        allocations come on top, so the measured cost is larger (about 190 vs 23 MiB for a
+        Meta-World env with pixels here). Built once per task and process, one at a time; 0
+        for tasks without a MuJoCo model or whose bare env fails (the real build reports it)."""
+        with self._lock:
+            if name in self._floors:
+                return self._floors[name]
+        entry = self.entry(name)
+        if entry.floor is None:
+            return 0
+        with self._floor_lock:
+            with self._lock:
+                if name in self._floors:
+                    return self._floors[name]
+            try:
+                floor = max(0, int(entry.floor()))
+            except Exception as e:
+                log.warning("lower bound of %s's memory per env: %s: %s", name,
+                            type(e).__name__, e)
+                floor = 0
+            with self._lock:
+                self._floors[name] = floor
+            return floor
 
     def env_cost(self, name: str, pixels: bool) -> tuple[int, int] | None:
         """(bytes per env, envs measured over) of the task, or None if never measured."""
