@@ -194,43 +194,27 @@ def test_kubernetes_env_farm(server_flags: set[str], train_flags: set[str],
 
 
 # ------------------------------------------------------------------------------------------
-# Where a container engine is present: build the env-server image and run it.
+# Where a container engine is present: the env-server image (built once per content, shared
+# with tests/test_compose.py: tests/container_support.py) run locked down.
 
 
-def _engine() -> str | None:
-    import shutil
-
-    for name in ("podman", "docker"):
-        path = shutil.which(name)
-        if path and subprocess.run([path, "image", "exists" if name == "podman" else "inspect",
-                                    "docker.io/library/python:3.11-slim-bookworm"],
-                                   capture_output=True, timeout=60).returncode == 0:
-            return path
-    return None
-
-
-@pytest.mark.timeout(1500)
+@pytest.mark.timeout(1500)  # a cold build here: about 110-145 s, the base stand-in 105-130 s
 def test_env_server_image_builds_and_serves_unprivileged() -> None:
-    """Builds docker/env-server.Dockerfile (base image already present: no registry is needed;
-    ../shared/tools/container-base.sh makes one here) and runs it read-only, without
-    capabilities, under a 3 GiB memory limit: the probe answers, the server runs as uid 10001,
-    its memory budget follows the cgroup limit, and pixel sessions (Gymnasium's renderer needs
-    `packaging`) and a 256-env refusal work."""
+    """Runs the env-server image of the current sources (docker/env-server.Dockerfile, built by
+    `container_support.env_server_image` unless tests/test_compose.py built it already; the base
+    image made by ../shared/tools/container-base.sh where no registry serves it) read-only,
+    without capabilities, under a 3 GiB memory limit: the probe answers, the server runs as uid
+    10001, its memory budget follows the cgroup limit, and pixel sessions (Gymnasium's renderer
+    needs `packaging`) and a 256-env refusal work."""
+    import socket
     import sys
     import time
 
-    engine = _engine()
-    if engine is None:
-        pytest.skip("no container engine with the python:3.11-slim-bookworm base image here")
-    tag = "localhost/cp3er-env-server:test"
-    build = [engine, "build", "--network", "host", "--pull=never", "-t", tag,
-             "-f", str(DOCKER / "env-server.Dockerfile")]
-    if engine.endswith("podman"):
-        build[2:2] = ["--format", "docker"]  # keep the HEALTHCHECK
-    out = subprocess.run([*build, str(ROOT)], capture_output=True, text=True, timeout=1200)
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    import socket
+    from container_support import engine_or_skip, env_server_image
 
+    eng = engine_or_skip()
+    engine = eng.path
+    tag = env_server_image(eng)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
