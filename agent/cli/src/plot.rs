@@ -176,6 +176,60 @@ pub fn draw(curves: &[Curve], out: &Path, ylabel: &str) -> Result<()> {
     Ok(())
 }
 
+/// Config fields that set a run's length or logging, not its method, or that the label names
+/// already (algorithm, preset): never appended to a label.
+const NOT_METHOD: [&str; 7] = [
+    "algo",
+    "name",
+    "num_train_frames",
+    "eval_every_frames",
+    "eval_episodes",
+    "checkpoint_every_frames",
+    "dormant_every",
+];
+
+/// For each run, `key=value` for every config field (but [`NOT_METHOD`]) whose value is not the
+/// same in all of `configs` (a run without a readable config counts as differing in none), so
+/// runs that differ in, e.g., `critic_init_scale` are drawn as separate curves.
+fn distinguishing(configs: &[Option<toml::Table>]) -> Vec<String> {
+    let known: Vec<&toml::Table> = configs.iter().flatten().collect();
+    let mut keys: Vec<&String> = known.iter().flat_map(|t| t.keys()).collect();
+    keys.sort();
+    keys.dedup();
+    let differ: Vec<&String> = keys
+        .into_iter()
+        .filter(|k| !NOT_METHOD.contains(&k.as_str()))
+        .filter(|k| known.iter().any(|t| t.get(*k) != known[0].get(*k)))
+        .collect();
+    configs
+        .iter()
+        .map(|c| match c {
+            Some(t) => differ
+                .iter()
+                .filter_map(|k| Some(format!("{k}={}", t.get(*k)?)))
+                .collect::<Vec<_>>()
+                .join(" "),
+            None => String::new(),
+        })
+        .collect()
+}
+
+/// Appends to each curve's label the config fields that tell its run from the others.
+fn label_differences(curves: &mut [Curve], runs: &[PathBuf]) {
+    let configs: Vec<Option<toml::Table>> = runs
+        .iter()
+        .map(|r| {
+            let text = std::fs::read_to_string(r.join("config.toml")).ok()?;
+            toml::from_str(&text).ok()
+        })
+        .collect();
+    for (c, extra) in curves.iter_mut().zip(distinguishing(&configs)) {
+        if !extra.is_empty() {
+            c.label = format!("{} {extra}", c.label);
+        }
+    }
+}
+
 pub fn run_cmd(a: &crate::PlotArgs) -> Result<()> {
     let curves = a
         .runs
@@ -212,6 +266,8 @@ pub fn run_cmd(a: &crate::PlotArgs) -> Result<()> {
     } else {
         curves
     };
+    let mut curves = curves;
+    label_differences(&mut curves, &a.runs);
     draw(&curves, &a.out, ylabel)?;
     println!("wrote {}", a.out.display());
     Ok(())
@@ -233,5 +289,31 @@ mod tests {
         };
         let agg = aggregate(&[&a, &b]);
         assert_eq!(agg, vec![(0.0, 2.0, 1.0, 3.0), (10.0, 5.0, 3.0, 7.0)]);
+    }
+
+    #[test]
+    fn labels_name_the_fields_that_tell_runs_apart() {
+        let t = |s: &str| Some(toml::from_str::<toml::Table>(s).unwrap());
+        let configs = [
+            t("lr = 0.0003\ncritic_init_scale = 0.001\nnum_train_frames = 20000"),
+            t("lr = 0.0003\ncritic_init_scale = 0.1\nnum_train_frames = 30000"),
+            t("lr = 0.0003\ncritic_init_scale = 0.1\nnum_train_frames = 20000"),
+            None,
+        ];
+        // lr is the same everywhere and the budget is not the method: only the scale is named.
+        assert_eq!(
+            distinguishing(&configs),
+            vec![
+                "critic_init_scale=0.001".to_string(),
+                "critic_init_scale=0.1".into(),
+                "critic_init_scale=0.1".into(),
+                String::new(),
+            ]
+        );
+        // Runs of one config: no suffix at all.
+        assert_eq!(
+            distinguishing(&configs[1..3]),
+            vec![String::new(), String::new()]
+        );
     }
 }
