@@ -7,8 +7,9 @@ rebuilt stacks, the random shift, the conv encoder trained by the critic, the lo
 
 Two learners on the same harness (docs/results.md, sections 6 and 7):
 - CP3ER, the product's algorithm, at test sizes with the MoG critic's initial scale at 0.1 (the
-  release's 1e-3 learns this task too, but later and unevenly: at 20k frames its three seeds end
-  at 66-79 while these settings end at 64-91; at 30k frames the three seeds below all pass);
+  release's 1e-3 learns this task too, but later: at 20k frames two seeds ended at 78.6 and 65.8,
+  and the third was at 25.7 at 12k; with 0.1 they ended at 63.5, 91.0, 90.0, and at 30k frames
+  at 83.0, 91.3, 95.9);
 - DrQ-v2 (`--algo drqv2`), the paper's baseline: it guards the pixel path both share (seeds 1,
   2, 3 ended at 91.3, 93.3, 91.9 with these settings).
 
