@@ -1,7 +1,8 @@
 """The gRPC server: `cp3er-env-server --help`.
 
 Contract: proto/cp3er/env/v1/env.proto. Handler threads validate requests (status codes as the
-proto lists them) and hand the work to the session's own worker thread (see session.py).
+proto lists them) and hand the work to the session's own worker thread (see session.py; a
+state-only session's unary Step and Reset run on the handler thread, under the worker's lock).
 Admission against the resource budget: budget.py. Nothing that can block runs on grpcio's own
 threads (its callbacks): closing the sessions of a cancelled stream is handed to a closer thread.
 
@@ -100,11 +101,15 @@ class Servicer:
     ) -> None:
         import grpc
 
-        from .budget import Budget, default_budget
+        from .budget import Budget, BudgetError, default_budget
         from .session import SessionError
+        from .tasks import TaskError
 
         self._grpc = grpc
         self._SessionError = SessionError
+        # What _call maps to a status (looked up once, not on every call).
+        self._mapped = (SessionError, TaskError, BudgetError)
+        self._abort_error_types = (grpc.RpcError,)
         self.args = args
         self.pb2 = pb2
         self.registry = registry
@@ -141,15 +146,12 @@ class Servicer:
 
     def _call(self, context, fn):
         """Runs fn(); maps SessionError/TaskError to their status, anything else to INTERNAL."""
-        from .budget import BudgetError
-        from .tasks import TaskError
-
         try:
             return fn()
-        except (self._SessionError, TaskError, BudgetError) as e:
+        except self._mapped as e:
             self._abort(context, e.code, e.message)
         except Exception as e:
-            if isinstance(e, self._grpc.RpcError) or type(e).__name__ == "_AbortError":
+            if isinstance(e, self._abort_error_types) or type(e).__name__ == "_AbortError":
                 raise
             log.exception("internal error")
             self._abort(context, "INTERNAL", f"internal error: {type(e).__name__}: {e}")
@@ -181,20 +183,17 @@ class Servicer:
             info_keys=spec.info_keys,
         )
 
-    @staticmethod
-    def _env_ids(req_ids, n: int) -> list[int]:
-        from .session import SessionError
-
+    def _env_ids(self, req_ids, n: int) -> list[int]:
         if not req_ids:
             return list(range(n))
         ids = list(req_ids)
         for i in ids:
             if i >= n:
-                raise SessionError(
+                raise self._SessionError(
                     "INVALID_ARGUMENT", f"env_ids: {i} out of range; allowed 0..{n - 1}"
                 )
         if len(set(ids)) != len(ids):
-            raise SessionError("INVALID_ARGUMENT", f"env_ids: repeated id in {ids}")
+            raise self._SessionError("INVALID_ARGUMENT", f"env_ids: repeated id in {ids}")
         return ids
 
     def _check_actions(self, h, env_ids: list[int], request) -> np.ndarray:
@@ -219,6 +218,11 @@ class Servicer:
                 f"(len(env_ids)={n} x action_dim={dim} = {n * dim} float32 values)",
             )
         a = np.asarray(raw, dtype=np.float32).reshape(n, dim)
+        # One pass for the valid case (NaN fails both comparisons; float32 against the float64
+        # bounds compares in float64); the checks below only name what is wrong.
+        ok = bool(np.logical_and(a >= h.action_low, a <= h.action_high).all())
+        if ok and h.finite_bounds:
+            return a
         bad = ~np.isfinite(a)
         if bad.any():
             r, c = np.argwhere(bad)[0]
@@ -412,6 +416,32 @@ class Servicer:
         if gave_up():
             self._unreserve(sid, measuring)
             raise session_error("DEADLINE_EXCEEDED", "the caller gave up before the build")
+        if measuring is not None:
+            # Cost not measured yet: check a lower bound of it first (the MuJoCo model and data
+            # of one bare env, tasks.Registry.env_floor), so that what cannot fit even at that
+            # is refused before any env of the session is built.
+            try:
+                with self.lock:
+                    self._building += 1  # its RSS growth must not count as another build's
+                    self._build_gen += 1
+                try:
+                    floor = self.registry.env_floor(request.task)
+                finally:
+                    with self.lock:
+                        self._building -= 1
+                if floor > per_env:
+                    per_env = floor
+                    self.budget.resize(
+                        sid, n * (per_env + extra),
+                        f"{n} envs x {fmt_bytes(per_env + extra)} per env of {request.task}",
+                        basis="not measured yet: at least the MuJoCo model and data buffers "
+                        "of one env of the task, measured on a bare env",
+                        outcome="nothing was built")
+            except BaseException as e:
+                self._unreserve(sid, measuring)
+                if isinstance(e, BudgetError):
+                    log.warning("refused session of %s x%d: %s", request.task, n, e.message)
+                raise
         worker = Worker(f"session-{sid[:8]}")
         handle = SessionHandle(sid, opts, worker)
         marks: dict[str, int] = {"before": rss_bytes()}
@@ -499,6 +529,8 @@ class Servicer:
         if spec.integer_actions:  # finite integer bounds (Discrete / MultiDiscrete)
             handle.action_low_int = handle.action_low.astype(np.int64)
             handle.action_high_int = handle.action_high.astype(np.int64)
+        handle.finite_bounds = bool(
+            np.isfinite(handle.action_low).all() and np.isfinite(handle.action_high).all())
         with self.lock:
             self.reserved -= 1
             self.sessions[sid] = handle
@@ -609,12 +641,14 @@ class Servicer:
                     f"seeds: got {len(seeds)} seeds for {len(ids)} envs; "
                     "give none or one per env reset",
                 )
-            ts = h.run(lambda s: s.reset(ids, seeds)).result()
-            return self.pb2.ResetResponse(timesteps=ts)
+            resp = self.pb2.ResetResponse()
+            h.run(lambda s: s.reset(ids, seeds, resp.timesteps), inline=True).result()
+            return resp
 
         return self._call(context, run)
 
-    def _submit_step(self, request, stream_failed: threading.Event | None = None):
+    def _submit_step(self, request, stream_failed: threading.Event | None = None,
+                     inline: bool = False):
         h = self._handle(request.session_id)
         ids = self._env_ids(request.env_ids, h.opts.num_envs)
         actions = self._check_actions(h, ids, request)
@@ -623,16 +657,18 @@ class Servicer:
             if stream_failed is not None and stream_failed.is_set():
                 raise self._SessionError("ABORTED", "an earlier request of this stream failed")
             try:
-                return self.pb2.StepResponse(timesteps=s.step(ids, actions))
+                resp = self.pb2.StepResponse()
+                s.step(ids, actions, resp.timesteps)
+                return resp
             except BaseException:
                 if stream_failed is not None:
                     stream_failed.set()
                 raise
 
-        return h, h.run(job)
+        return h, h.run(job, inline=inline)
 
     def Step(self, request, context):
-        return self._call(context, lambda: self._submit_step(request)[1].result())
+        return self._call(context, lambda: self._submit_step(request, inline=True)[1].result())
 
     def StepStream(self, request_iterator, context):
         failed = threading.Event()
@@ -921,8 +957,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="resident memory the server may hold, in bytes or with a K/M/G suffix "
                    "(default: 0.75 x the memory the process may use: the smallest of physical "
                    "memory, the cgroup limit and RLIMIT_AS). OpenSession is admitted against "
-                   "each task's measured memory per env; what would not fit gets "
-                   "RESOURCE_EXHAUSTED")
+                   "each task's measured memory per env (before it is measured: against a "
+                   "lower bound, the MuJoCo model and data of one bare env of the task); what "
+                   "would not fit gets RESOURCE_EXHAUSTED")
     p.add_argument("--render-backend", choices=("auto", "egl", "osmesa"), default="auto",
                    help="MuJoCo GL backend; auto tries egl then osmesa and logs the choice")
     p.add_argument("--idle-timeout", type=float, default=600.0,
