@@ -43,7 +43,6 @@ import argparse
 import json
 import os
 import platform
-import selectors
 import shlex
 import signal
 import statistics
@@ -55,6 +54,8 @@ from collections import deque
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
+
+from jsonl_proc import JsonLinesProcess
 
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "docs" / "benchmarks.md"
@@ -316,39 +317,13 @@ def _env(extra_path: list[str]) -> dict[str, str]:
     return env
 
 
-class Worker:
+class Worker(JsonLinesProcess):
+    """This script in `--worker` mode, pinned to `cpus`, with `extra_path` on its PYTHONPATH."""
+
     def __init__(self, name: str, cpus: str | None, extra_path: list[str], timeout: float):
-        self.name, self.timeout = name, timeout
-        self.p = subprocess.Popen(
-            [*_pin(cpus), sys.executable, str(Path(__file__).resolve()), "--worker"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1,
-            env=_env(extra_path), cwd=ROOT)
-        self.sel = selectors.DefaultSelector()
-        assert self.p.stdout is not None
-        self.sel.register(self.p.stdout, selectors.EVENT_READ)
-
-    def ask(self, cmd: dict) -> dict:
-        assert self.p.stdin is not None and self.p.stdout is not None
-        self.p.stdin.write(json.dumps(cmd) + "\n")
-        self.p.stdin.flush()
-        if not self.sel.select(self.timeout):
-            self.close()
-            raise SystemExit(f"worker {self.name}: no reply to {cmd} within {self.timeout:.0f} s")
-        line = self.p.stdout.readline()
-        if not line:
-            raise SystemExit(f"worker {self.name} exited (status {self.p.wait()}) on {cmd}")
-        return json.loads(line)
-
-    def close(self) -> None:
-        if self.p.poll() is None:
-            try:
-                assert self.p.stdin is not None
-                self.p.stdin.write('{"op": "quit"}\n')
-                self.p.stdin.flush()
-                self.p.wait(timeout=30)
-            except (OSError, subprocess.TimeoutExpired):
-                self.p.kill()
-                self.p.wait()
+        super().__init__(f"worker {name}",
+                         [*_pin(cpus), sys.executable, str(Path(__file__).resolve()), "--worker"],
+                         ROOT, _env(extra_path), timeout, {"op": "quit"})
 
 
 class Server:

@@ -22,7 +22,6 @@ import argparse
 import json
 import os
 import platform
-import selectors
 import shutil
 import statistics
 import subprocess
@@ -30,6 +29,8 @@ import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
+
+from jsonl_proc import JsonLinesProcess
 
 ROOT = Path(__file__).resolve().parent.parent
 REF_DIR = ROOT / "agent" / "core" / "tests" / "reference"
@@ -41,39 +42,11 @@ ALL_CASES = [f"{i}-{t}-{b}" for b in (256, 32) for i in ("raw", "trunk") for t i
 GOAL = 0.9
 
 
-class Server:
+class Server(JsonLinesProcess):
     """One side of the benchmark: a process speaking the JSON-lines protocol."""
 
     def __init__(self, name: str, argv: list[str], cwd: Path, env: dict[str, str], timeout: float):
-        self.name, self.timeout = name, timeout
-        self.p = subprocess.Popen(argv, cwd=cwd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                  text=True, bufsize=1)
-        self.sel = selectors.DefaultSelector()
-        assert self.p.stdout is not None
-        self.sel.register(self.p.stdout, selectors.EVENT_READ)
-
-    def ask(self, cmd: dict) -> dict:
-        assert self.p.stdin is not None and self.p.stdout is not None
-        self.p.stdin.write(json.dumps(cmd) + "\n")
-        self.p.stdin.flush()
-        if not self.sel.select(self.timeout):
-            self.close()
-            raise SystemExit(f"{self.name}: no reply to {cmd} within {self.timeout:.0f} s")
-        line = self.p.stdout.readline()
-        if not line:
-            raise SystemExit(f"{self.name} exited (status {self.p.wait()}) on {cmd}")
-        return json.loads(line)
-
-    def close(self) -> None:
-        if self.p.poll() is None:
-            try:
-                assert self.p.stdin is not None
-                self.p.stdin.write('{"cmd": "quit"}\n')
-                self.p.stdin.flush()
-                self.p.wait(timeout=30)
-            except (OSError, subprocess.TimeoutExpired):
-                self.p.kill()
-                self.p.wait()
+        super().__init__(name, argv, cwd, env, timeout, {"cmd": "quit"})
 
 
 def machine(device: str, threads: int, cpus: str | None) -> str:

@@ -16,6 +16,7 @@ set -uo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 cd "$ROOT"
 source scripts/env.sh
+source scripts/experiments/lib.sh
 TASKS=${TASKS:-"reach-v3"}
 SEEDS=${SEEDS:-"1 2 3"}
 FRAMES=${FRAMES:-60000}
@@ -34,22 +35,16 @@ fi
 
 run_one() { # task seed
   local dir="$OUT/$1/cp3er-s$2"
-  if [ -f "$dir/.done" ]; then echo "skip $dir (done)"; return 0; fi
-  rm -rf "$dir"; mkdir -p "$(dirname "$dir")"
-  echo "$(date -u +%H:%M:%S) start $dir"
   # shellcheck disable=SC2086
-  OMP_NUM_THREADS=1 "$CP3ER" train --task "metaworld/$1" --obs state --preset metaworld \
-    --seed "$2" --frames "$FRAMES" "${small[@]}" --set eval_every_frames="$EVAL_EVERY" \
-    --set eval_episodes="$EVAL_EPISODES" $EXTRA --out "$dir" --log warn > "$dir.log" 2>&1
-  local rc=$?
-  [ $rc = 0 ] && touch "$dir/.done"
-  echo "$(date -u +%H:%M:%S) done  $dir (rc $rc)"
+  run_in "$dir" "$dir.log" env OMP_NUM_THREADS=1 "$CP3ER" train --task "metaworld/$1" \
+    --obs state --preset metaworld --seed "$2" --frames "$FRAMES" "${small[@]}" \
+    --set eval_every_frames="$EVAL_EVERY" --set eval_episodes="$EVAL_EPISODES" $EXTRA \
+    --out "$dir" --log warn
 }
 
-jobs_running() { jobs -rp | wc -l; }
 for seed in $SEEDS; do
   for task in $TASKS; do
-    while [ "$(jobs_running)" -ge "$PARALLEL" ]; do sleep 2; done
+    wait_slot "$PARALLEL"
     run_one "$task" "$seed" &
   done
 done

@@ -20,6 +20,7 @@ set -uo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 cd "$ROOT"
 source scripts/env.sh
+source scripts/experiments/lib.sh
 TASKS=${TASKS:-"synthetic/point_reach"}
 ALGOS=${ALGOS:-"cp3er drqv2"}
 SEEDS=${SEEDS:-"1 2 3"}
@@ -41,23 +42,16 @@ fi
 
 run_one() { # task algo seed
   local dir="$OUT/${1//\//_}/$2-s$3"
-  if [ -f "$dir/.done" ]; then echo "skip $dir (done)"; return 0; fi
-  rm -rf "$dir"; mkdir -p "$(dirname "$dir")"
-  echo "$(date -u +%H:%M:%S) start $dir"
   # shellcheck disable=SC2086
-  OMP_NUM_THREADS=1 "$CP3ER" train --algo "$2" --task "$1" --obs pixels --image-size "$IMAGE" \
-    --preset "$PRESET" --seed "$3" --frames "$FRAMES" "${small[@]}" $EXTRA --out "$dir" \
-    --log warn > "$dir.log" 2>&1
-  local rc=$?
-  [ $rc = 0 ] && touch "$dir/.done"
-  echo "$(date -u +%H:%M:%S) done  $dir (rc $rc)"
+  run_in "$dir" "$dir.log" env OMP_NUM_THREADS=1 "$CP3ER" train --algo "$2" --task "$1" \
+    --obs pixels --image-size "$IMAGE" --preset "$PRESET" --seed "$3" --frames "$FRAMES" \
+    "${small[@]}" $EXTRA --out "$dir" --log warn
 }
 
-jobs_running() { jobs -rp | wc -l; }
 for seed in $SEEDS; do
   for task in $TASKS; do
     for algo in $ALGOS; do
-      while [ "$(jobs_running)" -ge "$PARALLEL" ]; do sleep 2; done
+      wait_slot "$PARALLEL"
       run_one "$task" "$algo" "$seed" &
     done
   done

@@ -19,6 +19,7 @@ set -uo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 cd "$ROOT"
 source scripts/env.sh
+source scripts/experiments/lib.sh
 TASKS=${TASKS:-"reacher_easy cartpole_swingup cheetah_run"}
 SEEDS=${SEEDS:-"1 2 3"}
 FRAMES=${FRAMES:-200000}
@@ -37,24 +38,18 @@ CURVES=target/release/cp3er-curves
 
 run_one() { # task seed
   local dir="$OUT/$1/$PROXY-s$2"
-  if [ -f "$dir/.done" ]; then echo "skip $dir (done)"; return 0; fi
-  rm -rf "$dir"; mkdir -p "$dir"
-  echo "$(date -u +%H:%M:%S) start $dir"
   # shellcheck disable=SC2086
-  OMP_NUM_THREADS=$THREADS MKL_NUM_THREADS=$THREADS "$CP3ER" train --task "dmc/$1" --obs state \
+  run_in "$dir" "$dir/train.log" env OMP_NUM_THREADS="$THREADS" MKL_NUM_THREADS="$THREADS" \
+    "$CP3ER" train --task "dmc/$1" --obs state \
     --seed "$2" --frames "$FRAMES" --set hidden_dim="$HIDDEN" --set proxy="$PROXY" \
     --set eval_every_frames="$EVAL_EVERY" --set eval_episodes="$EVAL_EPISODES" \
-    --set dormant_every="$DORMANT_EVERY" $EXTRA --out "$dir" > "$dir/train.log" 2>&1
-  local rc=$?
-  [ $rc = 0 ] && touch "$dir/.done"
-  echo "$(date -u +%H:%M:%S) done  $dir (rc $rc)"
+    --set dormant_every="$DORMANT_EVERY" $EXTRA --out "$dir"
 }
 
-jobs_running() { jobs -rp | wc -l; }
 # Seed-major order, so that a budget cut short still leaves every task with its first seeds.
 for seed in $SEEDS; do
   for task in $TASKS; do
-    while [ "$(jobs_running)" -ge "$PARALLEL" ]; do sleep 2; done
+    wait_slot "$PARALLEL"
     run_one "$task" "$seed" &
   done
 done
