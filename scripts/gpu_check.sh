@@ -3,8 +3,7 @@
 # times the paper-config update, runs the update against PyTorch at the same shapes
 # (scripts/bench_update.py: ours / PyTorch per case, and host syncs per update of each), and
 # trains CP3ER and then the DrQ-v2 baseline from pixels on one DMC task, each for a fixed budget
-# that fits in about 9 minutes, printing frames per second and the eval returns of each; last,
-# the env data path end to end (issue 13): frames/s and env-wait share with 1 and 2 servers.
+# that fits in about 9 minutes, printing frames per second and the eval returns of each.
 #
 #   scripts/gpu_check.sh            # full check (needs CUDA; about 15 minutes with the build done)
 #   scripts/gpu_check.sh --quick    # shortened (tiny nets; one comparison case)
@@ -13,13 +12,9 @@
 # Knobs: TASK [dmc/cartpole_swingup]  FRAMES [60000, the full budget]  OUT [runs/gpu_check]
 #        ALGOS ["cp3er drqv2": one pixel run each, in $OUT/<algo>]
 #        TRAIN_TIMEOUT [540 s, the hard cap of the pixel run]  SKIP_BENCH [0: 1 skips both
-#        update benchmarks]  SKIP_TRAIN [0: 1 skips the pixel run and the env data path]
+#        update benchmarks]  SKIP_TRAIN [0: 1 skips the pixel run]
 #        COMPARE_ARGS [bench_update.py's arguments; full: all 8 cases, 3 rounds of 3 updates;
 #        quick: trunk-online-32, 1 round of 1 update, 1 thread each]
-#        SKIP_ENV_WAIT [0: 1 skips the last section, the end-to-end env data path (issue 13):
-#        `cp3er train --obs state --preset tiny --envs-per-server 8` on 1 and then 2 env
-#        servers, printing frames/s and the share of wall time spent waiting on the envs]
-#        ENV_WAIT_FRAMES [20000; quick: 4000]
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$ROOT"
@@ -28,7 +23,7 @@ QUICK=0
 for arg in "$@"; do
   case $arg in
     --quick) QUICK=1 ;;
-    -h|--help) awk 'NR > 1 && !/^#/ {exit} NR > 1' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,18p' "$0"; exit 0 ;;
     *) echo "unknown argument $arg" >&2; exit 2 ;;
   esac
 done
@@ -135,47 +130,5 @@ for r in evals:
     print(f"eval at frame {r['frame']}: return {r['episode_return']:.1f} ± {r.get('episode_return_std', 0):.1f} ({r.get('episodes')} episodes)")
 if not evals:
     sys.exit("no eval rows: the run did not reach its first evaluation")
-EOF
-done
-
-echo "=== env data path on $DEVICE: state, tiny preset, 8 envs per server, 1 and 2 servers"
-if [ "${SKIP_ENV_WAIT:-0}" = 1 ]; then
-  echo "SKIP_ENV_WAIT=1: skipping the env data path runs"
-  exit 0
-fi
-EW_FRAMES=${ENV_WAIT_FRAMES:-$([ $QUICK = 1 ] && echo 4000 || echo 20000)}
-EW_DIR="$OUT/env_wait"
-mkdir -p "$EW_DIR"
-EW_PIDS=()
-stop_servers() { for p in "${EW_PIDS[@]}"; do kill "$p" 2>/dev/null || true; done; wait 2>/dev/null || true; }
-trap stop_servers EXIT
-for i in 0 1; do
-  cp3er-env-server --listen 127.0.0.1 --port 0 --port-file "$EW_DIR/port$i" >"$EW_DIR/server$i.log" 2>&1 &
-  EW_PIDS+=($!)
-done
-for i in 0 1; do
-  for _ in $(seq 240); do [ -s "$EW_DIR/port$i" ] && break; sleep 0.5; done
-  [ -s "$EW_DIR/port$i" ] || { echo "env server $i did not start:" >&2; cat "$EW_DIR/server$i.log" >&2; exit 1; }
-done
-EW_A=127.0.0.1:$(cat "$EW_DIR/port0")
-EW_B=127.0.0.1:$(cat "$EW_DIR/port1")
-for N in 1 2; do
-  SERVERS=$EW_A
-  [ $N = 2 ] && SERVERS=$EW_A,$EW_B
-  timeout --signal=TERM "$TRAIN_TIMEOUT" $CP3ER train --obs state --preset tiny --envs-per-server 8 \
-    --device "$DEVICE" --frames "$EW_FRAMES" --seed 1 --set eval_episodes=0 --servers "$SERVERS" \
-    --out "$EW_DIR/servers$N" --log warn >/dev/null
-  python - "$EW_DIR/servers$N/metrics.jsonl" "$N" "$(cut -d' ' -f1 /proc/loadavg)" <<'EOF'
-import json
-import sys
-
-path, n, load = sys.argv[1], sys.argv[2], sys.argv[3]
-train = [json.loads(line) for line in open(path) if line.strip()]
-train = [r for r in train if r.get("kind") == "train"]
-wall, frames = train[-1]["wall_time"], train[-1]["frame"]
-wait = sum(r.get("env_wait_s", 0.0) for r in train)
-update = sum(r.get("update_s", 0.0) for r in train)
-print(f"env data path, {n} servers: {frames} frames in {wall:.1f} s = {frames / max(wall, 1e-9):.0f} frames/s, "
-      f"env-wait share {wait / max(wall, 1e-9):.2f}, update share {update / max(wall, 1e-9):.2f} (load average {load})")
 EOF
 done

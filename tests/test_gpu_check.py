@@ -2,8 +2,7 @@
 
 On the CPU the script always takes its shortened path (tiny nets, 32x32 pixels); this test runs
 that path with a smaller budget and no update benchmark, and checks the figures it prints: the
-device, the frames of the budget, the milliseconds per update and one line per evaluation, then
-the env data path's frames/s and env-wait share with 1 and 2 servers.
+device, the frames of the budget, the milliseconds per update and one line per evaluation.
 """
 
 from __future__ import annotations
@@ -47,20 +46,6 @@ def test_gpu_check_cpu_path_prints_its_figures(tmp_path: Path) -> None:
         printed = [round(float(r), 1) for _, r in evals]
         logged = [round(r["episode_return"], 1) for r in rows if r["kind"] == "eval"]
         assert printed == logged, algo
-    # The env data path (issue 13): one state run on 1 and one on 2 servers, the figures from
-    # their metrics.
-    ew = re.findall(r"^env data path, (\d) servers: (\d+) frames in ([0-9.]+) s = (\d+) frames/s, "
-                    r"env-wait share ([0-9.]+), update share ([0-9.]+)", text, re.M)
-    assert [n for n, *_ in ew] == ["1", "2"], text
-    for n, frames, wall, fps, wait, update in ew:
-        rows = [json.loads(line) for line in (out / "env_wait" / f"servers{n}" / "metrics.jsonl").read_text().splitlines()
-                if line.strip()]
-        train = [r for r in rows if r["kind"] == "train"]
-        assert int(frames) == train[-1]["frame"] >= 4000
-        assert abs(float(wall) - train[-1]["wall_time"]) < 0.06
-        assert abs(int(fps) - train[-1]["frame"] / train[-1]["wall_time"]) <= 1
-        shares = sum(r["env_wait_s"] for r in train) / train[-1]["wall_time"]
-        assert abs(float(wait) - shares) < 0.006 and 0 <= float(update) <= 1
 
 
 def test_gpu_check_compares_the_update_with_pytorch(tmp_path: Path) -> None:

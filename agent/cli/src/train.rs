@@ -1,9 +1,8 @@
 //! `cp3er train`: the paper's Algorithm 1 over a fleet of env servers, for CP3ER or the DrQ-v2
 //! baseline (`--algo`). Each iteration runs the phases in order, each a function of [`Learner`]
 //! or of the fleet: act (for every idle server), step (send), update (the updates owed, while
-//! the steps are in flight; with several servers, the replies arriving meanwhile are stored and
-//! acted on between updates), store (the first replies to come, not every server's), then
-//! evaluate and checkpoint on their schedules. Seed frames, uniform exploration frames, evaluation and checkpoints come
+//! the steps are in flight), store (the replies into the replay), then evaluate and checkpoint
+//! on their schedules. Seed frames, uniform exploration frames, evaluation and checkpoints come
 //! from the config; frames are agent steps x action repeat.
 use crate::eval::{eval_session, evaluate, obs_tensor, to_env_actions};
 use crate::fleet::{continuous_action_spec, Event, Fleet, FleetOptions, SessionOptions};
@@ -365,33 +364,14 @@ impl Learner {
     /// checking `stop` before each so a signal is answered within one update. Before the gates
     /// open nothing is owed beyond one update. Returns a reason to stop the run, if any.
     pub fn update(&mut self, stop: &AtomicBool) -> Result<Option<String>> {
-        self.update_with(stop, &mut |_| Ok(()))
-    }
-
-    /// `update`, calling `between` before each update but the first (a multi-server loop
-    /// stores the replies that arrived and acts for their servers there, so no server waits
-    /// for the whole batch of updates). The updates the transitions stored by `between` owe
-    /// are done too, so the updates per transition stay those of `update`; `between` must
-    /// bound what it stores (the loop acts at most once per server in one call), or this may
-    /// not return.
-    pub fn update_with(
-        &mut self,
-        stop: &AtomicBool,
-        between: &mut dyn FnMut(&mut Learner) -> Result<()>,
-    ) -> Result<Option<String>> {
         if !self.may_update() {
             self.c.owed = self.c.owed.min(1.0);
             return Ok(None);
         }
-        let mut first = true;
         while self.c.owed >= 1.0 {
             if stop.load(Ordering::Relaxed) {
                 return Ok(None);
             }
-            if !first {
-                between(self)?;
-            }
-            first = false;
             self.c.owed -= 1.0;
             if self.c.updates == 0 {
                 tracing::info!(
@@ -700,7 +680,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             break;
         }
         // Events that arrived meanwhile (reconnections, failures).
-        while let Some(e) = fleet.try_event() {
+        while let Some(e) = fleet.next_event(Duration::ZERO) {
             events.push(e);
         }
         for e in events.drain(..) {
@@ -739,64 +719,27 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             continue;
         }
         all_down_since = None;
-        act_for(&idle, &fleet, &mut slots, &mut l, &low, &high, k)?;
-        // 3. Update: the updates owed, while the steps are in flight. With several servers,
-        // the replies that arrive meanwhile are stored and their servers sent their next
-        // actions between two updates, so no server waits for the whole batch of updates. A
-        // single server is not (its run stays a function of its seed: every action is taken
-        // after the same updates).
+        if !idle.is_empty() {
+            let obs: Vec<&Observation> = idle.iter().flat_map(|&s| slots[s].obs.iter()).collect();
+            let acts = l.act(&obs, &low, &high)?;
+            let per = k * l.action_dim;
+            for (j, &s) in idle.iter().enumerate() {
+                let part = j * per..(j + 1) * per;
+                fleet.step(s, acts.env[part.clone()].to_vec());
+                slots[s].actions = acts.policy[part].to_vec();
+                slots[s].in_flight = true;
+            }
+        }
+        // 3. Update: the updates owed, while the steps are in flight.
         let t_update = Instant::now();
-        // Time spent storing and acting between updates (not counted as update time).
-        let mut between_s = 0.0;
-        stop_reason = if slots.len() > 1 {
-            let wall_now = wall(&started);
-            // Each server is sent at most one step between updates of one phase: the
-            // transitions stored meanwhile stay bounded, and the updates they owe are done
-            // in this phase (the updates per transition are those of a lockstep loop).
-            let mut acted = vec![false; slots.len()];
-            let mut between = |l: &mut Learner| -> Result<()> {
-                let t = Instant::now();
-                let mut any = false;
-                while let Some(e) = fleet.try_event() {
-                    any = true;
-                    handle(
-                        e,
-                        &mut slots,
-                        l,
-                        k,
-                        &mut addrs,
-                        wall_now,
-                        &mut run_dir,
-                        &mut last_train,
-                    )?;
-                }
-                if any && l.c.frame < cfg.num_train_frames {
-                    acted.resize(slots.len(), false); // servers added meanwhile
-                    let idle: Vec<usize> = (0..slots.len())
-                        .filter(|&s| slots[s].live && !slots[s].in_flight && !acted[s])
-                        .collect();
-                    for &s in &idle {
-                        acted[s] = true;
-                    }
-                    act_for(&idle, &fleet, &mut slots, l, &low, &high, k)?;
-                }
-                between_s += t.elapsed().as_secs_f64();
-                Ok(())
-            };
-            l.update_with(&stop, &mut between)?
-        } else {
-            l.update(&stop)?
-        };
-        l.window.update_s += t_update.elapsed().as_secs_f64() - between_s;
+        stop_reason = l.update(&stop)?;
+        l.window.update_s += t_update.elapsed().as_secs_f64();
         if stop_reason.is_some() {
             break;
         }
-        // 4. Store: wait for a reply (the first server to answer; every server's, when there
-        // is one) and put it into the replay; the loop then acts for whichever servers have
-        // replied, while the others' steps stay in flight. Replies of one server come in order,
-        // so each env's transitions reach the replay in order.
+        // 4. Store: wait for every in-flight reply and put it into the replay.
         let t_wait = Instant::now();
-        while slots.iter().any(|s| s.in_flight) && !slots.iter().any(|s| s.live && !s.in_flight) {
+        while slots.iter().any(|s| s.in_flight) {
             match fleet.next_event(server_timeout) {
                 Some(e) => handle(
                     e,
@@ -883,32 +826,6 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         }
         Some(r) => bail!("{r}; final checkpoint written: {summary}"),
     }
-}
-
-/// Phases "act" and "step" for servers `idle`: one batch of actions for all their envs, each
-/// server sent its part at once.
-fn act_for(
-    idle: &[usize],
-    fleet: &Fleet,
-    slots: &mut [Slot],
-    l: &mut Learner,
-    low: &[f64],
-    high: &[f64],
-    k: usize,
-) -> Result<()> {
-    if idle.is_empty() {
-        return Ok(());
-    }
-    let obs: Vec<&Observation> = idle.iter().flat_map(|&s| slots[s].obs.iter()).collect();
-    let acts = l.act(&obs, low, high)?;
-    let per = k * l.action_dim;
-    for (j, &s) in idle.iter().enumerate() {
-        let part = j * per..(j + 1) * per;
-        fleet.step(s, acts.env[part.clone()].to_vec());
-        slots[s].actions = acts.policy[part].to_vec();
-        slots[s].in_flight = true;
-    }
-    Ok(())
 }
 
 /// A train row of the updates since the last row (within long episodes and at the end).
@@ -1376,114 +1293,5 @@ mod tests {
             assert!(x.obs.equal(&y.obs) && x.action.equal(&y.action));
             let _ = std::fs::remove_dir_all(&dir);
         }
-    }
-
-    #[derive(clap::Parser)]
-    struct TrainCli {
-        #[command(flatten)]
-        a: TrainArgs,
-    }
-
-    #[test]
-    fn a_slow_server_does_not_pace_the_fast_one() {
-        use clap::Parser;
-        // Two sessions on one real server: one direct (through a proxy that only counts), one
-        // behind a link with 200 ms latency. The old loop waited for every server's reply
-        // before acting again, so both took the same number of steps, at the slow one's pace.
-        let server = LocalServer::start(&[], Duration::from_secs(120)).unwrap();
-        let proxy_rt = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(1)
-            .enable_all()
-            .build()
-            .unwrap();
-        use crate::fleet::test_proxy::DelayProxy;
-        let delay = Duration::from_millis(200);
-        let fast = DelayProxy::start(&proxy_rt, server.addr.clone(), Duration::ZERO);
-        let slow = DelayProxy::start(&proxy_rt, server.addr.clone(), delay);
-        let dir = std::env::temp_dir().join(format!("cp3er-pace-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let frames: u64 = 1600;
-        let servers = format!("{},{}", fast.addr, slow.addr);
-        let out = dir.display().to_string();
-        let frames_arg = frames.to_string();
-        let args = TrainCli::try_parse_from([
-            "train",
-            "--task",
-            "dmc/cartpole_swingup",
-            "--obs",
-            "state",
-            "--preset",
-            "tiny",
-            "--envs-per-server",
-            "2",
-            "--device",
-            "cpu",
-            "--frames",
-            &frames_arg,
-            "--set",
-            "eval_episodes=0",
-            "--servers",
-            &servers,
-            "--call-timeout",
-            "20",
-            "--server-timeout",
-            "30",
-            "--out",
-            &out,
-        ])
-        .unwrap()
-        .a;
-        let (fast0, slow0) = (fast.bytes(), slow.bytes());
-        let t = Instant::now();
-        crate::train::run(&args).unwrap();
-        let took = t.elapsed().as_secs_f64();
-        let (f, sl) = (fast.bytes() - fast0, slow.bytes() - slow0);
-        // In lockstep each iteration (2 servers x 2 envs x action repeat 2 = 8 frames) waits
-        // for the slow link: frames / 8 x 200 ms at least.
-        let lockstep = frames as f64 / 8.0 * delay.as_secs_f64();
-        // (Bound at the lockstep time itself, not a fraction of it: a loaded CI machine adds
-        // its own seconds, and the byte ratio below is the load-independent check.)
-        assert!(
-            took < lockstep,
-            "{frames} frames took {took:.1} s; in lockstep with the slow server about \
-             {lockstep:.0} s"
-        );
-        // The fast server took most of the steps (bytes of its replies, opening included).
-        assert!(
-            f > 3 * sl,
-            "fast server sent {f} bytes, slow one {sl}: paced by the slow one"
-        );
-        let rows = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
-        let last = rows
-            .lines()
-            .filter_map(|r| serde_json::from_str::<Value>(r).ok())
-            .filter_map(|r| r["frame"].as_u64())
-            .max();
-        assert!(last >= Some(frames), "{rows}");
-        // Acting between updates does not skip updates: every transition past the gates owes
-        // its 1 / update_every_steps (the loop ends with at most a few transitions' worth
-        // undone, as the lockstep loop did).
-        let rows: Vec<Value> = rows
-            .lines()
-            .filter_map(|r| serde_json::from_str::<Value>(r).ok())
-            .filter(|r| r["kind"] == "train")
-            .collect();
-        let done: u64 = rows
-            .iter()
-            .filter_map(|r| r["updates_in_row"].as_u64())
-            .sum::<u64>()
-            + rows
-                .last()
-                .and_then(|r| r["skipped_updates"].as_u64())
-                .unwrap_or(0);
-        let steps = rows.last().and_then(|r| r["step"].as_u64()).unwrap_or(0);
-        let cfg = Config::preset("tiny").unwrap();
-        let gate = cfg.seed_frames / cfg.action_repeat + 4 * cfg.nstep as u64 + 4;
-        let owed = steps.saturating_sub(gate) / cfg.update_every_steps;
-        assert!(
-            done + 10 >= owed && done <= owed + 10,
-            "{done} updates for {steps} agent steps: {owed} owed"
-        );
-        let _ = std::fs::remove_dir_all(&dir);
     }
 }
