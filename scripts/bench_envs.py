@@ -55,7 +55,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from jsonl_proc import JsonLinesProcess
+from jsonl_proc import JsonLinesProcess, write_doc_section
 
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "docs" / "benchmarks.md"
@@ -609,17 +609,7 @@ def main() -> int:
     text = "\n".join(lines) + "\n"
     print(text)
     if args.write:
-        old = DOC.read_text() if DOC.is_file() else "# Benchmarks\n"
-        block = f"{BEGIN}\n{text}{END}"
-        b, e = old.find(BEGIN), old.find(END)
-        if b >= 0 and e > b:
-            new = old[:b] + block + old[e + len(END):]
-        else:
-            anchor = "<!-- END env-server -->"
-            at = old.find(anchor)
-            new = (old[:at + len(anchor)] + "\n\n" + block + old[at + len(anchor):]
-                   if at >= 0 else old.rstrip() + "\n\n" + block + "\n")
-        DOC.write_text(new)
+        write_doc_section(DOC, BEGIN, END, text, "<!-- END env-server -->")
         log(f"wrote the {BEGIN} section of {DOC}")
     return 0
 

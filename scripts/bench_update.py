@@ -30,7 +30,7 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-from jsonl_proc import JsonLinesProcess
+from jsonl_proc import JsonLinesProcess, write_doc_section
 
 ROOT = Path(__file__).resolve().parent.parent
 REF_DIR = ROOT / "agent" / "core" / "tests" / "reference"
@@ -197,17 +197,7 @@ def main() -> int:
     if a.json:
         Path(a.json).write_text(json.dumps({"results": results, "machine": machine(a.device, a.threads, a.cpus)}))
     if a.write:
-        old = DOC.read_text() if DOC.exists() else "# Benchmarks\n"
-        block = f"{BEGIN}\n{text}{END}"
-        b, e = old.find(BEGIN), old.find(END)
-        if b >= 0 and e > b:
-            new = old[:b] + block + old[e + len(END):]
-        else:
-            anchor = "<!-- END agent -->"
-            k = old.find(anchor)
-            new = (old[:k + len(anchor)] + "\n\n" + block + old[k + len(anchor):]) if k >= 0 else \
-                old.rstrip() + "\n\n" + block + "\n"
-        DOC.write_text(new)
+        write_doc_section(DOC, BEGIN, END, text, "<!-- END agent -->")
         print(f"wrote {DOC}")
     return 0
 

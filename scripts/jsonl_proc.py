@@ -1,5 +1,6 @@
 """A benchmark side: a child process that answers one JSON object per line on stdin with one
-JSON object per line on stdout (scripts/bench_update.py and scripts/bench_envs.py use it)."""
+JSON object per line on stdout, and the writer of a benchmark's marked section of a doc
+(scripts/bench_update.py and scripts/bench_envs.py use both)."""
 
 from __future__ import annotations
 
@@ -44,3 +45,18 @@ class JsonLinesProcess:
             except (OSError, subprocess.TimeoutExpired):
                 self.p.kill()
                 self.p.wait()
+
+
+def write_doc_section(doc: Path, begin: str, end: str, text: str, after: str) -> None:
+    """Replaces the `begin` ... `end` block of `doc` with `text` (markers kept); without such a
+    block, inserts it after the `after` marker, or at the end of the file."""
+    old = doc.read_text() if doc.is_file() else "# Benchmarks\n"
+    block = f"{begin}\n{text}{end}"
+    b, e = old.find(begin), old.find(end)
+    if b >= 0 and e > b:
+        new = old[:b] + block + old[e + len(end):]
+    else:
+        at = old.find(after)
+        new = (old[:at + len(after)] + "\n\n" + block + old[at + len(after):]
+               if at >= 0 else old.rstrip() + "\n\n" + block + "\n")
+    doc.write_text(new)
