@@ -1,7 +1,9 @@
 """A gRPC proxy in front of a real env server that injects one fault into the Nth Step call:
 `before_send` (the server never sees it), `in_flight` (the server steps, the reply is lost),
 `after_reply` (the reply arrives, then the next call fails), or `dead` (from the Nth Step on,
-every call fails: the server is gone for good)."""
+every call fails: the server is gone for good). A `StepStream` is served message by message: each
+request is one Step call upstream (counted and faulted like a unary Step), and a fault ends the
+stream with its status, as a real server's failed stream request does."""
 
 from __future__ import annotations
 
@@ -37,6 +39,10 @@ class FaultProxy(grpc.GenericRpcHandler):
 
     def service(self, details: grpc.HandlerCallDetails) -> grpc.RpcMethodHandler | None:
         method = details.method
+        if method.endswith("/StepStream"):
+            step = method[: -len("StepStream")] + "Step"
+            return grpc.stream_stream_rpc_method_handler(
+                lambda requests, ctx: (self.forward(step, req, ctx) for req in requests))
         return grpc.unary_unary_rpc_method_handler(lambda req, ctx: self.forward(method, req, ctx))
 
     def forward(self, method: str, req: bytes, ctx: grpc.ServicerContext) -> bytes:

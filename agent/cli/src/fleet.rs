@@ -1,12 +1,17 @@
 //! Many env servers, one agent. Each server holds one session of K envs, driven by its own task:
 //! a step request stays in flight while the learner updates, a dead server drops out (its
-//! partial episodes are discarded by the caller) and is reconnected with backoff.
+//! partial episodes are discarded by the caller) and is reconnected with backoff. Steps go over
+//! one `StepStream` per session (each request is written the moment the learner hands over its
+//! actions, several may be in flight, replies come back in order); a server that refuses the
+//! stream (UNIMPLEMENTED) is stepped with unary `Step` calls instead, as is every server with
+//! `StepRpc::Unary`.
 use anyhow::{anyhow, bail, Context, Result};
 use cp3er_proto::env_service_client::EnvServiceClient;
 use cp3er_proto::{
     CloseSessionRequest, DType, ObservationKind, OpenSessionRequest, OpenSessionResponse,
-    ResetRequest, StepRequest, TensorSpec, Timestep,
+    ResetRequest, StepRequest, StepResponse, TensorSpec, Timestep,
 };
+use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tokio::sync::{mpsc, oneshot, Notify};
@@ -95,11 +100,25 @@ pub struct SessionOptions {
     pub observations: ObservationKind,
 }
 
+/// Which RPC the fleet steps its sessions with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum StepRpc {
+    /// One `StepStream` per session: no per-call setup, requests pipelined (unary `Step` for a
+    /// server that refuses the stream).
+    #[default]
+    Stream,
+    /// One unary `Step` call per agent step.
+    Unary,
+}
+
 /// Deadlines, keepalive, backoff and credentials of every connection.
 #[derive(Clone, Debug)]
 pub struct ClientOptions {
-    /// Deadline of one Reset or Step call.
+    /// Deadline of one Reset or Step call; on a `StepStream`, the longest wait for the reply to
+    /// the oldest request in flight (a stream that stalls longer is a down server).
     pub call_timeout: Duration,
+    /// `StepStream` (default) or unary `Step`.
+    pub step_rpc: StepRpc,
     /// Deadline of connecting and of OpenSession (the server builds the envs).
     pub open_timeout: Duration,
     /// Longest wait between reconnection attempts.
@@ -117,6 +136,7 @@ impl Default for ClientOptions {
     fn default() -> Self {
         ClientOptions {
             call_timeout: Duration::from_secs(60),
+            step_rpc: StepRpc::Stream,
             open_timeout: Duration::from_secs(120),
             max_backoff: Duration::from_secs(10),
             token: None,
@@ -222,8 +242,15 @@ impl Connection {
     }
 
     fn request<T>(&self, msg: T, timeout: Duration) -> tonic::Request<T> {
-        let mut req = tonic::Request::new(msg);
+        let mut req = self.request_no_deadline(msg);
         req.set_timeout(timeout);
+        req
+    }
+
+    /// A request with the token and no deadline (a stream lives as long as its session; each
+    /// of its replies is timed by the caller).
+    fn request_no_deadline<T>(&self, msg: T) -> tonic::Request<T> {
+        let mut req = tonic::Request::new(msg);
         if let Some(token) = &self.opts.token {
             if let Ok(v) = format!("Bearer {token}").parse() {
                 req.metadata_mut().insert("authorization", v);
@@ -278,12 +305,95 @@ impl Connection {
         Ok(self.client.step(req).await?.into_inner().timesteps)
     }
 
+    /// Opens a `StepStream`: requests sent on the returned stream are written at once, its
+    /// replies (in request order) arrive on its receiver. The RPC starts on the first request
+    /// (a server may send its headers only with the first reply).
+    pub fn step_stream(&self) -> StepStream {
+        let (req_tx, req_rx) = mpsc::unbounded_channel::<StepRequest>();
+        let (resp_tx, replies) = mpsc::unbounded_channel();
+        let mut client = self.client.clone();
+        let req =
+            self.request_no_deadline(tokio_stream::wrappers::UnboundedReceiverStream::new(req_rx));
+        let task = tokio::spawn(async move {
+            let mut inbound = match client.step_stream(req).await {
+                Ok(r) => r.into_inner(),
+                Err(s) => {
+                    let _ = resp_tx.send(Err(s));
+                    return;
+                }
+            };
+            loop {
+                match inbound.message().await {
+                    Ok(Some(m)) => {
+                        if resp_tx.send(Ok(m)).is_err() {
+                            return;
+                        }
+                    }
+                    Ok(None) => return,
+                    Err(s) => {
+                        let _ = resp_tx.send(Err(s));
+                        return;
+                    }
+                }
+            }
+        });
+        StepStream {
+            requests: req_tx,
+            replies,
+            task,
+        }
+    }
+
     pub async fn close(&mut self, session: &str) -> Result<(), tonic::Status> {
         let msg = CloseSessionRequest {
             session_id: session.to_string(),
         };
         let req = self.request(msg, Duration::from_secs(5));
         self.client.close_session(req).await.map(|_| ())
+    }
+}
+
+/// One open `StepStream` (see `Connection::step_stream`). Dropping it cancels the RPC.
+pub struct StepStream {
+    requests: mpsc::UnboundedSender<StepRequest>,
+    /// Replies in request order; a status ends the stream; None: the stream ended.
+    replies: mpsc::UnboundedReceiver<Result<StepResponse, tonic::Status>>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl StepStream {
+    /// Writes one request; false when the stream has already ended.
+    pub fn send(&self, session: &str, actions: Vec<f32>) -> bool {
+        let msg = StepRequest {
+            session_id: session.to_string(),
+            env_ids: vec![],
+            actions,
+            int_actions: Vec::new(),
+        };
+        self.requests.send(msg).is_ok()
+    }
+
+    /// The next reply; None once the stream has ended.
+    pub async fn reply(&mut self) -> Option<Result<StepResponse, tonic::Status>> {
+        self.replies.recv().await
+    }
+
+    /// Ends the stream cleanly: half-closes it (no more requests) and waits, at most `within`,
+    /// for the server to answer the requests in flight and end it. A server keeps the sessions
+    /// of a stream ended this way open (a cancelled stream's are closed), for `CloseSession`.
+    pub async fn finish(mut self, within: Duration) {
+        let (closed, _) = mpsc::unbounded_channel();
+        drop(std::mem::replace(&mut self.requests, closed));
+        let _ = tokio::time::timeout(within, async {
+            while self.replies.recv().await.is_some() {}
+        })
+        .await;
+    }
+}
+
+impl Drop for StepStream {
+    fn drop(&mut self) {
+        self.task.abort();
     }
 }
 
@@ -415,7 +525,8 @@ pub enum Event {
         session: Box<OpenSessionResponse>,
         first: Vec<Timestep>,
     },
-    /// The reply to the last `Fleet::step` of this server.
+    /// The reply to the oldest unanswered `Fleet::step` of this server (replies come in the
+    /// order of the steps).
     Stepped {
         server: usize,
         timesteps: Vec<Timestep>,
@@ -629,6 +740,12 @@ impl Fleet {
         }
     }
 
+    /// The next event if one has arrived, without waiting (nor the ~1 ms a zero timeout on
+    /// the runtime's timer can take).
+    pub fn try_event(&mut self) -> Option<Event> {
+        self.events.try_recv().ok()
+    }
+
     /// The next event, or None after `timeout`.
     pub fn next_event(&mut self, timeout: Duration) -> Option<Event> {
         let events = &mut self.events;
@@ -822,6 +939,8 @@ impl ServerTask {
         let mut backoff = Duration::from_millis(250);
         let mut down_reported = false;
         let mut orphans: Vec<String> = Vec::new();
+        // Set once the server answers StepStream with UNIMPLEMENTED: unary Step from then on.
+        let mut stream_refused = false;
         for generation in 0u64.. {
             // Each (re)opened session gets its own seed, so a reconnect does not replay episodes.
             let seed = session_seed(self.opts.seed, server as u64, generation, self.epoch);
@@ -886,68 +1005,207 @@ impl ServerTask {
                 let _ = conn.close(&sid).await;
                 return;
             }
-            loop {
-                let command = tokio::select! {
-                    c = commands.recv() => Some(c),
-                    _ = &mut stop => None,
-                };
-                let actions = match command {
-                    None => {
+            match self
+                .serve(
+                    &mut conn,
+                    &sid,
+                    &mut commands,
+                    &mut stop,
+                    &mut stream_refused,
+                )
+                .await
+            {
+                Served::Closed => {
+                    let _ = tokio::time::timeout(Duration::from_secs(5), conn.close(&sid)).await;
+                    return;
+                }
+                Served::Removed => {
+                    let _ = tokio::time::timeout(Duration::from_secs(2), conn.close(&sid)).await;
+                    self.removed();
+                    return;
+                }
+                Served::Lost(e) => {
+                    let _ = self.events.send(Event::Down {
+                        server,
+                        error: e.message,
+                        fatal: e.fatal,
+                    });
+                    // Reported: the reconnection attempts stay quiet until it is back.
+                    down_reported = true;
+                    if e.fatal {
                         let _ =
                             tokio::time::timeout(Duration::from_secs(2), conn.close(&sid)).await;
-                        self.removed();
                         return;
                     }
-                    Some(Some(Command::Step(actions))) => actions,
-                    Some(Some(Command::Close) | None) => {
-                        let _ = conn.close(&sid).await;
-                        return;
-                    }
-                };
-                let reply = tokio::select! {
-                    r = conn.step(&sid, vec![], actions) => Some(r),
-                    _ = &mut stop => None,
-                };
-                match reply {
-                    None => {
-                        let _ =
-                            tokio::time::timeout(Duration::from_secs(2), conn.close(&sid)).await;
-                        self.removed();
-                        return;
-                    }
-                    Some(Ok(timesteps)) => {
-                        if self
-                            .events
-                            .send(Event::Stepped { server, timesteps })
-                            .is_err()
-                        {
-                            let _ = conn.close(&sid).await;
-                            return;
-                        }
-                    }
-                    Some(Err(s)) => {
-                        let e = CallError::status(&self.addr, "Step", s);
-                        let _ = self.events.send(Event::Down {
-                            server,
-                            error: e.message,
-                            fatal: e.fatal,
-                        });
-                        // Reported: the reconnection attempts stay quiet until it is back.
-                        down_reported = true;
-                        if e.fatal {
-                            let _ = tokio::time::timeout(Duration::from_secs(2), conn.close(&sid))
-                                .await;
-                            return;
-                        }
-                        // The session may still live on the server (a lost reply, a deadline):
-                        // the next connection closes it.
-                        orphans.push(sid);
-                        self.resolve_now.notify_one();
-                        break;
-                    }
+                    // The session may still live on the server (a lost reply, a deadline):
+                    // the next connection closes it.
+                    orphans.push(sid);
+                    self.resolve_now.notify_one();
                 }
             }
         }
+    }
+
+    /// Sends the reply to one step to the learner; false when the learner is gone.
+    fn stepped(&self, timesteps: Vec<Timestep>) -> bool {
+        let server = self.server;
+        self.events
+            .send(Event::Stepped { server, timesteps })
+            .is_ok()
+    }
+
+    /// Steps session `sid` on command until the fleet closes, the server is removed or a step
+    /// fails. Over `StepStream` (unless `StepRpc::Unary` or the server refused the stream, then
+    /// unary `Step`): the stream is opened as soon as the session is ready, each command's
+    /// request is written on it at once, however many are in flight, and the oldest request in
+    /// flight must be answered within the call timeout of the last sign of progress (its send
+    /// or the previous reply). The stream is meant to live as long as the session: its end for
+    /// any reason (a status, the server ending it while draining, a lost connection), with or
+    /// without steps in flight, is a lost server.
+    async fn serve(
+        &self,
+        conn: &mut Connection,
+        sid: &str,
+        commands: &mut mpsc::UnboundedReceiver<Command>,
+        stop: &mut oneshot::Receiver<()>,
+        stream_refused: &mut bool,
+    ) -> Served {
+        let timeout = self.copts.call_timeout;
+        let lost = |message: String| {
+            Served::Lost(CallError {
+                message: format!("{}: {message}", self.addr),
+                fatal: false,
+            })
+        };
+        let wants_stream = self.copts.step_rpc == StepRpc::Stream && !*stream_refused;
+        let mut stream: Option<StepStream> = wants_stream.then(|| conn.step_stream());
+        // Whether the stream has answered a request (a refusal comes before any answer).
+        let mut answered = false;
+        // Requests written on the stream and not answered yet: since when the oldest has been
+        // waited for, and each one's actions (sent again over unary `Step` if the server
+        // refuses the stream: none of them ran).
+        let mut pending: VecDeque<(tokio::time::Instant, Vec<f32>)> = VecDeque::new();
+        // Unary steps owed to the server (its refusal of the stream left them unanswered).
+        let mut unary_queue: VecDeque<Vec<f32>> = VecDeque::new();
+        loop {
+            let Some(s) = stream.as_mut() else {
+                // Unary `Step`: one call at a time, each with the call timeout.
+                let actions = match unary_queue.pop_front() {
+                    Some(a) => a,
+                    None => {
+                        let command = tokio::select! {
+                            c = commands.recv() => c,
+                            _ = &mut *stop => return Served::Removed,
+                        };
+                        match command {
+                            Some(Command::Step(a)) => a,
+                            Some(Command::Close) | None => return Served::Closed,
+                        }
+                    }
+                };
+                let reply = tokio::select! {
+                    r = conn.step(sid, vec![], actions) => r,
+                    _ = &mut *stop => return Served::Removed,
+                };
+                match reply {
+                    Ok(timesteps) => {
+                        if !self.stepped(timesteps) {
+                            return Served::Closed;
+                        }
+                    }
+                    Err(s) => return Served::Lost(CallError::status(&self.addr, "Step", s)),
+                }
+                continue;
+            };
+            let deadline = pending.front().map(|(t, _)| *t + timeout);
+            tokio::select! {
+                c = commands.recv() => match c {
+                    Some(Command::Step(actions)) => {
+                        // A stream that has ended refuses it: its end (the next reply) says
+                        // why, and the step counts as lost with it.
+                        let _ = s.send(sid, actions.clone());
+                        pending.push_back((tokio::time::Instant::now(), actions));
+                    }
+                    Some(Command::Close) | None => {
+                        if let Some(s) = stream.take() {
+                            s.finish(Duration::from_secs(2)).await;
+                        }
+                        return Served::Closed;
+                    }
+                },
+                r = s.reply() => match r {
+                    Some(Ok(resp)) => {
+                        answered = true;
+                        if pending.pop_front().is_none() {
+                            return lost("StepStream sent a reply to no request".into());
+                        }
+                        // The next request's wait starts now at the latest (it may have
+                        // queued behind this one on the server).
+                        if let Some(front) = pending.front_mut() {
+                            front.0 = front.0.max(tokio::time::Instant::now());
+                        }
+                        if !self.stepped(resp.timesteps) {
+                            return Served::Closed;
+                        }
+                    }
+                    Some(Err(st)) if st.code() == Code::Unimplemented && !answered => {
+                        // An older server or a proxy without the stream: no request of it ran.
+                        tracing::warn!(
+                            server = %self.addr,
+                            "the server refuses StepStream ({}); stepping with unary Step",
+                            st.message()
+                        );
+                        *stream_refused = true;
+                        stream = None;
+                        unary_queue.extend(pending.drain(..).map(|(_, a)| a));
+                    }
+                    Some(Err(st)) => {
+                        return Served::Lost(CallError::status(&self.addr, "StepStream", st))
+                    }
+                    None => {
+                        // Ended with status OK, which this client never asks for (it does not
+                        // half-close while the session lives): the server is draining (SIGTERM)
+                        // or the stream was lost. The session may be gone: a down server.
+                        return lost(format!(
+                            "StepStream ended by the server (draining or restarted?) with {} \
+                             steps unanswered",
+                            pending.len()
+                        ));
+                    }
+                },
+                _ = sleep_until_opt(deadline) => {
+                    return lost(format!(
+                        "StepStream: Timeout: no reply within {timeout:?} (a stalled stream; {} \
+                         steps in flight)",
+                        pending.len()
+                    ));
+                }
+                _ = &mut *stop => {
+                    if let Some(s) = stream.take() {
+                        s.finish(Duration::from_secs(1)).await;
+                    }
+                    return Served::Removed;
+                }
+            }
+        }
+    }
+}
+
+/// How a session's stepping ended.
+enum Served {
+    /// The fleet closed (or its learner is gone): close the session and end.
+    Closed,
+    /// The server left its name's resolution: close the session, report Removed and end.
+    Removed,
+    /// A step failed or timed out: the server is down.
+    Lost(CallError),
+}
+
+/// Sleeps until `deadline`, forever when there is none.
+async fn sleep_until_opt(deadline: Option<tokio::time::Instant>) {
+    match deadline {
+        Some(d) => tokio::time::sleep_until(d).await,
+        None => std::future::pending().await,
     }
 }
 
@@ -970,6 +1228,82 @@ pub fn resolve_servers(list: &str) -> Result<Vec<String>> {
         }
     }
     Ok(out)
+}
+
+/// Test helpers shared with the training loop's tests.
+#[cfg(test)]
+pub(crate) mod test_proxy {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    use std::sync::Arc;
+    use std::time::Duration;
+
+    /// A TCP proxy that holds every byte from the server for `delay` before passing it on
+    /// (pipelined: a link with that latency, not one message at a time), and counts them.
+    pub(crate) struct DelayProxy {
+        pub addr: String,
+        /// Bytes the server sent through this proxy so far.
+        pub from_server: Arc<AtomicU64>,
+    }
+
+    impl DelayProxy {
+        pub(crate) fn start(
+            rt: &tokio::runtime::Runtime,
+            upstream: String,
+            delay: Duration,
+        ) -> Self {
+            let listener = rt
+                .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+                .unwrap();
+            let addr = listener.local_addr().unwrap().to_string();
+            let from_server = Arc::new(AtomicU64::new(0));
+            let counter = from_server.clone();
+            rt.spawn(async move {
+                use tokio::io::{AsyncReadExt, AsyncWriteExt};
+                while let Ok((client, _)) = listener.accept().await {
+                    let Ok(server) = tokio::net::TcpStream::connect(&upstream).await else {
+                        continue;
+                    };
+                    let _ = client.set_nodelay(true);
+                    let _ = server.set_nodelay(true);
+                    let (mut cr, mut cw) = client.into_split();
+                    let (mut sr, mut sw) = server.into_split();
+                    tokio::spawn(async move {
+                        let _ = tokio::io::copy(&mut cr, &mut sw).await;
+                    });
+                    let (tx, mut rx) =
+                        tokio::sync::mpsc::unbounded_channel::<(tokio::time::Instant, Vec<u8>)>();
+                    let counter = counter.clone();
+                    tokio::spawn(async move {
+                        let mut buf = vec![0u8; 1 << 16];
+                        loop {
+                            let n = match sr.read(&mut buf).await {
+                                Ok(0) | Err(_) => return,
+                                Ok(n) => n,
+                            };
+                            counter.fetch_add(n as u64, Ordering::SeqCst);
+                            let due = tokio::time::Instant::now() + delay;
+                            if tx.send((due, buf[..n].to_vec())).is_err() {
+                                return;
+                            }
+                        }
+                    });
+                    tokio::spawn(async move {
+                        while let Some((due, bytes)) = rx.recv().await {
+                            tokio::time::sleep_until(due).await;
+                            if cw.write_all(&bytes).await.is_err() {
+                                return;
+                            }
+                        }
+                    });
+                }
+            });
+            DelayProxy { addr, from_server }
+        }
+
+        pub(crate) fn bytes(&self) -> u64 {
+            self.from_server.load(Ordering::SeqCst)
+        }
+    }
 }
 
 #[cfg(test)]
@@ -1327,6 +1661,389 @@ mod tests {
             let n = self.next_id.load(Ordering::SeqCst);
             self.frozen_below.store(n, Ordering::SeqCst);
         }
+    }
+
+    /// Queues `n` steps on server 0 at once; the seconds until all their replies are in.
+    fn time_queued_steps(fleet: &mut Fleet, n: usize) -> f64 {
+        let t = Instant::now();
+        for _ in 0..n {
+            fleet.step(0, vec![0.0; 2]);
+        }
+        for i in 0..n {
+            wait_for(fleet, 30, &format!("Stepped {i} of {n}"), stepped(0));
+        }
+        t.elapsed().as_secs_f64()
+    }
+
+    #[test]
+    fn steps_are_pipelined_on_the_stream_through_a_slow_link() {
+        // A link with 250 ms latency from the server: one reply in flight at a time (unary
+        // Step) pays it on every step; StepStream writes every queued request at once.
+        let server = LocalServer::start(&[], Duration::from_secs(120)).unwrap();
+        let proxy_rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .unwrap();
+        let delay = Duration::from_millis(250);
+        let proxy = test_proxy::DelayProxy::start(&proxy_rt, server.addr.clone(), delay);
+        let n = 8;
+        let mut took = Vec::new();
+        for rpc in [StepRpc::Stream, StepRpc::Unary] {
+            let copts = ClientOptions {
+                step_rpc: rpc,
+                ..client_options(Duration::from_secs(20))
+            };
+            let mut fleet = Fleet::start(
+                &proxy.addr,
+                session_options(),
+                copts,
+                FleetOptions::default(),
+            )
+            .unwrap();
+            wait_for(&mut fleet, 60, "Ready", ready(0));
+            // The stream opens with its first request: time steps on an open stream.
+            time_queued_steps(&mut fleet, 1);
+            took.push(time_queued_steps(&mut fleet, n));
+            fleet.close();
+        }
+        let d = delay.as_secs_f64();
+        // The same steps one at a time: the link's latency each (the test can tell).
+        assert!(
+            took[1] > (n as f64 - 1.0) * d,
+            "unary took {:.2} s",
+            took[1]
+        );
+        // Pipelined, they pay it about once (a ratio, not a wall-time bound: a loaded machine
+        // slows the server's steps in both runs alike; with steps of 100 ms each the ratio is
+        // still 2.7).
+        assert!(
+            took[1] > 2.0 * took[0],
+            "{n} queued steps over StepStream took {:.2} s, one at a time over Step {:.2} s: \
+             not pipelined",
+            took[0],
+            took[1]
+        );
+    }
+
+    #[test]
+    fn a_stalled_stream_is_a_down_server_within_the_call_timeout() {
+        let server = LocalServer::start(&[], Duration::from_secs(120)).unwrap();
+        let proxy_rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .unwrap();
+        let proxy = FreezeProxy::start(&proxy_rt, server.addr.clone());
+        let call_timeout = Duration::from_secs(2);
+        let mut fleet = Fleet::start(
+            &proxy.addr,
+            session_options(),
+            client_options(call_timeout),
+            FleetOptions::default(),
+        )
+        .unwrap();
+        wait_for(&mut fleet, 60, "Ready", ready(0));
+        fleet.step(0, vec![0.0; 2]);
+        wait_for(&mut fleet, 30, "Stepped", stepped(0));
+        // The stream is open and idle: no deadline runs while nothing is in flight.
+        std::thread::sleep(call_timeout + Duration::from_millis(500));
+        fleet.step(0, vec![0.0; 2]);
+        wait_for(&mut fleet, 30, "Stepped after an idle spell", stepped(0));
+        // Now the link stalls (nothing is closed): the step in flight must end as Down.
+        proxy.freeze();
+        let t = Instant::now();
+        fleet.step(0, vec![0.0; 2]);
+        let (down, before) = wait_for(&mut fleet, 30, "Down", |e| {
+            matches!(e, Event::Down { server: 0, .. })
+        });
+        let waited = t.elapsed();
+        assert!(
+            before.iter().all(|e| !matches!(e, Event::Stepped { .. })),
+            "{before:?}"
+        );
+        assert!(
+            matches!(&down, Event::Down { fatal: false, error, .. }
+                if error.contains("StepStream: Timeout")),
+            "{down:?}"
+        );
+        // At the call timeout (the slack is for a loaded machine; the default timeout is 60 s).
+        assert!(
+            waited >= call_timeout && waited < call_timeout + Duration::from_secs(4),
+            "Down after {waited:?} with a call timeout of {call_timeout:?}"
+        );
+        // It reconnects over a new connection and steps again.
+        wait_for(&mut fleet, 30, "Ready after the reconnect", ready(0));
+        fleet.step(0, vec![0.0; 2]);
+        wait_for(&mut fleet, 30, "Stepped after the reconnect", stepped(0));
+        fleet.close();
+    }
+
+    #[test]
+    fn a_draining_server_is_down_at_once_with_no_step_in_flight() {
+        // The stream stays open while the learner does not step (evaluation, checkpoints): a
+        // server draining on SIGTERM ends it, and that alone is a down server (the bug of a
+        // first version: an idle stream's end was accepted, the next step went out on a new
+        // stream to the dead address, and only the stall timer, 60 s by default, saw it).
+        let drain = ["--drain-seconds".to_string(), "1".to_string()];
+        let server = LocalServer::start(&drain, Duration::from_secs(120)).unwrap();
+        let call_timeout = Duration::from_secs(60);
+        let mut fleet = Fleet::start(
+            &server.addr,
+            session_options(),
+            client_options(call_timeout),
+            FleetOptions::default(),
+        )
+        .unwrap();
+        wait_for(&mut fleet, 60, "Ready", ready(0));
+        fleet.step(0, vec![0.0; 2]);
+        wait_for(&mut fleet, 30, "Stepped", stepped(0));
+        let t = Instant::now();
+        // SIGTERM, then wait for the exit (at most 10 s, then SIGKILL), off this thread.
+        let stopper = std::thread::spawn(move || drop(server));
+        let (down, before) = wait_for(&mut fleet, 30, "Down", |e| {
+            matches!(e, Event::Down { server: 0, .. })
+        });
+        assert!(
+            t.elapsed() < call_timeout,
+            "Down after {:?}: the stall timer, not the stream's end",
+            t.elapsed()
+        );
+        assert!(
+            before.iter().all(|e| !matches!(e, Event::Stepped { .. })),
+            "{before:?}"
+        );
+        assert!(
+            matches!(&down, Event::Down { fatal: false, error, .. } if error.contains("StepStream")),
+            "{down:?}"
+        );
+        stopper.join().unwrap();
+        // The server is gone: no Ready comes back, and a step sent now is dropped quietly.
+        fleet.step(0, vec![0.0; 2]);
+        let deadline = Instant::now() + Duration::from_secs(3);
+        while Instant::now() < deadline {
+            if let Some(e) = fleet.next_event(Duration::from_millis(200)) {
+                assert!(
+                    !matches!(e, Event::Ready { .. } | Event::Stepped { .. }),
+                    "{e:?} from a stopped server"
+                );
+            }
+        }
+        fleet.close();
+    }
+
+    /// An env server in front of a real one, counting the calls. With `refuse`, it answers
+    /// `StepStream` with UNIMPLEMENTED (a server or proxy from before the stream); otherwise it
+    /// serves the stream by forwarding each request as a unary `Step`, and ends the stream
+    /// with status OK (a draining server's end) when `end` is notified.
+    struct Relay {
+        up: EnvServiceClient<Channel>,
+        streams: Arc<std::sync::atomic::AtomicU64>,
+        steps: Arc<std::sync::atomic::AtomicU64>,
+        refuse: bool,
+        end: Arc<Notify>,
+    }
+
+    #[tonic::async_trait]
+    impl cp3er_proto::env_service_server::EnvService for Relay {
+        async fn list_tasks(
+            &self,
+            r: tonic::Request<cp3er_proto::ListTasksRequest>,
+        ) -> Result<tonic::Response<cp3er_proto::ListTasksResponse>, tonic::Status> {
+            self.up.clone().list_tasks(r.into_inner()).await
+        }
+        async fn open_session(
+            &self,
+            r: tonic::Request<OpenSessionRequest>,
+        ) -> Result<tonic::Response<OpenSessionResponse>, tonic::Status> {
+            self.up.clone().open_session(r.into_inner()).await
+        }
+        async fn close_session(
+            &self,
+            r: tonic::Request<CloseSessionRequest>,
+        ) -> Result<tonic::Response<cp3er_proto::CloseSessionResponse>, tonic::Status> {
+            self.up.clone().close_session(r.into_inner()).await
+        }
+        async fn reset(
+            &self,
+            r: tonic::Request<ResetRequest>,
+        ) -> Result<tonic::Response<cp3er_proto::ResetResponse>, tonic::Status> {
+            self.up.clone().reset(r.into_inner()).await
+        }
+        async fn step(
+            &self,
+            r: tonic::Request<StepRequest>,
+        ) -> Result<tonic::Response<StepResponse>, tonic::Status> {
+            self.steps.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            self.up.clone().step(r.into_inner()).await
+        }
+        type StepStreamStream = std::pin::Pin<
+            Box<dyn tokio_stream::Stream<Item = Result<StepResponse, tonic::Status>> + Send>,
+        >;
+        async fn step_stream(
+            &self,
+            r: tonic::Request<tonic::Streaming<StepRequest>>,
+        ) -> Result<tonic::Response<Self::StepStreamStream>, tonic::Status> {
+            self.streams
+                .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            if self.refuse {
+                return Err(tonic::Status::unimplemented("no StepStream on this server"));
+            }
+            let mut inbound = r.into_inner();
+            let (tx, rx) = mpsc::channel(16);
+            let (mut up, end) = (self.up.clone(), self.end.clone());
+            tokio::spawn(async move {
+                loop {
+                    tokio::select! {
+                        m = inbound.message() => {
+                            let Ok(Some(req)) = m else { return };
+                            let reply = up.step(req).await.map(|r| r.into_inner());
+                            if tx.send(reply).await.is_err() {
+                                return;
+                            }
+                        }
+                        // Dropping the sender ends the replies: status OK.
+                        _ = end.notified() => return,
+                    }
+                }
+            });
+            Ok(tonic::Response::new(Box::pin(
+                tokio_stream::wrappers::ReceiverStream::new(rx),
+            )))
+        }
+        async fn get_server_info(
+            &self,
+            r: tonic::Request<cp3er_proto::GetServerInfoRequest>,
+        ) -> Result<tonic::Response<cp3er_proto::GetServerInfoResponse>, tonic::Status> {
+            self.up.clone().get_server_info(r.into_inner()).await
+        }
+    }
+
+    /// Serves `relay` (built on a client of `upstream`) on a new loopback port; its address.
+    fn start_relay(
+        rt: &tokio::runtime::Runtime,
+        upstream: &str,
+        refuse: bool,
+    ) -> (String, Arc<Relay>) {
+        use std::sync::atomic::AtomicU64;
+        let listener = rt
+            .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+            .unwrap();
+        let addr = listener.local_addr().unwrap().to_string();
+        let up = rt
+            .block_on(Connection::connect(
+                upstream,
+                &client_options(Duration::from_secs(20)),
+            ))
+            .unwrap()
+            .client;
+        let relay = Arc::new(Relay {
+            up,
+            streams: Arc::new(AtomicU64::new(0)),
+            steps: Arc::new(AtomicU64::new(0)),
+            refuse,
+            end: Arc::new(Notify::new()),
+        });
+        rt.spawn(
+            tonic::transport::Server::builder()
+                .add_service(cp3er_proto::env_service_server::EnvServiceServer::from_arc(
+                    relay.clone(),
+                ))
+                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+        );
+        (addr, relay)
+    }
+
+    #[test]
+    fn a_stream_the_server_ends_while_idle_is_a_down_server() {
+        // A stream ended with status OK and no step in flight (what the first version accepted
+        // silently, then stepped the dead server on a new stream with only the stall timer,
+        // 60 s by default, to catch it): Down at once, and the session is reopened.
+        use std::sync::atomic::Ordering;
+        let server = LocalServer::start(&[], Duration::from_secs(120)).unwrap();
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .unwrap();
+        let (addr, relay) = start_relay(&rt, &server.addr, false);
+        let call_timeout = Duration::from_secs(60);
+        let mut fleet = Fleet::start(
+            &addr,
+            session_options(),
+            client_options(call_timeout),
+            FleetOptions::default(),
+        )
+        .unwrap();
+        wait_for(&mut fleet, 60, "Ready", ready(0));
+        for i in 0..2 {
+            fleet.step(0, vec![0.0; 2]);
+            wait_for(&mut fleet, 30, &format!("Stepped {i}"), stepped(0));
+        }
+        assert_eq!(relay.streams.load(Ordering::SeqCst), 1);
+        // (The relay counts unary Steps only: these went over the stream.)
+        assert_eq!(
+            relay.steps.load(Ordering::SeqCst),
+            0,
+            "not stepped on the stream"
+        );
+        let t = Instant::now();
+        relay.end.notify_one();
+        let (down, before) = wait_for(&mut fleet, 20, "Down", |e| {
+            matches!(e, Event::Down { server: 0, .. })
+        });
+        assert!(t.elapsed() < call_timeout, "Down after {:?}", t.elapsed());
+        assert!(
+            matches!(&down, Event::Down { fatal: false, error, .. }
+                if error.contains("StepStream ended by the server") && error.contains("0 steps")),
+            "{down:?}; before: {before:?}"
+        );
+        // The server answers again: a new session, stepped on a new stream.
+        wait_for(&mut fleet, 60, "Ready after the reconnect", ready(0));
+        fleet.step(0, vec![0.0; 2]);
+        wait_for(&mut fleet, 30, "Stepped after the reconnect", stepped(0));
+        assert_eq!(relay.streams.load(Ordering::SeqCst), 2);
+        fleet.close();
+    }
+
+    #[test]
+    fn a_server_that_refuses_the_stream_is_stepped_with_unary_step() {
+        use std::sync::atomic::Ordering;
+        let server = LocalServer::start(&[], Duration::from_secs(120)).unwrap();
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .unwrap();
+        let (addr, relay) = start_relay(&rt, &server.addr, true);
+        let (streams, steps) = (relay.streams.clone(), relay.steps.clone());
+        let mut fleet = Fleet::start(
+            &addr,
+            session_options(),
+            client_options(Duration::from_secs(20)),
+            FleetOptions::default(),
+        )
+        .unwrap();
+        wait_for(&mut fleet, 60, "Ready", ready(0));
+        // Two steps queued at once (the stream opens with the session, so the refusal may be
+        // known already, or come with them): both go over Step, in order.
+        fleet.step(0, vec![0.0; 2]);
+        fleet.step(0, vec![0.0; 2]);
+        for i in 0..2 {
+            wait_for(&mut fleet, 30, &format!("Stepped {i}"), stepped(0));
+        }
+        for i in 2..5 {
+            fleet.step(0, vec![0.0; 2]);
+            let (_, before) = wait_for(&mut fleet, 30, &format!("Stepped {i}"), stepped(0));
+            assert!(
+                before.iter().all(|e| !matches!(e, Event::Down { .. })),
+                "{before:?}"
+            );
+        }
+        fleet.close();
+        // The stream was tried once, then every step went over Step.
+        assert_eq!(streams.load(Ordering::SeqCst), 1);
+        assert_eq!(steps.load(Ordering::SeqCst), 5);
     }
 
     #[test]

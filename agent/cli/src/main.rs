@@ -102,6 +102,10 @@ pub struct ServerArgs {
     /// Deadline of one step or reset call, in seconds.
     #[arg(long, default_value_t = 60.0)]
     pub call_timeout: f64,
+    /// How steps are sent: stream (one StepStream per session, requests written as soon as the
+    /// actions are ready; unary Step for a server that refuses it) or unary (one Step call each).
+    #[arg(long, value_enum, default_value = "stream")]
+    pub step_rpc: fleet::StepRpc,
 }
 
 #[derive(clap::Args, Debug)]
@@ -209,6 +213,7 @@ impl ServerArgs {
         };
         Ok(fleet::ClientOptions {
             call_timeout: std::time::Duration::from_secs_f64(self.call_timeout),
+            step_rpc: self.step_rpc,
             token: self.token.clone(),
             tls_ca,
             tls_domain: self.tls_domain.clone(),

@@ -1,9 +1,11 @@
 //! `cp3er train`: the paper's Algorithm 1 over a fleet of env servers, for CP3ER or the DrQ-v2
 //! baseline (`--algo`). Each iteration runs the phases in order, each a function of [`Learner`]
-//! or of the fleet: act (for every idle server), step (send), update (the updates owed, while
-//! the steps are in flight), store (the replies into the replay), then evaluate and checkpoint
-//! on their schedules. Seed frames, uniform exploration frames, evaluation and checkpoints come
-//! from the config; frames are agent steps x action repeat.
+//! or of [`Farm`] (the servers' side): act (for every server that has replied), step (send),
+//! update (the updates owed, while the steps are in flight; with several servers, the replies
+//! arriving meanwhile are stored and their servers acted for between updates), store (until
+//! the first server replies, not every server: a slow server does not pace the others), then
+//! evaluate and checkpoint on their schedules. Seed frames, uniform exploration frames,
+//! evaluation and checkpoints come from the config; frames are agent steps x action repeat.
 use crate::eval::{eval_session, evaluate, obs_tensor, to_env_actions};
 use crate::fleet::{continuous_action_spec, Event, Fleet, FleetOptions, SessionOptions};
 use crate::local::LocalServer;
@@ -364,14 +366,33 @@ impl Learner {
     /// checking `stop` before each so a signal is answered within one update. Before the gates
     /// open nothing is owed beyond one update. Returns a reason to stop the run, if any.
     pub fn update(&mut self, stop: &AtomicBool) -> Result<Option<String>> {
+        self.update_with(stop, &mut |_| Ok(()))
+    }
+
+    /// `update`, calling `between` before each update but the first (a multi-server loop
+    /// stores the replies that arrived and acts for their servers there, so no server waits
+    /// for the whole batch of updates). The updates the transitions stored by `between` owe
+    /// are done too, so the updates per transition stay those of `update`; `between` must
+    /// bound what it stores (the loop acts at most once per server in one call), or this may
+    /// not return.
+    pub fn update_with(
+        &mut self,
+        stop: &AtomicBool,
+        between: &mut dyn FnMut(&mut Learner) -> Result<()>,
+    ) -> Result<Option<String>> {
         if !self.may_update() {
             self.c.owed = self.c.owed.min(1.0);
             return Ok(None);
         }
+        let mut first = true;
         while self.c.owed >= 1.0 {
             if stop.load(Ordering::Relaxed) {
                 return Ok(None);
             }
+            if !first {
+                between(self)?;
+            }
+            first = false;
             self.c.owed -= 1.0;
             if self.c.updates == 0 {
                 tracing::info!(
@@ -641,10 +662,10 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         out,
         mut run_dir,
         local,
-        mut addrs,
-        mut fleet,
-        mut slots,
-        mut events,
+        addrs,
+        fleet,
+        slots,
+        events,
         learner: mut l,
         low,
         high,
@@ -665,41 +686,37 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar.set_position(l.c.frame);
-    let started = Instant::now();
-    let wall0 = l.c.wall_time;
-    let wall = |s: &Instant| wall0 + s.elapsed().as_secs_f64();
+    let mut farm = Farm {
+        fleet,
+        slots,
+        addrs,
+        k,
+        low,
+        high,
+        last_train: None,
+        started: Instant::now(),
+        wall0: l.c.wall_time,
+    };
     let mut last_log = Instant::now();
-    let (mut last_train, mut last_eval): (Option<f64>, Option<f64>) = (None, l.c.best_eval);
+    let mut last_eval: Option<f64> = l.c.best_eval;
     let mut frame_at_row = (l.c.frame, Instant::now());
     let mut all_down_since: Option<Instant> = None;
     let mut stop_reason: Option<String> = None;
+    for e in events {
+        farm.handle(e, &mut l, &mut run_dir)?;
+    }
 
     while l.c.frame < cfg.num_train_frames {
         if stop.load(Ordering::Relaxed) {
             stop_reason = Some("interrupted".into());
             break;
         }
-        // Events that arrived meanwhile (reconnections, failures).
-        while let Some(e) = fleet.next_event(Duration::ZERO) {
-            events.push(e);
-        }
-        for e in events.drain(..) {
-            handle(
-                e,
-                &mut slots,
-                &mut l,
-                k,
-                &mut addrs,
-                wall(&started),
-                &mut run_dir,
-                &mut last_train,
-            )?;
-        }
-        // 1. Act for every idle live server, and 2. step: send the actions.
-        let idle: Vec<usize> = (0..slots.len())
-            .filter(|&s| slots[s].live && !slots[s].in_flight)
-            .collect();
-        if idle.is_empty() && !slots.iter().any(|s| s.in_flight) {
+        // Events that arrived meanwhile (replies, reconnections, failures).
+        farm.drain(&mut l, &mut run_dir)?;
+        // 1. Act for every server that has replied (and is live), and 2. step: send them the
+        // actions; servers whose steps are in flight go on with them.
+        let idle = farm.actable(&l, &[]);
+        if idle.is_empty() && !farm.slots.iter().any(|s| s.in_flight) {
             let first = all_down_since.is_none();
             let since = *all_down_since.get_or_insert_with(Instant::now);
             if since.elapsed() > server_timeout {
@@ -713,59 +730,29 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                 );
                 last_log = Instant::now();
             }
-            if let Some(e) = fleet.next_event(Duration::from_millis(500)) {
-                events.push(e);
+            if let Some(e) = farm.fleet.next_event(Duration::from_millis(500)) {
+                farm.handle(e, &mut l, &mut run_dir)?;
             }
             continue;
         }
         all_down_since = None;
-        if !idle.is_empty() {
-            let obs: Vec<&Observation> = idle.iter().flat_map(|&s| slots[s].obs.iter()).collect();
-            let acts = l.act(&obs, &low, &high)?;
-            let per = k * l.action_dim;
-            for (j, &s) in idle.iter().enumerate() {
-                let part = j * per..(j + 1) * per;
-                fleet.step(s, acts.env[part.clone()].to_vec());
-                slots[s].actions = acts.policy[part].to_vec();
-                slots[s].in_flight = true;
-            }
-        }
+        farm.act(&idle, &mut l)?;
         // 3. Update: the updates owed, while the steps are in flight.
-        let t_update = Instant::now();
-        stop_reason = l.update(&stop)?;
-        l.window.update_s += t_update.elapsed().as_secs_f64();
+        stop_reason = farm.update(&mut l, &stop, &mut run_dir)?;
         if stop_reason.is_some() {
             break;
         }
-        // 4. Store: wait for every in-flight reply and put it into the replay.
-        let t_wait = Instant::now();
-        while slots.iter().any(|s| s.in_flight) {
-            match fleet.next_event(server_timeout) {
-                Some(e) => handle(
-                    e,
-                    &mut slots,
-                    &mut l,
-                    k,
-                    &mut addrs,
-                    wall(&started),
-                    &mut run_dir,
-                    &mut last_train,
-                )?,
-                None => {
-                    for s in slots.iter_mut() {
-                        s.in_flight = false;
-                    }
-                }
-            }
-        }
-        l.window.env_wait_s += t_wait.elapsed().as_secs_f64();
+        // 4. Store: the replies, until a server may be acted for again.
+        farm.store(&mut l, &mut run_dir, server_timeout)?;
         bar.set_position(l.c.frame);
 
         // A train row at every episode end (in `handle`), and every 30 s within long episodes.
+        let wall = farm.wall();
         if l.window.updates > 0 && frame_at_row.1.elapsed() > Duration::from_secs(30) {
-            log_window(&mut run_dir, &mut l, wall(&started), &mut frame_at_row)?;
+            log_window(&mut run_dir, &mut l, wall, &mut frame_at_row)?;
         }
-        let fps = l.c.frame as f64 / wall(&started).max(1e-9);
+        let fps = l.c.frame as f64 / wall.max(1e-9);
+        let last_train = farm.last_train;
         bar.set_message(format!(
             "{fps:.0} fps | train return {} | eval return {}",
             last_train.map(|r| format!("{r:.1}")).unwrap_or("-".into()),
@@ -776,35 +763,39 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             last_log = Instant::now();
         }
 
-        // 5. Evaluate and 6. checkpoint, on their schedules.
+        // 5. Evaluate and 6. checkpoint, on their schedules (steps of other servers may be in
+        // flight meanwhile: their replies wait in the fleet's queue).
         if cfg.eval_episodes > 0 && l.c.frame >= l.c.next_eval_frame {
             l.c.next_eval_frame += cfg.eval_every_frames;
-            l.c.wall_time = wall(&started);
-            if let Some(r) = evaluate_and_record(&fleet, &slots, &mut l, &info, &mut run_dir)? {
+            l.c.wall_time = farm.wall();
+            if let Some(r) =
+                evaluate_and_record(&farm.fleet, &farm.slots, &mut l, &info, &mut run_dir)?
+            {
                 last_eval = Some(r);
             }
         }
         if l.c.frame >= l.c.next_checkpoint_frame {
             l.c.next_checkpoint_frame += cfg.checkpoint_every_frames;
-            l.c.wall_time = wall(&started);
+            l.c.wall_time = farm.wall();
             l.checkpoint(&info, &run_dir)?;
         }
     }
     bar.finish_and_clear();
     if l.c.frame > frame_at_row.0 {
-        log_window(&mut run_dir, &mut l, wall(&started), &mut frame_at_row)?;
+        log_window(&mut run_dir, &mut l, farm.wall(), &mut frame_at_row)?;
     }
     // Final evaluation at the end of the budget, and the final checkpoint either way.
-    l.c.wall_time = wall(&started);
+    l.c.wall_time = farm.wall();
     let evaluated_here =
         l.c.next_eval_frame > l.c.frame && l.c.next_eval_frame - cfg.eval_every_frames == l.c.frame;
     if stop_reason.is_none() && !evaluated_here && cfg.eval_episodes > 0 {
-        if let Some(r) = evaluate_and_record(&fleet, &slots, &mut l, &info, &mut run_dir)? {
+        if let Some(r) = evaluate_and_record(&farm.fleet, &farm.slots, &mut l, &info, &mut run_dir)?
+        {
             last_eval = Some(r);
         }
     }
     l.checkpoint(&info, &run_dir)?;
-    fleet.close();
+    farm.fleet.close();
     drop(local);
     let summary = format!(
         "{} frames, {} updates ({} skipped), {:.0} s, last eval return {}, run dir {}",
@@ -825,6 +816,157 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             Ok(())
         }
         Some(r) => bail!("{r}; final checkpoint written: {summary}"),
+    }
+}
+
+/// The servers' half of the loop: the fleet, one slot per server, and the phases that talk to
+/// them (act and step, update with acting between updates, store).
+struct Farm {
+    fleet: Fleet,
+    slots: Vec<Slot>,
+    addrs: Vec<String>,
+    /// Envs per server.
+    k: usize,
+    low: Vec<f64>,
+    high: Vec<f64>,
+    last_train: Option<f64>,
+    started: Instant,
+    /// Wall time of the run before this process (a resumed run's).
+    wall0: f64,
+}
+
+impl Farm {
+    fn wall(&self) -> f64 {
+        self.wall0 + self.started.elapsed().as_secs_f64()
+    }
+
+    fn handle(&mut self, e: Event, l: &mut Learner, run_dir: &mut RunDir) -> Result<()> {
+        let wall = self.wall();
+        handle(
+            e,
+            &mut self.slots,
+            l,
+            self.k,
+            &mut self.addrs,
+            wall,
+            run_dir,
+            &mut self.last_train,
+        )
+    }
+
+    /// Handles every event that has arrived, without waiting; whether there was any.
+    fn drain(&mut self, l: &mut Learner, run_dir: &mut RunDir) -> Result<bool> {
+        let mut any = false;
+        while let Some(e) = self.fleet.try_event() {
+            any = true;
+            self.handle(e, l, run_dir)?;
+        }
+        Ok(any)
+    }
+
+    /// The servers to act for now, in order: live, with no step in flight, not in `skip`, and
+    /// while the frames in flight (theirs included) stay short of the budget, so the run ends
+    /// at the budget with no step left in flight (the last step may pass it, as in a loop
+    /// that waits for every server).
+    fn actable(&self, l: &Learner, skip: &[bool]) -> Vec<usize> {
+        let per_step = self.k as u64 * l.cfg.action_repeat;
+        let in_flight = self.slots.iter().filter(|s| s.in_flight).count() as u64;
+        let mut planned = l.c.frame + in_flight * per_step;
+        let mut out = Vec::new();
+        for (s, slot) in self.slots.iter().enumerate() {
+            if slot.live
+                && !slot.in_flight
+                && !skip.get(s).copied().unwrap_or(false)
+                && planned < l.cfg.num_train_frames
+            {
+                out.push(s);
+                planned += per_step;
+            }
+        }
+        out
+    }
+
+    /// Phases "act" and "step" for `servers`: one batch of actions for all their envs, each
+    /// server sent its part at once.
+    fn act(&mut self, servers: &[usize], l: &mut Learner) -> Result<()> {
+        if servers.is_empty() {
+            return Ok(());
+        }
+        let obs: Vec<&Observation> = servers
+            .iter()
+            .flat_map(|&s| self.slots[s].obs.iter())
+            .collect();
+        let acts = l.act(&obs, &self.low, &self.high)?;
+        let per = self.k * l.action_dim;
+        for (j, &s) in servers.iter().enumerate() {
+            let part = j * per..(j + 1) * per;
+            self.fleet.step(s, acts.env[part.clone()].to_vec());
+            self.slots[s].actions = acts.policy[part].to_vec();
+            self.slots[s].in_flight = true;
+        }
+        Ok(())
+    }
+
+    /// Phase "update": the updates owed, while the steps are in flight. With several servers,
+    /// the replies that arrive meanwhile are stored and their servers sent their next actions
+    /// between two updates (each server at most once per phase, so what is stored meanwhile
+    /// stays bounded; the updates it owes are done in the same phase, so the updates per
+    /// transition stay those of `Learner::update`), and no server waits for the whole batch of
+    /// updates. A single server is not: its run stays a function of its seed (every action is
+    /// taken after the same updates), and its next request is written the moment it is acted
+    /// for. Time spent storing and acting between updates is not update time.
+    fn update(
+        &mut self,
+        l: &mut Learner,
+        stop: &AtomicBool,
+        run_dir: &mut RunDir,
+    ) -> Result<Option<String>> {
+        let t_update = Instant::now();
+        let mut between_s = 0.0;
+        let reason = if self.slots.len() > 1 {
+            let mut acted = vec![false; self.slots.len()];
+            let mut between = |l: &mut Learner| -> Result<()> {
+                let t = Instant::now();
+                if self.drain(l, run_dir)? {
+                    acted.resize(self.slots.len(), false); // servers added meanwhile
+                    let idle = self.actable(l, &acted);
+                    for &s in &idle {
+                        acted[s] = true;
+                    }
+                    self.act(&idle, l)?;
+                }
+                between_s += t.elapsed().as_secs_f64();
+                Ok(())
+            };
+            l.update_with(stop, &mut between)?
+        } else {
+            l.update(stop)?
+        };
+        l.window.update_s += t_update.elapsed().as_secs_f64() - between_s;
+        Ok(reason)
+    }
+
+    /// Phase "store": waits for replies, putting each into the replay, until some server may
+    /// be acted for (the first to answer, as EnvPool's `recv` returns the first envs to
+    /// finish), or none is in flight. The others' steps stay in flight. Replies of one server
+    /// come in order, so each env's transitions reach its replay stream in order. A wait of
+    /// `timeout` without any event gives up the steps in flight (their servers are acted for
+    /// again; a dead one is reported by the fleet).
+    fn store(&mut self, l: &mut Learner, run_dir: &mut RunDir, timeout: Duration) -> Result<()> {
+        let t_wait = Instant::now();
+        self.drain(l, run_dir)?;
+        while self.slots.iter().any(|s| s.in_flight) && self.actable(l, &[]).is_empty() {
+            match self.fleet.next_event(timeout) {
+                Some(e) => self.handle(e, l, run_dir)?,
+                None => {
+                    for s in self.slots.iter_mut() {
+                        s.in_flight = false;
+                    }
+                }
+            }
+        }
+        l.window.env_wait_s += t_wait.elapsed().as_secs_f64();
+        Ok(())
     }
 }
 
@@ -1293,5 +1435,110 @@ mod tests {
             assert!(x.obs.equal(&y.obs) && x.action.equal(&y.action));
             let _ = std::fs::remove_dir_all(&dir);
         }
+    }
+
+    #[derive(clap::Parser)]
+    struct TrainCli {
+        #[command(flatten)]
+        a: TrainArgs,
+    }
+
+    #[test]
+    fn a_slow_server_does_not_pace_the_fast_one() {
+        use clap::Parser;
+        // Two sessions on one real server: one direct (through a proxy that only counts), one
+        // behind a link with 200 ms latency. The old loop waited for every server's reply
+        // before acting again, so both took the same number of steps, at the slow one's pace.
+        let server = LocalServer::start(&[], Duration::from_secs(120)).unwrap();
+        let proxy_rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .unwrap();
+        use crate::fleet::test_proxy::DelayProxy;
+        let delay = Duration::from_millis(200);
+        let fast = DelayProxy::start(&proxy_rt, server.addr.clone(), Duration::ZERO);
+        let slow = DelayProxy::start(&proxy_rt, server.addr.clone(), delay);
+        let dir = std::env::temp_dir().join(format!("cp3er-pace-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let frames: u64 = 1600;
+        let servers = format!("{},{}", fast.addr, slow.addr);
+        let out = dir.display().to_string();
+        let frames_arg = frames.to_string();
+        let args = TrainCli::try_parse_from([
+            "train",
+            "--task",
+            "dmc/cartpole_swingup",
+            "--obs",
+            "state",
+            "--preset",
+            "tiny",
+            "--envs-per-server",
+            "2",
+            "--device",
+            "cpu",
+            "--frames",
+            &frames_arg,
+            "--set",
+            "eval_episodes=0",
+            "--servers",
+            &servers,
+            "--call-timeout",
+            "20",
+            "--server-timeout",
+            "30",
+            "--out",
+            &out,
+        ])
+        .unwrap()
+        .a;
+        let (fast0, slow0) = (fast.bytes(), slow.bytes());
+        let t = Instant::now();
+        crate::train::run(&args).unwrap();
+        let took = t.elapsed().as_secs_f64();
+        let (f, sl) = (fast.bytes() - fast0, slow.bytes() - slow0);
+        // Over the run (several seconds: the slow link alone takes 200 ms a step), the fast
+        // server took more of the steps: bytes of its replies, opening included, which is the
+        // same for both. In lockstep the ratio is 1; with the loop acting for whichever server
+        // replied it is about 5 on an idle machine. A ratio, not a wall-time bound, so a loaded
+        // machine (which slows both) does not fail it.
+        assert!(
+            f as f64 >= 1.5 * sl as f64,
+            "fast server sent {f} bytes, slow one {sl} in {took:.1} s: paced by the slow one"
+        );
+        let rows = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+        let last = rows
+            .lines()
+            .filter_map(|r| serde_json::from_str::<Value>(r).ok())
+            .filter_map(|r| r["frame"].as_u64())
+            .max();
+        // The budget is met exactly (a multiple of a step's 4 frames): no step is sent that the
+        // budget does not need, none is left in flight.
+        assert_eq!(last, Some(frames), "{rows}");
+        // Acting between updates does not skip updates: every transition past the gates owes
+        // its 1 / update_every_steps (the loop ends with at most a few transitions' worth
+        // undone, as the lockstep loop did).
+        let rows: Vec<Value> = rows
+            .lines()
+            .filter_map(|r| serde_json::from_str::<Value>(r).ok())
+            .filter(|r| r["kind"] == "train")
+            .collect();
+        let done: u64 = rows
+            .iter()
+            .filter_map(|r| r["updates_in_row"].as_u64())
+            .sum::<u64>()
+            + rows
+                .last()
+                .and_then(|r| r["skipped_updates"].as_u64())
+                .unwrap_or(0);
+        let steps = rows.last().and_then(|r| r["step"].as_u64()).unwrap_or(0);
+        let cfg = Config::preset("tiny").unwrap();
+        let gate = cfg.seed_frames / cfg.action_repeat + 4 * cfg.nstep as u64 + 4;
+        let owed = steps.saturating_sub(gate) / cfg.update_every_steps;
+        assert!(
+            done + 10 >= owed && done <= owed + 10,
+            "{done} updates for {steps} agent steps: {owed} owed"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
