@@ -1461,7 +1461,7 @@ mod tests {
         let slow = DelayProxy::start(&proxy_rt, server.addr.clone(), delay);
         let dir = std::env::temp_dir().join(format!("cp3er-pace-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        let frames: u64 = 1600;
+        let frames: u64 = 2400;
         let servers = format!("{},{}", fast.addr, slow.addr);
         let out = dir.display().to_string();
         let frames_arg = frames.to_string();
