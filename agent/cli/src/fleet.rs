@@ -1,10 +1,11 @@
 //! Many env servers, one agent. Each server holds one session of K envs, driven by its own task:
 //! a step request stays in flight while the learner updates, a dead server drops out (its
 //! partial episodes are discarded by the caller) and is reconnected with backoff. Steps go over
-//! one `StepStream` per session (each request is written the moment the learner hands over its
-//! actions, several may be in flight, replies come back in order); a server that refuses the
-//! stream (UNIMPLEMENTED) is stepped with unary `Step` calls instead, as is every server with
-//! `StepRpc::Unary`.
+//! one `StepStream` per session, opened with it (each request is written the moment the learner
+//! hands over its actions, several may be in flight, replies come back in order); the stream's
+//! end for any reason, or a reply later than the call timeout, is a down server. A server that
+//! refuses the stream (UNIMPLEMENTED) is stepped with unary `Step` calls instead, as is every
+//! server with `StepRpc::Unary`.
 use anyhow::{anyhow, bail, Context, Result};
 use cp3er_proto::env_service_client::EnvServiceClient;
 use cp3er_proto::{
@@ -305,9 +306,10 @@ impl Connection {
         Ok(self.client.step(req).await?.into_inner().timesteps)
     }
 
-    /// Opens a `StepStream`: requests sent on the returned stream are written at once, its
-    /// replies (in request order) arrive on its receiver. The RPC starts on the first request
-    /// (a server may send its headers only with the first reply).
+    /// Opens a `StepStream` (the call starts at once, with no deadline: the caller times each
+    /// reply): requests sent on the returned stream are written at once, its replies (in
+    /// request order) and its end (a status, or None) arrive on its receiver. A server may send
+    /// its headers only with its first reply, so a refusal may come then.
     pub fn step_stream(&self) -> StepStream {
         let (req_tx, req_rx) = mpsc::unbounded_channel::<StepRequest>();
         let (resp_tx, replies) = mpsc::unbounded_channel();

@@ -1326,6 +1326,42 @@ mod tests {
     }
 
     #[test]
+    fn what_is_stored_between_updates_owes_its_updates_in_the_same_phase() {
+        // The multi-server loop stores replies and acts between updates: the transitions
+        // stored there owe their 1 / update_every_steps like any other, and are paid before
+        // the phase returns, so the updates per transition stay those of the lockstep loop.
+        let cfg = cfg(Algo::Cp3er);
+        let mut l = learner(&cfg);
+        let mut obs = state(0.0);
+        run(&mut l, &mut obs, 30); // past the gates
+        let (before, owed0) = (l.c.updates, l.c.owed);
+        l.c.owed += 2.0;
+        let (mut calls, mut stored) = (0u64, 0u64);
+        let stop = AtomicBool::new(false);
+        let mut between = |l: &mut Learner| -> Result<()> {
+            calls += 1;
+            if stored < 5 {
+                let acts = l.act(&[&obs], &LOW, &HIGH)?;
+                let t = timestep(l.c.step, &acts.env);
+                obs = l.store(0, &acts.policy, t)?.0;
+                stored += 1;
+            }
+            Ok(())
+        };
+        assert!(l.update_with(&stop, &mut between).unwrap().is_none());
+        let done = l.c.updates - before;
+        let owed = owed0 + 2.0 + stored as f64 / cfg.update_every_steps as f64;
+        assert_eq!(done, owed.floor() as u64, "{stored} stored between updates");
+        assert!(
+            stored >= 2 && l.c.owed < 1.0,
+            "{stored} stored, {} owed",
+            l.c.owed
+        );
+        // Called before every update but the first.
+        assert_eq!(calls, done - 1);
+    }
+
+    #[test]
     fn exploration_is_uniform_in_the_box_then_the_policy_acts() {
         let cfg = Config {
             exploration_frames: 4000,
