@@ -1096,7 +1096,8 @@ fn handle(
     Ok(())
 }
 
-/// Evaluates on the first live server; None when none is live (the loop tries again later).
+/// Evaluates on the first live server that can (in server order); None when none is live or
+/// every one failed (the loop tries again at the next evaluation).
 fn run_eval(
     fleet: &Fleet,
     slots: &[Slot],
@@ -1105,10 +1106,11 @@ fn run_eval(
     cfg: &Config,
     frame: u64,
 ) -> Result<Option<crate::eval::EvalResult>> {
-    let Some(server) = slots.iter().position(|s| s.live) else {
+    let live: Vec<usize> = (0..slots.len()).filter(|&s| slots[s].live).collect();
+    if live.is_empty() {
         tracing::warn!("no live env server for evaluation at frame {frame}; skipped");
         return Ok(None);
-    };
+    }
     let record = info.obs == ObsChoice::Pixels;
     let opts = eval_session(
         info,
@@ -1117,20 +1119,29 @@ fn run_eval(
         info.seed.wrapping_add(1_000_000_007).wrapping_add(frame),
         record,
     );
-    let t = Instant::now();
-    // A server failing during evaluation skips that evaluation; training goes on.
-    let r = match fleet
-        .connect(server)
-        .and_then(|mut conn| fleet.block_on(evaluate(&mut conn, agent, &opts, record)))
-    {
-        Ok(r) => r,
-        Err(e) => {
-            tracing::warn!(frame, "evaluation failed and is skipped: {e:#}");
-            return Ok(None);
+    // A server failing during evaluation hands it to the next live one (a draining server
+    // refuses new calls while it still answers its training stream, until its grace ends);
+    // when every one fails, that evaluation is skipped and training goes on.
+    for (n, &server) in live.iter().enumerate() {
+        let t = Instant::now();
+        match fleet
+            .connect(server)
+            .and_then(|mut conn| fleet.block_on(evaluate(&mut conn, agent, &opts, record)))
+        {
+            Ok(r) => {
+                tracing::info!(frame, episodes = r.returns.len(), eval_return = format!("{:.1}", r.mean()), success_rate = ?r.success_rate, seconds = format!("{:.1}", t.elapsed().as_secs_f64()), "eval");
+                return Ok(Some(r));
+            }
+            Err(e) if n + 1 < live.len() => {
+                tracing::warn!(
+                    frame,
+                    "evaluation failed, trying the next live server: {e:#}"
+                )
+            }
+            Err(e) => tracing::warn!(frame, "evaluation failed and is skipped: {e:#}"),
         }
-    };
-    tracing::info!(frame, episodes = r.returns.len(), eval_return = format!("{:.1}", r.mean()), success_rate = ?r.success_rate, seconds = format!("{:.1}", t.elapsed().as_secs_f64()), "eval");
-    Ok(Some(r))
+    }
+    Ok(None)
 }
 
 /// Phase "evaluate": evaluates, logs the eval row, writes eval.gif, curves.png and (on a new
