@@ -198,6 +198,7 @@ pub fn eval_session(
         action_repeat: cfg.action_repeat as u32,
         image_size: info.image_size,
         observations: observation_kind(info.obs, video),
+        newest_frame_only: true,
     }
 }
 

@@ -1,12 +1,14 @@
 //! Many env servers, one agent. Each server holds one session of K envs, driven by its own task:
 //! a step request stays in flight while the learner updates, a dead server drops out (its
 //! partial episodes are discarded by the caller) and is reconnected with backoff.
+use crate::frames::FrameStacks;
 use anyhow::{anyhow, bail, Context, Result};
 use cp3er_proto::env_service_client::EnvServiceClient;
 use cp3er_proto::{
     CloseSessionRequest, DType, ObservationKind, OpenSessionRequest, OpenSessionResponse,
     ResetRequest, StepRequest, TensorSpec, Timestep,
 };
+use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tokio::sync::{mpsc, oneshot, Notify};
@@ -93,6 +95,9 @@ pub struct SessionOptions {
     pub action_repeat: u32,
     pub image_size: u32,
     pub observations: ObservationKind,
+    /// Ask for the newest frame only per observation; the connection rebuilds the stacks, so
+    /// callers see whole stacks either way (see `FrameStacks`).
+    pub newest_frame_only: bool,
 }
 
 /// Deadlines, keepalive, backoff and credentials of every connection.
@@ -126,11 +131,13 @@ impl Default for ClientOptions {
     }
 }
 
-/// A connection to one server, with the deadline and token added to every call.
+/// A connection to one server, with the deadline and token added to every call. Its calls
+/// return whole frame stacks, rebuilt here for the newest-frame sessions it opened.
 #[derive(Clone)]
 pub struct Connection {
     client: EnvServiceClient<Channel>,
     opts: ClientOptions,
+    stacks: HashMap<String, FrameStacks>,
 }
 
 /// Errors a server answers that retrying cannot fix (our request is wrong, or the user's input).
@@ -218,6 +225,7 @@ impl Connection {
         Ok(Connection {
             client,
             opts: opts.clone(),
+            stacks: HashMap::new(),
         })
     }
 
@@ -246,9 +254,28 @@ impl Connection {
             image_size: o.image_size,
             camera: String::new(),
             observations: o.observations as i32,
+            newest_frame_only: o.newest_frame_only,
         };
         let req = self.request(msg, self.opts.open_timeout);
-        Ok(self.client.open_session(req).await?.into_inner())
+        let session = self.client.open_session(req).await?.into_inner();
+        if let Some(s) = FrameStacks::of(&session) {
+            self.stacks.insert(session.session_id.clone(), s);
+        }
+        Ok(session)
+    }
+
+    /// `timesteps` of `session` with whole stacks; a reply that breaks the rule is INTERNAL.
+    fn stacked(
+        &mut self,
+        session: &str,
+        mut timesteps: Vec<Timestep>,
+    ) -> Result<Vec<Timestep>, tonic::Status> {
+        if let Some(s) = self.stacks.get_mut(session) {
+            for t in &mut timesteps {
+                s.take(t).map_err(tonic::Status::internal)?;
+            }
+        }
+        Ok(timesteps)
     }
 
     pub async fn reset(&mut self, session: &str) -> Result<Vec<Timestep>, tonic::Status> {
@@ -258,7 +285,8 @@ impl Connection {
             seeds: vec![],
         };
         let req = self.request(msg, self.opts.call_timeout);
-        Ok(self.client.reset(req).await?.into_inner().timesteps)
+        let timesteps = self.client.reset(req).await?.into_inner().timesteps;
+        self.stacked(session, timesteps)
     }
 
     pub async fn step(
@@ -275,13 +303,15 @@ impl Connection {
             int_actions: Vec::new(),
         };
         let req = self.request(msg, self.opts.call_timeout);
-        Ok(self.client.step(req).await?.into_inner().timesteps)
+        let timesteps = self.client.step(req).await?.into_inner().timesteps;
+        self.stacked(session, timesteps)
     }
 
     pub async fn close(&mut self, session: &str) -> Result<(), tonic::Status> {
         let msg = CloseSessionRequest {
             session_id: session.to_string(),
         };
+        self.stacks.remove(session);
         let req = self.request(msg, Duration::from_secs(5));
         self.client.close_session(req).await.map(|_| ())
     }
@@ -301,7 +331,8 @@ impl Connection {
             seeds,
         };
         let req = self.request(msg, self.opts.call_timeout);
-        Ok(self.client.reset(req).await?.into_inner().timesteps)
+        let timesteps = self.client.reset(req).await?.into_inner().timesteps;
+        self.stacked(session, timesteps)
     }
 }
 
@@ -1121,6 +1152,7 @@ mod tests {
             action_repeat: 2,
             image_size: 84,
             observations: ObservationKind::State,
+            newest_frame_only: true,
         }
     }
 
@@ -1177,6 +1209,76 @@ mod tests {
                 .map_err(|s| format!("{:?}: {}", s.code(), s.message()))?;
             c.close(&s.session_id).await.map_err(|s| s.to_string())
         })
+    }
+
+    /// A newest-frame session through `Connection` gives the learner, byte for byte, the
+    /// stacks of a whole-stack session with the same seed and actions, across an autoreset, on
+    /// both the wire's sizes: one frame per observation against the whole stack.
+    #[test]
+    fn newest_frame_sessions_give_the_stacks_of_whole_stack_sessions() {
+        let server = LocalServer::start(&[], Duration::from_secs(120)).unwrap();
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async {
+            let copts = client_options(Duration::from_secs(60));
+            let mut c = Connection::connect(&server.addr, &copts).await.unwrap();
+            let mut raw = EnvServiceClient::connect(format!("http://{}", server.addr))
+                .await
+                .unwrap();
+            let o = |newest| SessionOptions {
+                task: "dmc/cartpole_balance".into(),
+                num_envs: 2,
+                seed: 3,
+                frame_stack: 3,
+                action_repeat: 16, // 63-step episodes
+                image_size: 16,
+                observations: ObservationKind::Pixels,
+                newest_frame_only: newest,
+            };
+            let (whole, newest) = (
+                c.open(&o(false), 5).await.unwrap(),
+                c.open(&o(true), 5).await.unwrap(),
+            );
+            assert!(!whole.newest_frame_only && newest.newest_frame_only);
+            let pix = |t: &Timestep| t.observation.as_ref().map(|o| o.pixels.clone());
+            let rpix = |t: &Timestep| t.reset_observation.as_ref().map(|o| o.pixels.clone());
+            let w = c.reset(&whole.session_id).await.unwrap();
+            let n = c.reset(&newest.session_id).await.unwrap();
+            assert_eq!(
+                w.iter().map(pix).collect::<Vec<_>>(),
+                n.iter().map(pix).collect::<Vec<_>>()
+            );
+            let (mut ends, mut wire) = (0, 0usize);
+            for i in 0..65 {
+                let a = vec![(i as f32 * 0.37).sin(), (i as f32 * 0.71).cos()];
+                let w = c.step(&whole.session_id, vec![], a.clone()).await.unwrap();
+                // the same step of the newest-frame session as it comes off the wire
+                let req = StepRequest {
+                    session_id: newest.session_id.clone(),
+                    actions: a.clone(),
+                    ..Default::default()
+                };
+                let sent = raw.step(req).await.unwrap().into_inner().timesteps;
+                wire = sent
+                    .iter()
+                    .map(|t| pix(t).map_or(0, |p| p.len()))
+                    .max()
+                    .unwrap_or(0);
+                // ... and the stacks the connection rebuilds from it
+                let n = c.stacked(&newest.session_id, sent).unwrap();
+                assert_eq!(w.len(), 2);
+                for (x, y) in w.iter().zip(&n) {
+                    assert_eq!(pix(x), pix(y), "step {i} env {}", x.env_id);
+                    assert_eq!(pix(y).map(|p| p.len()), Some(9 * 16 * 16));
+                    assert_eq!(rpix(x), rpix(y));
+                    ends += usize::from(x.reset_observation.is_some());
+                }
+            }
+            assert_eq!(ends, 2);
+            assert_eq!(wire, 3 * 16 * 16, "one frame per env on the wire");
+        });
     }
 
     #[test]

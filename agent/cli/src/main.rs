@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 mod eval;
 mod fleet;
+mod frames;
 mod local;
 mod plot;
 mod rundir;

@@ -511,6 +511,7 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
         action_repeat: cfg.action_repeat as u32,
         image_size: info.image_size,
         observations: crate::eval::observation_kind(info.obs, false),
+        newest_frame_only: true,
     };
     let copts = a.servers.client_options()?;
     // A resumed run draws new episode seeds: the fleet mixes the frame it resumes from into them.

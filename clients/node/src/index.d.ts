@@ -52,6 +52,8 @@ export interface OpenSessionOptions {
   image_size?: number;
   camera?: string;
   observations?: ObservationKind;
+  /** One frame per observation on the wire, stacks rebuilt by the client (default true). */
+  newest_frame_only?: boolean;
   [field: string]: unknown;
 }
 
@@ -67,6 +69,7 @@ export interface OpenSessionResponse {
   image_size: number;
   camera: string;
   observations: ObservationKind;
+  newest_frame_only: boolean;
   [field: string]: unknown;
 }
 

@@ -155,6 +155,8 @@ class EnvClient {
     }
     // session id -> whether its action spec is int64 (sessions opened by this client).
     this.integerActions = new Map();
+    // session id -> FrameStacks, for the sessions opened in newest-frame mode.
+    this.stacks = new Map();
     this.stub = new Service(address, credentials, {
       'grpc.max_receive_message_length': MAX_MESSAGE_BYTES,
       'grpc.max_send_message_length': MAX_MESSAGE_BYTES,
@@ -178,15 +180,25 @@ class EnvClient {
 
   /**
    * Opens a session; options are the OpenSessionRequest fields (0 or '' for the default).
-   * `seed`: a BigInt, a decimal string or a safe integer (uint64).
+   * `seed`: a BigInt, a decimal string or a safe integer (uint64). `newest_frame_only` defaults
+   * to true: the server sends one frame per observation and this client rebuilds the stacks,
+   * so timesteps carry whole stacks either way (a third of the bytes at frame_stack 3).
    */
   async openSession(task, options = {}) {
-    const request = { task, ...options };
+    const request = { task, newest_frame_only: true, ...options };
     if (request.seed === undefined || request.seed === null) delete request.seed;
     else request.seed = toSeed(request.seed);
     const response = await this.call('OpenSession', request);
     this.integerActions.set(response.session_id, response.action_spec.dtype === 'DTYPE_INT64');
+    if (response.newest_frame_only) this.stacks.set(response.session_id, new FrameStacks(response));
     return response;
+  }
+
+  /** The timesteps with whole stacks (rebuilt for a newest-frame session). */
+  stacked(sessionId, timesteps) {
+    const stacks = this.stacks.get(sessionId);
+    if (stacks) for (const ts of timesteps) stacks.take(ts);
+    return timesteps;
   }
 
   /** Resets the envs (all when `envIds` is empty), with one seed each (BigInt/string) or none. */
@@ -196,7 +208,7 @@ class EnvClient {
       env_ids: envIds,
       seeds: seeds.map((seed, i) => toSeed(seed, `seeds[${i}]`)),
     };
-    return (await this.call('Reset', request)).timesteps;
+    return this.stacked(sessionId, (await this.call('Reset', request)).timesteps);
   }
 
   /**
@@ -207,7 +219,7 @@ class EnvClient {
   async step(sessionId, actions, { envIds = [] } = {}) {
     const encoded = encodeActions(actions, this.integerActions.get(sessionId));
     const request = { session_id: sessionId, env_ids: envIds, ...encoded };
-    return (await this.call('Step', request)).timesteps;
+    return this.stacked(sessionId, (await this.call('Step', request)).timesteps);
   }
 
   /** A StepStream: `await stream.step(sessionId, actions)` per step, `await stream.end()`. */
@@ -218,10 +230,47 @@ class EnvClient {
   async closeSession(sessionId) {
     await this.call('CloseSession', { session_id: sessionId });
     this.integerActions.delete(sessionId);
+    this.stacks.delete(sessionId);
   }
 
   close() {
     this.stub.close();
+  }
+}
+
+/**
+ * The stacks of a newest-frame session's envs, rebuilt by the rule of env.proto's
+ * Observation.pixels: whole-stack bytes replace the stack; one frame starts a new stack (FIRST
+ * observations, reset observations) or is shifted in (MID, LAST).
+ */
+class FrameStacks {
+  constructor(session) {
+    const spec = session.observation_specs.find((s) => s.name === 'pixels');
+    this.k = Math.max(session.frame_stack, 1);
+    this.size = spec ? spec.shape.reduce((a, d) => a * Number(d), 1) : 0;
+    this.frame = this.size / this.k;
+    this.envs = new Map();
+  }
+
+  rebuild(env, obs, newEpisode) {
+    if (!obs || !this.size) return;
+    const px = obs.pixels;
+    let stack;
+    if (px.length === this.size) stack = px;
+    else if (px.length !== this.frame) throw new Error(`env ${env}: pixels of ${px.length} bytes, expected ${this.size} or ${this.frame}`);
+    else if (newEpisode) stack = Buffer.concat(new Array(this.k).fill(px));
+    else {
+      const old = this.envs.get(env);
+      if (!old) throw new Error(`env ${env}: one frame before the env's first observation`);
+      stack = Buffer.concat([old.subarray(this.frame), px]);
+    }
+    this.envs.set(env, stack);
+    obs.pixels = stack;
+  }
+
+  take(ts) {
+    this.rebuild(ts.env_id, ts.observation, ts.step_type === 'STEP_TYPE_FIRST');
+    if (ts.reset_observation) this.rebuild(ts.env_id, ts.reset_observation, true);
   }
 }
 
@@ -278,7 +327,7 @@ class StepStream {
         this.fail(new RemoteError('StepStream', { code: grpc.status.DEADLINE_EXCEEDED, details: `no answer in ${this.timeoutMs} ms` }));
         this.call.cancel();
       }, this.timeoutMs);
-      this.pending.push({ resolve, reject, timer });
+      this.pending.push({ resolve: (ts) => resolve(this.client.stacked(sessionId, ts)), reject, timer });
       this.call.write({ session_id: sessionId, env_ids: envIds, ...encoded });
     });
   }

@@ -84,6 +84,39 @@ describe('cp3er env client', () => {
     }
   });
 
+  test('newest-frame sessions (the default) give the stacks of whole-stack ones', async () => {
+    const opts = { image_size: 16, frame_stack: 3, action_repeat: 16, num_envs: 2, seed: 7 };
+    const whole = await client.openSession('dmc/cartpole_balance', { ...opts, newest_frame_only: false });
+    const newest = await client.openSession('dmc/cartpole_balance', opts);
+    const stream = client.stepStream();
+    try {
+      assert.equal(whole.newest_frame_only, false);
+      assert.equal(newest.newest_frame_only, true);
+      const same = (a, b) => {
+        assert.equal(b.observation.pixels.length, 9 * 16 * 16);
+        assert.ok(a.observation.pixels.equals(b.observation.pixels));
+        assert.equal(a.reset_observation === null, b.reset_observation === null);
+        if (a.reset_observation) assert.ok(a.reset_observation.pixels.equals(b.reset_observation.pixels));
+        return a.reset_observation ? 1 : 0;
+      };
+      const [w0, n0] = [await client.reset(whole.session_id), await client.reset(newest.session_id)];
+      w0.forEach((t, i) => same(t, n0[i]));
+      let ends = 0;
+      for (let n = 0; n < 65; n++) { // 63-step episodes: one autoreset per env
+        const act = [Math.sin(n), Math.cos(n)];
+        const w = await client.step(whole.session_id, act);
+        // every other step over the stream: both paths rebuild
+        const m = n % 2 ? await stream.step(newest.session_id, act) : await client.step(newest.session_id, act);
+        w.forEach((t, i) => { ends += same(t, m[i]); });
+      }
+      assert.equal(ends, 2);
+    } finally {
+      await stream.end();
+      await client.closeSession(whole.session_id);
+      await client.closeSession(newest.session_id);
+    }
+  });
+
   test('server errors carry the status code and message', async () => {
     await assert.rejects(client.openSession('dmc/cheetah_rn'), (error) => {
       assert.ok(error instanceof RemoteError);

@@ -352,6 +352,7 @@ class Servicer:
             camera=request.camera,
             pixels=pixels,
             state=kind != pb2.OBSERVATION_KIND_PIXELS,
+            newest_frame_only=pixels and request.newest_frame_only,
         )
         # The largest possible Step response: every env ends an episode (two observations).
         size = vals["image_size"]
@@ -573,6 +574,7 @@ class Servicer:
             camera=opts.camera or spec.default_camera,
             observations=kind,
             seed=opts.seed,
+            newest_frame_only=opts.newest_frame_only,
         )
 
     def _unreserve(self, sid: str, measuring: threading.Lock | None) -> None:

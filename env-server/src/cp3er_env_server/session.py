@@ -153,6 +153,8 @@ class Options:
     camera: str
     pixels: bool
     state: bool
+    # Observations carry the newest frame only (see Observation.pixels in env.proto).
+    newest_frame_only: bool = False
 
 
 class EnvSlot:
@@ -279,12 +281,17 @@ class Session:
         slot.episode_step = 0
         slot.env_steps = 0
 
-    def _fill_observation(self, obs, slot: EnvSlot) -> None:
+    def _fill_observation(self, obs, slot: EnvSlot, new_frame: bool = True) -> None:
         """Writes the env's observation into `obs` (an Observation field of a Timestep, filled
-        in place: no message is built and copied per env)."""
+        in place: no message is built and copied per env). In newest-frame mode only the newest
+        frame goes out, unless no new frame was rendered (`new_frame` False): then the whole
+        stack, which the client takes as it is."""
         obs.SetInParent()  # present even if empty, as an assigned message would be
         if self.opts.pixels:
-            obs.pixels = np.concatenate(slot.frames, axis=0).tobytes()
+            if self.opts.newest_frame_only and new_frame:
+                obs.pixels = slot.frames[-1].tobytes()
+            else:
+                obs.pixels = np.concatenate(slot.frames, axis=0).tobytes()
         if self.opts.state:
             obs.state.extend(slot.state.tolist())
 
@@ -355,6 +362,7 @@ class Session:
         info: dict[str, float] = {}
         success = 0.0
         failed = False  # physics failure: reset the env
+        new_frame = False  # a frame was rendered and appended to the stack
         error: str | None = None  # an exception: rebuild the env
         try:
             for _ in range(self.opts.action_repeat):
@@ -383,6 +391,7 @@ class Session:
                     slot.state = state
                     if frame is not None:
                         slot.frames.append(frame)
+                        new_frame = True
         except Exception as e:
             error = error_reason(e)
             terminated, truncated, reason = False, True, error
@@ -402,7 +411,7 @@ class Session:
             episode_step=slot.episode_step,
             truncation_reason=reason if truncated else "",
         )
-        self._fill_observation(ts.observation, slot)
+        self._fill_observation(ts.observation, slot, new_frame)
         if info:
             tinfo = ts.info
             for key, v in info.items():

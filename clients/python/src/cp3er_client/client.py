@@ -154,8 +154,13 @@ class EnvClient:
         image_size: int = 0,
         camera: str = "",
         observations: str | int = "pixels",
+        newest_frame_only: bool = True,
     ) -> Session:
-        """Opens a session; 0 or "" for an option means the server's default."""
+        """Opens a session; 0 or "" for an option means the server's default.
+
+        ``newest_frame_only`` (the default) asks the server for one frame per observation and
+        rebuilds the stacks here, so observations are the same either way with a third of the
+        bytes on the wire at frame_stack 3 (a server without the option sends whole stacks)."""
         request = pb.OpenSessionRequest(
             task=task,
             num_envs=num_envs,
@@ -164,6 +169,7 @@ class EnvClient:
             image_size=image_size,
             camera=camera,
             observations=observation_kind(observations),
+            newest_frame_only=newest_frame_only,
         )
         if seed is not None:
             request.seed = _seed(seed)
@@ -231,6 +237,9 @@ class Session:
         self.integer_actions = self.action_spec.dtype == pb.DTYPE_INT64
         self._pixels_shape = tuple(self.specs["pixels"].shape) if "pixels" in self.specs else None
         self._state_shape = tuple(self.specs["state"].shape) if "state" in self.specs else None
+        # Each env's current stack, rebuilt from single frames (env.proto, Observation.pixels).
+        self.newest_frame_only = bool(response.newest_frame_only)
+        self._stacks: dict[int, np.ndarray] = {}
         self.closed = False
 
     @property
@@ -284,32 +293,27 @@ class Session:
                 Timestep(
                     env_id=ts.env_id,
                     first=ts.step_type == pb.STEP_TYPE_FIRST,
-                    observation=self._observation(ts.observation),
+                    observation=self._observation(ts.observation, ts.env_id, ts.step_type),
                     reward=float(ts.reward),
                     discount=float(ts.discount),
                     terminated=bool(ts.terminated),
                     truncated=bool(ts.truncated),
                     info={key: float(value) for key, value in ts.info.items()},
-                    reset_observation=self._observation(ts.reset_observation) if ended else None,
+                    reset_observation=(
+                        self._observation(ts.reset_observation, ts.env_id, pb.STEP_TYPE_FIRST)
+                        if ended
+                        else None
+                    ),
                     episode_step=int(ts.episode_step),
                     truncation_reason=ts.truncation_reason,
                 )
             )
         return out
 
-    def _observation(self, message: Any) -> Observation:
+    def _observation(self, message: Any, env: int, step_type: int) -> Observation:
         pixels = state = None
         if self._pixels_shape is not None:
-            size = int(np.prod(self._pixels_shape))
-            if len(message.pixels) != size:
-                raise ProtocolError(
-                    f"pixels of {len(message.pixels)} bytes, expected {size} for shape "
-                    f"{list(self._pixels_shape)}"
-                )
-            # A copy, so callers get a writable array of their own.
-            pixels = (
-                np.frombuffer(message.pixels, dtype=np.uint8).reshape(self._pixels_shape).copy()
-            )
+            pixels = self._pixels(message.pixels, env, step_type)
         if self._state_shape is not None:
             state = np.asarray(message.state, dtype=np.float32)
             if state.size != int(np.prod(self._state_shape)):
@@ -318,6 +322,34 @@ class Session:
                 )
             state = state.reshape(self._state_shape)
         return Observation(pixels=pixels, state=state)
+
+    def _pixels(self, data: bytes, env: int, step_type: int) -> np.ndarray:
+        """The stack of ``env`` after an observation's pixel bytes: the whole stack as sent, or
+        one frame that starts a new stack (FIRST, reset observations) or shifts into it."""
+        shape = self._pixels_shape
+        size = int(np.prod(shape))
+        k = max(int(self.response.frame_stack), 1)
+        frame = size // k
+        if len(data) == size:
+            # A copy, so callers get a writable array of their own.
+            stack = np.frombuffer(data, dtype=np.uint8).reshape(shape).copy()
+        elif self.newest_frame_only and len(data) == frame:
+            new = np.frombuffer(data, dtype=np.uint8).reshape((shape[0] // k, *shape[1:]))
+            old = self._stacks.get(env)
+            if step_type == pb.STEP_TYPE_FIRST:
+                stack = np.concatenate([new] * k, axis=0)
+            elif old is None:
+                raise ProtocolError(f"env {env}: one frame before the env's first observation")
+            else:
+                stack = np.concatenate([old[shape[0] // k :], new], axis=0)
+        else:
+            allowed = f"{size} (the stack)" + (f" or {frame} (one frame)" if k > 1 else "")
+            raise ProtocolError(
+                f"pixels of {len(data)} bytes, expected {allowed} for shape {list(shape)}"
+            )
+        if self.newest_frame_only:
+            self._stacks[env] = stack
+        return stack.copy() if self.newest_frame_only else stack
 
 
 def _seed(seed: int) -> int:

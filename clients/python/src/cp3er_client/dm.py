@@ -45,7 +45,8 @@ class RemoteDmEnv(dm_env.Environment):
 
     Arguments are those of :class:`~cp3er_client.RemoteEnv` (``address``, ``task``,
     ``observations``, ``frame_stack``, ``action_repeat``, ``image_size``, ``camera``, ``seed``,
-    ``timeout``, ``token``, ``tls``, ``root_certificates``); there is no ``render_mode``.
+    ``timeout``, ``token``, ``tls``, ``root_certificates``, ``newest_frame_only``); there is no
+    ``render_mode``.
 
     * ``observation_spec()`` / ``action_spec()`` are the server's TensorSpecs (uint8 pixels
       ``[3 * frame_stack, H, W]`` in [0, 255], float32 state, the action's bounds; integer
@@ -75,6 +76,7 @@ class RemoteDmEnv(dm_env.Environment):
         token: str | None = None,
         tls: bool = False,
         root_certificates: bytes | str | None = None,
+        newest_frame_only: bool = True,
     ) -> None:
         if not task:
             raise ValueError("RemoteDmEnv needs a task, e.g. task='dmc/cheetah_run'")
@@ -92,6 +94,7 @@ class RemoteDmEnv(dm_env.Environment):
             action_repeat=action_repeat,
             image_size=image_size,
             camera=camera,
+            newest_frame_only=newest_frame_only,
             observations=observations
         )
         self.task: str = self.session.task.name

@@ -80,6 +80,7 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
         tls: bool = False,
         root_certificates: bytes | str | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        newest_frame_only: bool = True,
     ) -> None:
         if not task:
             raise ValueError("RemoteVectorEnv needs a task, e.g. task='dmc/cheetah_run'")
@@ -106,6 +107,7 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
             action_repeat=action_repeat,
             image_size=image_size,
             camera=camera,
+            newest_frame_only=newest_frame_only,
             observations=session_kind(self._names, render_mode)
         )
         self.num_envs = self.session.num_envs
