@@ -6,7 +6,8 @@ of every admitted session (its envs times the task's measured bytes per env, plu
 buffers); the RSS covers what the account misses (allocator slack, leaks of a simulator). The
 live RSS also guards the build itself (`Budget.check_build`): a build whose next env would take
 the process over the budget is abandoned. Closing a session returns the allocator's free memory
-to the OS (`release_free_memory`), so the RSS falls back after a close.
+to the OS (`release_free_memory`), so the RSS falls back after a close. With env worker
+processes (`--workers N`, pool.py) the RSS is the server's plus its workers' (`set_worker_rss`).
 
 Costs are measured while sessions are built (the growth of the RSS per env after the first one,
 which also carries one-time costs such as imports) and kept with the task specs in the
@@ -24,6 +25,7 @@ from __future__ import annotations
 import os
 import resource
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,13 +43,25 @@ MIN_HEADROOM_BYTES = 32 << 20
 _UNLIMITED = 1 << 60
 
 
+# The resident memory of the server's env worker processes (pool.py), when it has them.
+_extra_rss: Callable[[], int] | None = None
+
+
+def set_worker_rss(fn: Callable[[], int] | None) -> None:
+    """Makes `rss_bytes` count `fn()` too: the RSS of the env worker processes."""
+    global _extra_rss
+    _extra_rss = fn
+
+
 def rss_bytes() -> int:
-    """The resident set size of this process now."""
+    """The resident set size of this process now, plus its env worker processes' (if any)."""
     try:
         with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+            own = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
     except (OSError, ValueError, IndexError):
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    extra = _extra_rss
+    return own + (extra() if extra is not None else 0)
 
 
 _libc = None

@@ -98,6 +98,7 @@ class Servicer:
         budget=None,
         render_backend: str = "",
         gl_renderer: str = "",
+        pool=None,
     ) -> None:
         import grpc
 
@@ -116,6 +117,16 @@ class Servicer:
         self.render_ok = render_ok
         self.render_backend = render_backend if render_ok else ""
         self.gl_renderer = gl_renderer if render_ok else ""
+        # The env worker processes (--workers N > 1; pool.py), or None: sessions in-process.
+        self.pool = pool
+        # Sessions lost with a worker process that died: id -> why (their calls say so).
+        self._lost: dict[str, str] = {}
+        if pool is not None:
+            from .budget import set_worker_rss
+
+            if not pool.wait_ready(120):
+                log.warning("env worker processes not ready after 120 s; sessions wait for them")
+            set_worker_rss(pool.rss)  # the budget's RSS is the server's plus its workers'
         if budget is None:
             b, source, limit_bytes = default_budget()
             if args.memory_budget:
@@ -160,6 +171,11 @@ class Servicer:
         with self.lock:
             h = self.sessions.get(session_id)
         if h is None or h.closed:
+            lost = self._lost.get(session_id)
+            if lost is not None:
+                raise self._SessionError(
+                    "UNAVAILABLE", f"session_id: session {session_id!r} was lost: {lost}; "
+                    "open a new session")
             raise self._SessionError(
                 "NOT_FOUND", f"session_id: unknown or closed session {session_id!r}"
             )
@@ -310,6 +326,7 @@ class Servicer:
 
     def _open(self, request, context=None):
         from .budget import COST_MARGIN, FLOOR_ENV_BYTES, BudgetError, fmt_bytes, rss_bytes
+        from .pool import shard_sizes
         from .session import Options, Session, SessionHandle, Worker
 
         session_error = self._SessionError
@@ -442,21 +459,28 @@ class Servicer:
                 if isinstance(e, BudgetError):
                     log.warning("refused session of %s x%d: %s", request.task, n, e.message)
                 raise
-        worker = Worker(f"session-{sid[:8]}")
-        handle = SessionHandle(sid, opts, worker)
+        pool = self.pool
+        # The shards of the session: one in-process Session (no pool), or min(n, N) contiguous
+        # ones on the env worker processes (pool.py).
+        sizes = shard_sizes(n, len(pool)) if pool is not None else [n]
+        starts = [sum(sizes[:j]) for j in range(len(sizes))]
         marks: dict[str, int] = {"before": rss_bytes()}
         est = {"per_env": per_env}
+        rss_after: list[int] = []
 
         def after_env(k: int) -> None:
-            """Runs on the worker after env k is built: measure, re-check, guard."""
+            """Runs after env k (session-wide) is built: measure, re-check, guard."""
             rss = rss_bytes()
+            rss_after.append(rss)
             if k == 0:
                 marks["first"] = rss
                 with self.lock:
                     marks["gen"] = self._build_gen
             if measuring is not None and "measured" not in marks:
-                m = min(n - 1, 2)  # envs after the first, which carries one-time costs
-                if n == 1:  # one env: its cost includes one-time costs (imports); provisional
+                # Envs after the first of shard 0 (the first carries one-time costs; the
+                # first env of another shard carries its worker's).
+                m = min(sizes[0] - 1, 2)
+                if m == 0:  # one env in shard 0: its cost includes one-time costs; provisional
                     cost, over = max(FLOOR_ENV_BYTES, rss - marks["before"]), 0
                 elif k == m:
                     cost, over = max(FLOOR_ENV_BYTES, (rss - marks["first"]) // m), m
@@ -471,12 +495,15 @@ class Servicer:
                     self.budget.resize(
                         sid, n * (cost + extra),
                         f"{n} envs x {fmt_bytes(cost + extra)} per env of {request.task}")
-            if k == n - 1 and n > 2:  # the whole build: a better estimate, unless another
+            over = n - len(sizes)  # envs that are not the first of their shard
+            if k == n - 1 and over >= 2:  # the whole build: a better estimate, unless another
                 with self.lock:  # build ran meanwhile (its growth would count as ours)
                     alone = self._building == 1 and self._build_gen == marks["gen"]
                 if alone:
-                    cost = max(FLOOR_ENV_BYTES, (rss - marks["first"]) // (n - 1))
-                    self.registry.record_cost(request.task, pixels, cost, n - 1)
+                    growth = sum(rss_after[a + c - 1] - rss_after[a]
+                                 for a, c in zip(starts, sizes, strict=True))
+                    cost = max(FLOOR_ENV_BYTES, growth // over)
+                    self.registry.record_cost(request.task, pixels, cost, over)
             if gave_up():
                 raise session_error(
                     "DEADLINE_EXCEEDED",
@@ -486,42 +513,52 @@ class Servicer:
             if k < n - 1:
                 self.budget.check_build(sid, k + 1, n, est["per_env"] + extra)
 
-        try:
+        if pool is not None:
+            handle = SessionHandle(sid, opts, None)
+            remote = self._build_remote(sid, request.task, opts, sizes, after_env, gave_up,
+                                        measuring, marks)
+            handle.session = handle.remote = remote
+            spec = remote.spec
+            where = "worker processes " + ", ".join(
+                f"{sh.worker.index} (envs {sh.offset}..{sh.offset + sh.count - 1})"
+                for sh in remote.shards)
+        else:
+            worker = Worker(f"session-{sid[:8]}")
+            handle = SessionHandle(sid, opts, worker)
+            try:
 
-            def build():
-                with self.lock:
-                    self._building += 1
-                    self._build_gen += 1
-                try:
-                    s = Session(sid, entry, opts, pb2)
-                    s.build(after_env)
-                    return s
-                finally:
+                def build():
                     with self.lock:
-                        self._building -= 1
+                        self._building += 1
+                        self._build_gen += 1
+                    try:
+                        s = Session(sid, entry, opts, pb2)
+                        s.build(after_env)
+                        return s
+                    finally:
+                        with self.lock:
+                            self._building -= 1
 
-            session = worker.submit(build).result()
-            if gave_up():
-                # Nobody will read the response: close at once, never leave an orphan.
-                worker.submit(session.close).result(timeout=30)
-                raise session_error(
-                    "DEADLINE_EXCEEDED",
-                    "the caller gave up (deadline or cancel) while the session was built; "
-                    "it was closed",
-                )
-        except BaseException as e:
-            worker.stop()
-            worker.join(30)  # the abandoned envs are freed on it (Session.build closes them)
-            from .budget import release_free_memory
+                session = worker.submit(build).result()
+                if gave_up():
+                    # Nobody will read the response: close at once, never leave an orphan.
+                    worker.submit(session.close).result(timeout=30)
+                    raise session_error(
+                        "DEADLINE_EXCEEDED",
+                        "the caller gave up (deadline or cancel) while the session was built; "
+                        "it was closed",
+                    )
+            except BaseException as e:
+                worker.stop()
+                worker.join(30)  # the abandoned envs are freed on it (Session.build closes them)
+                from .budget import release_free_memory
 
-            release_free_memory()
-            released = measuring is not None and "measured" not in marks
-            self._unreserve(sid, measuring if released else None)
-            if isinstance(e, BudgetError):
-                log.warning("refused session of %s x%d: %s", request.task, n, e.message)
-            raise
-        handle.session = session
-        spec = session.spec
+                release_free_memory()
+                self._build_failed(sid, request.task, n, measuring, marks, e)
+                raise
+            handle.session = session
+            spec = session.spec
+            where = f"thread {worker.ident}"
         self.registry.remember(spec)
         handle.spec = spec
         handle.action_low = np.asarray(spec.action_low, dtype=np.float64)
@@ -538,10 +575,9 @@ class Servicer:
         self._update_health()
         log.info(
             "opened session %s: %s x%d (seed %d, stack %d, repeat %d, size %d, camera %r, "
-            "pixels %s, state %s) on thread %s",
+            "pixels %s, state %s) on %s",
             sid, spec.name, opts.num_envs, opts.seed, opts.frame_stack, opts.action_repeat,
-            opts.image_size, opts.camera or spec.default_camera, opts.pixels, opts.state,
-            worker.ident,
+            opts.image_size, opts.camera or spec.default_camera, opts.pixels, opts.state, where,
         )
         obs_specs = []
         if pixels:
@@ -575,6 +611,78 @@ class Servicer:
             seed=opts.seed,
         )
 
+    def _build_failed(self, sid: str, task: str, n: int, measuring, marks: dict,
+                      e: BaseException) -> None:
+        from .budget import BudgetError
+
+        released = measuring is not None and "measured" not in marks
+        self._unreserve(sid, measuring if released else None)
+        if isinstance(e, BudgetError):
+            log.warning("refused session of %s x%d: %s", task, n, e.message)
+
+    def _build_remote(self, sid: str, task: str, opts, sizes: list[int], after_env, gave_up,
+                      measuring, marks: dict):
+        """Builds the shards of a session on the env worker processes, one after the other
+        (so that `after_env` measures one env's memory at a time); returns its RemoteSession.
+        On any failure the shards built are closed and the reservation released."""
+        import dataclasses
+
+        from .pool import RemoteSession, Shard
+
+        pool = self.pool
+        shards: list[Shard] = []
+        spec = None
+        with self.lock:
+            self._building += 1
+            self._build_gen += 1
+        try:
+            offset = 0
+            for w, count in zip(pool.place(len(sizes)), sizes, strict=True):
+                shard_opts = dataclasses.replace(opts, num_envs=count, env_offset=offset)
+                failure: list[BaseException] = []
+
+                def progress(payload, failure=failure) -> bool:
+                    try:
+                        after_env(payload[0])
+                        return True
+                    except BaseException as e:  # raised again below, on the handler thread
+                        failure.append(e)
+                        return False
+
+                call, gen = w.call("open", (sid, task, shard_opts), progress)
+                call.wait()
+                if call.error is not None:
+                    if failure:
+                        raise failure[0]
+                    raise self._SessionError(call.error[0], call.error[1])
+                with pool.lock:
+                    w.envs += count
+                shards.append(Shard(w, gen, offset, count))
+                spec = call.payload
+                offset += count
+            remote = RemoteSession(sid, opts.num_envs, shards, self.pb2, pool)
+            remote.spec = spec
+            if gave_up():
+                remote.close()
+                shards = []
+                raise self._SessionError(
+                    "DEADLINE_EXCEEDED",
+                    "the caller gave up (deadline or cancel) while the session was built; "
+                    "it was closed",
+                )
+            return remote
+        except BaseException as e:
+            if shards:
+                RemoteSession(sid, opts.num_envs, shards, self.pb2, pool).close()
+            from .budget import release_free_memory
+
+            release_free_memory()
+            self._build_failed(sid, task, opts.num_envs, measuring, marks, e)
+            raise
+        finally:
+            with self.lock:
+                self._building -= 1
+
     def _unreserve(self, sid: str, measuring: threading.Lock | None) -> None:
         with self.lock:
             self.reserved -= 1
@@ -583,24 +691,47 @@ class Servicer:
             measuring.release()
         self._update_health()
 
+    def worker_died(self, worker, why: str) -> None:
+        """A worker process died (pool.py calls this before starting it again): its sessions
+        are lost; their shards on other workers are closed and their budget released."""
+        with self.lock:
+            lost = [(sid, h) for sid, h in self.sessions.items()
+                    if h.remote is not None and h.remote.uses(worker)]
+            for sid, h in lost:
+                del self.sessions[sid]
+                h.closed = True
+                self._lost[sid] = why
+            while len(self._lost) > 4096:  # a bounded memory of them
+                self._lost.pop(next(iter(self._lost)))
+        for sid, h in lost:
+            h.remote.close(wait=False)
+            h.session = None
+            self.budget.release(sid)
+            log.error("session %s lost: %s", sid, why)
+        self._update_health()
+
     def close_session(self, sid: str, why: str) -> bool:
         with self.lock:
             h = self.sessions.pop(sid, None)
         if h is None:
             return False
         h.closed = True
+        if h.remote is not None:
+            h.remote.close(timeout=30)
+            h.session = None
+        else:
 
-        def close():
-            if h.session is not None:
-                h.session.close()
-                h.session = None
+            def close():
+                if h.session is not None:
+                    h.session.close()
+                    h.session = None
 
-        fut = h.worker.submit(close)
-        h.worker.stop()
-        try:
-            fut.result(timeout=30)
-        except Exception as e:
-            log.warning("closing session %s: %s", sid, e)
+            fut = h.worker.submit(close)
+            h.worker.stop()
+            try:
+                fut.result(timeout=30)
+            except Exception as e:
+                log.warning("closing session %s: %s", sid, e)
         from .budget import release_free_memory
 
         release_free_memory()
@@ -641,6 +772,12 @@ class Servicer:
                     f"seeds: got {len(seeds)} seeds for {len(ids)} envs; "
                     "give none or one per env reset",
                 )
+            if h.remote is not None:
+                h.touch()
+                try:
+                    return h.remote.submit("reset", ids, seeds).result()
+                finally:
+                    h.touch()
             resp = self.pb2.ResetResponse()
             h.run(lambda s: s.reset(ids, seeds, resp.timesteps), inline=True).result()
             return resp
@@ -652,6 +789,13 @@ class Servicer:
         h = self._handle(request.session_id)
         ids = self._env_ids(request.env_ids, h.opts.num_envs)
         actions = self._check_actions(h, ids, request)
+        if h.remote is not None:  # sent to the worker processes now; merged by .result()
+            if stream_failed is not None and stream_failed.is_set():
+                raise self._SessionError("ABORTED", "an earlier request of this stream failed")
+            h.remote.check_started(ids)
+            h.touch()
+            on_error = stream_failed.set if stream_failed is not None else None
+            return h, h.remote.submit("step", ids, actions, on_error)
 
         def job(s):
             if stream_failed is not None and stream_failed.is_set():
@@ -780,7 +924,7 @@ class Servicer:
                     sessions_closed_idle=stats["closed_idle"],
                     sessions_closed_cancel=stats["closed_cancel"],
                     opens_refused_budget=b.refused,
-                    envs_rebuilt=envs_rebuilt(),
+                    envs_rebuilt=envs_rebuilt() + (self.pool.rebuilt() if self.pool else 0),
                     ready=self.ready(),
                 ),
             )
@@ -860,6 +1004,12 @@ def _parser(cls):
     return parse
 
 
+def _serialize(message) -> bytes:
+    """A response message's bytes; bytes pass through as they are (the merged, already
+    serialized replies of a session's env worker processes, pool.py)."""
+    return message if type(message) is bytes else message.SerializeToString()
+
+
 def _service_handler(servicer: Servicer, pb2):
     """The EnvService handlers with our own request parsing, so that bytes that do not decode
     get INVALID_ARGUMENT (the generated code's parsing failure would be INTERNAL)."""
@@ -885,14 +1035,14 @@ def _service_handler(servicer: Servicer, pb2):
         name: grpc.unary_unary_rpc_method_handler(
             unary(getattr(servicer, name)),
             request_deserializer=_parser(req),
-            response_serializer=resp.SerializeToString,
+            response_serializer=_serialize if name in ("Step", "Reset") else resp.SerializeToString,
         )
         for name, (req, resp) in methods.items()
     }
     handlers["StepStream"] = grpc.stream_stream_rpc_method_handler(
         servicer.StepStream,  # checks for _Malformed requests itself
         request_deserializer=_parser(pb2.StepRequest),
-        response_serializer=pb2.StepResponse.SerializeToString,
+        response_serializer=_serialize,
     )
     return grpc.method_handlers_generic_handler(SERVICE, handlers)
 
@@ -980,6 +1130,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--drain-seconds", type=float, default=10.0,
                    help="on SIGTERM/SIGINT, how long in-flight calls may finish")
     p.add_argument("--workers", type=int, default=0,
+                   help="env worker processes that step the sessions' envs (default 0: one per "
+                   "core the process may use, its CPU affinity). A session's envs are split "
+                   "over min(num_envs, N) of them; 1 steps every env in the server process "
+                   "itself, one thread per session")
+    p.add_argument("--handler-threads", type=int, default=0,
                    help="gRPC handler threads (0: 2 x max-sessions + 8)")
     p.add_argument("--keep-sessions-on-cancel", action="store_true",
                    help="do not close the sessions of a StepStream the client cancels")
@@ -997,6 +1152,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.max_envs < 1:
         log.error("--max-envs must be >= 1")
         return 2
+    if args.workers < 0 or args.handler_threads < 0:
+        log.error("--workers and --handler-threads must be >= 0 (0: the default)")
+        return 2
+    args.workers = args.workers or len(os.sched_getaffinity(0))
     logging.basicConfig(
         level=args.log_level,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
@@ -1041,13 +1200,30 @@ def main(argv: list[str] | None = None) -> int:
     from .tasks import Registry
 
     pb2, _ = load()
+    pool = None
+    box: list[Servicer] = []
+    if args.workers > 1:
+        from .pool import Pool
+
+        def on_death(worker, why: str) -> None:
+            if box:
+                box[0].worker_died(worker, why)
+
+        # Started before this process builds its registry, so that they import meanwhile.
+        pool = Pool(args.workers, args.gym_ids, args.test_tasks, args.log_level, on_death)
     registry = Registry(tuple(x for x in args.gym_ids.split(",") if x), args.test_tasks)
     servicer = Servicer(args, pb2, registry, backend is not None,
-                        render_backend=backend or "", gl_renderer=last_gl_renderer())
+                        render_backend=backend or "", gl_renderer=last_gl_renderer(), pool=pool)
+    box.append(servicer)
+    if pool is not None:
+        log.info("env worker processes: %d (pids %s)", len(pool),
+                 ", ".join(str(p) for p in pool.pids()))
+    else:
+        log.info("env worker processes: none (--workers 1): envs step in this process")
     b = servicer.budget
     log.info("budget: %d envs (--max-envs), memory %d bytes (%s; resident at start %d)",
              b.max_envs, b.budget_bytes, b.source, b.base_rss)
-    workers = args.workers or 2 * args.max_sessions + 8
+    workers = args.handler_threads or 2 * args.max_sessions + 8
     interceptors = [_auth_interceptor(token)] if token else []
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="grpc"),
@@ -1113,6 +1289,8 @@ def main(argv: list[str] | None = None) -> int:
     health_servicer.enter_graceful_shutdown()
     server.stop(args.drain_seconds).wait()
     servicer.shutdown()
+    if pool is not None:
+        pool.stop()
     log.info("stopped")
     return 0
 

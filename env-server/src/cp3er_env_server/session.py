@@ -79,6 +79,19 @@ class SessionError(Exception):
         self.message = message
 
 
+def not_usable(i: int, broken: str | None) -> SessionError:
+    """The error of a Step that names env `i`, which is broken (why) or was never reset."""
+    if broken is not None:
+        return SessionError(
+            "FAILED_PRECONDITION",
+            f"env_ids: env {i} failed and could not be rebuilt ({broken}); Reset it to try again",
+        )
+    return SessionError(
+        "FAILED_PRECONDITION",
+        f"env_ids: env {i} has not been reset since the session was opened; call Reset first",
+    )
+
+
 class Done:
     """The outcome of a job run inline: `result()` returns it or raises, as Future.result()."""
 
@@ -153,6 +166,9 @@ class Options:
     camera: str
     pixels: bool
     state: bool
+    # The session-wide index of env 0 of this Session: a shard of a session split over env
+    # worker processes (pool.py) seeds, names and numbers its envs as the whole session does.
+    env_offset: int = 0
 
 
 class EnvSlot:
@@ -226,6 +242,7 @@ class Session:
         seed drawn from the env's stream). Returns False, and marks the env broken, when that
         fails too."""
         global _rebuilds
+        i += self.opts.env_offset
         log.warning("session %s env %d: %s; rebuilding the env", self.id, i, why)
         with _rebuilds_lock:
             _rebuilds += 1
@@ -239,7 +256,7 @@ class Session:
         except Exception as e:
             slot.broken = f"{why}; rebuilding it failed: {error_reason(e)}"
             slot.started = False
-            log.error("session %s env %d: %s", self.id, i, slot.broken)
+            log.error("session %s env %d: %s", self.id, i, slot.broken)  # i: session-wide
             return False
 
     def close(self) -> None:
@@ -297,12 +314,13 @@ class Session:
         field) when given. Returns the timesteps."""
         out = self._timesteps(out)
         first = self.pb2.STEP_TYPE_FIRST
+        base = self.opts.env_offset
         for k, i in enumerate(env_ids):
             slot = self.slots[i]
             if seeds:
                 seed = seeds[k]
             elif slot.rng is None:
-                seed = env_seed(self.opts.seed, i)
+                seed = env_seed(self.opts.seed, base + i)
             else:
                 seed = None
             if slot.broken is not None:
@@ -314,25 +332,16 @@ class Session:
                 except Exception as e:  # rebuild the env once, then give up with INTERNAL
                     ok = self._rebuild(slot, i, f"reset failed: {error_reason(e)}", seed)
             if not ok:
-                raise SessionError("INTERNAL", f"env {i}: {slot.broken}")
-            ts = out.add(env_id=i, step_type=first, reward=0.0, discount=1.0, episode_step=0)
+                raise SessionError("INTERNAL", f"env {base + i}: {slot.broken}")
+            ts = out.add(env_id=base + i, step_type=first, reward=0.0, discount=1.0, episode_step=0)
             self._fill_observation(ts.observation, slot)
         return list(out)
 
     def check_started(self, env_ids: list[int]) -> None:
         for i in env_ids:
-            if self.slots[i].broken is not None:
-                raise SessionError(
-                    "FAILED_PRECONDITION",
-                    f"env_ids: env {i} failed and could not be rebuilt ({self.slots[i].broken}); "
-                    "Reset it to try again",
-                )
-            if not self.slots[i].started:
-                raise SessionError(
-                    "FAILED_PRECONDITION",
-                    f"env_ids: env {i} has not been reset since the session was opened; "
-                    "call Reset first",
-                )
+            slot = self.slots[i]
+            if slot.broken is not None or not slot.started:
+                raise not_usable(self.opts.env_offset + i, slot.broken)
 
     def step(self, env_ids: list[int], actions: np.ndarray, out=None) -> list:
         """Steps each env; an exception in one env (step, state, render, autoreset) ends only
@@ -366,7 +375,8 @@ class Session:
                 success = max(success, info.get("success", 0.0))
                 if r.failure is not None:
                     truncated, reason, failed = True, r.failure, True
-                    log.warning("session %s env %d: %s", self.id, i, r.failure)
+                    log.warning("session %s env %d: %s", self.id, self.opts.env_offset + i,
+                                r.failure)
                     break
                 if r.terminated:
                     terminated = True
@@ -393,7 +403,7 @@ class Session:
         slot.episode_step += 1
         ended = terminated or truncated
         ts = out.add(
-            env_id=i,
+            env_id=self.opts.env_offset + i,
             step_type=pb2.STEP_TYPE_LAST if ended else pb2.STEP_TYPE_MID,
             reward=reward,
             discount=discount,
@@ -425,11 +435,13 @@ class Session:
 class SessionHandle:
     """What handler threads hold: immutable facts plus the worker to send jobs to."""
 
-    def __init__(self, sid: str, opts: Options, worker: Worker) -> None:
+    def __init__(self, sid: str, opts: Options, worker: Worker | None) -> None:
         self.id = sid
         self.opts = opts
         self.worker = worker
         self.session: Session | None = None
+        # With env worker processes (pool.py): the session's shards there (worker is None).
+        self.remote = None
         self.spec: TaskSpec | None = None
         self.action_low: np.ndarray | None = None
         self.action_high: np.ndarray | None = None
