@@ -9,7 +9,12 @@ CPU default, frame stack 3), agent steps per second summed over the envs of one 
   concatenated; a new episode when one ends);
 * ``session``: the server's own ``Session`` stepped directly (its frame stacking, autoreset and
   Timestep messages), no gRPC: what the server costs beyond the simulator;
-* ``grpc``: our server over unary ``Step`` with a raw grpcio stub (one call in flight);
+* ``grpc``: our server over unary ``Step`` with a raw grpcio stub (one call in flight), with
+  ``--workers 1`` (every env steps in the server process);
+* ``grpc_workers``: the same against a second server with ``--workers N`` (N env worker
+  processes, N the CPUs the run may use, 2 here; a session's envs split over them), pinned to
+  those N CPUs (the gRPC client shares the first), for states at ``--worker-envs`` (8, 64) and
+  84x84 pixels at ``--worker-pixel-envs`` (8);
 * ``client``: the same through ``cp3er_client.RemoteVectorEnv`` (the Python client path:
   the request built from a numpy array, the replies decoded and batched);
 * ``envpool``: EnvPool 1.2.5 ``make_dm("CheetahRun-v1", frame_skip=2, num_threads=C)``, C the
@@ -26,13 +31,14 @@ Every measurement runs in a long-lived worker process (built once, measured ever
 rounds interleave the paths, in an order that rotates from round to round, and each figure is
 the median with min and max over the rounds. With 2 or more CPUs, ``taskset`` pins the env work
 to the second CPU the run may use (our server, the echo server and the in-process loops, so that
-in-process and served envs step on the same core) and the gRPC clients to the first; EnvPool gets
-both. ``LP_NUM_THREADS=1`` for every process (llvmpipe
+in-process and served envs step on the same core) and the gRPC clients to the first; EnvPool and
+the ``--workers N`` server get both. ``LP_NUM_THREADS=1`` for every process (llvmpipe
 would start a render thread per core). The machine (lscpu model, CPUs, load averages) is
 printed and written.
 
     python scripts/bench_envs.py [--rounds 5] [--seconds 1.0] [--write] [--no-envpool]
                                  [--envs 1,8,64] [--pixel-envs 1,8] [--sizes 84,64]
+                                 [--worker-envs 8,64] [--worker-pixel-envs 8]
 
 --write replaces the ``env-data-path`` section of docs/benchmarks.md (and nothing else).
 """
@@ -66,11 +72,13 @@ ENVPOOL_DIR = ROOT / ".cache" / f"envpool-{ENVPOOL_VERSION}"
 REPEAT = 2
 STACK = 3
 ACTION_DIM = 6
-PATHS = ("dm_control", "session", "grpc", "client", "envpool")
+PATHS = ("dm_control", "session", "grpc", "grpc_workers", "client", "envpool")
 LABELS = {
     "dm_control": "dm_control in-process, one Python thread",
     "session": "our `Session` in-process (no gRPC)",
     "grpc": "our server, unary `Step`, raw grpcio stub",
+    "grpc_workers": "our server, {w} env worker processes (`--workers {w}`), unary `Step`, raw "
+                    "grpcio stub",
     "client": "our server through `RemoteVectorEnv`",
     "envpool": f"EnvPool {ENVPOOL_VERSION} `make_dm`, frame_skip 2",
 }
@@ -262,7 +270,7 @@ def worker() -> int:
                         made[key] = _Dmc(n, pix, size)
                     elif path == "session":
                         made[key] = _Session(n, pix, size)
-                    elif path == "grpc":
+                    elif path in ("grpc", "grpc_workers"):
                         made[key] = _Grpc(cmd["port"], n, pix, size)
                     elif path == "client":
                         made[key] = _Client(cmd["port"], n, pix, size)
@@ -422,6 +430,10 @@ def main() -> int:
     ap.add_argument("--envs", default="1,8,64", help="envs per session, states")
     ap.add_argument("--pixel-envs", default="1,8", help="envs per session, pixels")
     ap.add_argument("--sizes", default="84,64", help="pixel sizes ('' for none)")
+    ap.add_argument("--worker-envs", default="8,64",
+                    help="envs per session, states, on the --workers N server ('' for none)")
+    ap.add_argument("--worker-pixel-envs", default="8",
+                    help="envs per session, 84x84 pixels, on the --workers N server")
     ap.add_argument("--calls", type=int, default=1000, help="empty calls per round")
     ap.add_argument("--no-envpool", action="store_true", help="leave the anchor out")
     ap.add_argument("--server-args", default="", help="extra flags for our server")
@@ -448,9 +460,10 @@ def main() -> int:
     client_cpu = str(allowed[0]) if can_pin else None
     server_cpu = str(allowed[1]) if can_pin else None
     both = ",".join(str(c) for c in allowed[:2]) if can_pin else None
-    pin_note = (f"env work (our server, the echo server, the in-process loops) pinned to CPU "
-                f"{server_cpu}, the gRPC clients to CPU {client_cpu}, EnvPool to CPUs {both} "
-                "(taskset)"
+    pin_note = (f"env work (our server with `--workers 1`, the echo server, the in-process "
+                f"loops) pinned to CPU {server_cpu}, the gRPC clients to CPU {client_cpu}, "
+                f"EnvPool and our server with `--workers {len(allowed)}` to CPUs "
+                f"{','.join(str(c) for c in allowed)} (taskset)"
                 if can_pin else "no pinning (fewer than 2 CPUs or no taskset)")
 
     envpool_ok, envpool_note = (False, "EnvPool left out (--no-envpool)")
@@ -458,23 +471,36 @@ def main() -> int:
         envpool_ok, envpool_note = ensure_envpool(log)
     log(envpool_note)
 
+    n_workers = len(allowed)
+    worker_envs = {int(x) for x in args.worker_envs.split(",") if x}
+    worker_pixel_envs = {int(x) for x in args.worker_pixel_envs.split(",") if x}
+    all_cpus = ",".join(str(c) for c in allowed) if can_pin else None
     cases: list[dict] = []
     for n in [int(x) for x in args.envs.split(",") if x]:
         for path in PATHS:
-            if path != "envpool" or envpool_ok:
-                cases.append({"path": path, "obs": "state", "size": 84, "n": n})
+            if path == "envpool" and not envpool_ok:
+                continue
+            if path == "grpc_workers" and (n_workers < 2 or n not in worker_envs):
+                continue
+            cases.append({"path": path, "obs": "state", "size": 84, "n": n})
     for size in [int(x) for x in args.sizes.split(",") if x]:
         for n in [int(x) for x in args.pixel_envs.split(",") if x]:
             for path in PATHS[:-1]:
+                if path == "grpc_workers" and (
+                        n_workers < 2 or size != 84 or n not in worker_pixel_envs):
+                    continue
                 cases.append({"path": path, "obs": "pixels", "size": size, "n": n})
 
     timeout = 600.0
     workers = {p: Worker(p, server_cpu, [], timeout) for p in ("dm_control", "session")}
     workers["client"] = Worker("client", client_cpu, [], timeout)
-    workers["grpc"] = workers["client"]  # both gRPC clients in one process, one at a time
+    workers["grpc"] = workers["client"]  # the gRPC clients in one process, one at a time
+    workers["grpc_workers"] = workers["client"]
     if envpool_ok:
         workers["envpool"] = Worker("envpool", both, [str(ENVPOOL_DIR)], timeout)
-    server = Server(server_cpu, shlex.split(args.server_args))
+    server = Server(server_cpu, ["--workers", "1", *shlex.split(args.server_args)])
+    server_w = (Server(all_cpus, ["--workers", str(n_workers), *shlex.split(args.server_args)])
+                if any(c["path"] == "grpc_workers" for c in cases) else None)
     echo = Echo(server_cpu)
     results: dict[str, list[float]] = {}
     wire: dict[str, float] = {}
@@ -504,8 +530,9 @@ def main() -> int:
                     k = key(c)
                     if k in errors:
                         continue
+                    port = server_w.port if c["path"] == "grpc_workers" else server.port
                     out = workers[c["path"]].ask({
-                        "op": "measure", "case": c, "port": server.port,
+                        "op": "measure", "case": c, "port": port,
                         "seconds": args.seconds, "min_steps": args.min_steps})
                     if "error" in out:
                         errors[k] = out["error"]
@@ -518,6 +545,8 @@ def main() -> int:
         for w in {id(w): w for w in workers.values()}.values():
             w.close()
         server.stop()
+        if server_w is not None:
+            server_w.stop()
         echo.stop()
     load1 = os.getloadavg()
     minutes = (time.monotonic() - started) / 60
@@ -579,14 +608,15 @@ def main() -> int:
         what = "states" if obs == "state" else f"pixels {size}x{size}"
         for path in PATHS:
             k = f"{path}|{obs}|{size}|{n}"
+            label = LABELS[path].format(w=n_workers)
             if k in errors:
-                lines.append(f"| {what} | {n} | {LABELS[path]} | failed: {errors[k]} | | | | |")
+                lines.append(f"| {what} | {n} | {label} | failed: {errors[k]} | | | | |")
                 continue
             if k not in results:
                 continue
             m = med(k)
             wb = f"{wire[k]:,.0f}" if k in wire else ""
-            lines.append(f"| {what} | {n} | {LABELS[path]} | {fmt(results[k])} | "
+            lines.append(f"| {what} | {n} | {label} | {fmt(results[k])} | "
                          f"{ratio(m, base)} | {ratio(m, sess)} | "
                          f"{ratio(m, anchor) if obs == 'state' else '-'} | "
                          f"{wb} |")
@@ -605,6 +635,24 @@ def main() -> int:
             goals.append(f"pixels {size}x{size}, one worker >= 0.97x in-process (our `Session`, "
                          "the same renderer): "
                          f"{'met' if min(worst) >= 0.97 else 'missed'} (lowest {min(worst):.2f})")
+    one_w = f"{n_workers} workers"
+    r64 = (med("grpc_workers|state|84|64"), med("dm_control|state|84|64"),
+           med("envpool|state|84|64"), med("grpc|state|84|64"))
+    if r64[0] and r64[1]:
+        x = r64[0] / r64[1]
+        goals.append(f"states at 64 envs, {one_w} >= 1.6x in-process: "
+                     f"{'met' if x >= 1.6 else 'missed'} ({x:.2f}; "
+                     f"{ratio(r64[0], r64[3])}x our server with one worker)")
+    if r64[0] and r64[2]:
+        x = r64[0] / r64[2]
+        goals.append(f"states at 64 envs, {one_w} >= 0.5x EnvPool: "
+                     f"{'met' if x >= 0.5 else 'missed'} ({x:.2f})")
+    for n in sorted(worker_pixel_envs):
+        px = med(f"grpc_workers|pixels|84|{n}"), med(f"grpc|pixels|84|{n}")
+        if all(px):
+            x = px[0] / px[1]
+            goals.append(f"pixels 84x84 at {n} envs, {one_w} >= 1.6x one: "
+                         f"{'met' if x >= 1.6 else 'missed'} ({x:.2f})")
     lines += ["", "Goals (issue 13) this run judges: " + "; ".join(goals) + "."]
     text = "\n".join(lines) + "\n"
     print(text)

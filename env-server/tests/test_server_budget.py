@@ -26,8 +26,20 @@ GiB = 1 << 30
 BUDGET_FUZZ_REQUESTS = int(os.environ.get("CP3ER_BUDGET_FUZZ_REQUESTS", "10000"))
 
 
+def tree_rss(proc: psutil.Process) -> int:
+    """The RSS of a server process and its env worker processes (--workers N)."""
+    rss = proc.memory_info().rss
+    for child in proc.children():
+        try:
+            rss += child.memory_info().rss
+        except psutil.Error:
+            continue
+    return rss
+
+
 class RssWatch:
-    """Polls a process's RSS every 10 ms on a thread; `peak` is the largest value seen."""
+    """Polls the RSS of a server and its workers every 10 ms on a thread; `peak` is the
+    largest value seen."""
 
     def __init__(self, pid: int) -> None:
         self.proc = psutil.Process(pid)
@@ -39,7 +51,7 @@ class RssWatch:
     def _run(self) -> None:
         while not self._stop.wait(0.01):
             try:
-                self.peak = max(self.peak, self.proc.memory_info().rss)
+                self.peak = max(self.peak, tree_rss(self.proc))
             except psutil.Error:
                 return
 

@@ -426,11 +426,14 @@ def test_memory_bound():
             got = sum(1 for _ in stub.StepStream(iter([req] * n)))
             assert got == n
 
+        def rss() -> float:  # the server's and its env worker processes' (--workers N)
+            return sum(p.memory_info().rss for p in [proc, *proc.children()]) / 2**20
+
         run(1_000)
-        rss_1k = proc.memory_info().rss / 2**20
+        rss_1k = rss()
         for _ in range(19):
             run(1_000)
-        rss_20k = proc.memory_info().rss / 2**20
+        rss_20k = rss()
         growth = rss_20k - rss_1k
         assert growth < MEMORY_BOUND_MB, (rss_1k, rss_20k)
         record("memory", "server RSS after 20,000 steps (4 envs each, 80,000 env steps) vs "

@@ -33,6 +33,7 @@ import itertools
 import logging
 import os
 import pickle
+import signal
 import socket
 import subprocess
 import sys
@@ -50,6 +51,32 @@ def _rss_of(pid: int) -> int:
             return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
     except (OSError, ValueError, IndexError):
         return 0
+
+
+def usable_cpus(cgroup_root: str = "/sys/fs/cgroup") -> int:
+    """The cores this process may use: its CPU affinity, capped by a cgroup CPU quota (a
+    container limited to 2 CPUs on a 64-core host sees 64 in its affinity). The default of
+    `--workers`."""
+    n = len(os.sched_getaffinity(0))
+    quota = None
+    try:  # cgroup v2: "max 100000" or "200000 100000"
+        with open(os.path.join(cgroup_root, "cpu.max")) as f:
+            q, period = f.read().split()[:2]
+            if q != "max":
+                quota = int(q) / int(period)
+    except (OSError, ValueError):
+        try:  # cgroup v1
+            with open(os.path.join(cgroup_root, "cpu", "cpu.cfs_quota_us")) as f:
+                q1 = int(f.read())
+            with open(os.path.join(cgroup_root, "cpu", "cpu.cfs_period_us")) as f:
+                p1 = int(f.read())
+            if q1 > 0 and p1 > 0:
+                quota = q1 / p1
+        except (OSError, ValueError):
+            pass
+    if quota is not None and quota > 0:
+        n = min(n, max(1, -int(-quota // 1)))
+    return max(1, n)
 
 
 # -- the worker process ------------------------------------------------------------------------
@@ -85,6 +112,10 @@ def worker_main(argv: list[str] | None = None) -> int:
         stream=sys.stderr,
     )
     conn = Connection(args.fd)
+    # The server drains and then closes this worker (EOF on the socket); a Ctrl-C or a SIGTERM
+    # sent to the whole process group must not kill it under the calls still draining.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # The render backend: MUJOCO_GL / PYOPENGL_PLATFORM come from the server's environment
     # (render.configure_backend set them before starting this process).
     from .budget import release_free_memory
@@ -234,6 +265,7 @@ class WorkerProcess:
         self._stopping = False
         self.proc: subprocess.Popen | None = None
         self._conn: Connection | None = None
+        self._sock: socket.socket | None = None
         self._start()
 
     def _start(self) -> None:
@@ -244,7 +276,10 @@ class WorkerProcess:
                 pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, close_fds=True)
         finally:
             theirs.close()
-        self._conn = Connection(ours.detach())
+        # The connection reads and writes a duplicate of the socket's descriptor; the socket
+        # itself is kept to shut it down (which wakes a blocked reader; a close does not).
+        self._sock = ours
+        self._conn = Connection(os.dup(ours.fileno()))
         self.generation += 1
         self._ready.clear()
         threading.Thread(target=self._reader, args=(self._conn, self.generation, self.proc),
@@ -319,6 +354,11 @@ class WorkerProcess:
     def _died(self, conn: Connection, gen: int, proc: subprocess.Popen) -> None:
         with contextlib.suppress(OSError):
             conn.close()
+        with self._lock:
+            sock = self._sock if gen == self.generation else None
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.close()
         try:
             rc = proc.wait(10)
         except subprocess.TimeoutExpired:
@@ -354,10 +394,11 @@ class WorkerProcess:
     def stop(self, timeout: float = 10.0) -> None:
         with self._lock:
             self._stopping = True
-            conn, self._conn = self._conn, None
-        if conn is not None:
+            self._conn = None
+            sock = self._sock
+        if sock is not None:
             with contextlib.suppress(OSError):
-                conn.close()  # the worker reads EOF and exits
+                sock.shutdown(socket.SHUT_RDWR)  # the worker reads EOF and exits
         if self.proc is not None:
             try:
                 self.proc.wait(timeout)

@@ -124,8 +124,6 @@ class Servicer:
         if pool is not None:
             from .budget import set_worker_rss
 
-            if not pool.wait_ready(120):
-                log.warning("env worker processes not ready after 120 s; sessions wait for them")
             set_worker_rss(pool.rss)  # the budget's RSS is the server's plus its workers'
         if budget is None:
             b, source, limit_bytes = default_budget()
@@ -133,6 +131,11 @@ class Servicer:
                 b, source = args.memory_budget, "--memory-budget"
             budget = Budget(args.max_envs, b or (1 << 62), source, limit_bytes)
         self.budget = budget
+        if pool is not None:
+            # The workers import their simulators meanwhile (the server serves at once); once
+            # they are ready, what they hold counts as resident at start.
+            threading.Thread(target=self._count_workers_at_start, name="pool-ready",
+                             daemon=True).start()
         self.sessions: dict = {}
         self.reserved = 0
         self.lock = threading.Lock()
@@ -149,6 +152,17 @@ class Servicer:
         self._ready: bool | None = None
         if args.idle_timeout > 0:
             threading.Thread(target=self._reaper, name="idle-reaper", daemon=True).start()
+
+    def _count_workers_at_start(self) -> None:
+        from .budget import rss_bytes
+
+        if not self.pool.wait_ready(300):
+            log.warning("env worker processes not ready after 300 s")
+            return
+        b = self.budget
+        with b._lock:
+            held = sum(r.bytes for r in b._held.values())
+            b.base_rss = max(b.base_rss, rss_bytes() - held)
 
     # -- helpers ---------------------------------------------------------------------------
 
@@ -330,6 +344,13 @@ class Servicer:
         from .session import Options, Session, SessionHandle, Worker
 
         session_error = self._SessionError
+        remaining = context.time_remaining() if context is not None else None
+        if self.pool is not None and not self.pool.wait_ready(
+                300.0 if remaining is None else max(0.0, min(300.0, remaining))):
+            # (Only right after start: the budget measures a build's memory with the
+            # workers' own imports done.)
+            raise session_error("UNAVAILABLE", "env worker processes are still starting; "
+                                "try again")
         pb2 = self.pb2
         entry = self.registry.entry(request.task)
         vals = {}
@@ -1131,9 +1152,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="on SIGTERM/SIGINT, how long in-flight calls may finish")
     p.add_argument("--workers", type=int, default=0,
                    help="env worker processes that step the sessions' envs (default 0: one per "
-                   "core the process may use, its CPU affinity). A session's envs are split "
-                   "over min(num_envs, N) of them; 1 steps every env in the server process "
-                   "itself, one thread per session")
+                   "core the process may use: its CPU affinity, capped by a cgroup CPU "
+                   "quota). A session's envs are split over min(num_envs, N) of them; 1 steps "
+                   "every env in the server process itself, one thread per session")
     p.add_argument("--handler-threads", type=int, default=0,
                    help="gRPC handler threads (0: 2 x max-sessions + 8)")
     p.add_argument("--keep-sessions-on-cancel", action="store_true",
@@ -1155,7 +1176,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.workers < 0 or args.handler_threads < 0:
         log.error("--workers and --handler-threads must be >= 0 (0: the default)")
         return 2
-    args.workers = args.workers or len(os.sched_getaffinity(0))
+    if not args.workers:
+        from .pool import usable_cpus
+
+        args.workers = usable_cpus()
     logging.basicConfig(
         level=args.log_level,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
