@@ -304,16 +304,17 @@ class WorkerProcess:
         """Sends a request; returns its call (wait on it) and the worker's generation it went
         to. A dead worker's call fails at once with UNAVAILABLE."""
         c = _Call(progress)
+        rid = next(self._rids)  # (atomic under the GIL)
+        data = pickle.dumps((rid, op, args), protocol=pickle.HIGHEST_PROTOCOL)
         with self._lock:
             gen = self.generation
-            rid = next(self._rids)
             conn = self._conn
             if conn is None:
                 c.set(None, ("UNAVAILABLE", f"env worker {self.index} is not running", None))
                 return c, gen
             self._pending[rid] = c
             try:
-                conn.send_bytes(pickle.dumps((rid, op, args), protocol=pickle.HIGHEST_PROTOCOL))
+                conn.send_bytes(data)
             except OSError as e:
                 self._pending.pop(rid, None)
                 c.set(None, ("UNAVAILABLE",
