@@ -259,6 +259,8 @@ class WorkerProcess:
         self._rids = itertools.count(1)
         self.generation = 0
         self.envs = 0  # envs of open shards on it (placement), under Pool's lock
+        # The "<task>|pixels|state" kinds this process has built (their one-time costs paid).
+        self.warm: set[str] = set()
         self._rebuilt_dead = 0  # envs_rebuilt of its earlier (dead) processes
         self._rebuilt = 0
         self._ready = threading.Event()
@@ -374,6 +376,7 @@ class WorkerProcess:
             self._conn = None
             self._rebuilt_dead += self._rebuilt
             self._rebuilt = 0
+            self.warm = set()  # a new process pays them again
         for c in pending.values():
             c.set(None, ("UNAVAILABLE", f"{why} while running this call; the sessions it held "
                          "are lost: open a new session", None))

@@ -38,6 +38,10 @@ LIMITS = {
     "image_size": (16, 512),
 }
 DEFAULTS = {"num_envs": 1, "frame_stack": 3, "action_repeat": 2, "image_size": 84}
+# What a worker process's first env of a task takes beyond the env, until measured (the
+# first growth of a fresh worker: about 60 MiB with pixels, a GL context and llvmpipe's state).
+FIRST_ENV_PIXELS_BYTES = 96 << 20
+FIRST_ENV_STATE_BYTES = 16 << 20
 # Bytes of protobuf framing per Timestep beyond its payloads (generous upper bound).
 _TIMESTEP_OVERHEAD = 512
 # The versions GetServerInfo reports (distribution names).
@@ -121,6 +125,9 @@ class Servicer:
         self.pool = pool
         # Sessions lost with a worker process that died: id -> why (their calls say so).
         self._lost: dict[str, str] = {}
+        # "<task>|pixels|state" -> the most the first env of it grew a worker process that had
+        # not run it (imports, a GL context): charged once per such worker at admission.
+        self._first_growth: dict[str, int] = {}
         if pool is not None:
             from .budget import set_worker_rss
 
@@ -431,11 +438,21 @@ class Servicer:
                 measuring = m_lock
             else:
                 m_lock.release()
+        # With worker processes: where the shards go, and what the workers that have not run
+        # this task yet will take once (imports, a first GL context; it stays in them).
+        pool = self.pool
+        sizes = shard_sizes(n, len(pool)) if pool is not None else [n]
+        placed = pool.place(len(sizes)) if pool is not None else []
+        fresh = [w for w in placed if cost_key not in w.warm]
+        once = len(fresh) * self._first_growth.get(
+            cost_key, FIRST_ENV_PIXELS_BYTES if pixels else FIRST_ENV_STATE_BYTES)
+        once_what = (f" + {len(fresh)} x {fmt_bytes(once // len(fresh))} once for env worker "
+                     f"processes that have not run {request.task} yet" if fresh else "")
         try:
             per_env = int(known[0] * COST_MARGIN) if known else FLOOR_ENV_BYTES
-            need = n * (per_env + extra)
+            need = n * (per_env + extra) + once
             what = (f"{n} envs x {fmt_bytes(per_env + extra)} per env of {request.task}"
-                    + ("" if known else ", not measured yet"))
+                    + ("" if known else ", not measured yet") + once_what)
             sid = secrets.token_hex(12)
             with self.lock:
                 if len(self.sessions) + self.reserved >= self.args.max_sessions:
@@ -470,8 +487,9 @@ class Servicer:
                 if floor > per_env:
                     per_env = floor
                     self.budget.resize(
-                        sid, n * (per_env + extra),
-                        f"{n} envs x {fmt_bytes(per_env + extra)} per env of {request.task}",
+                        sid, n * (per_env + extra) + once,
+                        f"{n} envs x {fmt_bytes(per_env + extra)} per env of {request.task}"
+                        + once_what,
                         basis="not measured yet: at least the MuJoCo model and data buffers "
                         "of one env of the task, measured on a bare env",
                         outcome="nothing was built")
@@ -480,10 +498,8 @@ class Servicer:
                 if isinstance(e, BudgetError):
                     log.warning("refused session of %s x%d: %s", request.task, n, e.message)
                 raise
-        pool = self.pool
         # The shards of the session: one in-process Session (no pool), or min(n, N) contiguous
         # ones on the env worker processes (pool.py).
-        sizes = shard_sizes(n, len(pool)) if pool is not None else [n]
         starts = [sum(sizes[:j]) for j in range(len(sizes))]
         marks: dict[str, int] = {"before": rss_bytes()}
         est = {"per_env": per_env}
@@ -495,6 +511,9 @@ class Servicer:
             rss_after.append(rss)
             if k == 0:
                 marks["first"] = rss
+                if placed and placed[0] in fresh:  # what a worker's first env of it takes
+                    self._first_growth[cost_key] = max(self._first_growth.get(cost_key, 0),
+                                                       rss - marks["before"])
                 with self.lock:
                     marks["gen"] = self._build_gen
             if measuring is not None and "measured" not in marks:
@@ -514,8 +533,9 @@ class Servicer:
                     cost = int(cost * COST_MARGIN)
                     est["per_env"] = cost
                     self.budget.resize(
-                        sid, n * (cost + extra),
-                        f"{n} envs x {fmt_bytes(cost + extra)} per env of {request.task}")
+                        sid, n * (cost + extra) + once,
+                        f"{n} envs x {fmt_bytes(cost + extra)} per env of {request.task}"
+                        + once_what)
             over = n - len(sizes)  # envs that are not the first of their shard
             if k == n - 1 and over >= 2:  # the whole build: a better estimate, unless another
                 with self.lock:  # build ran meanwhile (its growth would count as ours)
@@ -536,8 +556,10 @@ class Servicer:
 
         if pool is not None:
             handle = SessionHandle(sid, opts, None)
-            remote = self._build_remote(sid, request.task, opts, sizes, after_env, gave_up,
-                                        measuring, marks)
+            for w in placed:  # what a build leaves in a worker stays there, even if it fails
+                w.warm.add(cost_key)
+            remote = self._build_remote(sid, request.task, opts, sizes, placed, after_env,
+                                        gave_up, measuring, marks)
             handle.session = handle.remote = remote
             spec = remote.spec
             where = "worker processes " + ", ".join(
@@ -641,8 +663,8 @@ class Servicer:
         if isinstance(e, BudgetError):
             log.warning("refused session of %s x%d: %s", task, n, e.message)
 
-    def _build_remote(self, sid: str, task: str, opts, sizes: list[int], after_env, gave_up,
-                      measuring, marks: dict):
+    def _build_remote(self, sid: str, task: str, opts, sizes: list[int], placed: list,
+                      after_env, gave_up, measuring, marks: dict):
         """Builds the shards of a session on the env worker processes, one after the other
         (so that `after_env` measures one env's memory at a time); returns its RemoteSession.
         On any failure the shards built are closed and the reservation released."""
@@ -658,7 +680,7 @@ class Servicer:
             self._build_gen += 1
         try:
             offset = 0
-            for w, count in zip(pool.place(len(sizes)), sizes, strict=True):
+            for w, count in zip(placed, sizes, strict=True):
                 shard_opts = dataclasses.replace(opts, num_envs=count, env_offset=offset)
                 failure: list[BaseException] = []
 
