@@ -11,6 +11,10 @@ caller's handler thread, under the same lock (`Worker.run_inline`), which saves 
 hand-offs per call. A caller waits for its unary call, so its own calls keep their order; calls
 of different callers to one session have no order anyway. Opening, closing and `StepStream`
 jobs still go through the worker's queue.
+
+With env worker processes (`--workers N`, N > 1, pool.py) a session is split into shards, and
+each shard is a `Session` of its envs in one worker process, with its own worker thread there;
+`Options.env_offset` makes it seed and number its envs by their session-wide index.
 """
 
 from __future__ import annotations
