@@ -1198,10 +1198,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.workers < 0 or args.handler_threads < 0:
         log.error("--workers and --handler-threads must be >= 0 (0: the default)")
         return 2
-    if not args.workers:
-        from .pool import usable_cpus
+    from .pool import usable_cpus
 
-        args.workers = usable_cpus()
+    cores = usable_cpus()
+    if args.workers > 256:
+        log.error("--workers %d: at most 256 env worker processes (this process may use %d "
+                  "cores); the gRPC handler threads are --handler-threads", args.workers, cores)
+        return 2
+    args.workers = args.workers or cores
     logging.basicConfig(
         level=args.log_level,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
@@ -1264,6 +1268,9 @@ def main(argv: list[str] | None = None) -> int:
     if pool is not None:
         log.info("env worker processes: %d (pids %s)", len(pool),
                  ", ".join(str(p) for p in pool.pids()))
+        if len(pool) > cores:
+            log.warning("--workers %d is more than the %d cores this process may use",
+                        len(pool), cores)
     else:
         log.info("env worker processes: none (--workers 1): envs step in this process")
     b = servicer.budget
