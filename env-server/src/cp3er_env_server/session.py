@@ -11,6 +11,10 @@ caller's handler thread, under the same lock (`Worker.run_inline`), which saves 
 hand-offs per call. A caller waits for its unary call, so its own calls keep their order; calls
 of different callers to one session have no order anyway. Opening, closing and `StepStream`
 jobs still go through the worker's queue.
+
+With env worker processes (`--workers N`, N > 1, pool.py) a session is split into shards, and
+each shard is a `Session` of its envs in one worker process, with its own worker thread there;
+`Options.env_offset` makes it seed and number its envs by their session-wide index.
 """
 
 from __future__ import annotations
@@ -77,6 +81,19 @@ class SessionError(Exception):
         super().__init__(message)
         self.code = code
         self.message = message
+
+
+def not_usable(i: int, broken: str | None) -> SessionError:
+    """The error of a Step that names env `i`, which is broken (why) or was never reset."""
+    if broken is not None:
+        return SessionError(
+            "FAILED_PRECONDITION",
+            f"env_ids: env {i} failed and could not be rebuilt ({broken}); Reset it to try again",
+        )
+    return SessionError(
+        "FAILED_PRECONDITION",
+        f"env_ids: env {i} has not been reset since the session was opened; call Reset first",
+    )
 
 
 class Done:
@@ -155,6 +172,9 @@ class Options:
     state: bool
     # Observations carry the newest frame only (see Observation.pixels in env.proto).
     newest_frame_only: bool = False
+    # The session-wide index of env 0 of this Session: a shard of a session split over env
+    # worker processes (pool.py) seeds, names and numbers its envs as the whole session does.
+    env_offset: int = 0
 
 
 class EnvSlot:
@@ -228,6 +248,7 @@ class Session:
         seed drawn from the env's stream). Returns False, and marks the env broken, when that
         fails too."""
         global _rebuilds
+        i += self.opts.env_offset
         log.warning("session %s env %d: %s; rebuilding the env", self.id, i, why)
         with _rebuilds_lock:
             _rebuilds += 1
@@ -241,7 +262,7 @@ class Session:
         except Exception as e:
             slot.broken = f"{why}; rebuilding it failed: {error_reason(e)}"
             slot.started = False
-            log.error("session %s env %d: %s", self.id, i, slot.broken)
+            log.error("session %s env %d: %s", self.id, i, slot.broken)  # i: session-wide
             return False
 
     def close(self) -> None:
@@ -304,12 +325,13 @@ class Session:
         field) when given. Returns the timesteps."""
         out = self._timesteps(out)
         first = self.pb2.STEP_TYPE_FIRST
+        base = self.opts.env_offset
         for k, i in enumerate(env_ids):
             slot = self.slots[i]
             if seeds:
                 seed = seeds[k]
             elif slot.rng is None:
-                seed = env_seed(self.opts.seed, i)
+                seed = env_seed(self.opts.seed, base + i)
             else:
                 seed = None
             if slot.broken is not None:
@@ -321,25 +343,16 @@ class Session:
                 except Exception as e:  # rebuild the env once, then give up with INTERNAL
                     ok = self._rebuild(slot, i, f"reset failed: {error_reason(e)}", seed)
             if not ok:
-                raise SessionError("INTERNAL", f"env {i}: {slot.broken}")
-            ts = out.add(env_id=i, step_type=first, reward=0.0, discount=1.0, episode_step=0)
+                raise SessionError("INTERNAL", f"env {base + i}: {slot.broken}")
+            ts = out.add(env_id=base + i, step_type=first, reward=0.0, discount=1.0, episode_step=0)
             self._fill_observation(ts.observation, slot)
         return list(out)
 
     def check_started(self, env_ids: list[int]) -> None:
         for i in env_ids:
-            if self.slots[i].broken is not None:
-                raise SessionError(
-                    "FAILED_PRECONDITION",
-                    f"env_ids: env {i} failed and could not be rebuilt ({self.slots[i].broken}); "
-                    "Reset it to try again",
-                )
-            if not self.slots[i].started:
-                raise SessionError(
-                    "FAILED_PRECONDITION",
-                    f"env_ids: env {i} has not been reset since the session was opened; "
-                    "call Reset first",
-                )
+            slot = self.slots[i]
+            if slot.broken is not None or not slot.started:
+                raise not_usable(self.opts.env_offset + i, slot.broken)
 
     def step(self, env_ids: list[int], actions: np.ndarray, out=None) -> list:
         """Steps each env; an exception in one env (step, state, render, autoreset) ends only
@@ -374,7 +387,8 @@ class Session:
                 success = max(success, info.get("success", 0.0))
                 if r.failure is not None:
                     truncated, reason, failed = True, r.failure, True
-                    log.warning("session %s env %d: %s", self.id, i, r.failure)
+                    log.warning("session %s env %d: %s", self.id, self.opts.env_offset + i,
+                                r.failure)
                     break
                 if r.terminated:
                     terminated = True
@@ -402,7 +416,7 @@ class Session:
         slot.episode_step += 1
         ended = terminated or truncated
         ts = out.add(
-            env_id=i,
+            env_id=self.opts.env_offset + i,
             step_type=pb2.STEP_TYPE_LAST if ended else pb2.STEP_TYPE_MID,
             reward=reward,
             discount=discount,
@@ -434,11 +448,13 @@ class Session:
 class SessionHandle:
     """What handler threads hold: immutable facts plus the worker to send jobs to."""
 
-    def __init__(self, sid: str, opts: Options, worker: Worker) -> None:
+    def __init__(self, sid: str, opts: Options, worker: Worker | None) -> None:
         self.id = sid
         self.opts = opts
         self.worker = worker
         self.session: Session | None = None
+        # With env worker processes (pool.py): the session's shards there (worker is None).
+        self.remote = None
         self.spec: TaskSpec | None = None
         self.action_low: np.ndarray | None = None
         self.action_high: np.ndarray | None = None
