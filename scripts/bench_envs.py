@@ -11,6 +11,8 @@ CPU default, frame stack 3), agent steps per second summed over the envs of one 
   Timestep messages), no gRPC: what the server costs beyond the simulator;
 * ``grpc``: our server over unary ``Step`` with a raw grpcio stub (one call in flight), with
   ``--workers 1`` (every env steps in the server process);
+* ``grpc_newest``: the same, pixels only, the session opened with ``newest_frame_only`` (one
+  frame per env step on the wire; the client would rebuild the stacks);
 * ``grpc_workers``: the same against a second server with ``--workers N`` (N env worker
   processes, N the CPUs the run may use, 2 here; a session's envs split over them), pinned to
   those N CPUs (the gRPC client shares the first), for states at ``--worker-envs`` (8, 64) and
@@ -72,11 +74,12 @@ ENVPOOL_DIR = ROOT / ".cache" / f"envpool-{ENVPOOL_VERSION}"
 REPEAT = 2
 STACK = 3
 ACTION_DIM = 6
-PATHS = ("dm_control", "session", "grpc", "grpc_workers", "client", "envpool")
+PATHS = ("dm_control", "session", "grpc", "grpc_newest", "grpc_workers", "client", "envpool")
 LABELS = {
     "dm_control": "dm_control in-process, one Python thread",
     "session": "our `Session` in-process (no gRPC)",
     "grpc": "our server, unary `Step`, raw grpcio stub",
+    "grpc_newest": "the same, newest frame only (`newest_frame_only`)",
     "grpc_workers": "our server, {w} env worker processes (`--workers {w}`), unary `Step`, raw "
                     "grpcio stub",
     "client": "our server through `RemoteVectorEnv`",
@@ -164,7 +167,7 @@ class _Session:
 class _Grpc:
     """Our server over unary Step with a raw grpcio stub."""
 
-    def __init__(self, port: int, n: int, pixels: bool, size: int) -> None:
+    def __init__(self, port: int, n: int, pixels: bool, size: int, newest: bool = False) -> None:
         import grpc
         import numpy as np
         from cp3er_env_server.proto import load
@@ -177,7 +180,7 @@ class _Grpc:
         kind = pb2.OBSERVATION_KIND_PIXELS if pixels else pb2.OBSERVATION_KIND_STATE
         self.sid = self.stub.OpenSession(pb2.OpenSessionRequest(
             task=TASK, num_envs=n, seed=0, image_size=size, frame_stack=STACK,
-            action_repeat=REPEAT, observations=kind)).session_id
+            action_repeat=REPEAT, observations=kind, newest_frame_only=newest)).session_id
         self.stub.Reset(pb2.ResetRequest(session_id=self.sid))
         self.pb2, self.np, self.rng, self.n = pb2, np, np.random.default_rng(0), n
         self.bytes = 0
@@ -270,8 +273,8 @@ def worker() -> int:
                         made[key] = _Dmc(n, pix, size)
                     elif path == "session":
                         made[key] = _Session(n, pix, size)
-                    elif path in ("grpc", "grpc_workers"):
-                        made[key] = _Grpc(cmd["port"], n, pix, size)
+                    elif path in ("grpc", "grpc_workers", "grpc_newest"):
+                        made[key] = _Grpc(cmd["port"], n, pix, size, path == "grpc_newest")
                     elif path == "client":
                         made[key] = _Client(cmd["port"], n, pix, size)
                     elif path == "envpool":
@@ -482,6 +485,8 @@ def main() -> int:
                 continue
             if path == "grpc_workers" and (n_workers < 2 or n not in worker_envs):
                 continue
+            if path == "grpc_newest":  # frames only: a state session has none
+                continue
             cases.append({"path": path, "obs": "state", "size": 84, "n": n})
     for size in [int(x) for x in args.sizes.split(",") if x]:
         for n in [int(x) for x in args.pixel_envs.split(",") if x]:
@@ -496,6 +501,7 @@ def main() -> int:
     workers["client"] = Worker("client", client_cpu, [], timeout)
     workers["grpc"] = workers["client"]  # the gRPC clients in one process, one at a time
     workers["grpc_workers"] = workers["client"]
+    workers["grpc_newest"] = workers["client"]
     if envpool_ok:
         workers["envpool"] = Worker("envpool", both, [str(ENVPOOL_DIR)], timeout)
     server = Server(server_cpu, ["--workers", "1", *shlex.split(args.server_args)])
@@ -653,6 +659,11 @@ def main() -> int:
             x = px[0] / px[1]
             goals.append(f"pixels 84x84 at {n} envs, {one_w} >= 1.6x one: "
                          f"{'met' if x >= 1.6 else 'missed'} ({x:.2f})")
+    newest = [wire[k] / (3 * int(k.split("|")[2]) ** 2) for k in wire
+              if k.startswith("grpc_newest|")]
+    if newest:
+        goals.append("wire bytes per env step, newest frame only, <= 1.05x one frame: "
+                     f"{'met' if max(newest) <= 1.05 else 'missed'} (highest {max(newest):.4f})")
     lines += ["", "Goals (issue 13) this run judges: " + "; ".join(goals) + "."]
     text = "\n".join(lines) + "\n"
     print(text)
