@@ -3,7 +3,8 @@
 # times the paper-config update, runs the update against PyTorch at the same shapes
 # (scripts/bench_update.py: ours / PyTorch per case, and host syncs per update of each), and
 # trains CP3ER and then the DrQ-v2 baseline from pixels on one DMC task, each for a fixed budget
-# that fits in about 9 minutes, printing frames per second and the eval returns of each.
+# that fits in about 9 minutes, printing frames per second and the eval returns of each. Between
+# the two, scripts/bench_train.py prints frames/s and the env-wait share with 1 and 2 servers.
 #
 #   scripts/gpu_check.sh            # full check (needs CUDA; about 15 minutes with the build done)
 #   scripts/gpu_check.sh --quick    # shortened (tiny nets; one comparison case)
@@ -12,7 +13,8 @@
 # Knobs: TASK [dmc/cartpole_swingup]  FRAMES [60000, the full budget]  OUT [runs/gpu_check]
 #        ALGOS ["cp3er drqv2": one pixel run each, in $OUT/<algo>]
 #        TRAIN_TIMEOUT [540 s, the hard cap of the pixel run]  SKIP_BENCH [0: 1 skips both
-#        update benchmarks]  SKIP_TRAIN [0: 1 skips the pixel run]
+#        update benchmarks]  SKIP_TRAIN [0: 1 skips the pixel run]  SKIP_E2E [0: 1 skips the
+#        end-to-end frames/s and env-wait share with 1 and 2 servers; E2E_FRAMES 4000]
 #        COMPARE_ARGS [bench_update.py's arguments; full: all 8 cases, 3 rounds of 3 updates;
 #        quick: trunk-online-32, 1 round of 1 update, 1 thread each]
 set -euo pipefail
@@ -23,7 +25,7 @@ QUICK=0
 for arg in "$@"; do
   case $arg in
     --quick) QUICK=1 ;;
-    -h|--help) sed -n '2,18p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,19p' "$0"; exit 0 ;;
     *) echo "unknown argument $arg" >&2; exit 2 ;;
   esac
 done
@@ -78,6 +80,18 @@ else
   # the agent's own device-to-host reads; PyTorch's are counted by torch's sync debug mode on
   # CUDA), then the tables with the time of each phase.
   python scripts/bench_update.py --device "$DEVICE" "${CMP[@]}"
+fi
+
+echo "=== end to end: frames/s and the env-wait share with 1 and 2 local servers ($DEVICE)"
+if [ "${SKIP_E2E:-0}" = 1 ]; then
+  echo "SKIP_E2E=1: skipping the end-to-end run"
+elif [ $QUICK = 1 ]; then
+  # dmc-medium at 84x84 on a CPU is about 13 frames/s: minutes per run, not a quick check.
+  echo "shortened check: skipping the end-to-end run (scripts/bench_train.py; issue 13's goal is the GPU's)"
+else
+  # Issue 13: does the learner hide the envs? The paper's config, updates from frame 1000,
+  # each server one env, stepped over StepStream while the learner updates.
+  python scripts/bench_train.py --device "$DEVICE" --frames "${E2E_FRAMES:-4000}" --seed-frames 1000 --no-write
 fi
 
 if [ "${SKIP_TRAIN:-0}" = 1 ]; then

@@ -166,11 +166,18 @@ def test_a_dead_worker_fails_its_sessions_and_is_restarted():
         code, msg = box["r"]
         assert code == C.UNAVAILABLE and f"env worker 0 (pid {pid0}) died" in msg, (code, msg)
         assert "killed by signal 9" in msg and "while running this call" in msg
-        # Later calls of the sessions it held say why.
+        # Later calls of the sessions it held say why: UNAVAILABLE naming the worker at once
+        # ("is not running" until the server has marked its sessions lost), then "was lost".
         for s, n in ((slow, 1), (both, 2)):
-            code, msg = code_of(lambda s=s, n=n: stub.Step(
-                pb2.StepRequest(session_id=s.session_id, actions=[0.0] * n), timeout=10))
-            assert code == C.UNAVAILABLE and "was lost" in msg and "env worker 0" in msg, msg
+            deadline = time.monotonic() + 10
+            while True:
+                code, msg = code_of(lambda s=s, n=n: stub.Step(
+                    pb2.StepRequest(session_id=s.session_id, actions=[0.0] * n), timeout=10))
+                assert code == C.UNAVAILABLE and "env worker 0" in msg, (code, msg)
+                if "was lost" in msg or time.monotonic() > deadline:
+                    break
+                time.sleep(0.1)
+            assert "was lost" in msg, msg
         # The other session keeps serving.
         for _ in range(5):
             ts = stub.Step(pb2.StepRequest(session_id=other.session_id, actions=[0.0]),
