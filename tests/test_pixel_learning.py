@@ -17,11 +17,13 @@ Threshold: uniformly random actions (`scripts/experiments/random_returns.py synt
 --episodes 500`, seeds 0 and 1: 1000 episodes) return 17.5 on average and 77.6 at best; the tests
 ask for more than 80 on the mean of the final evaluation's episodes.
 
-Run alone: .venv/bin/python -m pytest tests/test_pixel_learning.py
+Run alone: .venv/bin/python -m pytest tests/test_pixel_learning.py (CP3ER_TEST_PIXEL_BASELINE=1
+for the DrQ-v2 case too)
 """
 
 from __future__ import annotations
 
+import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,7 +65,13 @@ CASES = {
     "drqv2": Case("drqv2", 1, 16000, {**SMALL, "stddev_schedule": "linear(1.0,0.1,10000)",
                                       "eval_every_frames": "4000", "eval_episodes": "10"}, 1),
 }
-TIMEOUT_S = 600
+# A guard against a hung run, not the time goal: the CP3ER case took 363-423 s on the Intel Xeon
+# machines of 2026-12-14 and about 600 s on the AMD EPYC one of 2026-12-16 (2 cores each).
+TIMEOUT_S = 900
+# The DrQ-v2 case (177-185 s on the Xeon, 355 s on the EPYC) runs only when this is set to 1, so
+# that the test command stays under 40 minutes on the slower machine; DrQ-v2's update keeps its
+# reference test (agent/core) in the test command either way.
+BASELINE_ENV = "CP3ER_TEST_PIXEL_BASELINE"
 
 
 class PixelLearningResult(UserWarning):
@@ -76,6 +84,8 @@ def test_learns_point_reach_from_pixels(
     name: str, cp3er: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     case = CASES[name]
+    if name == "drqv2" and os.environ.get(BASELINE_ENV) != "1":
+        pytest.skip(f"the DrQ-v2 pixel case runs with {BASELINE_ENV}=1 (about 3-6 min)")
     monkeypatch.setenv("OMP_NUM_THREADS", str(case.threads))
     out = tmp_path / "run"
     cmd = [
