@@ -187,9 +187,10 @@ class Budget:
         with self._lock:
             return self.base_rss + sum(r.bytes for r in self._held.values())
 
-    def in_use(self) -> int:
-        """What usage reports: the larger of the account and the live RSS."""
-        return max(self.accounted(), rss_bytes())
+    def in_use(self, rss: int | None = None) -> int:
+        """What usage reports: the larger of the account and the live RSS (`rss`, one reading
+        taken by the caller, so that a report's two figures agree; read now when None)."""
+        return max(self.accounted(), rss_bytes() if rss is None else rss)
 
     def headroom(self) -> int:
         return max(MIN_HEADROOM_BYTES, self.budget_bytes // 100)

@@ -946,6 +946,7 @@ class Servicer:
             with self.lock:
                 sessions = len(self.sessions) + self.reserved
                 stats = dict(self.stats)
+            rss = rss_bytes()  # one reading: the workers' RSS moves between two
             return pb2.GetServerInfoResponse(
                 server_version=versions.get("cp3er-env-server", ""),
                 package_versions=versions,
@@ -963,8 +964,8 @@ class Servicer:
                 usage=pb2.ServerUsage(
                     sessions=sessions,
                     envs=b.envs,
-                    memory_in_use_bytes=b.in_use(),
-                    rss_bytes=rss_bytes(),
+                    memory_in_use_bytes=b.in_use(rss),
+                    rss_bytes=rss,
                     sessions_opened=stats["opened"],
                     sessions_closed_idle=stats["closed_idle"],
                     sessions_closed_cancel=stats["closed_cancel"],
