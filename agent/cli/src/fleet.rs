@@ -1498,6 +1498,15 @@ mod tests {
         }
     }
 
+    /// The one-thread runtime the tests' proxies and relays run on.
+    fn test_runtime() -> tokio::runtime::Runtime {
+        tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .unwrap()
+    }
+
     fn client_options(call_timeout: Duration) -> ClientOptions {
         ClientOptions {
             call_timeout,
@@ -1851,11 +1860,7 @@ mod tests {
         // A link with 250 ms latency from the server: one reply in flight at a time (unary
         // Step) pays it on every step; StepStream writes every queued request at once.
         let server = LocalServer::start(&[], Duration::from_secs(120)).unwrap();
-        let proxy_rt = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(1)
-            .enable_all()
-            .build()
-            .unwrap();
+        let proxy_rt = test_runtime();
         let delay = Duration::from_millis(250);
         let proxy = test_proxy::DelayProxy::start(&proxy_rt, server.addr.clone(), delay);
         let n = 8;
@@ -1900,11 +1905,7 @@ mod tests {
     #[test]
     fn a_stalled_stream_is_a_down_server_within_the_call_timeout() {
         let server = LocalServer::start(&[], Duration::from_secs(120)).unwrap();
-        let proxy_rt = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(1)
-            .enable_all()
-            .build()
-            .unwrap();
+        let proxy_rt = test_runtime();
         let proxy = FreezeProxy::start(&proxy_rt, server.addr.clone());
         let call_timeout = Duration::from_secs(2);
         let mut fleet = Fleet::start(
@@ -2132,11 +2133,7 @@ mod tests {
         // 60 s by default, to catch it): Down at once, and the session is reopened.
         use std::sync::atomic::Ordering;
         let server = LocalServer::start(&[], Duration::from_secs(120)).unwrap();
-        let rt = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(1)
-            .enable_all()
-            .build()
-            .unwrap();
+        let rt = test_runtime();
         let (addr, relay) = start_relay(&rt, &server.addr, false);
         let call_timeout = Duration::from_secs(60);
         let mut fleet = Fleet::start(
@@ -2181,11 +2178,7 @@ mod tests {
     fn a_server_that_refuses_the_stream_is_stepped_with_unary_step() {
         use std::sync::atomic::Ordering;
         let server = LocalServer::start(&[], Duration::from_secs(120)).unwrap();
-        let rt = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(1)
-            .enable_all()
-            .build()
-            .unwrap();
+        let rt = test_runtime();
         let (addr, relay) = start_relay(&rt, &server.addr, true);
         let (streams, steps) = (relay.streams.clone(), relay.steps.clone());
         let mut fleet = Fleet::start(
@@ -2223,11 +2216,7 @@ mod tests {
         // the lost connection left on the server was closed first.
         let one = ["--max-sessions".to_string(), "1".to_string()];
         let server = LocalServer::start(&one, Duration::from_secs(120)).unwrap();
-        let proxy_rt = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(1)
-            .enable_all()
-            .build()
-            .unwrap();
+        let proxy_rt = test_runtime();
         let proxy = FreezeProxy::start(&proxy_rt, server.addr.clone());
         let mut fleet = Fleet::start(
             &proxy.addr,
