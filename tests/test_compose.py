@@ -225,9 +225,23 @@ def test_two_server_containers_one_stopped_mid_run(topology, cp3er: Path, tmp_pa
         frame_at_stop = max(r["frame"] for r in rows(out))
         stopped, kept = topo.names[0], topo.names[1]
         t_stop = time.monotonic()
-        engine.run("stop", "-t", str(int(topo.grace)), stopped, timeout=topo.grace + 60, check=True)
+        stopping = subprocess.Popen([engine.path, "stop", "-t", str(int(topo.grace)), stopped],
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        # The frame the agent had reached when it dropped the server (the drain ends the
+        # server's streams at once, so the drop comes well before the engine's grace).
+        frame_at_drop = None
+        while frame_at_drop is None:
+            if "dropped out" in err_path.read_text():
+                frame_at_drop = max(r["frame"] for r in rows(out))
+            assert proc.poll() is None, f"training ended before the drop:\n{err_path.read_text()[-3000:]}"
+            assert time.monotonic() - t_stop < topo.grace + 60, "not dropped after the stop"
+            time.sleep(0.2)
+        drop_s = time.monotonic() - t_stop
+        stop_out, _ = stopping.communicate(timeout=topo.grace + 60)
+        assert stopping.returncode == 0, stop_out
         stop_s = time.monotonic() - t_stop
-        frame_at_exit = max(r["frame"] for r in rows(out))
+        # A drain that waits out the grace (a stream held to the end) is a failure here.
+        assert stop_s < topo.grace - 2, f"the stop took {stop_s:.1f} s of a {topo.grace:g} s grace"
         code = engine.run("inspect", "--format", "{{.State.ExitCode}}", stopped, timeout=60).stdout
         assert code.strip() == "0", f"{stopped} exit code {code.strip()}: not a clean drain"
         assert proc.wait(timeout=900) == 0, err_path.read_text()[-3000:]
@@ -249,8 +263,8 @@ def test_two_server_containers_one_stopped_mid_run(topology, cp3er: Path, tmp_pa
     assert f"done: {FRAMES} frames" in stdout, stdout[-2000:]
     evals = [r["frame"] for r in final if r.get("kind") == "eval"]
     assert evals and evals[-1] >= FRAMES
-    after = [f for f in evals if f > frame_at_exit]
-    assert len(after) >= 2, (frame_at_exit, evals)
+    after = [f for f in evals if f > frame_at_drop]
+    assert len(after) >= 2, (frame_at_drop, evals)
     assert (out / "checkpoints" / "latest.safetensors").is_file()
     assert engine.run("inspect", "--format", "{{.State.Status}}", kept, timeout=60).stdout.strip() == "running"
     assert engine.run("healthcheck", "run", kept, timeout=60).returncode == 0
@@ -271,7 +285,7 @@ def test_two_server_containers_one_stopped_mid_run(topology, cp3er: Path, tmp_pa
     assert "task-specs-" in cache.stdout, cache.stdout + cache.stderr
 
     timings = dict(engine.timings, setup_s=setup_s, healthy_s=sum(healthy_s), stop_s=stop_s,
-                   train_and_stop_s=run_s)
+                   drop_s=drop_s, train_and_stop_s=run_s)
     kind = "cold" if timings["base_s"] > 0 and timings["build_s"] > 0 else (
         "build" if timings["build_s"] > 0 else "warm")
     record(kind, timings, topo.grace, frame_at_stop, after)
@@ -294,7 +308,8 @@ def record(kind: str, t: dict[str, float], grace: float, frame_at_stop: int, aft
                  f"(`podman stop -t {grace:g}`) after the first evaluation",
         "count": "1",
         "outcome": f"stopped after the evaluation at frame {frame_at_stop}; it drained and exited 0 "
-                   f"in {t['stop_s']:.1f} s; the agent logged it `dropped out` and never had it "
+                   f"in {t['stop_s']:.1f} s; the agent logged it `dropped out` {t['drop_s']:.1f} s "
+                   f"after the stop and never had it "
                    f"back; training finished {FRAMES}/{FRAMES} frames on replica 2 with "
                    f"{len(after)} evaluations after the stop and a checkpoint",
     }

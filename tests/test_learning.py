@@ -38,13 +38,15 @@ CONFIG = {
     "eval_every_frames": "5000",
     "eval_episodes": "3",
 }
-TIMEOUT_S = 600
+# A hang guard: about 180 s alone on 2 cores; scripts/test.sh runs it beside the other tests.
+TIMEOUT_S = 900
 
 
 class LearningResult(UserWarning):
     """What the learning test measured (shown in pytest's warnings summary)."""
 
 
+@pytest.mark.timeout(TIMEOUT_S + 60)
 def test_learning_point_mass_easy_from_states_beats_random(
     cp3er: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

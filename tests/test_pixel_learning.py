@@ -66,8 +66,9 @@ CASES = {
                                       "eval_every_frames": "4000", "eval_episodes": "10"}, 1),
 }
 # A guard against a hung run, not the time goal: the CP3ER case took 363-423 s on the Intel Xeon
-# machines of 2026-12-14 and about 600 s on the AMD EPYC one of 2026-12-16 (2 cores each).
-TIMEOUT_S = 900
+# machines of 2026-12-14 and about 650 s on the AMD EPYC ones of 2026-12-16 (2 cores each, alone);
+# scripts/test.sh runs it beside the other tests, which take a share of the second core.
+TIMEOUT_S = 1500
 # The DrQ-v2 case (177-185 s on the Xeon, 355 s on the EPYC) runs only when this is set to 1, so
 # that the test command stays under 40 minutes on the slower machine; DrQ-v2's update keeps its
 # reference test (agent/core) in the test command either way.

@@ -311,6 +311,35 @@ def test_sigterm_drains_and_exits_zero():
     srv.stop()
 
 
+def test_sigterm_ends_open_streams_at_once_with_unavailable():
+    # A StepStream lives as long as its session; a drain that waited for it to end would take
+    # the whole --drain-seconds. The server answers what it took and ends the stream at once.
+    import queue
+
+    srv = ServerProcess("--drain-seconds", "30")
+    stub = srv.stub()
+    s = open_session(stub, "dmc/cartpole_balance", num_envs=2, observations=STATE)
+    stub.Reset(pb2.ResetRequest(session_id=s.session_id))
+    reqs: queue.Queue = queue.Queue()
+    stream = stub.StepStream(iter(reqs.get, None))
+    for _ in range(3):
+        reqs.put(pb2.StepRequest(session_id=s.session_id, actions=[0.0, 0.0]))
+        assert len(next(stream).timesteps) == 2
+    t0 = time.monotonic()
+    srv.proc.send_signal(signal.SIGTERM)
+    with pytest.raises(grpc.RpcError) as e:
+        next(stream)  # the client sends nothing more: the server ends the idle stream itself
+    ended_s = time.monotonic() - t0
+    assert e.value.code() == grpc.StatusCode.UNAVAILABLE, e.value
+    assert "draining" in e.value.details()
+    assert ended_s < 5, f"the stream ended {ended_s:.1f} s after SIGTERM"
+    assert srv.proc.wait(15) == 0  # far inside --drain-seconds 30
+    exit_s = time.monotonic() - t0
+    assert exit_s < 10, f"exited {exit_s:.1f} s after SIGTERM"
+    reqs.put(None)
+    srv.stop()
+
+
 @pytest.mark.parametrize("task", ["dmc/quadruped_run", "metaworld/assembly-v3"])
 def test_default_cameras(stub, task):
     s = open_session(stub, task, observations=STATE)

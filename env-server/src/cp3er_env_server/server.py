@@ -31,6 +31,8 @@ import numpy as np
 log = logging.getLogger("cp3er_env_server")
 
 SERVICE = "cp3er.env.v1.EnvService"
+DRAINING = ("server is draining (it got SIGTERM or SIGINT): it takes no new steps on this "
+            "stream; open a session on another server")
 LIMITS = {
     "num_envs": (1, 256),
     "frame_stack": (1, 16),
@@ -148,6 +150,9 @@ class Servicer:
         self.lock = threading.Lock()
         self.stats = {"opened": 0, "closed_idle": 0, "closed_cancel": 0}
         self._stop = threading.Event()
+        # Set on SIGTERM/SIGINT: each StepStream answers what it has taken and ends UNAVAILABLE,
+        # so a drain lasts one step, not the whole --drain-seconds a long-lived stream would hold.
+        self.draining = threading.Event()
         # One build at a time measures a task's unknown cost; others of that task wait for it.
         self._measuring: dict[str, threading.Lock] = {}
         self._building = 0  # builds running now
@@ -880,6 +885,8 @@ class Servicer:
             try:
                 for req in request_iterator:
                     try:
+                        if self.draining.is_set():
+                            raise self._SessionError("UNAVAILABLE", DRAINING)
                         if isinstance(req, _Malformed):
                             raise self._SessionError("INVALID_ARGUMENT", req.message)
                         h, fut = self._submit_step(req, failed)
@@ -920,10 +927,13 @@ class Servicer:
         threading.Thread(target=reader, name="stream-reader", daemon=True).start()
         while True:
             try:
-                fut = pending.get(timeout=0.5)
+                fut = pending.get(timeout=0.1 if self.draining.is_set() else 0.5)
             except queue.Empty:
                 if finished.is_set():  # the call is over (cancelled): free this thread
                     return
+                if self.draining.is_set():  # every request taken is answered: end the stream
+                    done["clean"] = True
+                    self._abort(context, "UNAVAILABLE", DRAINING)
                 continue
             if fut is None:
                 done["clean"] = done["half_closed"]
@@ -1336,6 +1346,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def on_signal(signum, frame):
         log.info("got %s: draining", signal.Signals(signum).name)
+        servicer.draining.set()
         stop.set()
 
     signal.signal(signal.SIGTERM, on_signal)
