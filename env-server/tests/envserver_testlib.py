@@ -53,6 +53,16 @@ class ServerProcess:
             time.sleep(0.05)
         raise TimeoutError(f"server not ready after {timeout} s:\n{self.log()}")
 
+    def wait_workers(self, timeout: float = 120.0) -> None:
+        """Waits until the env worker processes have imported their simulators (the server
+        serves before that; a timing taken meanwhile shares the cores with their imports)."""
+        deadline = time.monotonic() + timeout
+        while not any(m in self.log() for m in ("env worker processes ready",
+                                                 "env worker processes: none")):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise TimeoutError(f"env workers not ready after {timeout} s:\n{self.log()}")
+            time.sleep(0.05)
+
     @property
     def address(self) -> str:
         return f"127.0.0.1:{self.port}"

@@ -91,6 +91,7 @@ def test_256_env_metaworld_open_is_refused_fast(cache_dir):
     watch = RssWatch(srv.proc.pid)
     try:
         stub = srv.stub()
+        srv.wait_workers()  # time the refusal, not the worker processes' start beside it
         # Cold: the cost of a Meta-World env is not known; even its lower bound (the MuJoCo
         # model and data of one bare env) cannot fit 256 times: refused before any env is
         # built, within the issue's 2 s (it took 3.1 s when two envs were built to measure it).

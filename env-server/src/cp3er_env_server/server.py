@@ -171,6 +171,7 @@ class Servicer:
         if not self.pool.wait_ready(300):
             log.warning("env worker processes not ready after 300 s")
             return
+        log.info("%d env worker processes ready", len(self.pool))
         b = self.budget
         with b._lock:
             held = sum(r.bytes for r in b._held.values())
