@@ -199,6 +199,42 @@ def _metaworld_task(name: str):
         return _MW_TASKS[name]
 
 
+def _metaworld_spec(name: str, env) -> TaskSpec:
+    """The spec of a Meta-World v3 task from an env of its class; the spaces do not depend on
+    the MT1 task set on it, so a bare env (no task, about 5x cheaper to make) gives it too."""
+    return TaskSpec(
+        name=f"metaworld/{name}",
+        suite="metaworld",
+        action_low=env.action_space.low.astype(float).tolist(),
+        action_high=env.action_space.high.astype(float).tolist(),
+        state_dim=int(np.prod(env.observation_space.shape)),
+        max_episode_env_steps=METAWORLD_EPISODE_ENV_STEPS,
+        default_camera="corner2",
+        info_keys=[
+            "success",
+            "near_object",
+            "grasp_success",
+            "grasp_reward",
+            "in_place_reward",
+            "obj_to_target",
+            "unscaled_reward",
+        ],
+    )
+
+
+def metaworld_bare_spec(name: str) -> TaskSpec:
+    """The spec of `metaworld/<name>` from a bare env: what ListTasks needs, without the MT1
+    benchmark (which makes and resets the env for its 50 tasks: 70 s for the 50 tasks' specs
+    on 2 idle cores against about 13 s this way)."""
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    env = ALL_V3_ENVIRONMENTS[name]()
+    try:
+        return _metaworld_spec(name, env)
+    finally:
+        env.close()
+
+
 class MetaWorldEnv(EnvAdapter):
     def __init__(self, name: str) -> None:
         import mujoco
@@ -217,24 +253,7 @@ class MetaWorldEnv(EnvAdapter):
         self._env = env
         self._obs: np.ndarray | None = None
         self._renderer: MjRenderer | None = None
-        self.spec = TaskSpec(
-            name=f"metaworld/{name}",
-            suite="metaworld",
-            action_low=env.action_space.low.astype(float).tolist(),
-            action_high=env.action_space.high.astype(float).tolist(),
-            state_dim=int(np.prod(env.observation_space.shape)),
-            max_episode_env_steps=METAWORLD_EPISODE_ENV_STEPS,
-            default_camera="corner2",
-            info_keys=[
-                "success",
-                "near_object",
-                "grasp_success",
-                "grasp_reward",
-                "in_place_reward",
-                "obj_to_target",
-                "unscaled_reward",
-            ],
-        )
+        self.spec = _metaworld_spec(name, env)
 
     def reset(self, seed: int) -> None:
         self._env.seed(seed)
@@ -412,6 +431,8 @@ class TaskEntry:
     factory: Callable[[int | None, str], EnvAdapter]
     # () -> a lower bound of one env's memory, in bytes (see `Registry.env_floor`); None: 0
     floor: Callable[[], int] | None = None
+    # () -> the task's spec, cheaper than making an env with `factory`; None: use `factory`
+    spec_of: Callable[[], TaskSpec] | None = None
 
 
 def mujoco_buffer_bytes(model, data) -> int:
@@ -466,7 +487,8 @@ class Registry:
                       functools.partial(_dmc_floor, domain, task))
         for name in sorted(ALL_V3_ENVIRONMENTS):
             self._add(f"metaworld/{name}", "metaworld", self._mw(name),
-                      functools.partial(_metaworld_floor, name))
+                      functools.partial(_metaworld_floor, name),
+                      functools.partial(metaworld_bare_spec, name))
         self._add("synthetic/point_reach", "synthetic", self._point_reach)
         self._gym_ids = tuple(gym_ids)
         for gid in self._gym_ids:
@@ -505,8 +527,8 @@ class Registry:
     def _gym(gid):
         return lambda size, cam: GymEnv(gid, size, cam)
 
-    def _add(self, name: str, suite: str, factory, floor=None) -> None:
-        self._entries[name] = TaskEntry(name, suite, factory, floor)
+    def _add(self, name: str, suite: str, factory, floor=None, spec_of=None) -> None:
+        self._entries[name] = TaskEntry(name, suite, factory, floor, spec_of)
 
     def names(self) -> list[str]:
         return sorted(self._entries)
@@ -537,11 +559,15 @@ class Registry:
         with self._lock:
             if name in self._specs:
                 return self._specs[name]
-        env = self.entry(name).factory(None, "")
-        try:
-            spec = env.spec
-        finally:
-            env.close()
+        entry = self.entry(name)
+        if entry.spec_of is not None:
+            spec = entry.spec_of()
+        else:
+            env = entry.factory(None, "")
+            try:
+                spec = env.spec
+            finally:
+                env.close()
         with self._lock:
             self._specs[name] = spec
             self._save_cache()
