@@ -17,7 +17,10 @@ envs_rebuilt)`, kind "ok", "err" (a SessionError's code and message) or "progres
 env k done; the server answers `(rid, "go", ok)`). A Step or Reset answers with the shard's
 serialized `StepResponse` (or `ResetResponse`): the server concatenates the shards' bytes (a
 concatenation of serialized messages merges their repeated fields) and sends them on without
-parsing a pixel. Replies also carry the state of the envs that are not plainly usable (not
+parsing a pixel. A packed session's shards (`packed_timesteps`) answer with their `batch.Batch`
+instead (lists and numpy arrays, pickled), which the server merges and writes into the one
+`TimestepBatch` of the reply: a concatenation of serialized batches would keep only the last
+shard's `bytes` fields. Replies also carry the state of the envs that are not plainly usable (not
 started, or broken), which the server mirrors so that it can refuse a call before any shard
 steps, as one in-process session does.
 
@@ -118,6 +121,7 @@ def worker_main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # The render backend: MUJOCO_GL / PYOPENGL_PLATFORM come from the server's environment
     # (render.configure_backend set them before starting this process).
+    from .batch import Batch
     from .budget import release_free_memory
     from .proto import load
     from .session import Options, Session, SessionError, Worker, envs_rebuilt
@@ -195,6 +199,13 @@ def worker_main(argv: list[str] | None = None) -> int:
         s, worker = entry
 
         def run():
+            if s.opts.packed:  # the pieces: the server builds the one TimestepBatch
+                b = Batch()
+                if op == "step":
+                    s.step(env_ids, extra, b)
+                else:
+                    s.reset(env_ids, extra, b)
+                return b, _flags(s, env_ids)
             if op == "step":
                 resp = pb2.StepResponse()
                 s.step(env_ids, extra, resp.timesteps)
@@ -553,10 +564,10 @@ class RemoteResult:
         self._session, self._calls, self._in_order = session, calls, in_order
         self._env_ids, self._op, self._on_error = env_ids, op, on_error
 
-    def result(self, timeout: float | None = None) -> bytes:
+    def result(self, timeout: float | None = None) -> bytes | object:
         s = self._session
         started, broken = s.started, s.broken
-        parts: list[bytes] = []
+        parts: list = []
         error: tuple | None = None
         for sh, local, c in self._calls:
             c.wait()
@@ -580,6 +591,12 @@ class RemoteResult:
             if self._on_error is not None:
                 self._on_error()
             raise s._SessionError(error[0], error[1])
+        if parts and type(parts[0]) is not bytes:  # packed: the shards' Batch objects
+            from .batch import Batch
+
+            resp = s.pb2.StepResponse() if self._op == "step" else s.pb2.ResetResponse()
+            Batch.merge(parts, None if self._in_order else self._env_ids).fill(resp.batch)
+            return resp
         if self._in_order:
             return b"".join(parts)
         # Rare: env_ids interleave shards. Put the timesteps back in the request's order.

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .batch import Batch
+
 log = logging.getLogger("cp3er_env_server")
 
 SERVICE = "cp3er.env.v1.EnvService"
@@ -403,6 +405,7 @@ class Servicer:
             pixels=pixels,
             state=kind != pb2.OBSERVATION_KIND_PIXELS,
             newest_frame_only=pixels and request.newest_frame_only,
+            packed=request.packed_timesteps,
         )
         # The largest possible Step response: every env ends an episode (two observations).
         size = vals["image_size"]
@@ -659,6 +662,7 @@ class Servicer:
             observations=kind,
             seed=opts.seed,
             newest_frame_only=opts.newest_frame_only,
+            packed_timesteps=opts.packed,
         )
 
     def _build_failed(self, sid: str, task: str, n: int, measuring, marks: dict,
@@ -829,6 +833,10 @@ class Servicer:
                 finally:
                     h.touch()
             resp = self.pb2.ResetResponse()
+            if h.opts.packed:
+                batch = h.run(lambda s: s.reset(ids, seeds, Batch()), inline=True).result()
+                batch.fill(resp.batch)
+                return resp
             h.run(lambda s: s.reset(ids, seeds, resp.timesteps), inline=True).result()
             return resp
 
@@ -846,13 +854,17 @@ class Servicer:
             h.touch()
             on_error = stream_failed.set if stream_failed is not None else None
             return h, h.remote.submit("step", ids, actions, on_error)
+        packed = h.opts.packed
 
         def job(s):
             if stream_failed is not None and stream_failed.is_set():
                 raise self._SessionError("ABORTED", "an earlier request of this stream failed")
             try:
                 resp = self.pb2.StepResponse()
-                s.step(ids, actions, resp.timesteps)
+                if packed:
+                    s.step(ids, actions, Batch()).fill(resp.batch)
+                else:
+                    s.step(ids, actions, resp.timesteps)
                 return resp
             except BaseException:
                 if stream_failed is not None:

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .batch import TERMINATED, TRUNCATED, WHOLE_STACK, Batch, finite_info
 from .render import CameraError, ThreadGLContext
 from .tasks import EnvAdapter, TaskEntry, TaskError, TaskSpec
 
@@ -172,6 +173,8 @@ class Options:
     state: bool
     # Observations carry the newest frame only (see Observation.pixels in env.proto).
     newest_frame_only: bool = False
+    # Step and Reset answer with a TimestepBatch (batch.py) instead of Timestep messages.
+    packed: bool = False
     # The session-wide index of env 0 of this Session: a shard of a session split over env
     # worker processes (pool.py) seeds, names and numbers its envs as the whole session does.
     env_offset: int = 0
@@ -316,6 +319,15 @@ class Session:
         if self.opts.state:
             obs.state.extend(slot.state.tolist())
 
+    def _frames(self, slot: EnvSlot, new_frame: bool = True) -> tuple[tuple, int]:
+        """The packed form of `_fill_observation`'s pixels: the frames that go out and the
+        whole-stack flag; ((), 0) without pixels."""
+        if not self.opts.pixels:
+            return (), 0
+        if self.opts.newest_frame_only and new_frame:
+            return (slot.frames[-1],), 0
+        return tuple(slot.frames), WHOLE_STACK
+
     def _timesteps(self, out):
         """`out` (a repeated Timestep field, e.g. a StepResponse's `timesteps`) or a new one."""
         return self.pb2.StepResponse().timesteps if out is None else out
@@ -344,9 +356,14 @@ class Session:
                     ok = self._rebuild(slot, i, f"reset failed: {error_reason(e)}", seed)
             if not ok:
                 raise SessionError("INTERNAL", f"env {base + i}: {slot.broken}")
+            if type(out) is Batch:
+                frames, whole = self._frames(slot)
+                out.add(base + i, first, 0.0, 1.0, whole, 0, frames if frames else None,
+                        slot.state if self.opts.state else None, None, "")
+                continue
             ts = out.add(env_id=base + i, step_type=first, reward=0.0, discount=1.0, episode_step=0)
             self._fill_observation(ts.observation, slot)
-        return list(out)
+        return out if type(out) is Batch else list(out)
 
     def check_started(self, env_ids: list[int]) -> None:
         for i in env_ids:
@@ -362,7 +379,7 @@ class Session:
         out = self._timesteps(out)
         for k, i in enumerate(env_ids):
             self._step_one(i, actions[k], out)
-        return list(out)
+        return out if type(out) is Batch else list(out)
 
     def _step_one(self, i: int, action: np.ndarray, out) -> None:
         pb2 = self.pb2
@@ -415,6 +432,10 @@ class Session:
             info["success"] = success
         slot.episode_step += 1
         ended = terminated or truncated
+        if type(out) is Batch:
+            self._step_packed(out, slot, i, error, reward, discount, terminated, truncated,
+                              reason, new_frame, info)
+            return
         ts = out.add(
             env_id=self.opts.env_offset + i,
             step_type=pb2.STEP_TYPE_LAST if ended else pb2.STEP_TYPE_MID,
@@ -443,6 +464,32 @@ class Session:
                 ok = self._rebuild(slot, i, f"autoreset failed: {error_reason(e)}")
         if ok:
             self._fill_observation(ts.reset_observation, slot)
+
+    def _step_packed(self, out: Batch, slot: EnvSlot, i: int, error: str | None, reward: float,
+                     discount: float, terminated: bool, truncated: bool, reason: str,
+                     new_frame: bool, info: dict[str, float]) -> None:
+        """The rest of `_step_one` for a packed session: the same values into `out`."""
+        pb2 = self.pb2
+        ended = terminated or truncated
+        frames, whole = self._frames(slot, new_frame)
+        flags = whole | (TERMINATED if terminated else 0) | (TRUNCATED if truncated else 0)
+        out.add(self.opts.env_offset + i, pb2.STEP_TYPE_LAST if ended else pb2.STEP_TYPE_MID,
+                reward, discount, flags, slot.episode_step, frames if frames else None,
+                slot.state if self.opts.state else None, finite_info(info),
+                reason if truncated else "")
+        if not ended:
+            return
+        if error is not None:
+            ok = self._rebuild(slot, i, error)
+        else:
+            try:
+                self._begin_episode(slot, None)
+                ok = True
+            except Exception as e:  # the autoreset failed: rebuild the env
+                ok = self._rebuild(slot, i, f"autoreset failed: {error_reason(e)}")
+        if ok:
+            frames, _ = self._frames(slot)
+            out.add_reset(frames if frames else None, slot.state if self.opts.state else None)
 
 
 class SessionHandle:
