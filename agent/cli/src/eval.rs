@@ -199,6 +199,7 @@ pub fn eval_session(
         image_size: info.image_size,
         observations: observation_kind(info.obs, video),
         newest_frame_only: true,
+        packed_timesteps: true,
     }
 }
 

@@ -7,11 +7,12 @@
 //! refuses the stream (UNIMPLEMENTED) is stepped with unary `Step` calls instead, as is every
 //! server with `StepRpc::Unary`.
 use crate::frames::FrameStacks;
+use crate::packed::Layout;
 use anyhow::{anyhow, bail, Context, Result};
 use cp3er_proto::env_service_client::EnvServiceClient;
 use cp3er_proto::{
     CloseSessionRequest, DType, ObservationKind, OpenSessionRequest, OpenSessionResponse,
-    ResetRequest, StepRequest, StepResponse, TensorSpec, Timestep,
+    ResetRequest, StepRequest, StepResponse, TensorSpec, Timestep, TimestepBatch,
 };
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -103,6 +104,9 @@ pub struct SessionOptions {
     /// Ask for the newest frame only per observation; the connection rebuilds the stacks, so
     /// callers see whole stacks either way (see `FrameStacks`).
     pub newest_frame_only: bool,
+    /// Ask for packed timesteps (one `TimestepBatch` per reply); the connection unpacks them,
+    /// so callers see the same `Timestep`s either way (see `packed::Layout`).
+    pub packed_timesteps: bool,
 }
 
 /// Which RPC the fleet steps its sessions with.
@@ -158,6 +162,8 @@ pub struct Connection {
     client: EnvServiceClient<Channel>,
     opts: ClientOptions,
     stacks: HashMap<String, FrameStacks>,
+    /// The layouts of the packed sessions it opened.
+    packed: HashMap<String, Layout>,
 }
 
 /// Errors a server answers that retrying cannot fix (our request is wrong, or the user's input).
@@ -246,6 +252,7 @@ impl Connection {
             client,
             opts: opts.clone(),
             stacks: HashMap::new(),
+            packed: HashMap::new(),
         })
     }
 
@@ -282,13 +289,37 @@ impl Connection {
             camera: String::new(),
             observations: o.observations as i32,
             newest_frame_only: o.newest_frame_only,
+            packed_timesteps: o.packed_timesteps,
         };
         let req = self.request(msg, self.opts.open_timeout);
         let session = self.client.open_session(req).await?.into_inner();
         if let Some(s) = FrameStacks::of(&session) {
             self.stacks.insert(session.session_id.clone(), s);
         }
+        if let Some(l) = Layout::of(&session) {
+            self.packed.insert(session.session_id.clone(), l);
+        }
         Ok(session)
+    }
+
+    /// The timesteps of a Step or Reset reply of `session`: `batch` unpacked for a packed
+    /// session, else `timesteps`, with whole stacks; a reply that breaks the rules is INTERNAL.
+    pub(crate) fn timesteps(
+        &mut self,
+        session: &str,
+        timesteps: Vec<Timestep>,
+        batch: Option<TimestepBatch>,
+    ) -> Result<Vec<Timestep>, tonic::Status> {
+        let timesteps = match self.packed.get(session) {
+            None => timesteps,
+            Some(l) => {
+                let b = batch.ok_or_else(|| {
+                    tonic::Status::internal("a packed session's reply has no TimestepBatch")
+                })?;
+                l.unpack(b).map_err(tonic::Status::internal)?
+            }
+        };
+        self.stacked(session, timesteps)
     }
 
     /// `timesteps` of `session` with whole stacks; a reply that breaks the rule is INTERNAL.
@@ -312,8 +343,8 @@ impl Connection {
             seeds: vec![],
         };
         let req = self.request(msg, self.opts.call_timeout);
-        let timesteps = self.client.reset(req).await?.into_inner().timesteps;
-        self.stacked(session, timesteps)
+        let r = self.client.reset(req).await?.into_inner();
+        self.timesteps(session, r.timesteps, r.batch)
     }
 
     pub async fn step(
@@ -330,8 +361,8 @@ impl Connection {
             int_actions: Vec::new(),
         };
         let req = self.request(msg, self.opts.call_timeout);
-        let timesteps = self.client.step(req).await?.into_inner().timesteps;
-        self.stacked(session, timesteps)
+        let r = self.client.step(req).await?.into_inner();
+        self.timesteps(session, r.timesteps, r.batch)
     }
 
     /// Opens a `StepStream` (the call starts at once, with no deadline: the caller times each
@@ -379,6 +410,7 @@ impl Connection {
             session_id: session.to_string(),
         };
         self.stacks.remove(session);
+        self.packed.remove(session);
         let req = self.request(msg, Duration::from_secs(5));
         self.client.close_session(req).await.map(|_| ())
     }
@@ -442,8 +474,8 @@ impl Connection {
             seeds,
         };
         let req = self.request(msg, self.opts.call_timeout);
-        let timesteps = self.client.reset(req).await?.into_inner().timesteps;
-        self.stacked(session, timesteps)
+        let r = self.client.reset(req).await?.into_inner();
+        self.timesteps(session, r.timesteps, r.batch)
     }
 }
 
@@ -1177,7 +1209,7 @@ impl ServerTask {
                             front.0 = front.0.max(tokio::time::Instant::now());
                         }
                         // Whole stacks, rebuilt in reply order (newest-frame sessions).
-                        let timesteps = match conn.stacked(sid, resp.timesteps) {
+                        let timesteps = match conn.timesteps(sid, resp.timesteps, resp.batch) {
                             Ok(t) => t,
                             Err(st) => {
                                 return Served::Lost(CallError::status(&self.addr, "StepStream", st))
@@ -1495,6 +1527,7 @@ mod tests {
             image_size: 84,
             observations: ObservationKind::State,
             newest_frame_only: true,
+            packed_timesteps: true,
         }
     }
 
@@ -1587,6 +1620,8 @@ mod tests {
                 image_size: 16,
                 observations: ObservationKind::Pixels,
                 newest_frame_only: newest,
+                // (the raw wire below reads `timesteps`)
+                packed_timesteps: false,
             };
             let (whole, newest) = (
                 c.open(&o(false), 5).await.unwrap(),
@@ -1632,8 +1667,86 @@ mod tests {
         });
     }
 
-    /// The fleet's stream path rebuilds the stacks too: a newest-frame pixel session stepped
-    /// over `StepStream` gives the learner, byte for byte, what a whole-stack session stepped
+    /// A packed session (`packed_timesteps`, newest-frame) through `Connection` gives the
+    /// learner the very `Timestep`s of an unpacked whole-stack session with the same seeds and
+    /// actions: pixels, states, rewards, discounts, flags, infos, truncation reasons and reset
+    /// observations, across autoresets, a step exception, a render exception and a failed
+    /// autoreset (test/faulty), on a server whose sessions are split over 2 worker processes,
+    /// with env ids in and out of shard order.
+    #[test]
+    fn packed_sessions_give_the_timesteps_of_unpacked_sessions() {
+        let args = ["--test-tasks", "--workers", "2"].map(String::from);
+        let server = LocalServer::start(&args, Duration::from_secs(120)).unwrap();
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async {
+            let copts = client_options(Duration::from_secs(60));
+            let mut c = Connection::connect(&server.addr, &copts).await.unwrap();
+            let o = |packed| SessionOptions {
+                task: "test/faulty".into(),
+                num_envs: 4,
+                seed: 3,
+                frame_stack: 3,
+                action_repeat: 16, // 63-step episodes
+                image_size: 16,
+                observations: ObservationKind::PixelsAndState,
+                newest_frame_only: packed,
+                packed_timesteps: packed,
+            };
+            let (plain, packed) = (
+                c.open(&o(false), 5).await.unwrap(),
+                c.open(&o(true), 5).await.unwrap(),
+            );
+            assert!(!plain.packed_timesteps && packed.packed_timesteps);
+            // env 1 raises in step at env step 3, env 2 in render at 16, env 3's autoreset
+            // raises after its episode ends at env step 7 (see testtasks.py)
+            let base = 7_000_000;
+            let seeds = vec![5, base + 103, base + 216, base + 407];
+            let w = c
+                .reset_seeded(&plain.session_id, seeds.clone())
+                .await
+                .unwrap();
+            let p = c.reset_seeded(&packed.session_id, seeds).await.unwrap();
+            assert_eq!(w, p);
+            let (mut ends, mut reasons) = (0, std::collections::BTreeSet::new());
+            for i in 0..66 {
+                let a = (0..4)
+                    .map(|e| ((i * 4 + e) as f32 * 0.37).sin())
+                    .collect::<Vec<_>>();
+                // every 10th step: envs 3, 0 and 1 only, across the two shards out of order
+                let (ids, a) = if i % 10 == 5 {
+                    (vec![3, 0, 1], a[..3].to_vec())
+                } else {
+                    (vec![], a)
+                };
+                let w = c
+                    .step(&plain.session_id, ids.clone(), a.clone())
+                    .await
+                    .unwrap();
+                let p = c.step(&packed.session_id, ids.clone(), a).await.unwrap();
+                assert_eq!(w, p, "step {i}");
+                if !ids.is_empty() {
+                    assert_eq!(p.iter().map(|t| t.env_id).collect::<Vec<_>>(), ids);
+                }
+                for t in &p {
+                    ends += usize::from(t.reset_observation.is_some());
+                    if let Some(r) = t.truncation_reason.split(':').next() {
+                        reasons.insert(r.to_string());
+                    }
+                }
+            }
+            assert!(ends >= 6, "{ends} autoresets");
+            assert!(
+                reasons.contains("error") && reasons.contains("time_limit"),
+                "{reasons:?}"
+            );
+        });
+    }
+
+    /// The fleet's stream path rebuilds the stacks too: a newest-frame pixel session (packed)
+    /// stepped over `StepStream` gives the learner, byte for byte, what a whole-stack session stepped
     /// over unary `Step` gives (same seeds and actions, across an autoreset).
     #[test]
     fn the_stream_path_gives_whole_stacks_of_newest_frame_sessions() {
@@ -1647,6 +1760,7 @@ mod tests {
             image_size: 16,
             observations: ObservationKind::Pixels,
             newest_frame_only: newest,
+            packed_timesteps: newest,
         };
         let start = |newest, rpc| {
             let copts = ClientOptions {
@@ -1664,6 +1778,7 @@ mod tests {
                 Event::Ready { session, first, .. } => {
                     firsts.push(first.iter().map(pix).collect::<Vec<_>>());
                     assert_eq!(session.newest_frame_only, firsts.len() == 1);
+                    assert_eq!(session.packed_timesteps, firsts.len() == 1);
                 }
                 e => panic!("{e:?}"),
             }

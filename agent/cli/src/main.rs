@@ -7,6 +7,7 @@ mod eval;
 mod fleet;
 mod frames;
 mod local;
+mod packed;
 mod plot;
 mod rundir;
 mod tensorboard;

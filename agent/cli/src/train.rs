@@ -533,6 +533,7 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
         image_size: info.image_size,
         observations: crate::eval::observation_kind(info.obs, false),
         newest_frame_only: true,
+        packed_timesteps: true,
     };
     let copts = a.servers.client_options()?;
     // A resumed run draws new episode seeds: the fleet mixes the frame it resumes from into them.
