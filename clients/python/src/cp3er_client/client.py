@@ -155,12 +155,17 @@ class EnvClient:
         camera: str = "",
         observations: str | int = "pixels",
         newest_frame_only: bool = True,
+        packed_timesteps: bool = True,
     ) -> Session:
         """Opens a session; 0 or "" for an option means the server's default.
 
         ``newest_frame_only`` (the default) asks the server for one frame per observation and
         rebuilds the stacks here, so observations are the same either way with a third of the
-        bytes on the wire at frame_stack 3 (a server without the option sends whole stacks)."""
+        bytes on the wire at frame_stack 3 (a server without the option sends whole stacks).
+
+        ``packed_timesteps`` (the default) asks for each call's timesteps as one packed
+        ``TimestepBatch`` (one pixel buffer, packed arrays), decoded here into the same
+        :class:`Timestep` values (a server without the option sends ``Timestep`` messages)."""
         request = pb.OpenSessionRequest(
             task=task,
             num_envs=num_envs,
@@ -170,6 +175,7 @@ class EnvClient:
             camera=camera,
             observations=observation_kind(observations),
             newest_frame_only=newest_frame_only,
+            packed_timesteps=packed_timesteps,
         )
         if seed is not None:
             request.seed = _seed(seed)
@@ -240,6 +246,8 @@ class Session:
         # Each env's current stack, rebuilt from single frames (env.proto, Observation.pixels).
         self.newest_frame_only = bool(response.newest_frame_only)
         self._stacks: dict[int, np.ndarray] = {}
+        # Replies carry a TimestepBatch (OpenSessionRequest.packed_timesteps, echoed).
+        self.packed = bool(response.packed_timesteps)
         self.closed = False
 
     @property
@@ -252,7 +260,7 @@ class Session:
             session_id=self.id, env_ids=list(env_ids), seeds=[_seed(s) for s in seeds]
         )
         response = self.client.call("Reset", request)
-        return self._decode(response.timesteps, len(env_ids) or self.num_envs, "Reset")
+        return self._decode(response, len(env_ids) or self.num_envs, "Reset")
 
     def step(self, actions: np.ndarray, env_ids: Sequence[int] = ()) -> list[Timestep]:
         """Steps the chosen envs (all when empty) with row-major actions [len(env_ids), dim].
@@ -269,7 +277,7 @@ class Session:
         else:
             request.actions.extend(values.astype(np.float32).tolist())
         response = self.client.call("Step", request)
-        return self._decode(response.timesteps, len(env_ids) or self.num_envs, "Step")
+        return self._decode(response, len(env_ids) or self.num_envs, "Step")
 
     def close(self) -> None:
         """Closes the session on the server; closing twice, or after the server lost it, is a
@@ -283,7 +291,13 @@ class Session:
         with contextlib.suppress(LookupError, ConnectionError):
             self.client.call("CloseSession", pb.CloseSessionRequest(session_id=self.id))
 
-    def _decode(self, timesteps: Any, expected: int, method: str) -> list[Timestep]:
+    def _decode(self, response: Any, expected: int, method: str) -> list[Timestep]:
+        """The timesteps of a Step or Reset response: its batch (packed) or its messages."""
+        if self.packed:
+            if not response.HasField("batch"):
+                raise ProtocolError(f"{method}: a packed session's reply has no batch")
+            return self._decode_batch(response.batch, expected, method)
+        timesteps = response.timesteps
         if len(timesteps) != expected:
             raise ProtocolError(f"{method}: expected {expected} timesteps, got {len(timesteps)}")
         out = []
@@ -308,6 +322,93 @@ class Session:
                     truncation_reason=ts.truncation_reason,
                 )
             )
+        return out
+
+    def _decode_batch(self, b: Any, expected: int, method: str) -> list[Timestep]:
+        """A TimestepBatch (env.proto) decoded with numpy: its arrays are split per env, each
+        env's pixels a view of the one buffer until the stack is built."""
+        n = len(b.env_ids)
+        if n != expected:
+            raise ProtocolError(f"{method}: expected {expected} timesteps, got {n}")
+        step_types = np.frombuffer(b.step_types, dtype=np.uint8)
+        flags = np.frombuffer(b.flags, dtype=np.uint8)
+        rewards = np.asarray(b.rewards, dtype=np.float32)
+        discounts = np.asarray(b.discounts, dtype=np.float32)
+        episode_steps = np.asarray(b.episode_steps, dtype=np.int64)
+        for name, a in (("step_types", step_types), ("flags", flags), ("rewards", rewards),
+                        ("discounts", discounts), ("episode_steps", episode_steps)):
+            if a.size != n:
+                raise ProtocolError(f"{method}: batch.{name} has {a.size} entries for {n} envs")
+        has_reset = (flags & 4) != 0
+        m = int(has_reset.sum())
+        states = reset_states = None
+        if self._state_shape is not None:
+            dim = int(np.prod(self._state_shape))
+            states = np.asarray(b.states, dtype=np.float32)
+            reset_states = np.asarray(b.reset_states, dtype=np.float32)
+            if states.size != n * dim or reset_states.size != m * dim:
+                raise ProtocolError(
+                    f"{method}: batch.states / reset_states of {states.size} / "
+                    f"{reset_states.size} values, expected {n} / {m} x {dim}"
+                )
+            states = states.reshape(n, *self._state_shape)
+            reset_states = reset_states.reshape(m, *self._state_shape)
+        pixels = reset_pixels = None
+        starts = reset_starts = np.zeros(n + 1, dtype=np.int64)
+        if self._pixels_shape is not None:
+            size = int(np.prod(self._pixels_shape))
+            frame = size // max(int(self.response.frame_stack), 1)
+            lengths = np.where((flags & 8) != 0, size, frame)
+            starts = np.concatenate([[0], np.cumsum(lengths)])
+            reset_len = frame if self.newest_frame_only else size
+            reset_starts = np.arange(m + 1) * reset_len
+            pixels, reset_pixels = memoryview(b.pixels), memoryview(b.reset_pixels)
+            if len(pixels) != starts[-1] or len(reset_pixels) != reset_starts[-1]:
+                raise ProtocolError(
+                    f"{method}: batch.pixels / reset_pixels of {len(pixels)} / "
+                    f"{len(reset_pixels)} bytes, the flags give {starts[-1]} / {reset_starts[-1]}"
+                )
+        keys = list(b.info_keys)
+        infos = np.asarray(b.infos, dtype=np.float64)
+        if infos.size != n * len(keys):
+            raise ProtocolError(f"{method}: batch.infos of {infos.size} values for {n} envs "
+                                f"x {len(keys)} keys")
+        infos = infos.reshape(n, len(keys))
+        present = ~np.isnan(infos)
+        reasons = dict(b.truncation_reasons)
+        out = []
+        r = 0
+        for k, env in enumerate(b.env_ids):
+            st = int(step_types[k])
+            obs = Observation(
+                pixels=(self._pixels(pixels[starts[k]:starts[k + 1]], env, st)
+                        if pixels is not None else None),
+                state=states[k] if states is not None else None,
+            )
+            reset = None
+            if has_reset[k]:
+                reset = Observation(
+                    pixels=(self._pixels(reset_pixels[reset_starts[r]:reset_starts[r + 1]], env,
+                                         pb.STEP_TYPE_FIRST) if reset_pixels is not None else None),
+                    state=reset_states[r] if reset_states is not None else None,
+                )
+                r += 1
+            f = int(flags[k])
+            out.append(Timestep(
+                env_id=env,
+                first=st == pb.STEP_TYPE_FIRST,
+                observation=obs,
+                reward=float(rewards[k]),
+                discount=float(discounts[k]),
+                terminated=bool(f & 1),
+                truncated=bool(f & 2),
+                info=({key: float(v) for key, v, p in zip(keys, infos[k], present[k],
+                                                          strict=True) if p}
+                      if keys else {}),
+                reset_observation=reset,
+                episode_step=int(episode_steps[k]),
+                truncation_reason=reasons.get(env, ""),
+            ))
         return out
 
     def _observation(self, message: Any, env: int, step_type: int) -> Observation:

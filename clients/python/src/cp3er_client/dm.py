@@ -45,7 +45,8 @@ class RemoteDmEnv(dm_env.Environment):
 
     Arguments are those of :class:`~cp3er_client.RemoteEnv` (``address``, ``task``,
     ``observations``, ``frame_stack``, ``action_repeat``, ``image_size``, ``camera``, ``seed``,
-    ``timeout``, ``token``, ``tls``, ``root_certificates``, ``newest_frame_only``); there is no
+    ``timeout``, ``token``, ``tls``, ``root_certificates``, ``newest_frame_only``,
+    ``packed_timesteps``); there is no
     ``render_mode``.
 
     * ``observation_spec()`` / ``action_spec()`` are the server's TensorSpecs (uint8 pixels
@@ -77,6 +78,7 @@ class RemoteDmEnv(dm_env.Environment):
         tls: bool = False,
         root_certificates: bytes | str | None = None,
         newest_frame_only: bool = True,
+        packed_timesteps: bool = True,
     ) -> None:
         if not task:
             raise ValueError("RemoteDmEnv needs a task, e.g. task='dmc/cheetah_run'")
@@ -95,6 +97,7 @@ class RemoteDmEnv(dm_env.Environment):
             image_size=image_size,
             camera=camera,
             newest_frame_only=newest_frame_only,
+            packed_timesteps=packed_timesteps,
             observations=observations
         )
         self.task: str = self.session.task.name

@@ -78,6 +78,8 @@ class RemoteEnv(gym.Env[Any, np.ndarray]):
         token, tls, root_certificates: for a server with a token and TLS (see ``EnvClient``).
         newest_frame_only: receive one frame per step and rebuild the stack here (the
             default; the observations are the same, the wire carries a third at frame_stack 3).
+        packed_timesteps: receive each step as one packed ``TimestepBatch`` (the default; the
+            timesteps are the same, decoded with numpy, with no message per env).
 
     Episodes end by the server's rules (its time limit is ``max_episode_steps`` agent steps). The
     server resets an env as its episode ends; a following ``reset()`` without a seed returns that
@@ -106,6 +108,7 @@ class RemoteEnv(gym.Env[Any, np.ndarray]):
         tls: bool = False,
         root_certificates: bytes | str | None = None,
         newest_frame_only: bool = True,
+        packed_timesteps: bool = True,
     ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
@@ -128,6 +131,7 @@ class RemoteEnv(gym.Env[Any, np.ndarray]):
             image_size=image_size,
             camera=camera,
             newest_frame_only=newest_frame_only,
+            packed_timesteps=packed_timesteps,
             observations=session_kind(self._names, render_mode)
         )
         self.task: str = self.session.task.name

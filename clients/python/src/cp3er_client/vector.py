@@ -81,6 +81,7 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
         root_certificates: bytes | str | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         newest_frame_only: bool = True,
+        packed_timesteps: bool = True,
     ) -> None:
         if not task:
             raise ValueError("RemoteVectorEnv needs a task, e.g. task='dmc/cheetah_run'")
@@ -108,6 +109,7 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
             image_size=image_size,
             camera=camera,
             newest_frame_only=newest_frame_only,
+            packed_timesteps=packed_timesteps,
             observations=session_kind(self._names, render_mode)
         )
         self.num_envs = self.session.num_envs
