@@ -13,6 +13,8 @@ CPU default, frame stack 3), agent steps per second summed over the envs of one 
   ``--workers 1`` (every env steps in the server process);
 * ``grpc_newest``: the same, pixels only, the session opened with ``newest_frame_only`` (one
   frame per env step on the wire; the client would rebuild the stacks);
+* ``grpc_packed``: the same, states only, the session opened with ``packed_timesteps`` (one
+  ``TimestepBatch`` per reply: packed arrays, no message per env; the agent's default);
 * ``grpc_workers``: the same against a second server with ``--workers N`` (N env worker
   processes, N the CPUs the run may use, 2 here; a session's envs split over them), pinned to
   those N CPUs (the gRPC client shares the first), for states at ``--worker-envs`` (8, 64) and
@@ -74,15 +76,17 @@ ENVPOOL_DIR = ROOT / ".cache" / f"envpool-{ENVPOOL_VERSION}"
 REPEAT = 2
 STACK = 3
 ACTION_DIM = 6
-PATHS = ("dm_control", "session", "grpc", "grpc_newest", "grpc_workers", "client", "envpool")
+PATHS = ("dm_control", "session", "grpc", "grpc_newest", "grpc_packed", "grpc_workers", "client",
+         "envpool")
 LABELS = {
     "dm_control": "dm_control in-process, one Python thread",
     "session": "our `Session` in-process (no gRPC)",
     "grpc": "our server, unary `Step`, raw grpcio stub",
     "grpc_newest": "the same, newest frame only (`newest_frame_only`)",
+    "grpc_packed": "the same, packed timesteps (`packed_timesteps`)",
     "grpc_workers": "our server, {w} env worker processes (`--workers {w}`), unary `Step`, raw "
                     "grpcio stub",
-    "client": "our server through `RemoteVectorEnv`",
+    "client": "our server through `RemoteVectorEnv` (packed, its default)",
     "envpool": f"EnvPool {ENVPOOL_VERSION} `make_dm`, frame_skip 2",
 }
 # The source trees of this checkout come first (the venv may point at another checkout).
@@ -167,7 +171,8 @@ class _Session:
 class _Grpc:
     """Our server over unary Step with a raw grpcio stub."""
 
-    def __init__(self, port: int, n: int, pixels: bool, size: int, newest: bool = False) -> None:
+    def __init__(self, port: int, n: int, pixels: bool, size: int, newest: bool = False,
+                 packed: bool = False) -> None:
         import grpc
         import numpy as np
         from cp3er_env_server.proto import load
@@ -180,7 +185,8 @@ class _Grpc:
         kind = pb2.OBSERVATION_KIND_PIXELS if pixels else pb2.OBSERVATION_KIND_STATE
         self.sid = self.stub.OpenSession(pb2.OpenSessionRequest(
             task=TASK, num_envs=n, seed=0, image_size=size, frame_stack=STACK,
-            action_repeat=REPEAT, observations=kind, newest_frame_only=newest)).session_id
+            action_repeat=REPEAT, observations=kind, newest_frame_only=newest,
+            packed_timesteps=packed)).session_id
         self.stub.Reset(pb2.ResetRequest(session_id=self.sid))
         self.pb2, self.np, self.rng, self.n = pb2, np, np.random.default_rng(0), n
         self.bytes = 0
@@ -273,8 +279,9 @@ def worker() -> int:
                         made[key] = _Dmc(n, pix, size)
                     elif path == "session":
                         made[key] = _Session(n, pix, size)
-                    elif path in ("grpc", "grpc_workers", "grpc_newest"):
-                        made[key] = _Grpc(cmd["port"], n, pix, size, path == "grpc_newest")
+                    elif path in ("grpc", "grpc_workers", "grpc_newest", "grpc_packed"):
+                        made[key] = _Grpc(cmd["port"], n, pix, size, path == "grpc_newest",
+                                          path == "grpc_packed")
                     elif path == "client":
                         made[key] = _Client(cmd["port"], n, pix, size)
                     elif path == "envpool":
@@ -491,6 +498,8 @@ def main() -> int:
     for size in [int(x) for x in args.sizes.split(",") if x]:
         for n in [int(x) for x in args.pixel_envs.split(",") if x]:
             for path in PATHS[:-1]:
+                if path == "grpc_packed":  # the states rows show what packing saves
+                    continue
                 if path == "grpc_workers" and (
                         n_workers < 2 or size != 84 or n not in worker_pixel_envs):
                     continue
@@ -502,6 +511,7 @@ def main() -> int:
     workers["grpc"] = workers["client"]  # the gRPC clients in one process, one at a time
     workers["grpc_workers"] = workers["client"]
     workers["grpc_newest"] = workers["client"]
+    workers["grpc_packed"] = workers["client"]
     if envpool_ok:
         workers["envpool"] = Worker("envpool", both, [str(ENVPOOL_DIR)], timeout)
     server = Server(server_cpu, ["--workers", "1", *shlex.split(args.server_args)])
@@ -629,11 +639,12 @@ def main() -> int:
     # Goals of issue 13 that this run can judge.
     goals = [f"empty call <= 0.3 ms: {'met' if ours_ms <= 0.3 else 'missed'} "
              f"({ours_ms:.3f} ms; the echo server {echo_ms:.3f} ms)"]
-    r8 = med("grpc|state|84|8"), med("dm_control|state|84|8")
-    if all(r8):
+    r8 = med("grpc_packed|state|84|8"), med("dm_control|state|84|8"), med("grpc|state|84|8")
+    if r8[0] and r8[1]:
         x = r8[0] / r8[1]
         goals.append(f"states at 8 envs, one worker >= 0.8x in-process: "
-                     f"{'met' if x >= 0.8 else 'missed'} ({x:.2f})")
+                     f"{'met' if x >= 0.8 else 'missed'} ({x:.2f} packed, the agent's default; "
+                     f"{ratio(r8[2], r8[1])} unpacked)")
     for size in [int(x) for x in args.sizes.split(",") if x]:
         worst = [g / b for n in [int(x) for x in args.pixel_envs.split(",") if x]
                  if (b := med(f"session|pixels|{size}|{n}")) and (g := med(f"grpc|pixels|{size}|{n}"))]

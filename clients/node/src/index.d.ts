@@ -54,6 +54,8 @@ export interface OpenSessionOptions {
   observations?: ObservationKind;
   /** One frame per observation on the wire, stacks rebuilt by the client (default true). */
   newest_frame_only?: boolean;
+  /** Each reply one packed TimestepBatch, unpacked by the client into Timesteps (default true). */
+  packed_timesteps?: boolean;
   [field: string]: unknown;
 }
 
@@ -70,6 +72,8 @@ export interface OpenSessionResponse {
   camera: string;
   observations: ObservationKind;
   newest_frame_only: boolean;
+  /** The replies carry `batch` (TimestepBatch); false from a server without the option. */
+  packed_timesteps: boolean;
   [field: string]: unknown;
 }
 

@@ -157,6 +157,8 @@ class EnvClient {
     this.integerActions = new Map();
     // session id -> FrameStacks, for the sessions opened in newest-frame mode.
     this.stacks = new Map();
+    // session id -> BatchLayout, for the sessions whose replies are packed (TimestepBatch).
+    this.packed = new Map();
     this.stub = new Service(address, credentials, {
       'grpc.max_receive_message_length': MAX_MESSAGE_BYTES,
       'grpc.max_send_message_length': MAX_MESSAGE_BYTES,
@@ -183,19 +185,32 @@ class EnvClient {
    * `seed`: a BigInt, a decimal string or a safe integer (uint64). `newest_frame_only` defaults
    * to true: the server sends one frame per observation and this client rebuilds the stacks,
    * so timesteps carry whole stacks either way (a third of the bytes at frame_stack 3).
+   * `packed_timesteps` defaults to true: each reply is one TimestepBatch (one pixel buffer,
+   * packed arrays), unpacked here into the same Timestep objects (a server without the option
+   * sends Timestep messages; `response.packed_timesteps` says which).
    */
   async openSession(task, options = {}) {
-    const request = { task, newest_frame_only: true, ...options };
+    const request = { task, newest_frame_only: true, packed_timesteps: true, ...options };
     if (request.seed === undefined || request.seed === null) delete request.seed;
     else request.seed = toSeed(request.seed);
     const response = await this.call('OpenSession', request);
     this.integerActions.set(response.session_id, response.action_spec.dtype === 'DTYPE_INT64');
     if (response.newest_frame_only) this.stacks.set(response.session_id, new FrameStacks(response));
+    if (response.packed_timesteps) this.packed.set(response.session_id, new BatchLayout(response));
     return response;
   }
 
-  /** The timesteps with whole stacks (rebuilt for a newest-frame session). */
-  stacked(sessionId, timesteps) {
+  /**
+   * The timesteps of a Step or Reset reply: its batch unpacked (a packed session) or its
+   * timesteps, with whole stacks (rebuilt for a newest-frame session).
+   */
+  stacked(sessionId, response) {
+    const layout = this.packed.get(sessionId);
+    let timesteps = response.timesteps;
+    if (layout) {
+      if (!response.batch) throw new Error('a packed session\'s reply has no TimestepBatch');
+      timesteps = layout.unpack(response.batch);
+    }
     const stacks = this.stacks.get(sessionId);
     if (stacks) for (const ts of timesteps) stacks.take(ts);
     return timesteps;
@@ -208,7 +223,7 @@ class EnvClient {
       env_ids: envIds,
       seeds: seeds.map((seed, i) => toSeed(seed, `seeds[${i}]`)),
     };
-    return this.stacked(sessionId, (await this.call('Reset', request)).timesteps);
+    return this.stacked(sessionId, await this.call('Reset', request));
   }
 
   /**
@@ -219,7 +234,7 @@ class EnvClient {
   async step(sessionId, actions, { envIds = [] } = {}) {
     const encoded = encodeActions(actions, this.integerActions.get(sessionId));
     const request = { session_id: sessionId, env_ids: envIds, ...encoded };
-    return this.stacked(sessionId, (await this.call('Step', request)).timesteps);
+    return this.stacked(sessionId, await this.call('Step', request));
   }
 
   /** A StepStream: `await stream.step(sessionId, actions)` per step, `await stream.end()`. */
@@ -231,6 +246,7 @@ class EnvClient {
     await this.call('CloseSession', { session_id: sessionId });
     this.integerActions.delete(sessionId);
     this.stacks.delete(sessionId);
+    this.packed.delete(sessionId);
   }
 
   close() {
@@ -274,6 +290,91 @@ class FrameStacks {
   }
 }
 
+const STEP_TYPES = ['STEP_TYPE_INVALID', 'STEP_TYPE_FIRST', 'STEP_TYPE_MID', 'STEP_TYPE_LAST'];
+
+/**
+ * What a packed session's TimestepBatch holds per env (env.proto): `unpack` gives the Timestep
+ * objects its unpacked replies would (the same fields and values), or throws naming the field
+ * whose length breaks the layout.
+ */
+class BatchLayout {
+  constructor(session) {
+    const size = (name) => {
+      const spec = session.observation_specs.find((s) => s.name === name);
+      return spec ? spec.shape.reduce((a, d) => a * Number(d), 1) : null;
+    };
+    this.stack = size('pixels') || 0;
+    this.frame = this.stack / Math.max(session.frame_stack, 1);
+    this.reset = session.newest_frame_only ? this.frame : this.stack;
+    const dim = size('state');
+    this.hasState = dim !== null;
+    this.dim = dim || 0;
+  }
+
+  unpack(b) {
+    const n = b.env_ids.length;
+    for (const name of ['step_types', 'rewards', 'discounts', 'flags', 'episode_steps']) {
+      if (b[name].length !== n) throw new Error(`TimestepBatch.${name}: ${b[name].length} entries for ${n} envs`);
+    }
+    let m = 0;
+    for (const f of b.flags) if (f & 4) m++;
+    const d = this.dim;
+    if (this.hasState && (b.states.length !== n * d || b.reset_states.length !== m * d)) {
+      throw new Error(`TimestepBatch.states / reset_states: ${b.states.length} / ${b.reset_states.length} values, expected ${n} / ${m} x ${d}`);
+    }
+    if (b.reset_pixels.length !== m * this.reset) {
+      throw new Error(`TimestepBatch.reset_pixels: ${b.reset_pixels.length} bytes for ${m} reset observations of ${this.reset}`);
+    }
+    const keys = b.info_keys;
+    if (b.infos.length !== n * keys.length) {
+      throw new Error(`TimestepBatch.infos: ${b.infos.length} values, expected ${n} x ${keys.length}`);
+    }
+    const reasons = b.truncation_reasons || {};
+    const out = new Array(n);
+    let px = 0;
+    let r = 0;
+    for (let k = 0; k < n; k++) {
+      const f = b.flags[k];
+      const len = this.stack ? (f & 8 ? this.stack : this.frame) : 0;
+      if (px + len > b.pixels.length) throw new Error(`TimestepBatch.pixels: ${b.pixels.length} bytes end inside env ${k}'s observation`);
+      const observation = {
+        pixels: b.pixels.subarray(px, px + len),
+        state: this.hasState ? b.states.slice(k * d, (k + 1) * d) : [],
+      };
+      px += len;
+      let resetObservation = null;
+      if (f & 4) {
+        resetObservation = {
+          pixels: b.reset_pixels.subarray(r * this.reset, (r + 1) * this.reset),
+          state: this.hasState ? b.reset_states.slice(r * d, (r + 1) * d) : [],
+        };
+        r++;
+      }
+      const info = {};
+      for (let j = 0; j < keys.length; j++) {
+        const v = b.infos[k * keys.length + j];
+        if (!Number.isNaN(v)) info[keys[j]] = v;
+      }
+      const envId = b.env_ids[k];
+      out[k] = {
+        env_id: envId,
+        step_type: STEP_TYPES[b.step_types[k]] || b.step_types[k],
+        observation,
+        reward: b.rewards[k],
+        discount: b.discounts[k],
+        terminated: (f & 1) !== 0,
+        truncated: (f & 2) !== 0,
+        info,
+        reset_observation: resetObservation,
+        episode_step: b.episode_steps[k],
+        truncation_reason: reasons[envId] || '',
+      };
+    }
+    if (px !== b.pixels.length) throw new Error(`TimestepBatch.pixels: ${b.pixels.length} bytes, the observations take ${px}`);
+    return out;
+  }
+}
+
 /**
  * One `StepStream` call: each `step()` sends a StepRequest and resolves with its timesteps (the
  * server answers every request, in order, so several may be in flight). A failed request ends
@@ -295,7 +396,7 @@ class StepStream {
       const next = this.pending.shift();
       if (next) {
         clearTimeout(next.timer);
-        next.resolve(response.timesteps);
+        next.resolve(response);
       }
     });
     this.call.on('error', (error) => this.fail(new RemoteError('StepStream', error)));
@@ -327,7 +428,17 @@ class StepStream {
         this.fail(new RemoteError('StepStream', { code: grpc.status.DEADLINE_EXCEEDED, details: `no answer in ${this.timeoutMs} ms` }));
         this.call.cancel();
       }, this.timeoutMs);
-      this.pending.push({ resolve: (ts) => resolve(this.client.stacked(sessionId, ts)), reject, timer });
+      this.pending.push({
+        resolve: (response) => {
+          try {
+            resolve(this.client.stacked(sessionId, response));
+          } catch (error) {
+            reject(error);
+          }
+        },
+        reject,
+        timer,
+      });
       this.call.write({ session_id: sessionId, env_ids: envIds, ...encoded });
     });
   }
