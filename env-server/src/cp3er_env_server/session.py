@@ -454,16 +454,19 @@ class Session:
                     tinfo[key] = v
         if not ended:
             return
-        if error is not None:
-            ok = self._rebuild(slot, i, error)
-        else:
-            try:
-                self._begin_episode(slot, None)
-                ok = True
-            except Exception as e:  # the autoreset failed: rebuild the env
-                ok = self._rebuild(slot, i, f"autoreset failed: {error_reason(e)}")
-        if ok:
+        if self._autoreset(slot, i, error):
             self._fill_observation(ts.reset_observation, slot)
+
+    def _autoreset(self, slot: EnvSlot, i: int, error: str | None) -> bool:
+        """After an episode ended: the env rebuilt after an exception (`error`), else reset
+        (rebuilt if the reset raises). Whether the env has begun a new episode."""
+        if error is not None:
+            return self._rebuild(slot, i, error)
+        try:
+            self._begin_episode(slot, None)
+            return True
+        except Exception as e:  # the autoreset failed: rebuild the env
+            return self._rebuild(slot, i, f"autoreset failed: {error_reason(e)}")
 
     def _step_packed(self, out: Batch, slot: EnvSlot, i: int, error: str | None, reward: float,
                      discount: float, terminated: bool, truncated: bool, reason: str,
@@ -479,15 +482,7 @@ class Session:
                 reason if truncated else "")
         if not ended:
             return
-        if error is not None:
-            ok = self._rebuild(slot, i, error)
-        else:
-            try:
-                self._begin_episode(slot, None)
-                ok = True
-            except Exception as e:  # the autoreset failed: rebuild the env
-                ok = self._rebuild(slot, i, f"autoreset failed: {error_reason(e)}")
-        if ok:
+        if self._autoreset(slot, i, error):
             frames, _ = self._frames(slot)
             out.add_reset(frames if frames else None, slot.state if self.opts.state else None)
 
