@@ -16,23 +16,25 @@ step ruff ruff check env-server clients tests proto/python scripts
 if [ -f clients/node/package.json ]; then
   step node-tests bash -c 'cd clients/node && npm test --silent'
 fi
-# The two learning tests (about 3 and 11 minutes of one core each, one torch thread) run in a
-# second pytest process beside the Rust tests and the other Python tests, which leave the second
-# core mostly idle (they wait on servers and sockets): about 10 minutes less on 2 cores.
-LEARNING=(tests/test_learning.py tests/test_pixel_learning.py)
-learning_log=$(mktemp)
-echo "=== pytest-learning (in the background): python -m pytest -q ${LEARNING[*]}"
-python -m pytest -q -p no:cacheprovider "${LEARNING[@]}" >"$learning_log" 2>&1 &
-learning_pid=$!
+# The long tests that do not time anything (the two learning tests, about 3 and 11 minutes of
+# one core each with one torch thread; the GPU check's CPU path; the wheels' build) run in a
+# second pytest process beside the Rust tests and the other Python tests, which often wait on
+# servers and sockets: on 2 cores the two groups end at about the same time.
+BACKGROUND=(tests/test_learning.py tests/test_pixel_learning.py tests/test_gpu_check.py
+            clients/python/tests/test_pyclient_packaging.py)
+background_log=$(mktemp)
+echo "=== pytest-background: python -m pytest -q ${BACKGROUND[*]}"
+python -m pytest -q -p no:cacheprovider --durations=5 "${BACKGROUND[@]}" >"$background_log" 2>&1 &
+background_pid=$!
 step cargo-test cargo test --release --workspace
 step pytest python -m pytest -q --durations=15 env-server/tests $( [ -d clients/python/tests ] && echo clients/python/tests ) tests \
-  "${LEARNING[@]/#/--ignore=}"
-wait "$learning_pid"
-learning_rc=$?
-echo "=== pytest-learning: ${LEARNING[*]}"
-cat "$learning_log"
-rm -f "$learning_log"
-[ "$learning_rc" -eq 0 ] || failed+=(pytest-learning)
+  "${BACKGROUND[@]/#/--ignore=}"
+wait "$background_pid"
+background_rc=$?
+echo "=== pytest-background (ran beside cargo-test and pytest): ${BACKGROUND[*]}"
+cat "$background_log"
+rm -f "$background_log"
+[ "$background_rc" -eq 0 ] || failed+=(pytest-background)
 
 if [ ${#failed[@]} -gt 0 ]; then
   echo "FAILED: ${failed[*]}"
