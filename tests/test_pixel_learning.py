@@ -8,8 +8,8 @@ rebuilt stacks, the random shift, the conv encoder trained by the critic, the lo
 Two learners on the same harness (docs/results.md, sections 6 and 7):
 - CP3ER, the product's algorithm, at test sizes with the MoG critic's initial scale at 0.1 (the
   release's 1e-3 learns this task too, but later: at 20k frames two seeds ended at 78.6 and 65.8,
-  and the third was at 25.7 at 12k; with 0.1 they ended at 63.5, 91.0, 90.0, and at 30k frames
-  at 83.0, 91.3, 95.9);
+  and the third was at 25.7 at 12k; with 0.1 they ended at 63.5, 91.0, 90.0, and, with the
+  code of 2026-12-17, at 88.5, 96.0, 93.0 at 25k frames, the test's budget);
 - DrQ-v2 (`--algo drqv2`), the paper's baseline: it guards the pixel path both share (seeds 1,
   2, 3 ended at 91.3, 93.3, 91.9 with these settings).
 
@@ -57,17 +57,20 @@ class Case:
 
 CASES = {
     # CP3ER: the critic's initial scale 0.1 (paper's release: 1e-3), 20 eval episodes every
-    # 5000 frames; seeds 1, 2, 3 ended at 83.0, 91.3, 95.9 (docs/results.md, section 7).
-    "cp3er": Case("cp3er", 3, 30000, {**SMALL, "critic_init_scale": "0.1",
+    # 5000 frames. With this command (2026-12-17, AMD EPYC) seeds 1 and 2 ended at 88.5 and 96.0
+    # at 25000 frames, and seed 3 had 93.0 at 25000 frames of its 30000-frame run (docs/results.md,
+    # section 7); 30000 frames took about 15 minutes beside the other tests.
+    "cp3er": Case("cp3er", 3, 25000, {**SMALL, "critic_init_scale": "0.1",
                                       "eval_every_frames": "5000", "eval_episodes": "20"}, 1),
     # DrQ-v2: its noise schedule shortened to the budget (linear(1.0, 0.1) over 10000 agent
     # steps), 10 eval episodes every 4000 frames.
     "drqv2": Case("drqv2", 1, 16000, {**SMALL, "stddev_schedule": "linear(1.0,0.1,10000)",
                                       "eval_every_frames": "4000", "eval_episodes": "10"}, 1),
 }
-# A guard against a hung run, not the time goal: the CP3ER case took 363-423 s on the Intel Xeon
-# machines of 2026-12-14 and about 650 s on the AMD EPYC ones of 2026-12-16 (2 cores each, alone);
-# scripts/test.sh runs it beside the other tests, which take a share of the second core.
+# A guard against a hung run, not the time goal: at 25000 frames the CP3ER case took 662-686 s
+# with two seeds at once on the 2-core AMD EPYC machine of 2026-12-17 (at 30000 frames: 363-423 s
+# alone on the Intel Xeon machines of 2026-12-14, about 650 s alone on an AMD EPYC); scripts/test.sh
+# runs it beside the other tests, which take a share of the second core.
 TIMEOUT_S = 1500
 # The DrQ-v2 case (177-185 s on the Xeon, 355 s on the EPYC) runs only when this is set to 1, so
 # that the test command stays under 40 minutes on the slower machine; DrQ-v2's update keeps its
