@@ -19,6 +19,9 @@ CPU default, frame stack 3), agent steps per second summed over the envs of one 
   processes, N the CPUs the run may use, 2 here; a session's envs split over them), pinned to
   those N CPUs (the gRPC client shares the first), for states at ``--worker-envs`` (8, 64) and
   84x84 pixels at ``--worker-pixel-envs`` (8);
+* ``grpc_workers_packed``: the same ``--workers N`` server, states at ``--worker-envs``, the
+  session packed (each worker sends its shard's ``Batch``, compacted and pickled, and the server
+  merges them into the one ``TimestepBatch``);
 * ``client``: the same through ``cp3er_client.RemoteVectorEnv`` (the Python client path:
   the request built from a numpy array, the replies decoded and batched);
 * ``envpool``: EnvPool 1.2.5 ``make_dm("CheetahRun-v1", frame_skip=2, num_threads=C)``, C the
@@ -76,8 +79,8 @@ ENVPOOL_DIR = ROOT / ".cache" / f"envpool-{ENVPOOL_VERSION}"
 REPEAT = 2
 STACK = 3
 ACTION_DIM = 6
-PATHS = ("dm_control", "session", "grpc", "grpc_newest", "grpc_packed", "grpc_workers", "client",
-         "envpool")
+PATHS = ("dm_control", "session", "grpc", "grpc_newest", "grpc_packed", "grpc_workers",
+         "grpc_workers_packed", "client", "envpool")
 LABELS = {
     "dm_control": "dm_control in-process, one Python thread",
     "session": "our `Session` in-process (no gRPC)",
@@ -86,6 +89,7 @@ LABELS = {
     "grpc_packed": "the same, packed timesteps (`packed_timesteps`)",
     "grpc_workers": "our server, {w} env worker processes (`--workers {w}`), unary `Step`, raw "
                     "grpcio stub",
+    "grpc_workers_packed": "the same, {w} env worker processes, packed timesteps",
     "client": "our server through `RemoteVectorEnv` (packed, its default)",
     "envpool": f"EnvPool {ENVPOOL_VERSION} `make_dm`, frame_skip 2",
 }
@@ -279,9 +283,9 @@ def worker() -> int:
                         made[key] = _Dmc(n, pix, size)
                     elif path == "session":
                         made[key] = _Session(n, pix, size)
-                    elif path in ("grpc", "grpc_workers", "grpc_newest", "grpc_packed"):
+                    elif path.startswith("grpc"):
                         made[key] = _Grpc(cmd["port"], n, pix, size, path == "grpc_newest",
-                                          path == "grpc_packed")
+                                          path.endswith("_packed"))
                     elif path == "client":
                         made[key] = _Client(cmd["port"], n, pix, size)
                     elif path == "envpool":
@@ -490,7 +494,7 @@ def main() -> int:
         for path in PATHS:
             if path == "envpool" and not envpool_ok:
                 continue
-            if path == "grpc_workers" and (n_workers < 2 or n not in worker_envs):
+            if path.startswith("grpc_workers") and (n_workers < 2 or n not in worker_envs):
                 continue
             if path == "grpc_newest":  # frames only: a state session has none
                 continue
@@ -498,7 +502,7 @@ def main() -> int:
     for size in [int(x) for x in args.sizes.split(",") if x]:
         for n in [int(x) for x in args.pixel_envs.split(",") if x]:
             for path in PATHS[:-1]:
-                if path == "grpc_packed":  # the states rows show what packing saves
+                if path.endswith("_packed"):  # the states rows show what packing saves
                     continue
                 if path == "grpc_workers" and (
                         n_workers < 2 or size != 84 or n not in worker_pixel_envs):
@@ -512,6 +516,7 @@ def main() -> int:
     workers["grpc_workers"] = workers["client"]
     workers["grpc_newest"] = workers["client"]
     workers["grpc_packed"] = workers["client"]
+    workers["grpc_workers_packed"] = workers["client"]
     if envpool_ok:
         workers["envpool"] = Worker("envpool", both, [str(ENVPOOL_DIR)], timeout)
     server = Server(server_cpu, ["--workers", "1", *shlex.split(args.server_args)])
@@ -546,7 +551,7 @@ def main() -> int:
                     k = key(c)
                     if k in errors:
                         continue
-                    port = server_w.port if c["path"] == "grpc_workers" else server.port
+                    port = server_w.port if c["path"].startswith("grpc_workers") else server.port
                     out = workers[c["path"]].ask({
                         "op": "measure", "case": c, "port": port,
                         "seconds": args.seconds, "min_steps": args.min_steps})

@@ -3,7 +3,8 @@ with no protobuf message per env, and written into one `TimestepBatch` at the en
 
 A `Batch` holds references to the envs' numpy frames and states (no copy per env); `fill`
 joins the frames into the one pixel buffer and the states into one packed array. With env worker
-processes (pool.py) each shard sends its `Batch` (pickled) and the server concatenates them
+processes (pool.py) each shard sends its `Batch` compacted (`compact`: one bytes object per env's
+frames, one array of states) and pickled, and the server concatenates them
 (`Batch.merge`, in the request's order of env ids) before it fills the one message: serialized
 messages cannot be concatenated here, since a concatenation keeps only the last `bytes` field.
 """
@@ -73,6 +74,18 @@ class Batch:
         self.reset_pixels[-1] = frames
         self.reset_states[-1] = state
 
+    def compact(self) -> Batch:
+        """Joins each env's frames into one `bytes` (a 1-tuple, as `fill` takes it) and the
+        states into one array, in place: what a worker process pickles. A shard of 32 state envs
+        then unpickles in about 15 us instead of 200 (one array instead of 32), and the frames
+        are joined in the workers, in parallel, not in the server's gRPC process."""
+        if self.pixels:
+            self.pixels = [(b"".join(f),) for f in self.pixels]
+        if self.states:
+            self.states = np.stack(self.states)
+        self.reset_pixels = [None if f is None else (b"".join(f),) for f in self.reset_pixels]
+        return self
+
     @staticmethod
     def merge(parts: list[Batch], env_ids: list[int] | None = None) -> Batch:
         """The shards' batches as one, in the order of `env_ids` (None: as concatenated)."""
@@ -87,7 +100,7 @@ class Batch:
             out.flags += b.flags
             out.episode_steps += b.episode_steps
             out.pixels += b.pixels
-            out.states += b.states
+            out.states += list(b.states)  # a compacted shard's array: its rows
             out.reset_pixels += b.reset_pixels
             out.reset_states += b.reset_states
             out.infos += b.infos
@@ -117,7 +130,7 @@ class Batch:
         m.episode_steps.extend(self.episode_steps)
         if self.pixels:
             m.pixels = b"".join(itertools.chain.from_iterable(self.pixels))
-        if self.states:
+        if len(self.states):  # a list of arrays, or one compacted (envs, dim) array
             m.states.extend(np.concatenate(self.states).tolist())
         resets = [k for k, f in enumerate(self.flags) if f & HAS_RESET]
         if resets:

@@ -205,7 +205,7 @@ def worker_main(argv: list[str] | None = None) -> int:
                     s.step(env_ids, extra, b)
                 else:
                     s.reset(env_ids, extra, b)
-                return b, _flags(s, env_ids)
+                return b.compact(), _flags(s, env_ids)
             if op == "step":
                 resp = pb2.StepResponse()
                 s.step(env_ids, extra, resp.timesteps)
