@@ -17,32 +17,36 @@ if [ -f clients/node/package.json ]; then
   step node-tests bash -c 'cd clients/node && npm test --silent'
 fi
 # The long tests that do not time anything (the two learning tests, about 3 and 10 minutes of
-# one core each with one torch thread; the GPU check's CPU path; the wheels' build; the Rust
-# bandit and consistency-loss runs, about 1.5 and 0.7 minutes of one core) run in a second group
+# one core each with one torch thread; the GPU check's CPU path; the wheels' build; two CLI
+# runs; the Rust bandit and consistency-loss runs, about 1.5 and 0.7 minutes) run in a second group
 # beside the Rust tests and the other Python tests, which often wait on servers and sockets: on
 # 2 cores the two groups end at about the same time. The group's cargo command takes the same
 # --workspace features as the one below, so neither rebuilds what the other built.
 BACKGROUND=(tests/test_learning.py tests/test_pixel_learning.py tests/test_gpu_check.py
             clients/python/tests/test_pyclient_packaging.py)
+BACKGROUND_CLI=(test_eval_command_and_plot test_pixel_run_leaves_every_file)  # of tests/test_cli.py
 BACKGROUND_RUST=(short_bandit_run_shows_the_full_runs_ordering
                  consistency_loss_alone_learns_a_bimodal_distribution)
 background_log=$(mktemp)
-echo "=== pytest-background: python -m pytest -q ${BACKGROUND[*]}; cargo test --test bandit --test consistency_learns"
+echo "=== pytest-background: python -m pytest -q ${BACKGROUND[*]} ${BACKGROUND_CLI[*]}; cargo test --test bandit --test consistency_learns"
 (
   rc=0
-  python -m pytest -q -p no:cacheprovider --durations=5 "${BACKGROUND[@]}" || rc=1
+  python -m pytest -q -p no:cacheprovider --durations=5 "${BACKGROUND[@]}" \
+    "${BACKGROUND_CLI[@]/#/tests/test_cli.py::}" || rc=1
   cargo test --release --workspace --test bandit --test consistency_learns || rc=1
   exit $rc
 ) >"$background_log" 2>&1 &
 background_pid=$!
 skips=()
 for t in "${BACKGROUND_RUST[@]}"; do skips+=(--skip "$t"); done
+not_cli="not ${BACKGROUND_CLI[0]}"
+for t in "${BACKGROUND_CLI[@]:1}"; do not_cli+=" and not $t"; done
 step cargo-test cargo test --release --workspace -- "${skips[@]}"
 step pytest python -m pytest -q --durations=15 env-server/tests $( [ -d clients/python/tests ] && echo clients/python/tests ) tests \
-  "${BACKGROUND[@]/#/--ignore=}"
+  "${BACKGROUND[@]/#/--ignore=}" -k "$not_cli"
 wait "$background_pid"
 background_rc=$?
-echo "=== pytest-background (ran beside cargo-test and pytest): ${BACKGROUND[*]} ${BACKGROUND_RUST[*]}"
+echo "=== pytest-background (ran beside cargo-test and pytest): ${BACKGROUND[*]} ${BACKGROUND_CLI[*]} ${BACKGROUND_RUST[*]}"
 cat "$background_log"
 rm -f "$background_log"
 [ "$background_rc" -eq 0 ] || failed+=(pytest-background)
