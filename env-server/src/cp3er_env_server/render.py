@@ -152,7 +152,11 @@ def resolve_camera(model, camera: str) -> int:
 class MjRenderer:
     """Renders one MuJoCo model into RGB frames in the current thread's GL context."""
 
-    def __init__(self, gl: ThreadGLContext, model, size: int, camera_id: int) -> None:
+    def __init__(self, gl: ThreadGLContext, model, size: int, camera_id: int,
+                 fast: bool = False) -> None:
+        """`fast` (RENDER_QUALITY_FAST in env.proto): no shadows and no multisampling, set on
+        `model` (one env's own model: the physics does not read these fields) before the
+        offscreen buffers are made; with llvmpipe most of a frame's time is the shadow map."""
         import mujoco
 
         gl.make_current()
@@ -161,6 +165,9 @@ class MjRenderer:
         self.size = size
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, size)
         model.vis.global_.offheight = max(model.vis.global_.offheight, size)
+        if fast:
+            model.vis.quality.offsamples = 0
+            model.light_castshadow[:] = 0
         self._model = model
         self._scene = mujoco.MjvScene(model, maxgeom=10000)
         self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)

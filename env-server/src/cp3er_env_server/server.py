@@ -395,6 +395,16 @@ class Servicer:
                 "observations: this server has no working render backend (egl, osmesa); "
                 "open the session with observations=STATE",
             )
+        quality = request.render_quality or (
+            pb2.RENDER_QUALITY_FAST if self.args.render_quality == "fast"
+            else pb2.RENDER_QUALITY_SUITE)
+        if quality not in (pb2.RENDER_QUALITY_SUITE, pb2.RENDER_QUALITY_FAST):
+            raise session_error(
+                "INVALID_ARGUMENT",
+                f"render_quality: unknown value {request.render_quality}; allowed UNSPECIFIED "
+                "(0, the server's default), SUITE (1), FAST (2)",
+            )
+        fast = pixels and quality == pb2.RENDER_QUALITY_FAST
         seed = request.seed if request.HasField("seed") else secrets.randbits(63)
         opts = Options(
             num_envs=vals["num_envs"],
@@ -407,6 +417,7 @@ class Servicer:
             state=kind != pb2.OBSERVATION_KIND_PIXELS,
             newest_frame_only=pixels and request.newest_frame_only,
             packed=request.packed_timesteps,
+            fast_render=fast,
         )
         # The largest possible Step response: every env ends an episode (two observations).
         size = vals["image_size"]
@@ -426,12 +437,12 @@ class Servicer:
             return context is not None and not context.is_active()
 
         n = opts.num_envs
-        cost_key = f"{request.task}|{'pixels' if pixels else 'state'}"
+        cost_key = f"{request.task}|{('pixels-fast' if fast else 'pixels') if pixels else 'state'}"
         # Frames beyond what the measured cost covers: the stack, the observation and the
         # response copies of every env, and its share of the offscreen buffers.
         extra = size * size * (9 * vals["frame_stack"] + 16) if pixels else 0
         measuring: threading.Lock | None = None
-        known = self.registry.env_cost(request.task, pixels)
+        known = self.registry.env_cost(request.task, pixels, fast)
         if known is None:
             with self.lock:
                 m_lock = self._measuring.setdefault(cost_key, threading.Lock())
@@ -443,7 +454,7 @@ class Servicer:
                     f"task: another session of {request.task} is being built to measure its "
                     "memory per env; try again",
                 )
-            known = self.registry.env_cost(request.task, pixels)
+            known = self.registry.env_cost(request.task, pixels, fast)
             if known is None:
                 measuring = m_lock
             else:
@@ -538,7 +549,7 @@ class Servicer:
                     cost = 0
                 if cost:
                     marks["measured"] = 1
-                    self.registry.record_cost(request.task, pixels, cost, over)
+                    self.registry.record_cost(request.task, pixels, cost, over, fast)
                     measuring.release()
                     cost = int(cost * COST_MARGIN)
                     est["per_env"] = cost
@@ -554,7 +565,7 @@ class Servicer:
                     growth = sum(rss_after[a + c - 1] - rss_after[a]
                                  for a, c in zip(starts, sizes, strict=True))
                     cost = max(FLOOR_ENV_BYTES, growth // over)
-                    self.registry.record_cost(request.task, pixels, cost, over)
+                    self.registry.record_cost(request.task, pixels, cost, over, fast)
             if gave_up():
                 raise session_error(
                     "DEADLINE_EXCEEDED",
@@ -664,6 +675,8 @@ class Servicer:
             seed=opts.seed,
             newest_frame_only=opts.newest_frame_only,
             packed_timesteps=opts.packed,
+            render_quality=(0 if not opts.pixels else pb2.RENDER_QUALITY_FAST
+                            if opts.fast_render else pb2.RENDER_QUALITY_SUITE),
         )
 
     def _build_failed(self, sid: str, task: str, n: int, measuring, marks: dict,
@@ -1181,6 +1194,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "would not fit gets RESOURCE_EXHAUSTED")
     p.add_argument("--render-backend", choices=("auto", "egl", "osmesa"), default="auto",
                    help="MuJoCo GL backend; auto tries egl then osmesa and logs the choice")
+    p.add_argument("--render-quality", choices=("suite", "fast"), default="suite",
+                   help="how sessions that do not choose (render_quality UNSPECIFIED) draw their "
+                        "frames: suite (the model's shadows and multisampling, as the suite "
+                        "renders) or fast (neither: 6-12x cheaper on a software renderer)")
     p.add_argument("--idle-timeout", type=float, default=600.0,
                    help="seconds without a call after which a session is closed (0: never)")
     p.add_argument("--max-message-bytes", type=int, default=64 << 20,

@@ -175,6 +175,8 @@ class Options:
     newest_frame_only: bool = False
     # Step and Reset answer with a TimestepBatch (batch.py) instead of Timestep messages.
     packed: bool = False
+    # RENDER_QUALITY_FAST (env.proto): MuJoCo draws without shadows and multisampling.
+    fast_render: bool = False
     # The session-wide index of env 0 of this Session: a shard of a session split over env
     # worker processes (pool.py) seeds, names and numbers its envs as the whole session does.
     env_offset: int = 0
@@ -239,7 +241,8 @@ class Session:
             if o.pixels:
                 if env.uses_gl_context and self.gl is None:
                     self.gl = ThreadGLContext(o.image_size, o.image_size)
-                env.setup_render(self.gl, o.image_size, o.camera or self.spec.default_camera)
+                env.setup_render(self.gl, o.image_size, o.camera or self.spec.default_camera,
+                                 o.fast_render)
         except BaseException:
             with contextlib.suppress(Exception):
                 env.close()

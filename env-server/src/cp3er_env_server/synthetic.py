@@ -60,7 +60,7 @@ class PointReachEnv(EnvAdapter):
     def state(self) -> np.ndarray:
         return self._p.astype(np.float32)
 
-    def setup_render(self, gl, size, camera) -> None:
+    def setup_render(self, gl, size, camera, fast=False) -> None:  # no MuJoCo: `fast` unused
         self._size = int(size)
 
     def render(self) -> np.ndarray:

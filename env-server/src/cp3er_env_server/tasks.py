@@ -96,7 +96,8 @@ class EnvAdapter:
     def state(self) -> np.ndarray:
         raise NotImplementedError
 
-    def setup_render(self, gl: ThreadGLContext | None, size: int, camera: str) -> None:
+    def setup_render(self, gl: ThreadGLContext | None, size: int, camera: str,
+                     fast: bool = False) -> None:
         raise NotImplementedError
 
     def render(self) -> np.ndarray:
@@ -169,10 +170,10 @@ class DmcEnv(EnvAdapter):
         obs = self._ts.observation
         return np.concatenate([np.asarray(v, dtype=np.float32).ravel() for v in obs.values()])
 
-    def setup_render(self, gl, size, camera):
+    def setup_render(self, gl, size, camera, fast=False):
         physics = self._env.physics
         cam = resolve_camera(physics.model.ptr, camera)
-        self._renderer = MjRenderer(gl, physics.model.ptr, size, cam)
+        self._renderer = MjRenderer(gl, physics.model.ptr, size, cam, fast)
 
     def render(self) -> np.ndarray:
         return self._renderer.render(self._env.physics.data.ptr)
@@ -277,9 +278,9 @@ class MetaWorldEnv(EnvAdapter):
     def state(self) -> np.ndarray:
         return np.asarray(self._obs, dtype=np.float32).ravel()
 
-    def setup_render(self, gl, size, camera):
+    def setup_render(self, gl, size, camera, fast=False):
         cam = resolve_camera(self._env.model, camera)
-        self._renderer = MjRenderer(gl, self._env.model, size, cam)
+        self._renderer = MjRenderer(gl, self._env.model, size, cam, fast)
 
     def render(self) -> np.ndarray:
         return self._renderer.render(self._env.data)
@@ -399,7 +400,7 @@ class GymEnv(EnvAdapter):
         flat = self._gym.spaces.flatten(self._env.observation_space, self._obs)
         return np.asarray(flat, dtype=np.float32).ravel()
 
-    def setup_render(self, gl, size, camera):
+    def setup_render(self, gl, size, camera, fast=False):  # its own renderer: `fast` unused
         self._size = size
 
     def render(self) -> np.ndarray:
@@ -585,8 +586,10 @@ class Registry:
                 self._save_cache()
 
     @staticmethod
-    def _cost_key(name: str, pixels: bool) -> str:
-        return f"{name}|{'pixels' if pixels else 'state'}"
+    def _cost_key(name: str, pixels: bool, fast: bool = False) -> str:
+        """A task's costs are kept per observation kind, and for pixels per render quality
+        (FAST frames have no shadow maps or multisample buffers, so cost less)."""
+        return f"{name}|{('pixels-fast' if fast else 'pixels') if pixels else 'state'}"
 
     def env_floor(self, name: str) -> int:
         """A lower bound of the memory one env of the task holds, in bytes, for admitting a
@@ -616,17 +619,18 @@ class Registry:
                 self._floors[name] = floor
             return floor
 
-    def env_cost(self, name: str, pixels: bool) -> tuple[int, int] | None:
+    def env_cost(self, name: str, pixels: bool, fast: bool = False) -> tuple[int, int] | None:
         """(bytes per env, envs measured over) of the task, or None if never measured."""
         with self._lock:
-            return self._costs.get(self._cost_key(name, pixels))
+            return self._costs.get(self._cost_key(name, pixels, fast))
 
-    def record_cost(self, name: str, pixels: bool, per_env: int, measured_over: int) -> None:
+    def record_cost(self, name: str, pixels: bool, per_env: int, measured_over: int,
+                    fast: bool = False) -> None:
         """Keeps the larger of the known and the new cost (an allocator that reuses freed memory
         makes a build look cheaper than it is; the budget errs on the safe side). A cost
         measured over 0 envs (a 1-env build, imports included) is provisional: any real
         measurement replaces it."""
-        key = self._cost_key(name, pixels)
+        key = self._cost_key(name, pixels, fast)
         new = (int(per_env), int(measured_over))
         with self._lock:
             old = self._costs.get(key)

@@ -128,7 +128,7 @@ class HogEnv(EnvAdapter):
     def state(self) -> np.ndarray:
         return self._x.copy()
 
-    def setup_render(self, gl, size, camera):
+    def setup_render(self, gl, size, camera, fast=False):
         self._size = size
 
     def render(self) -> np.ndarray:
