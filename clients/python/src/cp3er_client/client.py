@@ -50,6 +50,25 @@ def observation_kind(value: str | int) -> int:
     return int(value)
 
 
+_RENDER_QUALITIES = {"": 0, "suite": 1, "fast": 2}
+
+
+def render_quality_value(value: str | int) -> int:
+    """``""`` (the server's default), ``"suite"`` or ``"fast"`` (or the enum value) as the
+    RenderQuality enum (env.proto: FAST draws MuJoCo frames without shadows and multisampling,
+    6-12x cheaper on a software renderer)."""
+    if isinstance(value, str):
+        try:
+            return _RENDER_QUALITIES[value.lower()]
+        except KeyError:
+            raise ValueError(
+                f"render_quality must be one of {sorted(_RENDER_QUALITIES)}, got {value!r}"
+            ) from None
+    if value not in _RENDER_QUALITIES.values():
+        raise ValueError(f"render_quality: unknown RenderQuality {value}; allowed 0, 1, 2")
+    return int(value)
+
+
 def resolve_address(address: str | None) -> str:
     """The address given, else ``$CP3ER_ENV_ADDRESS``."""
     if address:
@@ -156,6 +175,7 @@ class EnvClient:
         observations: str | int = "pixels",
         newest_frame_only: bool = True,
         packed_timesteps: bool = True,
+        render_quality: str | int = "",
     ) -> Session:
         """Opens a session; 0 or "" for an option means the server's default.
 
@@ -165,7 +185,10 @@ class EnvClient:
 
         ``packed_timesteps`` (the default) asks for each call's timesteps as one packed
         ``TimestepBatch`` (one pixel buffer, packed arrays), decoded here into the same
-        :class:`Timestep` values (a server without the option sends ``Timestep`` messages)."""
+        :class:`Timestep` values (a server without the option sends ``Timestep`` messages).
+
+        ``render_quality``: ``""`` (the server's default), ``"suite"`` or ``"fast"`` (no shadows
+        and no multisampling; ``Session.render_quality`` says which the session got)."""
         request = pb.OpenSessionRequest(
             task=task,
             num_envs=num_envs,
@@ -176,6 +199,7 @@ class EnvClient:
             observations=observation_kind(observations),
             newest_frame_only=newest_frame_only,
             packed_timesteps=packed_timesteps,
+            render_quality=render_quality_value(render_quality),
         )
         if seed is not None:
             request.seed = _seed(seed)
@@ -248,6 +272,8 @@ class Session:
         self._stacks: dict[int, np.ndarray] = {}
         # Replies carry a TimestepBatch (OpenSessionRequest.packed_timesteps, echoed).
         self.packed = bool(response.packed_timesteps)
+        # "suite" or "fast"; "" without pixels or from a server that predates the option.
+        self.render_quality = {1: "suite", 2: "fast"}.get(response.render_quality, "")
         self.closed = False
 
     @property

@@ -46,7 +46,7 @@ class RemoteDmEnv(dm_env.Environment):
     Arguments are those of :class:`~cp3er_client.RemoteEnv` (``address``, ``task``,
     ``observations``, ``frame_stack``, ``action_repeat``, ``image_size``, ``camera``, ``seed``,
     ``timeout``, ``token``, ``tls``, ``root_certificates``, ``newest_frame_only``,
-    ``packed_timesteps``); there is no
+    ``packed_timesteps``, ``render_quality``); there is no
     ``render_mode``.
 
     * ``observation_spec()`` / ``action_spec()`` are the server's TensorSpecs (uint8 pixels
@@ -79,6 +79,7 @@ class RemoteDmEnv(dm_env.Environment):
         root_certificates: bytes | str | None = None,
         newest_frame_only: bool = True,
         packed_timesteps: bool = True,
+        render_quality: str | int = "",
     ) -> None:
         if not task:
             raise ValueError("RemoteDmEnv needs a task, e.g. task='dmc/cheetah_run'")
@@ -98,6 +99,7 @@ class RemoteDmEnv(dm_env.Environment):
             camera=camera,
             newest_frame_only=newest_frame_only,
             packed_timesteps=packed_timesteps,
+            render_quality=render_quality,
             observations=observations
         )
         self.task: str = self.session.task.name

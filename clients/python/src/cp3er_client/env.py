@@ -80,6 +80,8 @@ class RemoteEnv(gym.Env[Any, np.ndarray]):
             default; the observations are the same, the wire carries a third at frame_stack 3).
         packed_timesteps: receive each step as one packed ``TimestepBatch`` (the default; the
             timesteps are the same, decoded with numpy, with no message per env).
+        render_quality: ``""`` (the server's default), ``"suite"`` or ``"fast"``: MuJoCo frames
+            without shadows and multisampling, 6-12x cheaper on a machine without a GPU.
 
     Episodes end by the server's rules (its time limit is ``max_episode_steps`` agent steps). The
     server resets an env as its episode ends; a following ``reset()`` without a seed returns that
@@ -109,6 +111,7 @@ class RemoteEnv(gym.Env[Any, np.ndarray]):
         root_certificates: bytes | str | None = None,
         newest_frame_only: bool = True,
         packed_timesteps: bool = True,
+        render_quality: str | int = "",
     ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
@@ -132,6 +135,7 @@ class RemoteEnv(gym.Env[Any, np.ndarray]):
             camera=camera,
             newest_frame_only=newest_frame_only,
             packed_timesteps=packed_timesteps,
+            render_quality=render_quality,
             observations=session_kind(self._names, render_mode)
         )
         self.task: str = self.session.task.name

@@ -82,6 +82,7 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         newest_frame_only: bool = True,
         packed_timesteps: bool = True,
+        render_quality: str | int = "",
     ) -> None:
         if not task:
             raise ValueError("RemoteVectorEnv needs a task, e.g. task='dmc/cheetah_run'")
@@ -110,6 +111,7 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
             camera=camera,
             newest_frame_only=newest_frame_only,
             packed_timesteps=packed_timesteps,
+            render_quality=render_quality,
             observations=session_kind(self._names, render_mode)
         )
         self.num_envs = self.session.num_envs
