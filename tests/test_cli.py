@@ -34,11 +34,14 @@ def test_pixel_run_leaves_every_file(cp3er: Path, tmp_path: Path) -> None:
     cmd = [
         str(cp3er), "train", "--task", "dmc/cartpole_swingup", "--preset", "tiny", "--image-size", "16",
         "--frames", "400", "--out", str(out), "--set", "seed_frames=100", "--set", "exploration_frames=200",
-        "--set", "eval_every_frames=400", "--set", "batch_size=4",
+        "--set", "eval_every_frames=400", "--set", "batch_size=4", "--render-quality", "fast",
     ]
     p = run(cmd)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "no GPU: pixel training runs on the CPU at" in p.stderr and "--obs state" in p.stderr
+    assert "--render-quality fast" in p.stderr
+    # the run keeps its render quality (a resume and `cp3er eval` open their sessions with it)
+    assert json.loads((out / "run.json").read_text())["render_quality"] == "fast"
     for name in ["config.toml", "run.json", "metrics.jsonl", "checkpoints/latest.safetensors",
                  "checkpoints/best.safetensors", "eval.gif", "curves.png"]:
         assert (out / name).is_file(), name

@@ -200,6 +200,7 @@ pub fn eval_session(
         observations: observation_kind(info.obs, video),
         newest_frame_only: true,
         packed_timesteps: true,
+        render_quality: info.render_quality,
     }
 }
 

@@ -12,7 +12,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use cp3er_proto::env_service_client::EnvServiceClient;
 use cp3er_proto::{
     CloseSessionRequest, DType, ObservationKind, OpenSessionRequest, OpenSessionResponse,
-    ResetRequest, StepRequest, StepResponse, TensorSpec, Timestep, TimestepBatch,
+    RenderQuality, ResetRequest, StepRequest, StepResponse, TensorSpec, Timestep, TimestepBatch,
 };
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -107,6 +107,8 @@ pub struct SessionOptions {
     /// Ask for packed timesteps (one `TimestepBatch` per reply); the connection unpacks them,
     /// so callers see the same `Timestep`s either way (see `packed::Layout`).
     pub packed_timesteps: bool,
+    /// How the server draws MuJoCo frames.
+    pub render_quality: crate::RenderChoice,
 }
 
 /// Which RPC the fleet steps its sessions with.
@@ -290,6 +292,10 @@ impl Connection {
             observations: o.observations as i32,
             newest_frame_only: o.newest_frame_only,
             packed_timesteps: o.packed_timesteps,
+            render_quality: match o.render_quality {
+                crate::RenderChoice::Suite => RenderQuality::Suite,
+                crate::RenderChoice::Fast => RenderQuality::Fast,
+            } as i32,
         };
         let req = self.request(msg, self.opts.open_timeout);
         let session = self.client.open_session(req).await?.into_inner();
@@ -1528,6 +1534,7 @@ mod tests {
             observations: ObservationKind::State,
             newest_frame_only: true,
             packed_timesteps: true,
+            render_quality: crate::RenderChoice::Suite,
         }
     }
 
@@ -1595,6 +1602,43 @@ mod tests {
         })
     }
 
+    /// `--render-quality` reaches the server: each session echoes the quality it asked for,
+    /// and the fast frames of the same seed differ from the suite's.
+    #[test]
+    fn sessions_are_drawn_with_the_render_quality_they_ask_for() {
+        let one = ["--workers".to_string(), "1".to_string()];
+        let server = LocalServer::start(&one, Duration::from_secs(120)).unwrap();
+        let rt = test_runtime();
+        rt.block_on(async {
+            let copts = client_options(Duration::from_secs(60));
+            let mut c = Connection::connect(&server.addr, &copts).await.unwrap();
+            let mut first = vec![];
+            for (q, want) in [
+                (crate::RenderChoice::Suite, RenderQuality::Suite),
+                (crate::RenderChoice::Fast, RenderQuality::Fast),
+            ] {
+                let o = SessionOptions {
+                    task: "dmc/cartpole_balance".into(),
+                    num_envs: 1,
+                    seed: 3,
+                    frame_stack: 3,
+                    action_repeat: 2,
+                    image_size: 16,
+                    observations: ObservationKind::Pixels,
+                    newest_frame_only: true,
+                    packed_timesteps: true,
+                    render_quality: q,
+                };
+                let s = c.open(&o, 5).await.unwrap();
+                assert_eq!(s.render_quality, want as i32);
+                let t = c.reset(&s.session_id).await.unwrap();
+                first.push(t[0].observation.as_ref().unwrap().pixels.clone());
+            }
+            assert_eq!(first[0].len(), first[1].len());
+            assert_ne!(first[0], first[1]);
+        });
+    }
+
     /// A newest-frame session through `Connection` gives the learner, byte for byte, the
     /// stacks of a whole-stack session with the same seed and actions, across an autoreset, on
     /// both the wire's sizes: one frame per observation against the whole stack.
@@ -1622,6 +1666,7 @@ mod tests {
                 newest_frame_only: newest,
                 // (the raw wire below reads `timesteps`)
                 packed_timesteps: false,
+                render_quality: crate::RenderChoice::Suite,
             };
             let (whole, newest) = (
                 c.open(&o(false), 5).await.unwrap(),
@@ -1694,6 +1739,7 @@ mod tests {
                 observations: ObservationKind::PixelsAndState,
                 newest_frame_only: packed,
                 packed_timesteps: packed,
+                render_quality: crate::RenderChoice::Suite,
             };
             let (plain, packed) = (
                 c.open(&o(false), 5).await.unwrap(),
@@ -1761,6 +1807,7 @@ mod tests {
             observations: ObservationKind::Pixels,
             newest_frame_only: newest,
             packed_timesteps: newest,
+            render_quality: crate::RenderChoice::Suite,
         };
         let start = |newest, rpc| {
             let copts = ClientOptions {

@@ -78,6 +78,20 @@ pub enum ObsChoice {
     State,
 }
 
+/// How the env servers draw MuJoCo frames (env.proto `RenderQuality`).
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum RenderChoice {
+    /// The model's own shadows and multisampling, as the suite renders them (the paper's frames).
+    #[default]
+    Suite,
+    /// No shadows and no multisampling: frames 6-12x cheaper on a machine without a GPU, a mean
+    /// difference of 2-11 of 255 per pixel from `suite`.
+    Fast,
+}
+
 #[derive(clap::Args, Debug)]
 pub struct DeviceArg {
     /// Device: auto (CUDA if available), cpu or cuda.
@@ -147,6 +161,10 @@ pub struct TrainArgs {
     /// Rendered image side in pixels. Default: 84 (the paper), or 64 with the CPU preset.
     #[arg(long, value_parser = clap::value_parser!(u32).range(16..=512))]
     pub image_size: Option<u32>,
+    /// How the servers draw the frames (a resumed run keeps its own): suite (shadows and
+    /// multisampling, the paper's frames) or fast (neither: 6-12x cheaper without a GPU).
+    #[arg(long, value_enum, default_value = "suite")]
+    pub render_quality: RenderChoice,
     #[command(flatten)]
     pub device: DeviceArg,
     /// Run directory; default runs/<task>/<time>.

@@ -23,6 +23,9 @@ pub struct RunInfo {
     pub servers: String,
     #[serde(default)]
     pub save_replay: bool,
+    /// How the servers draw the frames (runs from before the option: suite).
+    #[serde(default)]
+    pub render_quality: crate::RenderChoice,
     pub version: String,
 }
 

@@ -499,6 +499,7 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
                 envs_per_server: a.envs_per_server,
                 servers: a.servers.servers.clone(),
                 save_replay: a.save_replay,
+                render_quality: a.render_quality,
                 version: env!("CARGO_PKG_VERSION").into(),
             };
             let out = a.out.clone().unwrap_or_else(|| default_out(&a.task));
@@ -534,6 +535,7 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
         observations: crate::eval::observation_kind(info.obs, false),
         newest_frame_only: true,
         packed_timesteps: true,
+        render_quality: info.render_quality,
     };
     let copts = a.servers.client_options()?;
     // A resumed run draws new episode seeds: the fleet mixes the frame it resumes from into them.
@@ -635,7 +637,8 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
         } else {
             tracing::warn!(
                 "no GPU: pixel training runs on the CPU at {t:.2} s per update ({updates} updates for this budget). \
-                 Without --preset, the CPU preset {CPU_PRESET} is used; for a quick run use --obs state"
+                 Without --preset, the CPU preset {CPU_PRESET} is used; for a quick run use --obs state, \
+                 and --render-quality fast draws frames 6-12x cheaper (no shadows)"
             );
         }
     }
@@ -1453,6 +1456,7 @@ mod tests {
                 envs_per_server: 1,
                 servers: String::new(),
                 save_replay: true,
+                render_quality: crate::RenderChoice::Suite,
                 version: "test".into(),
             };
             // Checkpoint at an episode's end (35 = 5 x 7 steps): a resumed run restarts the
