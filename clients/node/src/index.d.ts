@@ -20,6 +20,7 @@ export type ObservationKind =
   | 'OBSERVATION_KIND_PIXELS'
   | 'OBSERVATION_KIND_STATE'
   | 'OBSERVATION_KIND_PIXELS_AND_STATE';
+export type RenderQuality = 'RENDER_QUALITY_UNSPECIFIED' | 'RENDER_QUALITY_SUITE' | 'RENDER_QUALITY_FAST';
 export type StepType = 'STEP_TYPE_INVALID' | 'STEP_TYPE_FIRST' | 'STEP_TYPE_MID' | 'STEP_TYPE_LAST';
 
 export interface TensorSpec {
@@ -56,6 +57,8 @@ export interface OpenSessionOptions {
   newest_frame_only?: boolean;
   /** Each reply one packed TimestepBatch, unpacked by the client into Timesteps (default true). */
   packed_timesteps?: boolean;
+  /** How MuJoCo draws the frames: FAST has no shadows and no multisampling (the server's default when unset). */
+  render_quality?: RenderQuality;
   [field: string]: unknown;
 }
 
@@ -74,6 +77,8 @@ export interface OpenSessionResponse {
   newest_frame_only: boolean;
   /** The replies carry `batch` (TimestepBatch); false from a server without the option. */
   packed_timesteps: boolean;
+  /** The quality the frames are drawn with; UNSPECIFIED without pixels or from an older server. */
+  render_quality: RenderQuality;
   [field: string]: unknown;
 }
 
