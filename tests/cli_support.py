@@ -21,6 +21,9 @@ class Server:
         port_file = tmp / f"{name}.port"
         self.log = tmp / f"{name}.log"
         listen = [] if "--listen" in args else ["--listen", "127.0.0.1"]
+        # FAST frames unless a test chooses (env-server/tests/envserver_testlib.py says why)
+        if "--render-quality" not in args:
+            args = (*args, "--render-quality", "fast")
         self.proc = subprocess.Popen(
             [str(SERVER), *listen, "--port", "0", "--port-file", str(port_file), *args],
             stdout=self.log.open("w"),

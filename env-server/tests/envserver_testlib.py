@@ -23,15 +23,28 @@ pb2, pb2_grpc = load()
 SMALL = 16  # image size used by most tests (pixels of 3 x 16 x 16 per frame)
 
 
+# The tests' servers draw FAST frames (no shadows, no multisampling: 6-20x cheaper with llvmpipe,
+# scripts/bench_render.py) unless a test asks for SUITE: what the tests check of sessions and
+# their frames does not depend on the quality. test_render_quality.py checks both, and the
+# memory tests (test_server_budget.py, test_memory_bound) run SUITE, the servers' default.
+TEST_RENDER_QUALITY = ("--render-quality", "fast")
+
+
+def with_test_render_quality(args) -> list[str]:
+    """`args` with --render-quality fast, unless they choose a quality."""
+    return list(args) if "--render-quality" in args else [*args, *TEST_RENDER_QUALITY]
+
+
 class ServerProcess:
-    """`python -m cp3er_env_server.server --port 0 ...` with its port read from --port-file."""
+    """`python -m cp3er_env_server.server --port 0 ...` with its port read from --port-file
+    (and FAST frames unless `args` choose: see TEST_RENDER_QUALITY)."""
 
     def __init__(self, *args: str, env: dict[str, str] | None = None, wait: bool = True):
         self.tmp = tempfile.TemporaryDirectory()
         self.port_file = Path(self.tmp.name) / "port"
         self.log_path = Path(self.tmp.name) / "server.log"
         self.args = [sys.executable, "-m", "cp3er_env_server.server", "--port", "0",
-                     "--port-file", str(self.port_file), *args]
+                     "--port-file", str(self.port_file), *with_test_render_quality(args)]
         self._log = open(self.log_path, "w")  # noqa: SIM115
         full_env = dict(os.environ)
         full_env.update(env or {})

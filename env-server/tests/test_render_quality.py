@@ -2,7 +2,8 @@
 shadows and multisampling, reproducibly, and close to the SUITE frames; UNSPECIFIED takes the
 server's --render-quality; a session without pixels echoes UNSPECIFIED; a value outside the enum
 is INVALID_ARGUMENT naming the field; and a session split over env worker processes draws the
-same FAST frames as one in the server's own process."""
+same FAST frames as one in the server's own process. (The tests' servers default to FAST:
+envserver_testlib.TEST_RENDER_QUALITY; here SUITE is asked for by name or by a server's flag.)"""
 
 from __future__ import annotations
 
@@ -39,29 +40,30 @@ def test_fast_frames_are_reproducible_and_close_to_the_suites(stub, task) -> Non
     # no shadows, aliased edges: a little off (here about 2 for cartpole, 11 for reach-v3),
     # not another scene
     assert 0.05 < diff < 20.0, diff
-    # The unspecified quality is the server's default, SUITE here.
+    # The unspecified quality is the server's default: FAST on the tests' servers
+    # (envserver_testlib.TEST_RENDER_QUALITY)
     q, default = frames(stub, task, pb2.RENDER_QUALITY_UNSPECIFIED)
-    assert q == SUITE and (default == suite).all()
+    assert q == FAST and (default == fast).all()
 
 
-def test_the_server_default_and_sessions_without_pixels(tmp_path) -> None:
-    srv = ServerProcess("--render-quality", "fast", "--workers", "2")
+def test_the_server_default_and_sessions_without_pixels() -> None:
+    suite_default = ServerProcess("--render-quality", "suite", "--workers", "2")
+    one = ServerProcess("--render-quality", "fast", "--workers", "1")
     try:
-        stub = srv.stub()
-        q, default = frames(stub, "dmc/cartpole_balance", pb2.RENDER_QUALITY_UNSPECIFIED, n=3)
-        assert q == FAST
+        two = suite_default.stub()
+        q, suite = frames(two, "dmc/cartpole_balance", pb2.RENDER_QUALITY_UNSPECIFIED, n=3)
+        assert q == SUITE
+        q, fast = frames(one.stub(), "dmc/cartpole_balance", pb2.RENDER_QUALITY_UNSPECIFIED, n=3)
+        assert q == FAST and not (fast == suite).all()
         # 3 envs over 2 worker processes draw what one process draws (the quality travels in
         # the shards' options)
-        one = ServerProcess("--workers", "1")
-        try:
-            assert (frames(one.stub(), "dmc/cartpole_balance", FAST, n=3)[1] == default).all()
-        finally:
-            assert one.stop() == 0
-        s = open_session(stub, "dmc/cartpole_balance", observations=pb2.OBSERVATION_KIND_STATE,
+        assert (frames(two, "dmc/cartpole_balance", FAST, n=3)[1] == fast).all()
+        s = open_session(two, "dmc/cartpole_balance", observations=pb2.OBSERVATION_KIND_STATE,
                          render_quality=FAST)
         assert s.render_quality == pb2.RENDER_QUALITY_UNSPECIFIED  # nothing is drawn
     finally:
-        assert srv.stop() == 0
+        assert suite_default.stop() == 0
+        assert one.stop() == 0
 
 
 def test_an_unknown_quality_is_invalid_argument(stub) -> None:

@@ -87,7 +87,7 @@ def test_256_env_metaworld_open_is_refused_fast(cache_dir):
     budget = 2 * GiB
     env = {"XDG_CACHE_HOME": cache_dir}
     req = {"num_envs": 256, "image_size": 84, "observations": PIXELS}
-    srv = ServerProcess("--memory-budget", str(budget), env=env)
+    srv = ServerProcess("--memory-budget", str(budget), "--render-quality", "suite", env=env)
     watch = RssWatch(srv.proc.pid)
     try:
         stub = srv.stub()
@@ -133,7 +133,7 @@ def test_256_env_metaworld_open_is_refused_fast(cache_dir):
         assert srv.stop() == 0
     assert peak < budget, (peak, budget)
     # A new server process knows the cost from the cache: its first such open is refused fast.
-    srv = ServerProcess("--memory-budget", str(budget), env=env)
+    srv = ServerProcess("--memory-budget", str(budget), "--render-quality", "suite", env=env)
     watch = RssWatch(srv.proc.pid)
     try:
         t0 = time.monotonic()
@@ -156,7 +156,8 @@ def test_256_env_metaworld_open_is_refused_fast(cache_dir):
 
 def test_20_concurrent_64_env_opens_admit_only_what_fits(cache_dir):
     budget = 2560 << 20
-    srv = ServerProcess("--memory-budget", str(budget), "--max-sessions", "32",
+    srv = ServerProcess("--memory-budget", str(budget), "--render-quality", "suite",
+                        "--max-sessions", "32",
                         env={"XDG_CACHE_HOME": cache_dir})
     watch = RssWatch(srv.proc.pid)
     try:
@@ -240,7 +241,8 @@ def budget_requests(draw):
 @pytest.mark.timeout(900)
 def test_budget_fuzz_keeps_rss_under_budget(cache_dir):
     budget = 768 << 20
-    srv = ServerProcess("--memory-budget", str(budget), "--max-envs", "256", "--test-tasks",
+    srv = ServerProcess("--memory-budget", str(budget), "--render-quality", "suite",
+                        "--max-envs", "256", "--test-tasks",
                         "--idle-timeout", "0", env={"XDG_CACHE_HOME": cache_dir})
     watch = RssWatch(srv.proc.pid)
     stub = srv.stub()

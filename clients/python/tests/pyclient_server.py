@@ -58,8 +58,11 @@ class Server:
         (``env`` is added on top of it); ``cwd`` is the server's working folder."""
         env = {**(os.environ if base_env is None else base_env), **(env or {})}
         env["PYTHONUNBUFFERED"] = "1"
+        # FAST frames unless a test chooses (env-server/tests/envserver_testlib.py says why)
+        quality = [] if "--render-quality" in extra_args else ["--render-quality", "fast"]
         self.command = [
-            *(command or server_command()), "--listen", "127.0.0.1", "--port", "0", *extra_args
+            *(command or server_command()), "--listen", "127.0.0.1", "--port", "0", *extra_args,
+            *quality,
         ]
         self.process = subprocess.Popen(
             self.command,

@@ -24,8 +24,9 @@ def test_sessions_report_their_quality_and_fast_frames_differ_a_little(address) 
                                 render_quality="fast")
         assert s.render_quality == ""  # nothing is drawn
         s.close()
-    assert [got[q][0] for q in ("", "suite", "fast")] == ["suite", "suite", "fast"]
-    assert (got[""][1] == got["suite"][1]).all()
+    # "": the server's default, FAST on the tests' servers (pyclient_server.Server)
+    assert [got[q][0] for q in ("", "suite", "fast")] == ["fast", "suite", "fast"]
+    assert (got[""][1] == got["fast"][1]).all()
     assert 0.05 < np.abs(got["fast"][1] - got["suite"][1]).mean() < 20
 
 
