@@ -10,18 +10,13 @@ source scripts/env.sh
 failed=()
 step() { local name=$1; shift; echo "=== $name: $*"; "$@" || failed+=("$name"); }
 
-step rustfmt cargo fmt --all --check
-step clippy cargo clippy --release --workspace --all-targets --quiet -- -D warnings
-step ruff ruff check env-server clients tests proto/python scripts
-if [ -f clients/node/package.json ]; then
-  step node-tests bash -c 'cd clients/node && npm test --silent'
-fi
 # The long tests that do not time anything (the two learning tests, about 3 and 10 minutes of
 # one core each with one torch thread; the GPU check's CPU path; the wheels' build; two CLI
-# runs; the Rust bandit and consistency-loss runs, about 1.5 and 0.7 minutes) run in a second group
-# beside the Rust tests and the other Python tests, which often wait on servers and sockets: on
-# 2 cores the two groups end at about the same time. The group's cargo command takes the same
-# --workspace features as the one below, so neither rebuilds what the other built.
+# runs; the Rust bandit and consistency-loss runs, about 1.5 and 0.7 minutes) run in a second
+# group from the start, beside the checks, the Rust tests and the other Python tests, which often
+# wait on servers and sockets: on 2 cores the two groups end at about the same time. The group's
+# cargo command takes the same --workspace features as the one below, so neither rebuilds what
+# the other built.
 BACKGROUND=(tests/test_learning.py tests/test_pixel_learning.py tests/test_gpu_check.py
             clients/python/tests/test_pyclient_packaging.py)
 BACKGROUND_CLI=(test_eval_command_and_plot test_pixel_run_leaves_every_file)  # of tests/test_cli.py
@@ -37,6 +32,12 @@ echo "=== pytest-background: python -m pytest -q ${BACKGROUND[*]} ${BACKGROUND_C
   exit $rc
 ) >"$background_log" 2>&1 &
 background_pid=$!
+step rustfmt cargo fmt --all --check
+step clippy cargo clippy --release --workspace --all-targets --quiet -- -D warnings
+step ruff ruff check env-server clients tests proto/python scripts
+if [ -f clients/node/package.json ]; then
+  step node-tests bash -c 'cd clients/node && npm test --silent'
+fi
 skips=()
 for t in "${BACKGROUND_RUST[@]}"; do skips+=(--skip "$t"); done
 not_cli="not ${BACKGROUND_CLI[0]}"

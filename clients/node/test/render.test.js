@@ -13,7 +13,7 @@ describe('render quality', () => {
   let client;
 
   before(async () => {
-    server = await startServer(['--workers', '1']);
+    server = await startServer(['--workers', '1', '--render-quality', 'suite']);
     client = new EnvClient(server.address, { timeoutMs: 60_000 });
   });
 

@@ -18,7 +18,9 @@ function serverCommand() {
 
 function startServer(extraArgs = []) {
   const command = serverCommand();
-  const args = ['--listen', '127.0.0.1', '--port', '0', ...extraArgs];
+  // FAST frames unless a test chooses (env-server/tests/envserver_testlib.py says why)
+  const quality = extraArgs.includes('--render-quality') ? [] : ['--render-quality', 'fast'];
+  const args = ['--listen', '127.0.0.1', '--port', '0', ...extraArgs, ...quality];
   const child = spawn(command, args, {
     env: { ...process.env, PYTHONUNBUFFERED: '1' }, // the server picks its render backend
     stdio: ['ignore', 'pipe', 'pipe'],
