@@ -1666,7 +1666,7 @@ mod tests {
                 newest_frame_only: newest,
                 // (the raw wire below reads `timesteps`)
                 packed_timesteps: false,
-                render_quality: crate::RenderChoice::Suite,
+                render_quality: crate::RenderChoice::Fast, // cheap frames: the test compares two sessions of one quality
             };
             let (whole, newest) = (
                 c.open(&o(false), 5).await.unwrap(),
@@ -1739,7 +1739,7 @@ mod tests {
                 observations: ObservationKind::PixelsAndState,
                 newest_frame_only: packed,
                 packed_timesteps: packed,
-                render_quality: crate::RenderChoice::Suite,
+                render_quality: crate::RenderChoice::Fast, // cheap frames: the test compares two sessions of one quality
             };
             let (plain, packed) = (
                 c.open(&o(false), 5).await.unwrap(),
@@ -1807,7 +1807,7 @@ mod tests {
             observations: ObservationKind::Pixels,
             newest_frame_only: newest,
             packed_timesteps: newest,
-            render_quality: crate::RenderChoice::Suite,
+            render_quality: crate::RenderChoice::Fast, // cheap frames: the test compares two sessions of one quality
         };
         let start = |newest, rpc| {
             let copts = ClientOptions {
