@@ -361,3 +361,40 @@ def test_list_tasks(stub):
     gym = [t.name for t in stub.ListTasks(pb2.ListTasksRequest(prefix="gym/")).tasks]
     assert gym == ["gym/HalfCheetah-v5", "gym/Hopper-v5", "gym/Walker2d-v5"]
     assert stub.ListTasks(pb2.ListTasksRequest(prefix="nothing/")).tasks == []
+
+
+@pytest.mark.timeout(120)
+def test_an_idle_stream_survives_the_clients_keepalive_pings(server):
+    """A client that pings every 6 s (the agent: every 20 s) while its StepStream sits idle, as
+    during an evaluation, keeps the stream: with gRPC's default (one ping per 5 minutes, then
+    GOAWAY "too_many_pings" after 2 more) the third ping of an idle connection ended it with
+    UNAVAILABLE."""
+    from envserver_testlib import pb2_grpc
+
+    channel = grpc.insecure_channel(f"127.0.0.1:{server.port}", options=[
+        ("grpc.keepalive_time_ms", 6000),
+        ("grpc.keepalive_timeout_ms", 10000),
+        ("grpc.keepalive_permit_without_calls", 1),
+        ("grpc.http2.max_pings_without_data", 0),
+    ])
+    try:
+        stub = pb2_grpc.EnvServiceStub(channel)
+        s = open_session(stub, "dmc/cartpole_balance", num_envs=1,
+                         observations=pb2.OBSERVATION_KIND_STATE)
+        stub.Reset(pb2.ResetRequest(session_id=s.session_id), timeout=60)
+        req = pb2.StepRequest(session_id=s.session_id, actions=[0.1])
+        second = threading.Event()
+
+        def requests():
+            yield req
+            second.wait(60)  # idle: no data either way while the client pings
+            yield req
+
+        stream = stub.StepStream(requests(), timeout=90)
+        got = [next(stream)]
+        time.sleep(27)  # four pings 6 s apart: the old server's third strike
+        second.set()
+        got += list(stream)
+        assert len(got) == 2 and all(len(r.timesteps) == 1 for r in got)
+    finally:
+        channel.close()

@@ -33,6 +33,9 @@ from .batch import Batch
 log = logging.getLogger("cp3er_env_server")
 
 SERVICE = "cp3er.env.v1.EnvService"
+# The shortest interval between a client's keepalive pings that the server accepts (env.proto,
+# "Keepalive").
+MIN_PING_INTERVAL_MS = 5000
 DRAINING = ("server is draining (it got SIGTERM or SIGINT): it takes no new steps on this "
             "stream; open a session on another server")
 LIMITS = {
@@ -1328,6 +1331,12 @@ def main(argv: list[str] | None = None) -> int:
             ("grpc.max_receive_message_length", args.max_message_bytes),
             ("grpc.max_send_message_length", args.max_message_bytes),
             ("grpc.so_reuseport", 0),
+            # Clients keep idle connections alive with pings (the agent every 20 s, while its
+            # stream waits out an evaluation): accept one every 5 s, calls in flight or not.
+            # gRPC's default (5 minutes, then GOAWAY too_many_pings) dropped the agent's
+            # training stream during every evaluation longer than a minute.
+            ("grpc.keepalive_permit_without_calls", 1),
+            ("grpc.http2.min_ping_interval_without_data_ms", MIN_PING_INTERVAL_MS),
         ],
         maximum_concurrent_rpcs=workers,
     )
