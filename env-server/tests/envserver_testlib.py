@@ -139,7 +139,7 @@ REPORT_ROWS: dict[str, tuple[str, str, str]] = {}
 REPORT_EXPECTED = ("fuzz", "sessions", "cancel", "kill", "memory", "loopback", "insecure", "tls",
                    "budget_open", "budget_concurrent", "budget_fuzz", "env_fault_step",
                    "env_fault_render", "env_fault_state", "env_fault_reset", "cancel_slow",
-                   "deadline_open", "seeds", "workers_determinism", "worker_kill")
+                   "deadline_open", "seeds", "workers_determinism", "worker_kill", "keepalive")
 
 
 def record(key: str, fault: str, count: str, outcome: str) -> None:

@@ -10,7 +10,7 @@ import time
 import grpc
 import numpy as np
 import pytest
-from envserver_testlib import SMALL, ServerProcess, code_of, open_session, pb2
+from envserver_testlib import SMALL, ServerProcess, code_of, open_session, pb2, record
 
 from cp3er_env_server.session import env_seed
 
@@ -396,5 +396,9 @@ def test_an_idle_stream_survives_the_clients_keepalive_pings(server):
         second.set()
         got += list(stream)
         assert len(got) == 2 and all(len(r.timesteps) == 1 for r in got)
+        record("keepalive", "a client pinging every 6 s while its StepStream sits idle for 27 s "
+               "(as the agent's does, every 20 s, during an evaluation)", "1",
+               "the stream steps on after the wait (before: GOAWAY too_many_pings at the 3rd "
+               "ping, the stream ended with UNAVAILABLE)")
     finally:
         channel.close()
