@@ -58,6 +58,20 @@ def test_pixel_run_leaves_every_file(cp3er: Path, tmp_path: Path) -> None:
     assert any("critic_loss" in x for x in train)
 
 
+def test_the_cpu_preset_draws_fast_frames(cp3er: Path, tmp_path: Path) -> None:
+    """Pixels without a GPU and without --preset: the CPU preset, 64x64 FAST frames (no
+    shadows, no multisampling), said in the log and kept in run.json."""
+    out = tmp_path / "run"
+    p = run([str(cp3er), "train", "--task", "dmc/cartpole_balance", "--frames", "200",
+             "--out", str(out), "--set", "seed_frames=1000", "--set", "eval_every_frames=200",
+             "--set", "eval_episodes=1"])
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "no GPU: training with the dmc-cpu preset (image 64x64, Fast frames" in p.stderr, \
+        p.stderr[-3000:]
+    info = json.loads((out / "run.json").read_text())
+    assert (info["image_size"], info["render_quality"]) == (64, "fast")
+
+
 def test_state_run_metrics_and_eval(cp3er: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     p = run(train_cmd(cp3er, out, frames=2000))

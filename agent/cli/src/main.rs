@@ -135,7 +135,8 @@ pub struct TrainArgs {
     pub algo: Option<AlgoChoice>,
     /// Hyperparameter preset: dmc-medium, dmc-hard, metaworld, dmc-cpu or tiny. Default:
     /// metaworld for metaworld/ tasks, dmc-hard for dog and humanoid, else dmc-medium; for
-    /// pixels without a GPU, dmc-cpu (the paper's method at CPU-sized networks, 64x64 images).
+    /// pixels without a GPU, dmc-cpu (the paper's method at CPU-sized networks, 64x64 images,
+    /// fast frames).
     #[arg(long)]
     pub preset: Option<String>,
     /// A TOML config file (fields not in it keep the preset's values).
@@ -162,9 +163,10 @@ pub struct TrainArgs {
     #[arg(long, value_parser = clap::value_parser!(u32).range(16..=512))]
     pub image_size: Option<u32>,
     /// How the servers draw the frames (a resumed run keeps its own): suite (shadows and
-    /// multisampling, the paper's frames) or fast (neither: 6-12x cheaper without a GPU).
-    #[arg(long, value_enum, default_value = "suite")]
-    pub render_quality: RenderChoice,
+    /// multisampling, the paper's frames) or fast (neither: 6-20x cheaper without a GPU).
+    /// Default: suite, or fast with the CPU preset.
+    #[arg(long, value_enum)]
+    pub render_quality: Option<RenderChoice>,
     #[command(flatten)]
     pub device: DeviceArg,
     /// Run directory; default runs/<task>/<time>.

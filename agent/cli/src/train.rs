@@ -10,7 +10,7 @@ use crate::eval::{eval_session, evaluate, obs_tensor, to_env_actions};
 use crate::fleet::{continuous_action_spec, Event, Fleet, FleetOptions, SessionOptions};
 use crate::local::LocalServer;
 use crate::rundir::{RunDir, RunInfo};
-use crate::{ObsChoice, TrainArgs};
+use crate::{ObsChoice, RenderChoice, TrainArgs};
 use anyhow::{anyhow, bail, Context, Result};
 use cp3er_agent::noise::{rng_from_seed, rng_from_state, rng_state, AgentRng};
 use cp3er_agent::{
@@ -499,7 +499,11 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
                 envs_per_server: a.envs_per_server,
                 servers: a.servers.servers.clone(),
                 save_replay: a.save_replay,
-                render_quality: a.render_quality,
+                render_quality: a.render_quality.unwrap_or(if cfg.name == CPU_PRESET {
+                    RenderChoice::Fast
+                } else {
+                    RenderChoice::Suite
+                }),
                 version: env!("CARGO_PKG_VERSION").into(),
             };
             let out = a.out.clone().unwrap_or_else(|| default_out(&a.task));
@@ -631,8 +635,8 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
         let updates = cfg.num_train_frames / cfg.action_repeat / cfg.update_every_steps;
         if cfg.name == CPU_PRESET {
             tracing::info!(
-                "no GPU: training with the {CPU_PRESET} preset (image {}x{}, see `cp3er train --help`) at {t:.3} s per update, about {:.1} h of updates for {} frames",
-                info.image_size, info.image_size, t * updates as f64 / 3600.0, cfg.num_train_frames
+                "no GPU: training with the {CPU_PRESET} preset (image {}x{}, {:?} frames, see `cp3er train --help`) at {t:.3} s per update, about {:.1} h of updates for {} frames",
+                info.image_size, info.image_size, info.render_quality, t * updates as f64 / 3600.0, cfg.num_train_frames
             );
         } else {
             tracing::warn!(
