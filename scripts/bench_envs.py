@@ -68,7 +68,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from jsonl_proc import JsonLinesProcess, write_doc_section
+from jsonl_proc import JsonLinesProcess, lscpu_model, write_doc_section
 
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "docs" / "benchmarks.md"
@@ -418,17 +418,6 @@ def ensure_envpool(log) -> tuple[bool, str]:
     if v != ENVPOOL_VERSION:
         return False, f"EnvPool {ENVPOOL_VERSION} installed but does not import (got {v!r})"
     return True, f"EnvPool {ENVPOOL_VERSION} installed into {ENVPOOL_DIR.relative_to(ROOT)}"
-
-
-def lscpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.TimeoutExpired):
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def fmt(xs: list[float], digits: int = 0) -> str:

@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
-import subprocess
 import sys
 import time
 from datetime import datetime, timezone
@@ -34,18 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT / "env-server" / "src")]
 DOC = ROOT / "docs" / "benchmarks.md"
 BEGIN, END = "<!-- BEGIN rendering -->", "<!-- END rendering -->"
-from jsonl_proc import write_doc_section  # noqa: E402
-
-
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.TimeoutExpired):
-        pass
-    return platform.processor() or "unknown CPU"
+from jsonl_proc import lscpu_model, write_doc_section  # noqa: E402
 
 
 def main() -> int:
@@ -125,7 +112,7 @@ def main() -> int:
         f"{'' if args.sizes == '32,64,84' else ' --sizes ' + args.sizes}"
         f"{'' if args.tasks == ap.get_default('tasks') else ' --tasks ' + args.tasks} --write` "
         f"({datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {time.time() - started:.0f} s).",
-        f"Machine: {cpu_model()}, {os.cpu_count()} CPUs, {how}, LP_NUM_THREADS="
+        f"Machine: {lscpu_model()}, {os.cpu_count()} CPUs, {how}, LP_NUM_THREADS="
         f"{os.environ['LP_NUM_THREADS']}, this process {pinned}; load average "
         f"{load[0]:.2f}, {load[1]:.2f}, {load[2]:.2f} at the end.",
         "",

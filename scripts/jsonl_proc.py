@@ -1,13 +1,26 @@
 """A benchmark side: a child process that answers one JSON object per line on stdin with one
-JSON object per line on stdout, and the writer of a benchmark's marked section of a doc
-(scripts/bench_update.py and scripts/bench_envs.py use both)."""
+JSON object per line on stdout, the writer of a benchmark's marked section of a doc
+(scripts/bench_update.py and scripts/bench_envs.py use both), and the CPU's model name."""
 
 from __future__ import annotations
 
 import json
+import platform
 import selectors
 import subprocess
 from pathlib import Path
+
+
+def lscpu_model() -> str:
+    """The CPU's model name as lscpu prints it (else Python's guess)."""
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name:"):
+                return line.split(":", 1)[1].strip()
+    except (OSError, subprocess.TimeoutExpired):
+        pass
+    return platform.processor() or "unknown CPU"
 
 
 class JsonLinesProcess:
