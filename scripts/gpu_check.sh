@@ -100,10 +100,12 @@ if [ "${SKIP_TRAIN:-0}" = 1 ]; then
 fi
 
 if [ $QUICK = 1 ]; then
-  # Shortened: the `tiny` preset (hidden 32, batch 8, 4 conv channels) on 32x32 pixels, 450
-  # updates and two one-episode evaluations; checks the pixel loop on the device, not learning.
+  # Shortened: the `tiny` preset (hidden 32, batch 8, 4 conv channels) on 32x32 FAST frames
+  # (no shadows: cheap in software), 450 updates and two one-episode evaluations; checks the
+  # pixel loop on the device, not learning.
   FRAMES=${FRAMES:-2000}
-  ARGS=(--preset tiny --image-size 32 --set eval_every_frames=1000 --set eval_episodes=1)
+  ARGS=(--preset tiny --image-size 32 --render-quality fast --set eval_every_frames=1000
+        --set eval_episodes=1)
 else
   # The paper's dmc-medium config (hidden 1024, batch 256, 84x84x9) on a budget that fits in
   # 9 minutes on one recent GPU; evaluation every 10000 frames, 5 episodes.
