@@ -440,7 +440,7 @@ class Servicer:
             return context is not None and not context.is_active()
 
         n = opts.num_envs
-        cost_key = f"{request.task}|{('pixels-fast' if fast else 'pixels') if pixels else 'state'}"
+        cost_key = self.registry.cost_key(request.task, pixels, fast)
         # Frames beyond what the measured cost covers: the stack, the observation and the
         # response copies of every env, and its share of the offscreen buffers.
         extra = size * size * (9 * vals["frame_stack"] + 16) if pixels else 0

@@ -586,9 +586,9 @@ class Registry:
                 self._save_cache()
 
     @staticmethod
-    def _cost_key(name: str, pixels: bool, fast: bool = False) -> str:
-        """A task's costs are kept per observation kind, and for pixels per render quality
-        (FAST frames have no shadow maps or multisample buffers, so cost less)."""
+    def cost_key(name: str, pixels: bool, fast: bool = False) -> str:
+        """The key of a task's measured cost: costs are kept per observation kind, and for
+        pixels per render quality (FAST frames have no shadow maps or multisample buffers)."""
         return f"{name}|{('pixels-fast' if fast else 'pixels') if pixels else 'state'}"
 
     def env_floor(self, name: str) -> int:
@@ -622,7 +622,7 @@ class Registry:
     def env_cost(self, name: str, pixels: bool, fast: bool = False) -> tuple[int, int] | None:
         """(bytes per env, envs measured over) of the task, or None if never measured."""
         with self._lock:
-            return self._costs.get(self._cost_key(name, pixels, fast))
+            return self._costs.get(self.cost_key(name, pixels, fast))
 
     def record_cost(self, name: str, pixels: bool, per_env: int, measured_over: int,
                     fast: bool = False) -> None:
@@ -630,7 +630,7 @@ class Registry:
         makes a build look cheaper than it is; the budget errs on the safe side). A cost
         measured over 0 envs (a 1-env build, imports included) is provisional: any real
         measurement replaces it."""
-        key = self._cost_key(name, pixels, fast)
+        key = self.cost_key(name, pixels, fast)
         new = (int(per_env), int(measured_over))
         with self._lock:
             old = self._costs.get(key)
