@@ -23,7 +23,7 @@ pb2, pb2_grpc = load()
 SMALL = 16  # image size used by most tests (pixels of 3 x 16 x 16 per frame)
 
 
-# The tests' servers draw FAST frames (no shadows, no multisampling: 6-20x cheaper with llvmpipe,
+# The tests' servers draw FAST frames (no shadows, no multisampling: 8-18x cheaper with llvmpipe,
 # scripts/bench_render.py) unless a test asks for SUITE: what the tests check of sessions and
 # their frames does not depend on the quality. test_render_quality.py checks both, and the
 # memory tests (test_server_budget.py, test_memory_bound) run SUITE, the servers' default.

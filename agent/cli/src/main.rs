@@ -87,8 +87,8 @@ pub enum RenderChoice {
     /// The model's own shadows and multisampling, as the suite renders them (the paper's frames).
     #[default]
     Suite,
-    /// No shadows and no multisampling: frames 6-12x cheaper on a machine without a GPU, a mean
-    /// difference of 2-11 of 255 per pixel from `suite`.
+    /// No shadows and no multisampling: frames 8-18x cheaper on a machine without a GPU, a mean
+    /// difference of 1-11 of 255 per pixel from `suite`.
     Fast,
 }
 
@@ -163,7 +163,7 @@ pub struct TrainArgs {
     #[arg(long, value_parser = clap::value_parser!(u32).range(16..=512))]
     pub image_size: Option<u32>,
     /// How the servers draw the frames (a resumed run keeps its own): suite (shadows and
-    /// multisampling, the paper's frames) or fast (neither: 6-20x cheaper without a GPU).
+    /// multisampling, the paper's frames) or fast (neither: 8-18x cheaper without a GPU).
     /// Default: suite, or fast with the CPU preset.
     #[arg(long, value_enum)]
     pub render_quality: Option<RenderChoice>,

@@ -642,7 +642,7 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
             tracing::warn!(
                 "no GPU: pixel training runs on the CPU at {t:.2} s per update ({updates} updates for this budget). \
                  Without --preset, the CPU preset {CPU_PRESET} is used; for a quick run use --obs state, \
-                 and --render-quality fast draws frames 6-12x cheaper (no shadows)"
+                 and --render-quality fast draws frames 8-18x cheaper (no shadows)"
             );
         }
     }

@@ -1200,7 +1200,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--render-quality", choices=("suite", "fast"), default="suite",
                    help="how sessions that do not choose (render_quality UNSPECIFIED) draw their "
                         "frames: suite (the model's shadows and multisampling, as the suite "
-                        "renders) or fast (neither: 6-12x cheaper on a software renderer)")
+                        "renders) or fast (neither: 8-18x cheaper on a software renderer)")
     p.add_argument("--idle-timeout", type=float, default=600.0,
                    help="seconds without a call after which a session is closed (0: never)")
     p.add_argument("--max-message-bytes", type=int, default=64 << 20,

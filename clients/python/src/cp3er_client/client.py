@@ -56,7 +56,7 @@ _RENDER_QUALITIES = {"": 0, "suite": 1, "fast": 2}
 def render_quality_value(value: str | int) -> int:
     """``""`` (the server's default), ``"suite"`` or ``"fast"`` (or the enum value) as the
     RenderQuality enum (env.proto: FAST draws MuJoCo frames without shadows and multisampling,
-    6-12x cheaper on a software renderer)."""
+    8-18x cheaper on a software renderer)."""
     if isinstance(value, str):
         try:
             return _RENDER_QUALITIES[value.lower()]

@@ -81,7 +81,7 @@ class RemoteEnv(gym.Env[Any, np.ndarray]):
         packed_timesteps: receive each step as one packed ``TimestepBatch`` (the default; the
             timesteps are the same, decoded with numpy, with no message per env).
         render_quality: ``""`` (the server's default), ``"suite"`` or ``"fast"``: MuJoCo frames
-            without shadows and multisampling, 6-12x cheaper on a machine without a GPU.
+            without shadows and multisampling, 8-18x cheaper on a machine without a GPU.
 
     Episodes end by the server's rules (its time limit is ``max_episode_steps`` agent steps). The
     server resets an env as its episode ends; a following ``reset()`` without a seed returns that
