@@ -36,18 +36,24 @@ _OBSERVATION_KINDS = {
 }
 
 
-def observation_kind(value: str | int) -> int:
-    """``"pixels"``, ``"state"`` or ``"pixels_and_state"`` (or the enum value) as the enum."""
+def _enum_value(field: str, names: dict[str, int], value: str | int) -> int:
+    """`value`, a name of `names` (any case) or one of its values, as the enum's number; a
+    ValueError names `field` and the allowed names or values."""
     if isinstance(value, str):
         try:
-            return _OBSERVATION_KINDS[value.lower()]
+            return names[value.lower()]
         except KeyError:
-            raise ValueError(
-                f"observations must be one of {sorted(_OBSERVATION_KINDS)}, got {value!r}"
-            ) from None
-    if value not in _OBSERVATION_KINDS.values():
-        raise ValueError(f"unknown ObservationKind {value}")
+            raise ValueError(f"{field} must be one of {sorted(names)}, got {value!r}") from None
+    allowed = sorted(set(names.values()))
+    if value not in allowed:
+        raise ValueError(f"{field}: unknown value {value}; allowed "
+                         f"{', '.join(map(str, allowed))}")
     return int(value)
+
+
+def observation_kind(value: str | int) -> int:
+    """``"pixels"``, ``"state"`` or ``"pixels_and_state"`` (or the enum value) as the enum."""
+    return _enum_value("observations", _OBSERVATION_KINDS, value)
 
 
 _RENDER_QUALITIES = {"": 0, "suite": 1, "fast": 2}
@@ -57,16 +63,7 @@ def render_quality_value(value: str | int) -> int:
     """``""`` (the server's default), ``"suite"`` or ``"fast"`` (or the enum value) as the
     RenderQuality enum (env.proto: FAST draws MuJoCo frames without shadows and multisampling,
     8-18x cheaper on a software renderer)."""
-    if isinstance(value, str):
-        try:
-            return _RENDER_QUALITIES[value.lower()]
-        except KeyError:
-            raise ValueError(
-                f"render_quality must be one of {sorted(_RENDER_QUALITIES)}, got {value!r}"
-            ) from None
-    if value not in _RENDER_QUALITIES.values():
-        raise ValueError(f"render_quality: unknown RenderQuality {value}; allowed 0, 1, 2")
-    return int(value)
+    return _enum_value("render_quality", _RENDER_QUALITIES, value)
 
 
 def resolve_address(address: str | None) -> str:
