@@ -76,9 +76,9 @@ class Batch:
 
     def compact(self) -> Batch:
         """Joins each env's frames into one `bytes` (a 1-tuple, as `fill` takes it) and the
-        states into one array, in place: what a worker process pickles. A shard of 32 state envs
-        then unpickles in about 15 us instead of 200 (one array instead of 32), and the frames
-        are joined in the workers, in parallel, not in the server's gRPC process."""
+        states into one array, in place: what a worker process pickles. The server's gRPC
+        process then unpickles one array per shard instead of one per env, and the frames are
+        joined in the workers, in parallel, not in that process."""
         if self.pixels:
             self.pixels = [(b"".join(f),) for f in self.pixels]
         if self.states:
