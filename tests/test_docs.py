@@ -4,6 +4,7 @@ run, and the two opening commands are the scripts CI runs."""
 from __future__ import annotations
 
 import re
+import sys
 
 from cli_support import ROOT
 
@@ -25,3 +26,44 @@ def test_readme_opens_with_the_two_commands_ci_runs() -> None:
     assert "./scripts/test.sh" in ci
     train = (ROOT / "scripts" / "train.sh").read_text()
     assert "--task dmc/cheetah_run" in train and "scripts/setup.sh" in train
+
+
+def _results_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("results", ROOT / "scripts" / "results.py")
+    assert spec and spec.loader
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["results"] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_results_tables_are_what_the_committed_data_gives() -> None:
+    results = _results_module()
+    doc = results.DOC.read_text()
+    names = [m["name"] for m in results.MARKER.finditer(doc)]
+    assert "summary" in names and "dmc/walker_walk" in names
+    assert results.stale_tables(doc, results.all_rows()) == []
+
+
+def test_a_results_table_that_differs_from_the_data_is_caught() -> None:
+    results = _results_module()
+    rows = results.all_rows()
+    doc = results.rebuild(results.DOC.read_text(), rows)
+    assert results.stale_tables(doc, rows) == []
+    # One eval return changed in the data: the table of its task (and only it) is stale.
+    i = next(i for i, r in enumerate(rows) if r["task"] == "dmc/walker_walk" and r["frame"] == "20000")
+    changed = [dict(r) for r in rows]
+    changed[i]["eval_return"] = str(float(changed[i]["eval_return"]) + 1.0)
+    assert results.stale_tables(doc, changed) == ["dmc/walker_walk"]
+
+
+def test_results_cells_are_mean_and_population_std_over_seeds() -> None:
+    results = _results_module()
+    # 199.9, 241.7, 220.0: mean 220.53, population std sqrt(874.05 / 3) = 17.07
+    seeds = {1: {100_000: 199.9}, 2: {100_000: 241.7}, 3: {100_000: 220.0, 20_000: 5.0}}
+    assert results.cell(seeds, 100_000) == "220.5 ± 17.1 (199.9, 241.7, 220.0)"
+    assert results.cell(seeds, 20_000) == "5.0 [1 of 3 seeds]"
+    assert results.cell(seeds, 40_000) == "–"
+    assert results.bucket(20_008) == 20_000 and results.bucket(99_996) == 100_000

@@ -1,0 +1,324 @@
+#!/usr/bin/env python3
+"""The pixel results of docs/results.md, rebuilt from the committed data in docs/data/.
+
+    scripts/results.py export RUN_DIR [RUN_DIR ...] [--deviations auto|TEXT]
+        append (or replace) the eval rows of finished or running runs in docs/data/
+    scripts/results.py build
+        rewrite every generated table of docs/results.md and draw the figures docs/figures/data_*.png
+    scripts/results.py check
+        exit 1, naming the table, when a generated table of docs/results.md differs from the data
+
+Generated tables sit between `<!-- BEGIN data:NAME -->` and `<!-- END data:NAME -->` in
+docs/results.md; NAME is a task (`dmc/walker_walk`) or `summary`. Each task's table sets our runs
+beside DrQ-v2's published curve (docs/data/drqv2_published.csv: Yarats et al. 2021, 84x84 images,
+their release's settings) at the same frames. Means and standard deviations are over seeds, with
+the population std (ddof 0), as in the published summary.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime as dt
+import json
+import re
+import statistics
+import subprocess
+import sys
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+DATA = ROOT / "docs" / "data"
+DOC = ROOT / "docs" / "results.md"
+FIGURES = ROOT / "docs" / "figures"
+PUBLISHED = DATA / "drqv2_published.csv"
+COLUMNS = ["task", "algo", "seed", "frame", "eval_return", "image_size", "preset",
+           "render_quality", "deviations", "date", "source"]
+#: Frames of the published-record tables (the published curves are every 20k frames).
+TABLE_FRAMES = [20_000, 40_000, 60_000, 80_000, 100_000]
+ALGO_NAMES = {"cp3er": "CP3ER (ours)", "drqv2": "DrQ-v2 (ours)",
+              "release-cp3er": "CP3ER (authors' release)", "release-drqv2": "DrQ-v2 (release)"}
+ALGO_ORDER = list(ALGO_NAMES)
+MARKER = re.compile(r"<!-- BEGIN data:(?P<name>[^ ]+) -->\n(?P<body>.*?)<!-- END data:(?P=name) -->",
+                    re.S)
+#: Config fields that never change what is learned (bookkeeping), left out of `deviations`.
+BOOKKEEPING = {"name", "checkpoint_every_frames"}
+
+
+@dataclass(frozen=True)
+class Setting:
+    """What runs must share to be averaged: everything but the seed."""
+
+    algo: str
+    image_size: int
+    preset: str
+    render_quality: str
+    deviations: str
+    source: str
+
+
+def data_file(task: str) -> Path:
+    """The CSV file that holds a task's rows: one per suite."""
+    suite = task.split("/", 1)[0]
+    return DATA / f"{suite}_pixels.csv"
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    """Rows of a data CSV (lines starting with # are comments)."""
+    if not path.exists():
+        return []
+    with path.open() as f:
+        return list(csv.DictReader(line for line in f if not line.startswith("#")))
+
+
+def all_rows() -> list[dict[str, str]]:
+    """The rows of every data file but the published one."""
+    rows: list[dict[str, str]] = []
+    for path in sorted(DATA.glob("*_pixels.csv")):
+        rows += read_rows(path)
+    return rows
+
+
+def published() -> dict[tuple[str, int], tuple[int, float, float]]:
+    """(task without suite, frame) -> (seeds, mean, std) of DrQ-v2's published curves."""
+    return {(r["task"], int(r["frame"])): (int(r["seeds"]), float(r["mean"]), float(r["std"]))
+            for r in read_rows(PUBLISHED)}
+
+
+def bucket(frame: int) -> int:
+    """The evaluation's nominal frame: evaluations land a few frames past it (20008 -> 20000)."""
+    return int(round(frame / 1000.0)) * 1000
+
+
+def by_setting(rows: list[dict[str, str]], task: str) -> dict[Setting, dict[int, dict[int, float]]]:
+    """setting -> seed -> nominal frame -> eval return, for one task."""
+    out: dict[Setting, dict[int, dict[int, float]]] = {}
+    for r in rows:
+        if r["task"] != task:
+            continue
+        s = Setting(r["algo"], int(r["image_size"]), r["preset"], r["render_quality"],
+                    r["deviations"], r["source"])
+        out.setdefault(s, {}).setdefault(int(r["seed"]), {})[bucket(int(r["frame"]))] = float(
+            r["eval_return"])
+    order = {a: i for i, a in enumerate(ALGO_ORDER)}
+    return dict(sorted(out.items(), key=lambda kv: (order.get(kv[0].algo, 99), kv[0].source != "run",
+                                                    kv[0].deviations)))
+
+
+def mean_std(values: list[float]) -> str:
+    """`mean ± std` with one decimal (population std)."""
+    if len(values) == 1:
+        return f"{values[0]:.1f}"
+    return f"{statistics.fmean(values):.1f} ± {statistics.pstdev(values):.1f}"
+
+
+def cell(seeds: dict[int, dict[int, float]], frame: int) -> str:
+    """Mean ± std over the seeds that reached `frame`, then each seed's value."""
+    have = [(s, v[frame]) for s, v in sorted(seeds.items()) if frame in v]
+    if not have:
+        return "–"
+    text = mean_std([v for _, v in have])
+    if len(have) > 1:
+        text += " (" + ", ".join(f"{v:.1f}" for _, v in have) + ")"
+    if len(have) < len(seeds):
+        text += f" [{len(have)} of {len(seeds)} seeds]"
+    return text
+
+
+def settings_text(s: Setting) -> str:
+    """What a row's runs changed from their preset, and where their numbers come from."""
+    parts = [f"`{s.preset}`", f"{s.render_quality} frames"]
+    parts.append(s.deviations.replace("; ", ", ") if s.deviations else "no other change")
+    if s.source != "run":
+        parts.append("*transcribed: run files not kept*")
+    return "; ".join(parts)
+
+
+def task_table(rows: list[dict[str, str]], task: str) -> str:
+    """The published-record table of one task."""
+    head = ("| runs | seeds | image | settings (beside the preset's, `cp3er config`) | "
+            + " | ".join(f"{f // 1000}k" for f in TABLE_FRAMES) + " |\n")
+    lines = [head, "|---|---|---|---|" + "---:|" * len(TABLE_FRAMES) + "\n"]
+    for s, seeds in by_setting(rows, task).items():
+        cells = " | ".join(cell(seeds, f) for f in TABLE_FRAMES)
+        seed_list = ", ".join(str(k) for k in sorted(seeds))
+        lines.append(f"| {ALGO_NAMES.get(s.algo, s.algo)} | {seed_list} | {s.image_size} | "
+                     f"{settings_text(s)} | {cells} |\n")
+    pub = published()
+    name = task.split("/", 1)[1]
+    if any((name, f) in pub for f in TABLE_FRAMES):
+        n = max(pub[(name, f)][0] for f in TABLE_FRAMES if (name, f) in pub)
+        cells = " | ".join(f"{pub[(name, f)][1]:.1f} ± {pub[(name, f)][2]:.1f}"
+                           if (name, f) in pub else "–" for f in TABLE_FRAMES)
+        lines.append(f"| DrQ-v2, published | {n} seeds | 84 | its release's settings (paper sizes) | "
+                     f"{cells} |\n")
+    return "".join(lines)
+
+
+def reference_setting(rows: list[dict[str, str]], task: str, algo: str) -> dict[int, dict[int, float]] | None:
+    """The runs of `algo` on `task` exactly at their preset (no deviation, from run files),
+    else None."""
+    for s, seeds in by_setting(rows, task).items():
+        if s.algo == algo and not s.deviations and s.source == "run":
+            return seeds
+    return None
+
+
+def summary_table(rows: list[dict[str, str]]) -> str:
+    """At 100k frames, every task with a run at its preset: ours against the published mean."""
+    pub = published()
+    out = ["| task | CP3ER (ours) | DrQ-v2 (ours) | DrQ-v2, published (84x84) | CP3ER / published |\n",
+           "|---|---:|---:|---:|---:|\n"]
+    for task in sorted({r["task"] for r in rows}):
+        cp, dq = (reference_setting(rows, task, a) for a in ("cp3er", "drqv2"))
+        if cp is None and dq is None:
+            continue
+        p = pub.get((task.split("/", 1)[1], 100_000))
+        ratio = "–"
+        if cp is not None and p is not None:
+            finals = [v[100_000] for v in cp.values() if 100_000 in v]
+            if finals and p[1] > 0:
+                ratio = f"{statistics.fmean(finals) / p[1]:.2f}"
+        pub_text = f"{p[1]:.1f} ± {p[2]:.1f}" if p else "–"
+        out.append(f"| {task} | {cell(cp, 100_000) if cp else 'not run'} | "
+                   f"{cell(dq, 100_000) if dq else 'not run'} | {pub_text} | {ratio} |\n")
+    return "".join(out)
+
+
+def generated(name: str, rows: list[dict[str, str]]) -> str:
+    """The text a marker named `name` holds."""
+    return summary_table(rows) if name == "summary" else task_table(rows, name)
+
+
+def rebuild(doc: str, rows: list[dict[str, str]]) -> str:
+    """The doc with every generated table rewritten from `rows`."""
+    return MARKER.sub(lambda m: f"<!-- BEGIN data:{m['name']} -->\n{generated(m['name'], rows)}"
+                      f"<!-- END data:{m['name']} -->", doc)
+
+
+def stale_tables(doc: str, rows: list[dict[str, str]]) -> list[str]:
+    """Names of the generated tables whose text differs from what the data gives."""
+    return [m["name"] for m in MARKER.finditer(doc) if m["body"] != generated(m["name"], rows)]
+
+
+def draw(rows: list[dict[str, str]], task: str, path: Path) -> None:
+    """Eval return against frames: each setting's mean over seeds (band: min to max), and the
+    published DrQ-v2 mean ± std as a grey band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=110)
+    name = task.split("/", 1)[1]
+    pub = sorted((f, m, s) for (t, f), (_, m, s) in published().items() if t == name and f <= 100_000)
+    if pub:
+        f, m, s = zip(*pub)
+        ax.fill_between(f, [a - b for a, b in zip(m, s)], [a + b for a, b in zip(m, s)],
+                        color="0.8", label="DrQ-v2 published, mean ± std (84x84)")
+        ax.plot(f, m, color="0.45", lw=1.2)
+    for s, seeds in by_setting(rows, task).items():
+        frames = sorted({f for v in seeds.values() for f in v})
+        vals = [[v[f] for v in seeds.values() if f in v] for f in frames]
+        label = f"{ALGO_NAMES.get(s.algo, s.algo)}, seeds {', '.join(map(str, sorted(seeds)))}, {s.image_size}px"
+        if s.deviations:
+            label += ", " + s.deviations.replace("stddev_schedule=", "noise ")
+        if s.source != "run":
+            label += " (transcribed)"
+        line, = ax.plot(frames, [statistics.fmean(v) for v in vals], lw=1.6, label=label)
+        ax.fill_between(frames, [min(v) for v in vals], [max(v) for v in vals],
+                        color=line.get_color(), alpha=0.15)
+    ax.set_xlabel("environment frames")
+    ax.set_ylabel("eval episode return")
+    ax.set_title(f"{task} from pixels")
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def deviations_of(run: Path, task: str, preset: str, algo: str, cp3er: Path) -> str:
+    """Fields where the run's config.toml differs from what `cp3er config` gives its task,
+    preset and algorithm."""
+    out = subprocess.run([str(cp3er), "config", "--task", task, "--preset", preset, "--algo", algo,
+                          "--obs", "pixels"], capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        sys.exit(f"`cp3er config` failed ({out.stderr.strip()}): pass --deviations TEXT")
+    want = tomllib.loads(out.stdout)
+    have = tomllib.loads((run / "config.toml").read_text())
+    diff = [f"{k}={have[k]}" for k in sorted(have) if k not in BOOKKEEPING and have[k] != want.get(k)]
+    return "; ".join(d.replace(" ", "") for d in diff)
+
+
+def export(runs: list[Path], deviations: str, cp3er: Path) -> None:
+    """Append the eval rows of `runs` to their data files, replacing earlier rows of the same runs."""
+    for run in runs:
+        info = json.loads((run / "run.json").read_text())
+        cfg = tomllib.loads((run / "config.toml").read_text())
+        task, algo, seed = info["task"], cfg.get("algo", "cp3er"), int(info["seed"])
+        dev = deviations if deviations != "auto" else deviations_of(run, task, cfg["name"], algo, cp3er)
+        when = dt.datetime.fromtimestamp((run / "metrics.jsonl").stat().st_mtime, dt.timezone.utc)
+        evals = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()
+                 if line.strip() and '"eval"' in line]
+        evals = [e for e in evals if e.get("kind") == "eval"]
+        new = [{"task": task, "algo": algo, "seed": str(seed), "frame": str(e["frame"]),
+                "eval_return": f"{e['episode_return']:.2f}", "image_size": str(info["image_size"]),
+                "preset": cfg["name"], "render_quality": str(info.get("render_quality", "suite")),
+                "deviations": dev, "date": when.date().isoformat(), "source": "run"}
+               for e in evals]
+        if task.startswith("metaworld/"):
+            for r, e in zip(new, evals):
+                r["eval_success"] = "" if e.get("success_rate") is None else f"{e['success_rate']:.2f}"
+        path = data_file(task)
+        header = [line for line in path.read_text().splitlines(keepends=True)
+                  if line.startswith("#")] if path.exists() else []
+        key = ("task", "algo", "seed", "image_size", "preset", "render_quality", "deviations", "source")
+        old = [r for r in read_rows(path) if tuple(r[k] for k in key) != tuple(new[0][k] for k in key)] \
+            if new else read_rows(path)
+        columns = COLUMNS + (["eval_success"] if task.startswith("metaworld/") else [])
+        with path.open("w", newline="") as f:
+            f.writelines(header)
+            w = csv.DictWriter(f, fieldnames=columns, lineterminator="\n", extrasaction="ignore")
+            w.writeheader()
+            w.writerows(old + new)
+        print(f"{run}: {len(new)} eval rows -> {path.relative_to(ROOT)} (deviations: {dev or 'none'})")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    e = sub.add_parser("export", help="append runs' eval rows to docs/data/")
+    e.add_argument("runs", nargs="+", type=Path)
+    e.add_argument("--deviations", default="auto",
+                   help="'auto' (diff against `cp3er config`) or the text to record")
+    e.add_argument("--cp3er", type=Path, default=ROOT / "target" / "release" / "cp3er")
+    sub.add_parser("build", help="rewrite the generated tables and figures")
+    sub.add_parser("check", help="exit 1 when a generated table differs from the data")
+    a = p.parse_args()
+    rows = all_rows()
+    doc = DOC.read_text()
+    if a.cmd == "export":
+        export(a.runs, a.deviations, a.cp3er)
+    elif a.cmd == "build":
+        DOC.write_text(rebuild(doc, rows))
+        for m in MARKER.finditer(doc):
+            if m["name"] != "summary":
+                out = FIGURES / f"data_{m['name'].replace('/', '_')}.png"
+                draw(rows, m["name"], out)
+                print(f"wrote {out.relative_to(ROOT)}")
+        print(f"rebuilt {len(list(MARKER.finditer(doc)))} tables of {DOC.relative_to(ROOT)}")
+    else:
+        stale = stale_tables(doc, rows)
+        if stale:
+            print(f"{DOC.relative_to(ROOT)}: tables differ from docs/data: {', '.join(stale)}; "
+                  "run scripts/results.py build", file=sys.stderr)
+            return 1
+        print(f"{len(list(MARKER.finditer(doc)))} generated tables match docs/data")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
