@@ -60,14 +60,46 @@ def run(cmd: list[str], timeout: float = 600, **kw: object) -> subprocess.Comple
 
 
 
-def train_evals(cmd: list[str], config: dict[str, str], out: Path, timeout: float) -> tuple[list[tuple[int, float]], float]:
+def _evals(out: Path) -> list[tuple[int, float]]:
+    path = out / "metrics.jsonl"
+    lines = path.read_text().splitlines() if path.exists() else []
+    rows = []
+    for line in lines:
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:  # a row being written
+            continue
+    return [(r["frame"], r["episode_return"]) for r in rows if r.get("kind") == "eval"]
+
+
+def train_evals(cmd: list[str], config: dict[str, str], out: Path, timeout: float,
+                stop_above: float | None = None) -> tuple[list[tuple[int, float]], float]:
     """Runs `cp3er train` (`cmd`, plus `--set k=v` for each of `config`) writing to `out`; returns
-    the eval rows as (frame, mean return) and the wall time. The run must exit 0."""
+    the eval rows as (frame, mean return) and the wall time. The run must exit 0. With
+    `stop_above`, the run is stopped (SIGINT: checkpoint, then exit 0) at the first evaluation
+    whose mean return is above it, as a learning test needs no more frames once it has passed."""
     for k, v in config.items():
         cmd = [*cmd, "--set", f"{k}={v}"]
+    env = dict(os.environ)
+    env.setdefault("PYTHONUNBUFFERED", "1")
     started = time.time()
-    p = run(cmd, timeout=timeout)
+    log = out.parent / f"{out.name}.log"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("w") as f:
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, text=True)
+        try:
+            while proc.poll() is None:
+                if time.time() - started > timeout:
+                    raise subprocess.TimeoutExpired(cmd, timeout)
+                if stop_above is not None and any(r > stop_above for _, r in _evals(out)):
+                    proc.send_signal(signal.SIGINT)
+                    proc.wait(timeout=120)
+                    break
+                time.sleep(1.0)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
     wall = time.time() - started
-    assert p.returncode == 0, p.stderr[-3000:]
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line]
-    return [(r["frame"], r["episode_return"]) for r in rows if r.get("kind") == "eval"], wall
+    assert proc.returncode == 0, log.read_text()[-3000:]
+    return _evals(out), wall

@@ -57,7 +57,8 @@ def test_learning_point_mass_easy_from_states_beats_random(
         str(cp3er), "train", "--task", TASK, "--obs", "state", "--seed", str(SEED),
         "--frames", str(FRAMES), "--out", str(out), "--log", "warn",
     ]
-    evals, wall = train_evals(cmd, CONFIG, out, TIMEOUT_S)
+    # Stopped at the first evaluation above the threshold (seed 1 passed 600 by 30000 frames).
+    evals, wall = train_evals(cmd, CONFIG, out, TIMEOUT_S, stop_above=THRESHOLD)
     assert evals, "no evaluation rows"
     best = max(evals, key=lambda e: e[1])
     final = evals[-1]

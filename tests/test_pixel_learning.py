@@ -34,16 +34,10 @@ from cli_support import train_evals
 TASK = "synthetic/point_reach"
 RANDOM_MAX = 77.6
 THRESHOLD = 80.0
-# Both on the dmc-medium preset at small sizes: 16 conv channels, hidden 128, batch 128, lr 3e-4,
-# 1000 seed frames and 2000 uniform-exploration frames for 100-step episodes.
-SMALL = {
-    "encoder_channels": "16",
-    "hidden_dim": "128",
-    "batch_size": "128",
-    "lr": "3e-4",
-    "seed_frames": "1000",
-    "exploration_frames": "2000",
-}
+# Both on the dmc-cpu preset (agent/core/src/config.rs: 16 conv channels, hidden 128, batch 128,
+# lr 3e-4, 1000 seed frames and 2000 uniform-exploration frames, the MoG critic's initial scale
+# 0.1), whose sizes these runs chose; only the evaluation's cadence is the test's own.
+PRESET = "dmc-cpu"
 
 
 @dataclass(frozen=True)
@@ -60,11 +54,10 @@ CASES = {
     # 5000 frames. With this command (2026-12-17, AMD EPYC) seeds 1 and 2 ended at 88.5 and 96.0
     # at 25000 frames, and seed 3 had 93.0 at 25000 frames of its 30000-frame run (docs/results.md,
     # section 7); 30000 frames took about 15 minutes beside the other tests.
-    "cp3er": Case("cp3er", 3, 25000, {**SMALL, "critic_init_scale": "0.1",
-                                      "eval_every_frames": "5000", "eval_episodes": "20"}, 1),
+    "cp3er": Case("cp3er", 3, 25000, {"eval_every_frames": "5000", "eval_episodes": "20"}, 1),
     # DrQ-v2: its noise schedule shortened to the budget (linear(1.0, 0.1) over 10000 agent
     # steps), 10 eval episodes every 4000 frames.
-    "drqv2": Case("drqv2", 1, 16000, {**SMALL, "stddev_schedule": "linear(1.0,0.1,10000)",
+    "drqv2": Case("drqv2", 1, 16000, {"stddev_schedule": "linear(1.0,0.1,10000)",
                                       "eval_every_frames": "4000", "eval_episodes": "10"}, 1),
 }
 # A guard against a hung run, not the time goal (at most 10 minutes on 2 cores): at 25000 frames
@@ -95,11 +88,12 @@ def test_learns_point_reach_from_pixels(
     out = tmp_path / "run"
     cmd = [
         str(cp3er), "train", "--algo", case.algo, "--task", TASK, "--obs", "pixels",
-        "--image-size", "32", "--preset", "dmc-medium", "--seed", str(case.seed),
+        "--image-size", "32", "--preset", PRESET, "--seed", str(case.seed),
         "--frames", str(case.frames), "--out", str(out), "--log", "warn",
     ]
-    evals, wall = train_evals(cmd, case.config, out, TIMEOUT_S)
-    assert evals and evals[-1][0] == case.frames, f"no final evaluation: {evals}"
+    evals, wall = train_evals(cmd, case.config, out, TIMEOUT_S, stop_above=THRESHOLD)
+    # The run stops at its first evaluation above the threshold, else at its budget.
+    assert evals and (evals[-1][0] == case.frames or evals[-1][1] > THRESHOLD), evals
     warnings.warn(
         PixelLearningResult(
             f"{case.algo} on {TASK} pixels seed {case.seed}, {case.frames} frames in {wall:.0f} s: "
