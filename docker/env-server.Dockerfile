@@ -11,9 +11,9 @@ RUN groupadd --system --gid 10001 cp3er \
     && useradd --system --uid 10001 --gid 10001 --create-home --home-dir /home/cp3er cp3er
 WORKDIR /opt/cp3er
 COPY env-server/requirements.txt env-server/requirements.txt
-# The server needs no torch: install every pin but torch and the test tools. (packaging stays:
+# The server needs no torch: install every pin but torch, the test tools and matplotlib (docs). (packaging stays:
 # Gymnasium's MuJoCo rendering imports it at run time.)
-RUN grep -v -E '^(torch|pytest|pytest-timeout|hypothesis|ruff)==' env-server/requirements.txt \
+RUN grep -v -E '^(torch|pytest|pytest-timeout|hypothesis|ruff|matplotlib)==' env-server/requirements.txt \
       > /tmp/server-requirements.txt \
     && pip install --no-cache-dir -r /tmp/server-requirements.txt \
     && python -c "import packaging, grpc_health"
