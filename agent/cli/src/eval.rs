@@ -1,10 +1,10 @@
 //! Evaluation: a separate session of `episodes` envs (its data never enters the replay), one
 //! episode each, actions from the policy's one-step sample; DMC return, Meta-World success.
-use crate::fleet::{continuous_action_spec, Connection, SessionOptions};
 use crate::rundir::RunInfo;
 use crate::video::Video;
 use anyhow::{anyhow, bail, Context, Result};
 use cp3er_agent::{load_algorithm, Algorithm};
+use cp3er_fleet::{continuous_action_spec, Connection, SessionOptions};
 use cp3er_proto::{ObservationKind, StepType, Timestep};
 use serde_json::json;
 use std::path::PathBuf;
@@ -200,7 +200,7 @@ pub fn eval_session(
         observations: observation_kind(info.obs, video),
         newest_frame_only: true,
         packed_timesteps: true,
-        render_quality: info.render_quality,
+        render_quality: info.render_quality.into(),
     }
 }
 
@@ -241,12 +241,12 @@ pub fn run_cmd(a: &crate::EvalArgs) -> Result<()> {
     let cfg = agent.config().clone();
     let _local;
     let addr = if a.servers.servers.is_empty() {
-        let server = crate::local::LocalServer::start(&[], Duration::from_secs(180))?;
+        let server = cp3er_fleet::LocalServer::start(&[], Duration::from_secs(180))?;
         let addr = server.addr.clone();
         _local = Some(server);
         addr
     } else {
-        crate::fleet::resolve_servers(&a.servers.servers)?[0].clone()
+        cp3er_fleet::resolve_servers(&a.servers.servers)?[0].clone()
     };
     let copts = a.servers.client_options()?;
     let rt = tokio::runtime::Builder::new_current_thread()

@@ -4,15 +4,21 @@ use clap::{Parser, Subcommand, ValueEnum};
 use std::path::PathBuf;
 
 mod eval;
-mod fleet;
-mod frames;
-mod local;
-mod packed;
 mod plot;
 mod rundir;
 mod tensorboard;
 mod train;
 mod video;
+
+// The fleet crate's test proxies and test servers, for the training loop's tests.
+#[cfg(test)]
+#[allow(dead_code)]
+#[path = "../../fleet/tests/support/proxy.rs"]
+mod test_proxy;
+#[cfg(test)]
+#[allow(dead_code)]
+#[path = "../../fleet/tests/support/server.rs"]
+mod test_server;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -78,6 +84,26 @@ pub enum ObsChoice {
     State,
 }
 
+/// Which RPC steps the sessions (`cp3er_fleet::StepRpc`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, ValueEnum)]
+pub enum StepRpcChoice {
+    /// One `StepStream` per session: no per-call setup, requests pipelined (unary `Step` for a
+    /// server that refuses the stream).
+    #[default]
+    Stream,
+    /// One unary `Step` call per agent step.
+    Unary,
+}
+
+impl From<StepRpcChoice> for cp3er_fleet::StepRpc {
+    fn from(s: StepRpcChoice) -> Self {
+        match s {
+            StepRpcChoice::Stream => cp3er_fleet::StepRpc::Stream,
+            StepRpcChoice::Unary => cp3er_fleet::StepRpc::Unary,
+        }
+    }
+}
+
 /// How the env servers draw MuJoCo frames (env.proto `RenderQuality`).
 #[derive(
     Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, serde::Serialize, serde::Deserialize,
@@ -90,6 +116,15 @@ pub enum RenderChoice {
     /// No shadows and no multisampling: frames 8-18x cheaper on a machine without a GPU, a mean
     /// difference of 1-11 of 255 per pixel from `suite`.
     Fast,
+}
+
+impl From<RenderChoice> for cp3er_proto::RenderQuality {
+    fn from(r: RenderChoice) -> Self {
+        match r {
+            RenderChoice::Suite => cp3er_proto::RenderQuality::Suite,
+            RenderChoice::Fast => cp3er_proto::RenderQuality::Fast,
+        }
+    }
 }
 
 #[derive(clap::Args, Debug)]
@@ -121,7 +156,7 @@ pub struct ServerArgs {
     /// How steps are sent: stream (one StepStream per session, requests written as soon as the
     /// actions are ready; unary Step for a server that refuses it) or unary (one Step call each).
     #[arg(long, value_enum, default_value = "stream")]
-    pub step_rpc: fleet::StepRpc,
+    pub step_rpc: StepRpcChoice,
 }
 
 #[derive(clap::Args, Debug)]
@@ -220,7 +255,7 @@ pub struct PlotArgs {
 
 impl ServerArgs {
     /// Deadlines, token and TLS of every connection.
-    pub fn client_options(&self) -> Result<fleet::ClientOptions> {
+    pub fn client_options(&self) -> Result<cp3er_fleet::ClientOptions> {
         if !(self.call_timeout > 0.0 && self.call_timeout.is_finite()) {
             anyhow::bail!(
                 "--call-timeout must be a positive number of seconds, got {}",
@@ -233,13 +268,13 @@ impl ServerArgs {
             ),
             None => None,
         };
-        Ok(fleet::ClientOptions {
+        Ok(cp3er_fleet::ClientOptions {
             call_timeout: std::time::Duration::from_secs_f64(self.call_timeout),
-            step_rpc: self.step_rpc,
+            step_rpc: self.step_rpc.into(),
             token: self.token.clone(),
             tls_ca,
             tls_domain: self.tls_domain.clone(),
-            ..fleet::ClientOptions::default()
+            ..cp3er_fleet::ClientOptions::default()
         })
     }
 }

@@ -7,14 +7,15 @@
 //! evaluate and checkpoint on their schedules. Seed frames, uniform exploration frames,
 //! evaluation and checkpoints come from the config; frames are agent steps x action repeat.
 use crate::eval::{eval_session, evaluate, obs_tensor, to_env_actions};
-use crate::fleet::{continuous_action_spec, Event, Fleet, FleetOptions, SessionOptions};
-use crate::local::LocalServer;
 use crate::rundir::{RunDir, RunInfo};
 use crate::{ObsChoice, RenderChoice, TrainArgs};
 use anyhow::{anyhow, bail, Context, Result};
 use cp3er_agent::noise::{rng_from_seed, rng_from_state, rng_state, AgentRng};
 use cp3er_agent::{
     load_algorithm, new_algorithm, Algorithm, Config, ObsRef, ObsSpec, Replay, UpdateMetrics,
+};
+use cp3er_fleet::{
+    continuous_action_spec, Event, Fleet, FleetOptions, LocalServer, SessionOptions,
 };
 use cp3er_proto::{Observation, OpenSessionResponse, StepType, Timestep};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -539,7 +540,7 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
         observations: crate::eval::observation_kind(info.obs, false),
         newest_frame_only: true,
         packed_timesteps: true,
-        render_quality: info.render_quality,
+        render_quality: info.render_quality.into(),
     };
     let copts = a.servers.client_options()?;
     // A resumed run draws new episode seeds: the fleet mixes the frame it resumes from into them.
@@ -1510,13 +1511,13 @@ mod tests {
         // Two sessions on one real server: one direct (through a proxy that only counts), one
         // behind a link with 200 ms latency. The old loop waited for every server's reply
         // before acting again, so both took the same number of steps, at the slow one's pace.
-        let server = LocalServer::start(&[], Duration::from_secs(120)).unwrap();
+        let server = crate::test_server::start_server(false, &[]);
         let proxy_rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .enable_all()
             .build()
             .unwrap();
-        use crate::fleet::test_proxy::DelayProxy;
+        use crate::test_proxy::DelayProxy;
         let delay = Duration::from_millis(200);
         let fast = DelayProxy::start(&proxy_rt, server.addr.clone(), Duration::ZERO);
         let slow = DelayProxy::start(&proxy_rt, server.addr.clone(), delay);
