@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 mod eval;
 mod plot;
+mod progress;
 mod rundir;
 mod tensorboard;
 mod train;

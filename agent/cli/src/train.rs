@@ -1,12 +1,16 @@
 //! `cp3er train`: the paper's Algorithm 1 over a fleet of env servers, for CP3ER or the DrQ-v2
-//! baseline (`--algo`). Each iteration runs the phases in order, each a function of [`Learner`]
-//! or of [`Farm`] (the servers' side): act (for every server that has replied), step (send),
-//! update (the updates owed, while the steps are in flight; with several servers, the replies
-//! arriving meanwhile are stored and their servers acted for between updates), store (until
-//! the first server replies, not every server: a slow server does not pace the others), then
-//! evaluate and checkpoint on their schedules. Seed frames, uniform exploration frames,
-//! evaluation and checkpoints come from the config; frames are agent steps x action repeat.
+//! baseline (`--algo`). `run` reads as the algorithm: [`setup`] (open the run directory and
+//! config, connect the servers, wait for the first session's specs, build the learner), then
+//! [`Training::train`]'s loop, then the final evaluation and checkpoint. Each iteration runs the
+//! phases in order, each a function of [`Learner`] or of [`Farm`] (the servers' side): act (for
+//! every server that has replied), step (send), update (the updates owed, while the steps are in
+//! flight; with several servers, the replies arriving meanwhile are stored and their servers
+//! acted for between updates), store (until the first server replies, not every server: a slow
+//! server does not pace the others), then log, evaluate and checkpoint on their schedules. Seed
+//! frames, uniform exploration frames, evaluation and checkpoints come from the config; frames
+//! are agent steps x action repeat.
 use crate::eval::{eval_session, evaluate, obs_tensor, to_env_actions};
+use crate::progress::Progress;
 use crate::rundir::{RunDir, RunInfo};
 use crate::{ObsChoice, RenderChoice, TrainArgs};
 use anyhow::{anyhow, bail, Context, Result};
@@ -18,10 +22,8 @@ use cp3er_fleet::{
     continuous_action_spec, Event, Fleet, FleetOptions, LocalServer, SessionOptions,
 };
 use cp3er_proto::{Observation, OpenSessionResponse, StepType, Timestep};
-use indicatif::{ProgressBar, ProgressStyle};
 use rand::Rng;
 use serde_json::{json, Value};
-use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -473,48 +475,103 @@ struct Setup {
     k: usize,
 }
 
+/// The phases before the loop: open the run directory and config, connect the servers, wait
+/// for the first session (its specs), build the learner.
 fn setup(a: &TrainArgs) -> Result<Setup> {
-    // ---- Run directory, config ----
-    let (info, cfg, out, resume) = match &a.resume {
+    let (info, cfg, out, resume) = open_run(a)?;
+    let mut run_dir = RunDir::open(&out)?;
+    let device = crate::device(a.device.device)?;
+    let (local, mut fleet) = connect_servers(a, &info, &cfg, &run_dir, resume)?;
+    let addrs = fleet.initial_addrs();
+    let k = info.envs_per_server as usize;
+    tracing::info!(task = %info.task, algo = cfg.algo.key(), servers = ?addrs, envs_per_server = k, out = %out.display(), "starting");
+    let server_timeout = Duration::from_secs_f64(a.server_timeout);
+    let slots: Vec<Slot> = (0..addrs.len()).map(|_| Slot::new(k)).collect();
+    let (first_session, events) = first_session(&mut fleet, &addrs, server_timeout)?;
+    // Refuse integer (Discrete / MultiDiscrete) actions before anything is built for them.
+    let action_spec = continuous_action_spec(&first_session)?;
+    let spec = obs_spec(&first_session, info.obs)?;
+    let action_dim = action_spec.shape.iter().product::<i64>() as usize;
+    let learner = if resume {
+        let (l, dir) = resume_learner(&cfg, &info, &out, &run_dir, device)?;
+        run_dir = dir;
+        l
+    } else {
+        new_learner(&cfg, &info, &run_dir, spec, action_dim, device)?
+    };
+    warn_cpu_pixels(&cfg, &info, spec, action_dim, device)?;
+    Ok(Setup {
+        info,
+        out,
+        run_dir,
+        local,
+        addrs,
+        fleet,
+        slots,
+        events,
+        learner,
+        low: action_spec.minimum.clone(),
+        high: action_spec.maximum.clone(),
+        k,
+    })
+}
+
+/// Phase "open": the run's info, config and directory, and whether it resumes: a resumed run's
+/// own (with a new frame budget if --frames is given), or a new run's from the flags.
+fn open_run(a: &TrainArgs) -> Result<(RunInfo, Config, PathBuf, bool)> {
+    match &a.resume {
         Some(dir) => {
             let (info, mut cfg) = RunDir::load_info(dir)?;
             if let Some(f) = a.frames {
                 cfg.num_train_frames = f; // extend (or shorten) the budget of a resumed run
             }
-            (info, cfg, dir.clone(), true)
+            Ok((info, cfg, dir.clone(), true))
         }
         None => {
             let device = crate::device(a.device.device)?;
             let cpu_pixels = matches!(device, Device::Cpu) && a.obs == ObsChoice::Pixels;
             let cfg = resolve_config(a, cpu_pixels)?;
-            let image_size = a.image_size.unwrap_or(if cfg.name == CPU_PRESET {
-                CPU_IMAGE_SIZE
-            } else {
-                84
-            });
-            let info = RunInfo {
-                task: a.task.clone(),
-                seed: a.seed,
-                obs: a.obs,
-                image_size,
-                envs_per_server: a.envs_per_server,
-                servers: a.servers.servers.clone(),
-                save_replay: a.save_replay,
-                render_quality: a.render_quality.unwrap_or(if cfg.name == CPU_PRESET {
-                    RenderChoice::Fast
-                } else {
-                    RenderChoice::Suite
-                }),
-                version: env!("CARGO_PKG_VERSION").into(),
-            };
+            let info = new_run_info(a, &cfg);
             let out = a.out.clone().unwrap_or_else(|| default_out(&a.task));
-            (info, cfg, out, false)
+            Ok((info, cfg, out, false))
         }
-    };
-    let mut run_dir = RunDir::open(&out)?;
-    let device = crate::device(a.device.device)?;
+    }
+}
 
-    // ---- Env servers ----
+/// The run info of a new run: task, seed and what its sessions ask the servers for.
+fn new_run_info(a: &TrainArgs, cfg: &Config) -> RunInfo {
+    let image_size = a.image_size.unwrap_or(if cfg.name == CPU_PRESET {
+        CPU_IMAGE_SIZE
+    } else {
+        84
+    });
+    RunInfo {
+        task: a.task.clone(),
+        seed: a.seed,
+        obs: a.obs,
+        image_size,
+        envs_per_server: a.envs_per_server,
+        servers: a.servers.servers.clone(),
+        save_replay: a.save_replay,
+        render_quality: a.render_quality.unwrap_or(if cfg.name == CPU_PRESET {
+            RenderChoice::Fast
+        } else {
+            RenderChoice::Suite
+        }),
+        version: env!("CARGO_PKG_VERSION").into(),
+    }
+}
+
+/// Phase "connect": the env servers (--servers, a resumed run's own, or an embedded local
+/// server when there are none) and the fleet of their sessions. A resumed run draws new
+/// episode seeds: the fleet mixes the frame it resumes from into them.
+fn connect_servers(
+    a: &TrainArgs,
+    info: &RunInfo,
+    cfg: &Config,
+    run_dir: &RunDir,
+    resume: bool,
+) -> Result<(Option<LocalServer>, Fleet)> {
     let servers = if a.resume.is_some() && a.servers.servers.is_empty() {
         info.servers.clone()
     } else {
@@ -529,7 +586,6 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
     } else {
         servers.clone()
     };
-    let k = info.envs_per_server as usize;
     let session = SessionOptions {
         task: info.task.clone(),
         num_envs: info.envs_per_server,
@@ -543,7 +599,6 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
         render_quality: info.render_quality.into(),
     };
     let copts = a.servers.client_options()?;
-    // A resumed run draws new episode seeds: the fleet mixes the frame it resumes from into them.
     let epoch = if resume {
         RunDir::checkpoint_frame(&run_dir.latest())?
     } else {
@@ -553,15 +608,19 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
         epoch,
         ..FleetOptions::default()
     };
-    let mut fleet = Fleet::start(&server_list, session, copts, fleet_opts)?;
-    let addrs = fleet.initial_addrs();
-    tracing::info!(task = %info.task, algo = cfg.algo.key(), servers = ?addrs, envs_per_server = k, out = %out.display(), "starting");
-    let server_timeout = Duration::from_secs_f64(a.server_timeout);
+    let fleet = Fleet::start(&server_list, session, copts, fleet_opts)?;
+    Ok((local, fleet))
+}
 
-    // The first server that answers gives the specs.
-    let slots: Vec<Slot> = (0..addrs.len()).map(|_| Slot::new(k)).collect();
+/// Waits for the first server that answers: its session gives the specs. Returns it with the
+/// events so far (its Ready included), which the loop handles first.
+fn first_session(
+    fleet: &mut Fleet,
+    addrs: &[String],
+    server_timeout: Duration,
+) -> Result<(OpenSessionResponse, Vec<Event>)> {
     let mut events = Vec::new();
-    let first_session = loop {
+    loop {
         match fleet.next_event(server_timeout) {
             Some(Event::Ready {
                 server,
@@ -574,7 +633,7 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
                     session,
                     first,
                 });
-                break s;
+                return Ok((s, events));
             }
             Some(Event::Down {
                 server,
@@ -591,48 +650,73 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
             Some(e) => events.push(e),
             None => bail!("no env server answered within {server_timeout:?} ({addrs:?})"),
         }
-    };
-    // Refuse integer (Discrete / MultiDiscrete) actions before anything is built for them.
-    let action_spec = continuous_action_spec(&first_session)?;
-    let spec = obs_spec(&first_session, info.obs)?;
-    let action_dim = action_spec.shape.iter().product::<i64>() as usize;
+    }
+}
 
-    // ---- Algorithm, replay, counters ----
-    let learner = if resume {
-        let (agent, c, rng) = Learner::load(&run_dir.latest(), device)?;
-        RunDir::truncate_after(&out, c.frame)?;
-        run_dir = RunDir::open(&out)?;
-        tracing::info!(
-            frame = c.frame,
-            step = c.step,
-            updates = c.updates,
-            "resumed"
-        );
-        let mut l = Learner::new(&cfg, agent, c, rng, device)?;
-        if info.save_replay && run_dir.replay().exists() {
-            l.replay = Replay::load(run_dir.replay())
-                .with_context(|| format!("loading {}", run_dir.replay().display()))?;
-            tracing::info!(transitions = l.replay.len(), "replay restored");
-        }
-        l
-    } else {
-        run_dir.save_info(&info, &cfg)?;
-        let agent = new_algorithm(&cfg, spec, action_dim, device, info.seed)?;
-        let c = Counters {
-            next_eval_frame: cfg.eval_every_frames,
-            next_checkpoint_frame: cfg.checkpoint_every_frames,
-            ..Counters::default()
-        };
-        Learner::new(
-            &cfg,
-            agent,
-            c,
-            rng_from_seed(info.seed ^ 0x5eed_100b),
-            device,
-        )?
+/// Phase "build" of a resumed run: the algorithm, counters and loop RNG of its latest
+/// checkpoint, and its replay when it was saved. The run directory loses the rows after the
+/// checkpoint's frame and is opened again (returned).
+fn resume_learner(
+    cfg: &Config,
+    info: &RunInfo,
+    out: &std::path::Path,
+    run_dir: &RunDir,
+    device: Device,
+) -> Result<(Learner, RunDir)> {
+    let (agent, c, rng) = Learner::load(&run_dir.latest(), device)?;
+    RunDir::truncate_after(out, c.frame)?;
+    let run_dir = RunDir::open(out)?;
+    tracing::info!(
+        frame = c.frame,
+        step = c.step,
+        updates = c.updates,
+        "resumed"
+    );
+    let mut l = Learner::new(cfg, agent, c, rng, device)?;
+    if info.save_replay && run_dir.replay().exists() {
+        l.replay = Replay::load(run_dir.replay())
+            .with_context(|| format!("loading {}", run_dir.replay().display()))?;
+        tracing::info!(transitions = l.replay.len(), "replay restored");
+    }
+    Ok((l, run_dir))
+}
+
+/// Phase "build" of a new run: writes its info and config, and builds a fresh algorithm,
+/// replay and counters.
+fn new_learner(
+    cfg: &Config,
+    info: &RunInfo,
+    run_dir: &RunDir,
+    spec: ObsSpec,
+    action_dim: usize,
+    device: Device,
+) -> Result<Learner> {
+    run_dir.save_info(info, cfg)?;
+    let agent = new_algorithm(cfg, spec, action_dim, device, info.seed)?;
+    let c = Counters {
+        next_eval_frame: cfg.eval_every_frames,
+        next_checkpoint_frame: cfg.checkpoint_every_frames,
+        ..Counters::default()
     };
+    Learner::new(
+        cfg,
+        agent,
+        c,
+        rng_from_seed(info.seed ^ 0x5eed_100b),
+        device,
+    )
+}
+
+/// Pixels without a GPU: says what an update costs and what the budget will take.
+fn warn_cpu_pixels(
+    cfg: &Config,
+    info: &RunInfo,
+    spec: ObsSpec,
+    action_dim: usize,
+    device: Device,
+) -> Result<()> {
     if matches!(device, Device::Cpu) && spec.pixels.is_some() {
-        let t = time_update(&cfg, spec, action_dim)?;
+        let t = time_update(cfg, spec, action_dim)?;
         let updates = cfg.num_train_frames / cfg.action_repeat / cfg.update_every_steps;
         if cfg.name == CPU_PRESET {
             tracing::info!(
@@ -651,172 +735,30 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
             );
         }
     }
-    Ok(Setup {
-        info,
-        out,
-        run_dir,
-        local,
-        addrs,
-        fleet,
-        slots,
-        events,
-        learner,
-        low: action_spec.minimum.clone(),
-        high: action_spec.maximum.clone(),
-        k,
-    })
+    Ok(())
 }
 
+/// `cp3er train`: set up, then Algorithm 1's loop until the frame budget (or a signal, or a
+/// reason to stop), then the final evaluation and checkpoint.
 pub fn run(a: &TrainArgs) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
     signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
-    let Setup {
-        info,
-        out,
-        mut run_dir,
-        local,
-        addrs,
-        fleet,
-        slots,
-        events,
-        learner: mut l,
-        low,
-        high,
-        k,
-    } = setup(a)?;
-    let cfg = l.cfg.clone();
-    let server_timeout = Duration::from_secs_f64(a.server_timeout);
-
-    // ---- Progress ----
-    let tty = std::io::stderr().is_terminal();
-    let bar = if tty {
-        ProgressBar::new(cfg.num_train_frames)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} frames {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    bar.set_position(l.c.frame);
-    let mut farm = Farm {
-        fleet,
-        slots,
-        addrs,
-        k,
-        low,
-        high,
-        last_train: None,
-        started: Instant::now(),
-        wall0: l.c.wall_time,
-    };
-    let mut last_log = Instant::now();
-    let mut last_eval: Option<f64> = l.c.best_eval;
-    let mut frame_at_row = (l.c.frame, Instant::now());
-    let mut all_down_since: Option<Instant> = None;
-    let mut stop_reason: Option<String> = None;
+    let mut s = setup(a)?;
+    let (events, local, out) = (std::mem::take(&mut s.events), s.local.take(), s.out.clone());
+    let mut t = Training::start(s, Duration::from_secs_f64(a.server_timeout));
     for e in events {
-        farm.handle(e, &mut l, &mut run_dir)?;
+        t.farm.handle(e, &mut t.l, &mut t.run_dir)?;
     }
-
-    while l.c.frame < cfg.num_train_frames {
-        if stop.load(Ordering::Relaxed) {
-            stop_reason = Some("interrupted".into());
-            break;
-        }
-        // Events that arrived meanwhile (replies, reconnections, failures).
-        farm.drain(&mut l, &mut run_dir)?;
-        // 1. Act for every server that has replied (and is live), and 2. step: send them the
-        // actions; servers whose steps are in flight go on with them.
-        let idle = farm.actable(&l, &[]);
-        if idle.is_empty() && !farm.slots.iter().any(|s| s.in_flight) {
-            let first = all_down_since.is_none();
-            let since = *all_down_since.get_or_insert_with(Instant::now);
-            if since.elapsed() > server_timeout {
-                stop_reason = Some(format!("all env servers gone for {server_timeout:?}"));
-                break;
-            }
-            bar.set_message("waiting for env servers");
-            if first || last_log.elapsed() > Duration::from_secs(10) {
-                tracing::warn!(
-                    "all env servers are down; waiting (gives up after {server_timeout:?})"
-                );
-                last_log = Instant::now();
-            }
-            if let Some(e) = farm.fleet.next_event(Duration::from_millis(500)) {
-                farm.handle(e, &mut l, &mut run_dir)?;
-            }
-            continue;
-        }
-        all_down_since = None;
-        farm.act(&idle, &mut l)?;
-        // 3. Update: the updates owed, while the steps are in flight.
-        stop_reason = farm.update(&mut l, &stop, &mut run_dir)?;
-        if stop_reason.is_some() {
-            break;
-        }
-        // 4. Store: the replies, until a server may be acted for again.
-        farm.store(&mut l, &mut run_dir, server_timeout)?;
-        bar.set_position(l.c.frame);
-
-        // A train row at every episode end (in `handle`), and every 30 s within long episodes.
-        let wall = farm.wall();
-        if l.window.updates > 0 && frame_at_row.1.elapsed() > Duration::from_secs(30) {
-            log_window(&mut run_dir, &mut l, wall, &mut frame_at_row)?;
-        }
-        let fps = l.c.frame as f64 / wall.max(1e-9);
-        let last_train = farm.last_train;
-        bar.set_message(format!(
-            "{fps:.0} fps | train return {} | eval return {}",
-            last_train.map(|r| format!("{r:.1}")).unwrap_or("-".into()),
-            last_eval.map(|r| format!("{r:.1}")).unwrap_or("-".into())
-        ));
-        if !tty && last_log.elapsed() > Duration::from_secs(30) {
-            tracing::info!(frame = l.c.frame, fps = format!("{fps:.0}"), train_return = ?last_train, eval_return = ?last_eval, "progress");
-            last_log = Instant::now();
-        }
-
-        // 5. Evaluate and 6. checkpoint, on their schedules (steps of other servers may be in
-        // flight meanwhile: their replies wait in the fleet's queue).
-        if cfg.eval_episodes > 0 && l.c.frame >= l.c.next_eval_frame {
-            l.c.next_eval_frame += cfg.eval_every_frames;
-            l.c.wall_time = farm.wall();
-            if let Some(r) =
-                evaluate_and_record(&farm.fleet, &farm.slots, &mut l, &info, &mut run_dir)?
-            {
-                last_eval = Some(r);
-            }
-        }
-        if l.c.frame >= l.c.next_checkpoint_frame {
-            l.c.next_checkpoint_frame += cfg.checkpoint_every_frames;
-            l.c.wall_time = farm.wall();
-            l.checkpoint(&info, &run_dir)?;
-        }
-    }
-    bar.finish_and_clear();
-    if l.c.frame > frame_at_row.0 {
-        log_window(&mut run_dir, &mut l, farm.wall(), &mut frame_at_row)?;
-    }
-    // Final evaluation at the end of the budget, and the final checkpoint either way.
-    l.c.wall_time = farm.wall();
-    let evaluated_here =
-        l.c.next_eval_frame > l.c.frame && l.c.next_eval_frame - cfg.eval_every_frames == l.c.frame;
-    if stop_reason.is_none() && !evaluated_here && cfg.eval_episodes > 0 {
-        if let Some(r) = evaluate_and_record(&farm.fleet, &farm.slots, &mut l, &info, &mut run_dir)?
-        {
-            last_eval = Some(r);
-        }
-    }
-    l.checkpoint(&info, &run_dir)?;
-    farm.fleet.close();
+    let stop_reason = t.train(&stop)?;
+    let (c, last_eval) = t.finish(stop_reason.is_none())?;
     drop(local);
     let summary = format!(
         "{} frames, {} updates ({} skipped), {:.0} s, last eval return {}, run dir {}",
-        l.c.frame,
-        l.c.updates,
-        l.c.skipped_updates,
-        l.c.wall_time,
+        c.frame,
+        c.updates,
+        c.skipped_updates,
+        c.wall_time,
         last_eval.map(|r| format!("{r:.1}")).unwrap_or("-".into()),
         out.display()
     );
@@ -830,6 +772,173 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             Ok(())
         }
         Some(r) => bail!("{r}; final checkpoint written: {summary}"),
+    }
+}
+
+/// A run in its loop: the learner and the farm, the run directory they write, and what the
+/// loop logs and when.
+struct Training {
+    cfg: Config,
+    info: RunInfo,
+    run_dir: RunDir,
+    farm: Farm,
+    l: Learner,
+    progress: Progress,
+    server_timeout: Duration,
+    last_eval: Option<f64>,
+    /// The frame and time of the last train row.
+    frame_at_row: (u64, Instant),
+    /// Since when no server has been live.
+    all_down_since: Option<Instant>,
+}
+
+impl Training {
+    /// The loop's state from what `setup` built (its events, local server and run path taken
+    /// out): the wall clock of this process starts now.
+    fn start(s: Setup, server_timeout: Duration) -> Training {
+        let l = s.learner;
+        let farm = Farm {
+            fleet: s.fleet,
+            slots: s.slots,
+            addrs: s.addrs,
+            k: s.k,
+            low: s.low,
+            high: s.high,
+            last_train: None,
+            started: Instant::now(),
+            wall0: l.c.wall_time,
+        };
+        Training {
+            cfg: l.cfg.clone(),
+            info: s.info,
+            run_dir: s.run_dir,
+            farm,
+            progress: Progress::new(l.cfg.num_train_frames, l.c.frame),
+            server_timeout,
+            last_eval: l.c.best_eval,
+            frame_at_row: (l.c.frame, Instant::now()),
+            all_down_since: None,
+            l,
+        }
+    }
+
+    /// Algorithm 1's loop: 1. act for every server that has replied, 2. step (send them the
+    /// actions), 3. update (the updates owed, while the steps are in flight: the paper's
+    /// update after the env's step, overlapped with it), 4. store the replies into the replay,
+    /// then log, 5. evaluate and 6. checkpoint on their schedules. Until the frame budget;
+    /// returns a reason to stop early, if any.
+    fn train(&mut self, stop: &AtomicBool) -> Result<Option<String>> {
+        while self.l.c.frame < self.cfg.num_train_frames {
+            if stop.load(Ordering::Relaxed) {
+                return Ok(Some("interrupted".into()));
+            }
+            // Events that arrived meanwhile (replies, reconnections, failures).
+            self.farm.drain(&mut self.l, &mut self.run_dir)?;
+            let idle = self.farm.actable(&self.l, &[]);
+            if idle.is_empty() && !self.farm.slots.iter().any(|s| s.in_flight) {
+                if let Some(reason) = self.wait_for_servers()? {
+                    return Ok(Some(reason));
+                }
+                continue;
+            }
+            self.all_down_since = None;
+            // 1. Act and 2. step; servers whose steps are in flight go on with them.
+            self.farm.act(&idle, &mut self.l)?;
+            // 3. Update: the updates owed, while the steps are in flight.
+            if let Some(reason) = self.farm.update(&mut self.l, stop, &mut self.run_dir)? {
+                return Ok(Some(reason));
+            }
+            // 4. Store: the replies, until a server may be acted for again.
+            self.farm
+                .store(&mut self.l, &mut self.run_dir, self.server_timeout)?;
+            self.log()?;
+            // 5. Evaluate and 6. checkpoint, on their schedules (steps of other servers may be
+            // in flight meanwhile: their replies wait in the fleet's queue).
+            self.evaluate_and_checkpoint()?;
+        }
+        Ok(None)
+    }
+
+    /// No server is live and none has a step in flight: waits for an event (500 ms at most).
+    /// Returns a reason to stop once they have been gone for the server timeout.
+    fn wait_for_servers(&mut self) -> Result<Option<String>> {
+        let first = self.all_down_since.is_none();
+        let since = *self.all_down_since.get_or_insert_with(Instant::now);
+        if since.elapsed() > self.server_timeout {
+            return Ok(Some(format!(
+                "all env servers gone for {:?}",
+                self.server_timeout
+            )));
+        }
+        self.progress.all_down(first, self.server_timeout);
+        if let Some(e) = self.farm.fleet.next_event(Duration::from_millis(500)) {
+            self.farm.handle(e, &mut self.l, &mut self.run_dir)?;
+        }
+        Ok(None)
+    }
+
+    /// Phase "log": a train row every 30 s within long episodes (and one at every episode's
+    /// end, in `Farm::handle`), and the progress.
+    fn log(&mut self) -> Result<()> {
+        let wall = self.farm.wall();
+        if self.l.window.updates > 0 && self.frame_at_row.1.elapsed() > Duration::from_secs(30) {
+            log_window(&mut self.run_dir, &mut self.l, wall, &mut self.frame_at_row)?;
+        }
+        let fps = self.l.c.frame as f64 / wall.max(1e-9);
+        self.progress
+            .report(self.l.c.frame, fps, self.farm.last_train, self.last_eval);
+        Ok(())
+    }
+
+    /// Phases "evaluate" and "checkpoint", each when its frame has come.
+    fn evaluate_and_checkpoint(&mut self) -> Result<()> {
+        let (cfg, l) = (&self.cfg, &mut self.l);
+        if cfg.eval_episodes > 0 && l.c.frame >= l.c.next_eval_frame {
+            l.c.next_eval_frame += cfg.eval_every_frames;
+            l.c.wall_time = self.farm.wall();
+            let fleet = &self.farm.fleet;
+            if let Some(r) =
+                evaluate_and_record(fleet, &self.farm.slots, l, &self.info, &mut self.run_dir)?
+            {
+                self.last_eval = Some(r);
+            }
+        }
+        if l.c.frame >= l.c.next_checkpoint_frame {
+            l.c.next_checkpoint_frame += cfg.checkpoint_every_frames;
+            l.c.wall_time = self.farm.wall();
+            l.checkpoint(&self.info, &self.run_dir)?;
+        }
+        Ok(())
+    }
+
+    /// After the loop: the last train row, a final evaluation at the end of the budget (when
+    /// `budget_met` and none ran at this frame), the final checkpoint either way, and the
+    /// fleet's sessions closed. Returns the counters and the last eval return.
+    fn finish(mut self, budget_met: bool) -> Result<(Counters, Option<f64>)> {
+        self.progress.finish();
+        let (cfg, l) = (&self.cfg, &mut self.l);
+        if l.c.frame > self.frame_at_row.0 {
+            log_window(
+                &mut self.run_dir,
+                l,
+                self.farm.wall(),
+                &mut self.frame_at_row,
+            )?;
+        }
+        l.c.wall_time = self.farm.wall();
+        let evaluated_here = l.c.next_eval_frame > l.c.frame
+            && l.c.next_eval_frame - cfg.eval_every_frames == l.c.frame;
+        if budget_met && !evaluated_here && cfg.eval_episodes > 0 {
+            let fleet = &self.farm.fleet;
+            if let Some(r) =
+                evaluate_and_record(fleet, &self.farm.slots, l, &self.info, &mut self.run_dir)?
+            {
+                self.last_eval = Some(r);
+            }
+        }
+        l.checkpoint(&self.info, &self.run_dir)?;
+        self.farm.fleet.close();
+        Ok((self.l.c, self.last_eval))
     }
 }
 
@@ -854,18 +963,110 @@ impl Farm {
         self.wall0 + self.started.elapsed().as_secs_f64()
     }
 
+    /// Applies one fleet event to the loop's state: stores transitions (phase "store"),
+    /// closes episodes with a train row, marks servers up or down.
     fn handle(&mut self, e: Event, l: &mut Learner, run_dir: &mut RunDir) -> Result<()> {
         let wall = self.wall();
-        handle(
-            e,
-            &mut self.slots,
-            l,
-            self.k,
-            &mut self.addrs,
-            wall,
-            run_dir,
-            &mut self.last_train,
-        )
+        match e {
+            Event::Ready { server, first, .. } => self.ready(server, first, l)?,
+            Event::Added { server, addr } => {
+                // A new server of a --servers name: its slot is the next index (never reused).
+                debug_assert_eq!(server, self.slots.len());
+                self.addrs.push(addr);
+                self.slots.push(Slot::new(self.k));
+                tracing::info!(server = %self.addrs[server], "env server added");
+            }
+            Event::Removed { server, addr } => {
+                // Gone for good: like Down, and no event comes from it again.
+                self.drop_out(server, l);
+                self.slots[server].obs.clear();
+                tracing::info!(server = %addr, "env server removed (its address left --servers)");
+            }
+            Event::Down { server, error, .. } => {
+                if self.slots[server].live {
+                    tracing::warn!(server = %self.addrs[server], "env server dropped out, its partial episodes are discarded: {error}");
+                }
+                self.drop_out(server, l);
+            }
+            Event::Stepped { server, timesteps } => {
+                self.stepped(server, timesteps, l, wall, run_dir)?
+            }
+        }
+        Ok(())
+    }
+
+    /// A server's session is ready: a fresh slot, its first observations start episodes.
+    fn ready(&mut self, server: usize, first: Vec<Timestep>, l: &mut Learner) -> Result<()> {
+        let k = self.k;
+        if first.len() != k {
+            bail!(
+                "{}: session has {} envs, expected {k}",
+                self.addrs[server],
+                first.len()
+            );
+        }
+        let slot = &mut self.slots[server];
+        *slot = Slot::new(k);
+        slot.obs = first
+            .into_iter()
+            .map(|t| t.observation.unwrap_or_default())
+            .collect();
+        for (env, o) in slot.obs.iter().enumerate() {
+            l.replay.start_episode(server * k + env, obs_ref(o))?;
+        }
+        slot.live = true;
+        tracing::info!(server = %self.addrs[server], "env server ready");
+        Ok(())
+    }
+
+    /// A server is down or removed: its partial episodes leave the replay, its step in flight
+    /// is lost.
+    fn drop_out(&mut self, server: usize, l: &mut Learner) {
+        for env in 0..self.k {
+            l.replay.abandon(server * self.k + env);
+        }
+        let slot = &mut self.slots[server];
+        slot.live = false;
+        slot.in_flight = false;
+    }
+
+    /// Phase "store" of one server's reply: each env's transition into the replay, with a
+    /// train row at each episode's end.
+    fn stepped(
+        &mut self,
+        server: usize,
+        timesteps: Vec<Timestep>,
+        l: &mut Learner,
+        wall: f64,
+        run_dir: &mut RunDir,
+    ) -> Result<()> {
+        let k = self.k;
+        let slot = &mut self.slots[server];
+        slot.in_flight = false;
+        let a = l.action_dim;
+        for t in timesteps {
+            let env = t.env_id as usize;
+            if env >= k {
+                bail!(
+                    "{}: timestep for env {env} of a {k}-env session",
+                    self.addrs[server]
+                );
+            }
+            slot.ep_return[env] += t.reward as f64;
+            if t.info.get("success").is_some_and(|s| *s > 0.5) {
+                slot.ep_success[env] = true;
+            }
+            let action = &slot.actions[env * a..(env + 1) * a];
+            let (next, ended) = l.store(server * k + env, action, t)?;
+            slot.obs[env] = next;
+            if ended {
+                let ret = std::mem::take(&mut slot.ep_return[env]);
+                let success = std::mem::take(&mut slot.ep_success[env]);
+                self.last_train = Some(ret);
+                log_episode(run_dir, l, wall, ret, success)?;
+            }
+        }
+        Ok(())
     }
 
     /// Handles every event that has arrived, without waiting; whether there was any.
@@ -1005,108 +1206,27 @@ fn log_window(
     Ok(())
 }
 
-/// Applies one fleet event to the loop's state: stores transitions (phase "store"), closes
-/// episodes with a train row, marks servers up or down.
-#[allow(clippy::too_many_arguments)]
-fn handle(
-    e: Event,
-    slots: &mut Vec<Slot>,
-    l: &mut Learner,
-    k: usize,
-    addrs: &mut Vec<String>,
-    wall: f64,
+/// The train row of an episode's end: its return and success, and the updates since the last
+/// row.
+fn log_episode(
     run_dir: &mut RunDir,
-    last_train: &mut Option<f64>,
+    l: &mut Learner,
+    wall: f64,
+    ret: f64,
+    success: bool,
 ) -> Result<()> {
-    match e {
-        Event::Ready { server, first, .. } => {
-            if first.len() != k {
-                bail!(
-                    "{}: session has {} envs, expected {k}",
-                    addrs[server],
-                    first.len()
-                );
-            }
-            let slot = &mut slots[server];
-            *slot = Slot::new(k);
-            slot.obs = first
-                .into_iter()
-                .map(|t| t.observation.unwrap_or_default())
-                .collect();
-            for (env, o) in slot.obs.iter().enumerate() {
-                l.replay.start_episode(server * k + env, obs_ref(o))?;
-            }
-            slot.live = true;
-            tracing::info!(server = %addrs[server], "env server ready");
-        }
-        Event::Added { server, addr } => {
-            // A new server of a --servers name: its slot is the next index (never reused).
-            debug_assert_eq!(server, slots.len());
-            addrs.push(addr);
-            slots.push(Slot::new(k));
-            tracing::info!(server = %addrs[server], "env server added");
-        }
-        Event::Removed { server, addr } => {
-            // Gone for good: like Down, and no event comes from it again.
-            let slot = &mut slots[server];
-            for env in 0..k {
-                l.replay.abandon(server * k + env);
-            }
-            slot.live = false;
-            slot.in_flight = false;
-            slot.obs.clear();
-            tracing::info!(server = %addr, "env server removed (its address left --servers)");
-        }
-        Event::Down { server, error, .. } => {
-            let slot = &mut slots[server];
-            if slot.live {
-                tracing::warn!(server = %addrs[server], "env server dropped out, its partial episodes are discarded: {error}");
-            }
-            for env in 0..k {
-                l.replay.abandon(server * k + env);
-            }
-            slot.live = false;
-            slot.in_flight = false;
-        }
-        Event::Stepped { server, timesteps } => {
-            let slot = &mut slots[server];
-            slot.in_flight = false;
-            let a = l.action_dim;
-            for t in timesteps {
-                let env = t.env_id as usize;
-                if env >= k {
-                    bail!(
-                        "{}: timestep for env {env} of a {k}-env session",
-                        addrs[server]
-                    );
-                }
-                slot.ep_return[env] += t.reward as f64;
-                if t.info.get("success").is_some_and(|s| *s > 0.5) {
-                    slot.ep_success[env] = true;
-                }
-                let action = &slot.actions[env * a..(env + 1) * a];
-                let (next, ended) = l.store(server * k + env, action, t)?;
-                slot.obs[env] = next;
-                if ended {
-                    let ret = std::mem::take(&mut slot.ep_return[env]);
-                    let success = std::mem::take(&mut slot.ep_success[env]);
-                    *last_train = Some(ret);
-                    let mut row = l.window.row();
-                    row.insert("kind".into(), json!("train"));
-                    row.insert("frame".into(), json!(l.c.frame));
-                    row.insert("step".into(), json!(l.c.step));
-                    row.insert("episode".into(), json!(l.c.episodes));
-                    row.insert("wall_time".into(), json!(wall));
-                    row.insert("fps".into(), json!(l.c.frame as f64 / wall.max(1e-9)));
-                    row.insert("episode_return".into(), json!(ret));
-                    row.insert("success".into(), json!(success));
-                    row.insert("skipped_updates".into(), json!(l.c.skipped_updates));
-                    run_dir.log(&Value::Object(row))?;
-                    l.window = Window::default();
-                }
-            }
-        }
-    }
+    let mut row = l.window.row();
+    row.insert("kind".into(), json!("train"));
+    row.insert("frame".into(), json!(l.c.frame));
+    row.insert("step".into(), json!(l.c.step));
+    row.insert("episode".into(), json!(l.c.episodes));
+    row.insert("wall_time".into(), json!(wall));
+    row.insert("fps".into(), json!(l.c.frame as f64 / wall.max(1e-9)));
+    row.insert("episode_return".into(), json!(ret));
+    row.insert("success".into(), json!(success));
+    row.insert("skipped_updates".into(), json!(l.c.skipped_updates));
+    run_dir.log(&Value::Object(row))?;
+    l.window = Window::default();
     Ok(())
 }
 

@@ -3,6 +3,7 @@
 //! it back into the `Timestep`s an unpacked session sends, so the rest of the agent sees the
 //! same values either way.
 use cp3er_proto::{Observation, OpenSessionResponse, Timestep, TimestepBatch};
+use std::collections::HashMap;
 
 const TERMINATED: u8 = 1;
 const TRUNCATED: u8 = 2;
@@ -53,7 +54,26 @@ impl Layout {
 
     /// The batch's timesteps, in its order, with the values an unpacked reply would carry; a
     /// batch whose arrays break env.proto's lengths is an error naming the field.
-    pub fn unpack(&self, b: TimestepBatch) -> Result<Vec<Timestep>, String> {
+    pub fn unpack(&self, mut b: TimestepBatch) -> Result<Vec<Timestep>, String> {
+        self.check_lengths(&b)?;
+        let mut reasons = std::mem::take(&mut b.truncation_reasons);
+        let mut at = Cursor::default();
+        let out = (0..b.env_ids.len())
+            .map(|k| self.timestep(&b, k, &mut at, &mut reasons))
+            .collect::<Result<Vec<_>, String>>()?;
+        if at.px != b.pixels.len() {
+            return Err(format!(
+                "TimestepBatch.pixels: {} bytes, the observations take {}",
+                b.pixels.len(),
+                at.px
+            ));
+        }
+        Ok(out)
+    }
+
+    /// Checks the lengths of the batch's arrays against its env count and this layout (the
+    /// pixels, whose length depends on the flags, are checked while unpacking).
+    fn check_lengths(&self, b: &TimestepBatch) -> Result<(), String> {
         let n = b.env_ids.len();
         let per_env = [
             ("step_types", b.step_types.len()),
@@ -96,76 +116,87 @@ impl Layout {
                 b.infos.len()
             ));
         }
-        let mut reasons = b.truncation_reasons;
-        let (mut px, mut r) = (0usize, 0usize);
-        let d = self.state_dim;
-        let mut out = Vec::with_capacity(n);
-        for k in 0..n {
-            let f = b.flags[k];
-            let len = match (self.stack, f & WHOLE_STACK != 0) {
-                (0, _) => 0,
-                (s, true) => s,
-                (_, false) => self.frame,
-            };
-            let pixels = b
-                .pixels
-                .get(px..px + len)
-                .ok_or_else(|| {
-                    format!(
-                        "TimestepBatch.pixels: {} bytes end inside env {k}'s observation",
-                        b.pixels.len()
-                    )
-                })?
-                .to_vec();
-            px += len;
-            let state = |v: &[f32], i: usize| {
-                if self.has_state {
-                    v[i * d..(i + 1) * d].to_vec()
-                } else {
-                    Vec::new()
-                }
-            };
-            let reset_observation = (f & HAS_RESET != 0).then(|| {
-                let o = Observation {
-                    pixels: b.reset_pixels[r * self.reset..(r + 1) * self.reset].to_vec(),
-                    state: state(&b.reset_states, r),
-                };
-                r += 1;
-                o
-            });
-            let info = b
-                .info_keys
-                .iter()
-                .zip(&b.infos[k * keys..(k + 1) * keys])
-                .filter(|(_, v)| !v.is_nan())
-                .map(|(key, &v)| (key.clone(), v))
-                .collect();
-            let env_id = b.env_ids[k];
-            out.push(Timestep {
-                env_id,
-                step_type: i32::from(b.step_types[k]),
-                observation: Some(Observation {
-                    pixels,
-                    state: state(&b.states, k),
-                }),
-                reward: b.rewards[k],
-                discount: b.discounts[k],
-                terminated: f & TERMINATED != 0,
-                truncated: f & TRUNCATED != 0,
-                info,
-                reset_observation,
-                episode_step: b.episode_steps[k],
-                truncation_reason: reasons.remove(&env_id).unwrap_or_default(),
-            });
-        }
-        if px != b.pixels.len() {
-            return Err(format!(
-                "TimestepBatch.pixels: {} bytes, the observations take {px}",
-                b.pixels.len()
-            ));
-        }
-        Ok(out)
+        Ok(())
     }
+
+    /// The timestep of the batch's `k`-th env: its pixels from `at.px` on (a whole stack or
+    /// one frame, as its flags say), its reset observation (if any) the next of the reset
+    /// arrays, its truncation reason taken from `reasons`.
+    fn timestep(
+        &self,
+        b: &TimestepBatch,
+        k: usize,
+        at: &mut Cursor,
+        reasons: &mut HashMap<u32, String>,
+    ) -> Result<Timestep, String> {
+        let f = b.flags[k];
+        let len = match (self.stack, f & WHOLE_STACK != 0) {
+            (0, _) => 0,
+            (s, true) => s,
+            (_, false) => self.frame,
+        };
+        let pixels = b
+            .pixels
+            .get(at.px..at.px + len)
+            .ok_or_else(|| {
+                format!(
+                    "TimestepBatch.pixels: {} bytes end inside env {k}'s observation",
+                    b.pixels.len()
+                )
+            })?
+            .to_vec();
+        at.px += len;
+        let reset_observation = (f & HAS_RESET != 0).then(|| {
+            let r = at.reset;
+            at.reset += 1;
+            Observation {
+                pixels: b.reset_pixels[r * self.reset..(r + 1) * self.reset].to_vec(),
+                state: self.state(&b.reset_states, r),
+            }
+        });
+        let keys = b.info_keys.len();
+        let info = b
+            .info_keys
+            .iter()
+            .zip(&b.infos[k * keys..(k + 1) * keys])
+            .filter(|(_, v)| !v.is_nan())
+            .map(|(key, &v)| (key.clone(), v))
+            .collect();
+        let env_id = b.env_ids[k];
+        Ok(Timestep {
+            env_id,
+            step_type: i32::from(b.step_types[k]),
+            observation: Some(Observation {
+                pixels,
+                state: self.state(&b.states, k),
+            }),
+            reward: b.rewards[k],
+            discount: b.discounts[k],
+            terminated: f & TERMINATED != 0,
+            truncated: f & TRUNCATED != 0,
+            info,
+            reset_observation,
+            episode_step: b.episode_steps[k],
+            truncation_reason: reasons.remove(&env_id).unwrap_or_default(),
+        })
+    }
+
+    /// The `i`-th state of `v` (rows of `state_dim`), empty without states.
+    fn state(&self, v: &[f32], i: usize) -> Vec<f32> {
+        if self.has_state {
+            let d = self.state_dim;
+            v[i * d..(i + 1) * d].to_vec()
+        } else {
+            Vec::new()
+        }
+    }
+}
+
+/// How far `unpack` has read: bytes of `pixels`, and reset observations.
+#[derive(Default)]
+struct Cursor {
+    px: usize,
+    reset: usize,
 }
 
 #[cfg(test)]
