@@ -319,12 +319,13 @@ fn main() {
     let cli = Cli::parse();
     let filter = tracing_subscriber::EnvFilter::try_new(&cli.log)
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    // Lines go above the progress bar while `cp3er train` shows one (see progress.rs).
+    tracing_subscriber::util::SubscriberInitExt::init(progress::log_subscriber(
+        filter,
+        tty,
+        progress::LogWriter,
+    ));
     // Before any tensor: an update's freed tensors keep their pages (agent/core/src/heap.rs).
     let heap = cp3er_agent::heap::keep_freed_memory();
     tracing::debug!(?heap, "C heap thresholds");
