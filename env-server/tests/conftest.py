@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import pytest
-from envserver_testlib import REPORT_ROWS, ServerProcess, write_report
+from envserver_testlib import REPORT_ROWS, TEST_TASKS, ServerProcess, write_report
+
+# fixtures/ holds modules the servers load (--tasks-module), not tests.
+collect_ignore = ["fixtures"]
 
 # Every test gets this many seconds unless it sets its own @pytest.mark.timeout (pytest-timeout,
 # pinned in env-server/requirements.txt): a hang becomes a failure, not a stuck CI job.
@@ -21,7 +24,7 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(scope="session")
 def server():
     """One shared server (test tasks on) for the tests that need no special flags."""
-    s = ServerProcess("--test-tasks", "--max-sessions", "64")
+    s = ServerProcess(*TEST_TASKS, "--max-sessions", "64")
     yield s
     assert s.alive(), f"the shared server died:\n{s.log()}"
     assert s.stop() == 0

@@ -21,6 +21,9 @@ from cp3er_env_server.proto import load
 pb2, pb2_grpc = load()
 
 SMALL = 16  # image size used by most tests (pixels of 3 x 16 x 16 per frame)
+# The tasks that fail on purpose (test/faulty, test/hog, ...): a tasks module the servers load.
+TEST_TASKS_MODULE = Path(__file__).resolve().parent / "fixtures" / "test_tasks.py"
+TEST_TASKS = ("--tasks-module", str(TEST_TASKS_MODULE))
 
 
 # The tests' servers draw FAST frames (no shadows, no multisampling: 8-18x cheaper with llvmpipe,
@@ -39,7 +42,8 @@ class ServerProcess:
     """`python -m cp3er_env_server.server --port 0 ...` with its port read from --port-file
     (and FAST frames unless `args` choose: see TEST_RENDER_QUALITY)."""
 
-    def __init__(self, *args: str, env: dict[str, str] | None = None, wait: bool = True):
+    def __init__(self, *args: str, env: dict[str, str] | None = None, wait: bool = True,
+                 cwd: str | os.PathLike[str] | None = None):
         self.tmp = tempfile.TemporaryDirectory()
         self.port_file = Path(self.tmp.name) / "port"
         self.log_path = Path(self.tmp.name) / "server.log"
@@ -49,7 +53,7 @@ class ServerProcess:
         full_env = dict(os.environ)
         full_env.update(env or {})
         self.proc = subprocess.Popen(
-            self.args, stdout=self._log, stderr=subprocess.STDOUT, env=full_env
+            self.args, stdout=self._log, stderr=subprocess.STDOUT, env=full_env, cwd=cwd
         )
         self.port = 0
         if wait:

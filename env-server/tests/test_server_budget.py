@@ -13,7 +13,7 @@ import time
 import grpc
 import psutil
 import pytest
-from envserver_testlib import ServerProcess, code_of, open_session, pb2, record
+from envserver_testlib import TEST_TASKS, ServerProcess, code_of, open_session, pb2, record
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -242,7 +242,7 @@ def budget_requests(draw):
 def test_budget_fuzz_keeps_rss_under_budget(cache_dir):
     budget = 768 << 20
     srv = ServerProcess("--memory-budget", str(budget), "--render-quality", "suite",
-                        "--max-envs", "256", "--test-tasks",
+                        "--max-envs", "256", *TEST_TASKS,
                         "--idle-timeout", "0", env={"XDG_CACHE_HOME": cache_dir})
     watch = RssWatch(srv.proc.pid)
     stub = srv.stub()

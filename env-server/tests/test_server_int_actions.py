@@ -1,9 +1,9 @@
 """Integer (Discrete / MultiDiscrete) actions: the int64 action spec, `int_actions`, integral
 float `actions` from older clients, the errors, and what reaches the Gymnasium env.
 
-`gym/Cp3erTest*` are the Gymnasium ids that `--test-tasks` registers (testtasks.py): their
-state is [last action..., env steps], and they raise (an `error:` truncation) on an action
-that is not of their space's own type."""
+`gym/Cp3erTest*` are the Gymnasium ids that the test tasks module (fixtures/test_tasks.py)
+registers: their state is [last action..., env steps], and they raise (an `error:`
+truncation) on an action that is not of their space's own type."""
 
 from __future__ import annotations
 

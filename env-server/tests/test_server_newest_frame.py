@@ -7,8 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from envserver_testlib import SMALL, open_session, pb2
-
-from cp3er_env_server.testtasks import FAULT_BASE
+from fixtures.test_tasks import FAULT_BASE
 
 PIXELS = pb2.OBSERVATION_KIND_PIXELS
 BOTH = pb2.OBSERVATION_KIND_PIXELS_AND_STATE

@@ -10,9 +10,8 @@ import math
 
 import numpy as np
 import pytest
-from envserver_testlib import SMALL, ServerProcess, open_session, pb2
-
-from cp3er_env_server.testtasks import FAULT_BASE
+from envserver_testlib import SMALL, TEST_TASKS, ServerProcess, open_session, pb2
+from fixtures.test_tasks import FAULT_BASE
 
 STATE = pb2.OBSERVATION_KIND_STATE
 BOTH = pb2.OBSERVATION_KIND_PIXELS_AND_STATE
@@ -21,7 +20,7 @@ FRAME = 3 * SMALL * SMALL
 
 @pytest.fixture(scope="module", params=["1", "2"])
 def stub(request):
-    srv = ServerProcess("--test-tasks", "--workers", request.param)
+    srv = ServerProcess(*TEST_TASKS, "--workers", request.param)
     try:
         yield srv.stub()
     finally:

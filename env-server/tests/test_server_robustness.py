@@ -10,10 +10,10 @@ import time
 
 import grpc
 import pytest
-from envserver_testlib import ServerProcess, code_of, open_session, pb2, record
+from envserver_testlib import TEST_TASKS, ServerProcess, code_of, open_session, pb2, record
+from fixtures.test_tasks import FAULT_BASE
 
 from cp3er_env_server.session import env_seed
-from cp3er_env_server.testtasks import FAULT_BASE
 
 C = grpc.StatusCode
 STATE = pb2.OBSERVATION_KIND_STATE
@@ -113,7 +113,7 @@ def test_sessions_with_consecutive_seeds_share_no_env_seed(stub):
 
 
 def test_cancelled_slow_stream_does_not_stall_other_sessions():
-    srv = ServerProcess("--test-tasks")
+    srv = ServerProcess(*TEST_TASKS)
     try:
         stub = srv.stub()
         slow = open_session(stub, "test/faulty", seed=0, action_repeat=1, observations=STATE)
@@ -162,7 +162,7 @@ def test_cancelled_slow_stream_does_not_stall_other_sessions():
 
 
 def test_open_whose_caller_gave_up_leaves_no_session():
-    srv = ServerProcess("--test-tasks", "--max-sessions", "1")
+    srv = ServerProcess(*TEST_TASKS, "--max-sessions", "1")
     try:
         stub = srv.stub()
         # test/slow_open: each env takes 1.5 s to build; the caller waits 1 s

@@ -12,10 +12,10 @@ import grpc
 import numpy as np
 import psutil
 import pytest
-from envserver_testlib import ServerProcess, code_of, open_session, pb2, record
+from envserver_testlib import TEST_TASKS, ServerProcess, code_of, open_session, pb2, record
+from fixtures.test_tasks import FAULT_BASE
 
 from cp3er_env_server.pool import shard_sizes, usable_cpus
-from cp3er_env_server.testtasks import FAULT_BASE
 
 C = grpc.StatusCode
 STATE = pb2.OBSERVATION_KIND_STATE
@@ -111,7 +111,7 @@ def _workers(srv: ServerProcess) -> dict[int, psutil.Process]:
 def test_fault_in_one_env_of_a_sharded_session():
     """A fault in env 5 of 8 over 2 workers: 8 timesteps, env 5 rebuilt; GetServerInfo counts
     the rebuild (made in a worker process)."""
-    srv = ServerProcess("--workers", "2", "--test-tasks")
+    srv = ServerProcess("--workers", "2", *TEST_TASKS)
     try:
         stub = srv.stub()
         n, at = 8, 2
@@ -136,7 +136,7 @@ def test_fault_in_one_env_of_a_sharded_session():
 
 @pytest.mark.timeout(240)
 def test_a_dead_worker_fails_its_sessions_and_is_restarted():
-    srv = ServerProcess("--workers", "2", "--test-tasks")
+    srv = ServerProcess("--workers", "2", *TEST_TASKS)
     try:
         stub = srv.stub()
         workers = _workers(srv)

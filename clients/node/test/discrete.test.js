@@ -1,14 +1,14 @@
 'use strict';
 // Integer (Discrete / MultiDiscrete) actions against a real server: gym/CartPole-v1 stepped with
 // integer actions (Step, StepStream, runEpisode), int64 encoding of negative values, and the
-// errors. The MultiDiscrete / start-offset ids are the server's --test-tasks Gymnasium ids
-// (env-server/src/cp3er_env_server/testtasks.py): their state echoes the action they got.
+// errors. The MultiDiscrete / start-offset ids are Gymnasium ids of the test tasks module
+// (TEST_TASKS: env-server/tests/fixtures/test_tasks.py): their state echoes the action they got.
 
 const { after, before, describe, test } = require('node:test');
 const assert = require('node:assert/strict');
 
 const { EnvClient, encodeActions, randomAction, runEpisode, seededRandom } = require('../src/index.js');
-const { startServer } = require('./server.js');
+const { TEST_TASKS, startServer } = require('./server.js');
 
 const STATE = { observations: 'OBSERVATION_KIND_STATE', action_repeat: 1 };
 
@@ -17,7 +17,7 @@ describe('integer actions', () => {
   let client;
 
   before(async () => {
-    server = await startServer(['--test-tasks']);
+    server = await startServer(TEST_TASKS);
     client = new EnvClient(server.address, { timeoutMs: 60_000 });
   });
 

@@ -8,16 +8,16 @@ const { after, before, describe, test } = require('node:test');
 const assert = require('node:assert/strict');
 
 const { EnvClient } = require('../src/index.js');
-const { startServer } = require('./server.js');
+const { TEST_TASKS, startServer } = require('./server.js');
 
-const FAULT_BASE = 7_000_000; // cp3er_env_server.testtasks
+const FAULT_BASE = 7_000_000; // env-server/tests/fixtures/test_tasks.py
 
 describe('packed timesteps', () => {
   let server;
   let client;
 
   before(async () => {
-    server = await startServer(['--test-tasks', '--workers', '2']);
+    server = await startServer([...TEST_TASKS, '--workers', '2']);
     client = new EnvClient(server.address, { timeoutMs: 60_000 });
   });
 

@@ -8,6 +8,9 @@ const path = require('node:path');
 
 const REPO = path.resolve(__dirname, '..', '..', '..');
 const STARTUP_TIMEOUT_MS = 120_000;
+// The server flags that add the tasks that fail on purpose (test/faulty, ...) and the integer
+// action Gymnasium ids: env-server's tests' tasks module.
+const TEST_TASKS = ['--tasks-module', path.join(REPO, 'env-server', 'tests', 'fixtures', 'test_tasks.py')];
 
 function serverCommand() {
   if (process.env.CP3ER_ENV_SERVER) return process.env.CP3ER_ENV_SERVER;
@@ -56,4 +59,4 @@ function startServer(extraArgs = []) {
   });
 }
 
-module.exports = { REPO, serverCommand, startServer };
+module.exports = { REPO, TEST_TASKS, serverCommand, startServer };

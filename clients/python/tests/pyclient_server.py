@@ -28,6 +28,9 @@ import pytest
 REPO = Path(__file__).resolve().parents[3]
 STARTUP_TIMEOUT_S = 120.0
 _LISTENING = re.compile(r"listening on (\S+:\d+)")
+# The server flags that add the tasks that fail on purpose (test/faulty, ...) and the integer
+# action Gymnasium ids: env-server's tests' tasks module.
+TEST_TASKS = ("--tasks-module", str(REPO / "env-server" / "tests" / "fixtures" / "test_tasks.py"))
 
 
 def server_command() -> list[str]:

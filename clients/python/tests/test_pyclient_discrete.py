@@ -3,8 +3,8 @@ the batched ones of RemoteVectorEnv), dm_env's DiscreteArray / BoundedArray, and
 clear refusal of an action outside them.
 
 gym/CartPole-v1 (Discrete(2), classic control: no download, no pygame for state observations)
-runs on the shared server; the MultiDiscrete / start-offset ids are registered by the server's
-``--test-tasks`` (env-server/src/cp3er_env_server/testtasks.py) and run on a second server."""
+runs on the shared server; the MultiDiscrete / start-offset ids are registered by the test
+tasks module (``TEST_TASKS``: env-server/tests/fixtures/test_tasks.py) on a second server."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from dm_env import specs, test_utils
 from gymnasium import spaces
 from gymnasium.utils.env_checker import check_env
 from gymnasium.vector.utils import batch_space
-from pyclient_server import Server, address, make_server, shared_server  # noqa: F401
+from pyclient_server import TEST_TASKS, Server, address, make_server, shared_server  # noqa: F401
 
 from cp3er_client import InvalidArgumentError, RemoteDmEnv, RemoteEnv, RemoteVectorEnv
 
@@ -33,7 +33,7 @@ START = "gym/Cp3erTestDiscreteStart-v0"  # Discrete(3, start=-1)
 
 @pytest.fixture
 def test_tasks(make_server) -> Server:
-    return make_server("--test-tasks")
+    return make_server(*TEST_TASKS)
 
 
 def test_check_env_cartpole(address: str) -> None:

@@ -14,7 +14,7 @@ import pytest
 from cp3er_client import EnvClient, RemoteVectorEnv
 from cp3er_client.client import Timestep
 
-FAULT_BASE = 7_000_000  # cp3er_env_server.testtasks
+FAULT_BASE = 7_000_000  # env-server/tests/fixtures/test_tasks.py
 
 
 def same(a: Timestep, b: Timestep) -> None:
@@ -33,9 +33,9 @@ def same(a: Timestep, b: Timestep) -> None:
 
 @pytest.fixture(scope="module")
 def servers():
-    from pyclient_server import Server
+    from pyclient_server import TEST_TASKS, Server
 
-    started = [Server("--test-tasks", "--workers", w) for w in ("1", "2")]
+    started = [Server(*TEST_TASKS, "--workers", w) for w in ("1", "2")]
     yield [s.address for s in started]
     for s in started:
         s.stop()

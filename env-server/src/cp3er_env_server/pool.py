@@ -106,7 +106,7 @@ def worker_main(argv: list[str] | None = None) -> int:
     p.add_argument("--fd", type=int, required=True)
     p.add_argument("--index", type=int, default=0)
     p.add_argument("--gym-ids", default="")
-    p.add_argument("--test-tasks", action="store_true")
+    p.add_argument("--tasks-module", action="append", default=[])
     p.add_argument("--log-level", default="INFO")
     args = p.parse_args(argv)
     logging.basicConfig(
@@ -121,6 +121,7 @@ def worker_main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # The render backend: MUJOCO_GL / PYOPENGL_PLATFORM come from the server's environment
     # (render.configure_backend set them before starting this process).
+    from . import taskmodules
     from .batch import Batch
     from .budget import release_free_memory
     from .proto import load
@@ -128,7 +129,8 @@ def worker_main(argv: list[str] | None = None) -> int:
     from .tasks import Registry, TaskError
 
     pb2, _ = load()
-    registry = Registry(tuple(x for x in args.gym_ids.split(",") if x), args.test_tasks)
+    registry = Registry(tuple(x for x in args.gym_ids.split(",") if x))
+    taskmodules.load(registry, args.tasks_module)  # the server loaded them: they load here too
     send_lock = threading.Lock()
     sessions: dict[str, tuple[Session | None, Worker]] = {}
     builds: dict[int, tuple[threading.Event, list[bool]]] = {}
@@ -425,12 +427,12 @@ class WorkerProcess:
 class Pool:
     """N env worker processes; the server places sessions' shards on them."""
 
-    def __init__(self, n: int, gym_ids: str, test_tasks: bool, log_level: str,
+    def __init__(self, n: int, gym_ids: str, tasks_modules: list[str], log_level: str,
                  on_death: Callable[[WorkerProcess, str], None]) -> None:
         argv = [sys.executable, "-m", "cp3er_env_server.pool", "--gym-ids", gym_ids,
                 "--log-level", log_level]
-        if test_tasks:
-            argv.append("--test-tasks")
+        for module in tasks_modules:  # absolute paths (taskmodules.resolve)
+            argv += ["--tasks-module", module]
         self.lock = threading.Lock()
         self.workers = [WorkerProcess(j, argv, on_death) for j in range(n)]
 

@@ -1227,7 +1227,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gRPC handler threads (0: 2 x max-sessions + 8)")
     p.add_argument("--keep-sessions-on-cancel", action="store_true",
                    help="do not close the sessions of a StepStream the client cancels")
-    p.add_argument("--test-tasks", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--tasks-module", action="append", default=[], metavar="MODULE",
+                   help="serve the tasks of MODULE too (repeatable): a dotted module name "
+                   "(installed or on PYTHONPATH) or the path of a .py file, defining "
+                   "register_tasks(registry), which calls registry.add_task(name, make_env) "
+                   "for each task: make_env(render_size, camera) returns an EnvAdapter "
+                   "(cp3er_env_server.adapter). The env worker processes load it too. See the "
+                   "package README, 'Your own tasks'")
     return p
 
 
@@ -1292,9 +1298,11 @@ def main(argv: list[str] | None = None) -> int:
     from grpc_health.v1 import health, health_pb2, health_pb2_grpc
     from grpc_reflection.v1alpha import reflection
 
+    from . import taskmodules
     from .proto import load
     from .tasks import Registry
 
+    args.tasks_module = [taskmodules.resolve(m) for m in args.tasks_module]
     pb2, _ = load()
     pool = None
     box: list[Servicer] = []
@@ -1306,8 +1314,15 @@ def main(argv: list[str] | None = None) -> int:
                 box[0].worker_died(worker, why)
 
         # Started before this process builds its registry, so that they import meanwhile.
-        pool = Pool(args.workers, args.gym_ids, args.test_tasks, args.log_level, on_death)
-    registry = Registry(tuple(x for x in args.gym_ids.split(",") if x), args.test_tasks)
+        pool = Pool(args.workers, args.gym_ids, args.tasks_module, args.log_level, on_death)
+    registry = Registry(tuple(x for x in args.gym_ids.split(",") if x))
+    try:
+        taskmodules.load(registry, args.tasks_module)
+    except taskmodules.TasksModuleError as e:
+        log.error("%s", e)
+        if pool is not None:
+            pool.stop()
+        return 2
     servicer = Servicer(args, pb2, registry, backend is not None,
                         render_backend=backend or "", gl_renderer=last_gl_renderer(), pool=pool)
     box.append(servicer)

@@ -32,9 +32,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .adapter import EnvAdapter, TaskError, TaskSpec
 from .batch import TERMINATED, TRUNCATED, WHOLE_STACK, Batch, finite_info
 from .render import CameraError, ThreadGLContext
-from .tasks import EnvAdapter, TaskEntry, TaskError, TaskSpec
+from .tasks import TaskEntry
 
 log = logging.getLogger(__name__)
 

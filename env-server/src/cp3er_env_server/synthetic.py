@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .tasks import EnvAdapter, StepResult, TaskSpec
+from .adapter import EnvAdapter, StepResult, TaskSpec
 
 # Distance moved per env step at |action| = 1.
 STEP = 0.1

@@ -17,13 +17,15 @@ import logging
 import os
 import threading
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from . import _compat  # noqa: F401  (NumPy aliases the simulators need)
-from .render import MjRenderer, ThreadGLContext, resolve_camera
+from .adapter import EnvAdapter, StepResult, TaskError, TaskSpec
+from .render import MjRenderer, resolve_camera
+from .synthetic import PointReachEnv
 
 log = logging.getLogger(__name__)
 
@@ -33,81 +35,6 @@ METAWORLD_CORNER2_POS = (0.75, 0.075, 0.7)
 METAWORLD_EPISODE_ENV_STEPS = 500
 # Gymnasium ids advertised by ListTasks by default (the paper's state-based comparison).
 DEFAULT_GYM_IDS = ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5")
-
-
-class TaskError(Exception):
-    """A task cannot be opened as asked; `code` is a grpc.StatusCode name."""
-
-    def __init__(self, code: str, message: str) -> None:
-        super().__init__(message)
-        self.code = code
-        self.message = message
-
-
-@dataclass
-class StepResult:
-    reward: float
-    discount: float
-    terminated: bool
-    truncated: bool
-    info: dict[str, float] = field(default_factory=dict)
-    # Set when the simulator failed; the env must be reset before it is stepped again.
-    failure: str | None = None
-
-
-@dataclass
-class TaskSpec:
-    """What ListTasks reports about a task (computed once from a real env, then cached)."""
-
-    name: str
-    suite: str
-    action_low: list[float]
-    action_high: list[float]
-    state_dim: int
-    max_episode_env_steps: int
-    default_camera: str
-    info_keys: list[str]
-    # "float32" (continuous actions) or "int64" (Gymnasium Discrete / MultiDiscrete: integer
-    # actions, every integer of [action_low[i], action_high[i]] allowed).
-    action_dtype: str = "float32"
-    # The action's shape; None means [len(action_low)]. Discrete: [] (a scalar);
-    # MultiDiscrete: the shape of its nvec.
-    action_shape: list[int] | None = None
-
-    @property
-    def integer_actions(self) -> bool:
-        return self.action_dtype == "int64"
-
-    def action_shape_list(self) -> list[int]:
-        return list(self.action_shape) if self.action_shape is not None else [len(self.action_low)]
-
-
-class EnvAdapter:
-    """One simulator instance. All methods run on the owning session's worker thread."""
-
-    spec: TaskSpec
-
-    def reset(self, seed: int) -> None:
-        raise NotImplementedError
-
-    def step(self, action: np.ndarray) -> StepResult:
-        raise NotImplementedError
-
-    def state(self) -> np.ndarray:
-        raise NotImplementedError
-
-    def setup_render(self, gl: ThreadGLContext | None, size: int, camera: str,
-                     fast: bool = False) -> None:
-        raise NotImplementedError
-
-    def render(self) -> np.ndarray:
-        """The current frame, [3, size, size] uint8."""
-        raise NotImplementedError
-
-    def close(self) -> None:
-        pass
-
-    uses_gl_context = True
 
 
 def _resize_nearest(img: np.ndarray, size: int) -> np.ndarray:
@@ -477,7 +404,7 @@ class Registry:
     """Knows every task name; builds envs; caches task specs and measured env costs (bytes of
     resident memory per env, see budget.py) in memory and on disk."""
 
-    def __init__(self, gym_ids: tuple[str, ...] = DEFAULT_GYM_IDS, test_tasks: bool = False):
+    def __init__(self, gym_ids: tuple[str, ...] = DEFAULT_GYM_IDS):
         from dm_control import suite
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
@@ -490,16 +417,13 @@ class Registry:
             self._add(f"metaworld/{name}", "metaworld", self._mw(name),
                       functools.partial(_metaworld_floor, name),
                       functools.partial(metaworld_bare_spec, name))
-        self._add("synthetic/point_reach", "synthetic", self._point_reach)
+        self._add("synthetic/point_reach", "synthetic", lambda size, cam: PointReachEnv())
         self._gym_ids = tuple(gym_ids)
         for gid in self._gym_ids:
             self._add(f"gym/{gid}", "gym", self._gym(gid), functools.partial(_gym_floor, gid))
-        if test_tasks:  # failure injection for the tests only (--test-tasks)
-            from .testtasks import TEST_TASKS, register_gym_test_ids
-
-            register_gym_test_ids()
-            for name, factory in TEST_TASKS.items():
-                self._add(name, "test", factory)
+        # Tasks of tasks modules (add_task): their specs and costs are not kept on disk, since
+        # the module's code may change between runs.
+        self._uncached: set[str] = set()
         self._specs: dict[str, TaskSpec] = {}
         # "<task>|pixels" or "<task>|state" -> (bytes per env, envs it was measured over)
         self._costs: dict[str, tuple[int, int]] = {}
@@ -515,12 +439,6 @@ class Registry:
         return lambda size, cam: DmcEnv(domain, task)
 
     @staticmethod
-    def _point_reach(size, cam):
-        from .synthetic import PointReachEnv
-
-        return PointReachEnv()
-
-    @staticmethod
     def _mw(name):
         return lambda size, cam: MetaWorldEnv(name)
 
@@ -530,6 +448,28 @@ class Registry:
 
     def _add(self, name: str, suite: str, factory, floor=None, spec_of=None) -> None:
         self._entries[name] = TaskEntry(name, suite, factory, floor, spec_of)
+
+    def add_task(self, name: str, make_env: Callable[[int | None, str], EnvAdapter], *,
+                 floor: Callable[[], int] | None = None,
+                 spec: Callable[[], TaskSpec] | None = None) -> None:
+        """Adds a task: the hook of a tasks module (`--tasks-module`, README "Your own tasks").
+
+        `name` is `<suite>/<task>` and new to this registry; `make_env(render_size, camera)`
+        returns a fresh `EnvAdapter` (`render_size` None for a state-only session, `camera`
+        the session's camera string, "" for the task's default). Optional: `floor()`, a lower
+        bound of one env's resident bytes (see `env_floor`), and `spec()`, the task's
+        `TaskSpec` without building an env. Raises ValueError for a malformed or taken name."""
+        suite, _, task = name.partition("/")
+        if not suite or not task:
+            raise ValueError(f"task name {name!r}: expected <suite>/<task>")
+        if name in self._entries:
+            raise ValueError(f"task name {name!r} is already registered")
+        self._add(name, suite, make_env, floor, spec)
+        with self._lock:
+            self._uncached.add(name)
+            self._specs.pop(name, None)
+            for kind in ("pixels", "pixels-fast", "state"):
+                self._costs.pop(f"{name}|{kind}", None)
 
     def names(self) -> list[str]:
         return sorted(self._entries)
@@ -660,8 +600,10 @@ class Registry:
         try:
             self._cache_path.parent.mkdir(parents=True, exist_ok=True)
             tmp = self._cache_path.with_suffix(f".{os.getpid()}.tmp")
-            data = {"specs": {k: asdict(v) for k, v in self._specs.items()},
-                    "costs": {k: list(v) for k, v in self._costs.items()}}
+            skip = self._uncached
+            data = {"specs": {k: asdict(v) for k, v in self._specs.items() if k not in skip},
+                    "costs": {k: list(v) for k, v in self._costs.items()
+                              if k.rsplit("|", 1)[0] not in skip}}
             tmp.write_text(json.dumps(data))
             os.replace(tmp, self._cache_path)
         except OSError:
