@@ -1,13 +1,15 @@
 """The server's resource budget: envs across sessions and bytes of resident memory.
 
-Admission (`Budget.admit`) counts as in use the larger of an account and the live RSS. The
-account is the resident memory the process had when it started serving plus the estimated cost
-of every admitted session (its envs times the task's measured bytes per env, plus its frame
-buffers); the RSS covers what the account misses (allocator slack, leaks of a simulator). The
-live RSS also guards the build itself (`Budget.check_build`): a build whose next env would take
-the process over the budget is abandoned. Closing a session returns the allocator's free memory
-to the OS (`release_free_memory`), so the RSS falls back after a close. With env worker
-processes (`--workers N`, pool.py) the RSS is the server's plus its workers' (`set_worker_rss`).
+An OpenSession's plan (`Plan`: its envs and bytes, made by `tasks.Registry.plan`) is admitted or
+refused in one call (`Budget.admit`), which counts as in use the larger of an account and the
+live RSS. The account is the resident memory the process had when it started serving plus the
+estimated cost of every admitted session (its envs times the task's measured bytes per env,
+plus its frame buffers); the RSS covers what the account misses (allocator slack, leaks of a
+simulator). The live RSS also guards the build itself (`Budget.check_build`): a build whose
+next env would take the process over the budget is abandoned. Closing a session returns the
+allocator's free memory to the OS (`release_free_memory`), so the RSS falls back after a
+close. With env worker processes (`--workers N`, pool.py) the RSS is the server's plus its
+workers' (`set_worker_rss`).
 
 Costs are measured while sessions are built (the growth of the RSS per env after the first one,
 which also carries one-time costs such as imports) and kept with the task specs in the
@@ -157,12 +159,51 @@ class Reservation:
 
 
 class BudgetError(Exception):
-    """A request does not fit the budget (RESOURCE_EXHAUSTED)."""
+    """A request does not fit the budget (RESOURCE_EXHAUSTED); `on_floor`: refused on the lower
+    bound of a task's cost, before anything was built."""
 
-    def __init__(self, message: str) -> None:
+    def __init__(self, message: str, on_floor: bool = False) -> None:
         super().__init__(message)
         self.code = "RESOURCE_EXHAUSTED"
         self.message = message
+        self.on_floor = on_floor
+
+
+# Plan.basis: where a plan's cost per env comes from.
+MEASURED = "measured"  # the task's measured cost (this process or the cache) x COST_MARGIN
+UNKNOWN = "unknown"  # not measured, no lower bound above FLOOR_ENV_BYTES
+LOWER_BOUND = "lower bound"  # not measured: the MuJoCo buffers of one bare env (env_floor)
+FLOOR_BASIS = ("not measured yet: at least the MuJoCo model and data buffers of one env of the "
+               "task, measured on a bare env")
+
+
+@dataclass
+class Plan:
+    """What an OpenSession will hold, planned by the registry (`tasks.Registry.plan`) and
+    admitted, or refused, in one call (`Budget.admit`)."""
+
+    task: str
+    envs: int
+    cost_key: str  # tasks.Registry.cost_key: the task, pixels or state, render quality
+    per_env: int  # bytes per env: see `basis`
+    basis: str  # MEASURED, UNKNOWN or LOWER_BOUND
+    frames: int = 0  # bytes per env beyond the measured cost: frame stack, copies, buffers
+    once: int = 0  # bytes once for `fresh` env worker processes that have not run the task yet
+    fresh: int = 0
+    # Held while this open is the one that measures the task's cost (released once it did).
+    measuring: threading.Lock | None = None
+
+    def need(self, per_env: int | None = None) -> int:
+        """Bytes the session needs at `per_env` bytes per env (the plan's own by default)."""
+        return self.envs * ((self.per_env if per_env is None else per_env) + self.frames) \
+            + self.once
+
+    def what(self, per_env: int | None = None, note: str = "") -> str:
+        """What `need(per_env)` is made of, for the messages (`note` after the envs)."""
+        per = (self.per_env if per_env is None else per_env) + self.frames
+        once = (f" + {self.fresh} x {fmt_bytes(self.once // self.fresh)} once for env worker "
+                f"processes that have not run {self.task} yet" if self.fresh else "")
+        return f"{self.envs} envs x {fmt_bytes(per)} per env of {self.task}{note}{once}"
 
 
 class Budget:
@@ -201,29 +242,48 @@ class Budget:
             self.in_use() + self.headroom() > self.budget_bytes
         )
 
-    def admit(self, key: str, envs: int, need: int, what: str) -> None:
-        """Reserves `envs` envs and `need` bytes under `key`, or raises BudgetError. In use is
-        the larger of the account and the live RSS (memory the account does not see counts)."""
+    def admit(self, key: str, plan: Plan) -> None:
+        """Reserves the plan's envs and bytes under `key`, or raises BudgetError naming what
+        does not fit: the envs (--max-envs), else the memory. In use is the larger of the
+        account and the live RSS (memory the account does not see counts). A plan on a lower
+        bound (LOWER_BOUND) is refused as not measured yet when even FLOOR_ENV_BYTES per env
+        does not fit, else on its lower bound, before anything is built."""
         rss = rss_bytes()
         with self._lock:
             held_envs = sum(r.envs for r in self._held.values())
             used = max(rss, self.base_rss + sum(r.bytes for r in self._held.values()))
-            if held_envs + envs > self.max_envs:
+            if held_envs + plan.envs > self.max_envs:
                 self.refused += 1
                 raise BudgetError(
                     f"num_envs: the server holds {held_envs} of its {self.max_envs} envs "
-                    f"(--max-envs) and the request needs {envs} more; use fewer envs or "
+                    f"(--max-envs) and the request needs {plan.envs} more; use fewer envs or "
                     "another server"
                 )
-            if used + need + self.headroom() > self.budget_bytes:
+            lowest = FLOOR_ENV_BYTES if plan.basis == LOWER_BOUND else plan.per_env
+            if self._over(used, plan.need(lowest)):
                 self.refused += 1
+                what = plan.what(lowest, "" if plan.basis == MEASURED else ", not measured yet")
                 raise BudgetError(
                     f"num_envs: memory budget {fmt_bytes(self.budget_bytes)} "
                     f"({self.source}); in use {fmt_bytes(used)}; the request needs "
-                    f"{fmt_bytes(need)} ({what}) and {fmt_bytes(self.headroom())} of headroom "
-                    "must stay free; use fewer envs, a smaller image_size, or another server"
+                    f"{fmt_bytes(plan.need(lowest))} ({what}) and "
+                    f"{fmt_bytes(self.headroom())} of headroom must stay free; use fewer envs, "
+                    "a smaller image_size, or another server"
                 )
-            self._held[key] = Reservation(envs, need)
+            if self._over(used, plan.need()):
+                self.refused += 1
+                raise BudgetError(self._refusal(used, plan.need(), plan.what(), FLOOR_BASIS,
+                                                "nothing was built"), on_floor=True)
+            self._held[key] = Reservation(plan.envs, plan.need())
+
+    def _over(self, used: int, need: int) -> bool:
+        return used + need + self.headroom() > self.budget_bytes
+
+    def _refusal(self, used: int, need: int, what: str, basis: str, outcome: str) -> str:
+        return (f"num_envs: memory budget {fmt_bytes(self.budget_bytes)} ({self.source}); in "
+                f"use {fmt_bytes(used)}; the request needs {fmt_bytes(need)} ({what}, {basis}) "
+                f"and {fmt_bytes(self.headroom())} of headroom must stay free; {outcome}; use "
+                "fewer envs or another server")
 
     def resize(self, key: str, need: int, what: str,
                basis: str = "measured while building it",
@@ -237,16 +297,10 @@ class Budget:
                 return
             others = self.base_rss + sum(x.bytes for k, x in self._held.items() if k != key)
             others = max(others, rss_bytes() - r.bytes)
-            if others + need + self.headroom() > self.budget_bytes:
+            if self._over(others, need):
                 del self._held[key]
                 self.refused += 1
-                raise BudgetError(
-                    f"num_envs: memory budget {fmt_bytes(self.budget_bytes)} "
-                    f"({self.source}); in use {fmt_bytes(others)}; the request needs "
-                    f"{fmt_bytes(need)} ({what}, {basis}) and "
-                    f"{fmt_bytes(self.headroom())} of headroom must stay free; {outcome}; "
-                    "use fewer envs or another server"
-                )
+                raise BudgetError(self._refusal(others, need, what, basis, outcome))
             r.bytes = need
 
     def check_build(self, key: str, built: int, total: int, next_env_bytes: int) -> None:

@@ -102,6 +102,8 @@ def _flags(session, env_ids: list[int]) -> list[tuple[int, bool, str | None]]:
 
 
 def worker_main(argv: list[str] | None = None) -> int:
+    """`python -m cp3er_env_server.pool --fd N ...`: one env worker process. Parse, build (the
+    registry with the server's tasks modules), serve the server's calls until it is gone."""
     p = argparse.ArgumentParser(prog="cp3er_env_server.pool")
     p.add_argument("--fd", type=int, required=True)
     p.add_argument("--index", type=int, default=0)
@@ -122,66 +124,105 @@ def worker_main(argv: list[str] | None = None) -> int:
     # The render backend: MUJOCO_GL / PYOPENGL_PLATFORM come from the server's environment
     # (render.configure_backend set them before starting this process).
     from . import taskmodules
-    from .batch import Batch
-    from .budget import release_free_memory
-    from .proto import load
-    from .session import Options, Session, SessionError, Worker, envs_rebuilt
-    from .tasks import Registry, TaskError
+    from .tasks import Registry
 
-    pb2, _ = load()
     registry = Registry(tuple(x for x in args.gym_ids.split(",") if x))
     taskmodules.load(registry, args.tasks_module)  # the server loaded them: they load here too
-    send_lock = threading.Lock()
-    sessions: dict[str, tuple[Session | None, Worker]] = {}
-    builds: dict[int, tuple[threading.Event, list[bool]]] = {}
+    _EnvWorker(conn, registry).serve()
+    return 0
 
-    def send(rid: int, kind: str, payload: object) -> None:
-        data = pickle.dumps((rid, kind, payload, envs_rebuilt()), protocol=pickle.HIGHEST_PROTOCOL)
-        with send_lock:
-            conn.send_bytes(data)
 
-    def answer(rid: int, fn: Callable[[], object], env_ids_of=None) -> None:
+class _EnvWorker:
+    """The sessions (shards) of one worker process and the server's calls on them: `serve`
+    reads `(rid, op, args)` and answers each from the session's own thread."""
+
+    def __init__(self, conn: Connection, registry) -> None:
+        from .batch import Batch
+        from .proto import load
+        from .session import SessionError, envs_rebuilt
+        from .tasks import TaskError
+
+        self.pb2, _ = load()
+        self._batch = Batch
+        self._envs_rebuilt = envs_rebuilt
+        self._errors = (SessionError, TaskError)  # answered as their status
+        self.conn = conn
+        self.registry = registry
+        self.send_lock = threading.Lock()
+        self.sessions: dict[str, tuple[object | None, object]] = {}  # sid -> (Session, Worker)
+        self.builds: dict[int, tuple[threading.Event, list[bool]]] = {}
+
+    def serve(self) -> None:
+        self.send(0, "ready", os.getpid())
+        while True:
+            try:
+                rid, op, a = pickle.loads(self.conn.recv_bytes())
+            except (EOFError, OSError):
+                os._exit(0)  # the server is gone (or closed us): nothing left to serve
+            if op == "step" or op == "reset":
+                self.do_job(rid, a[0], op, a[1], a[2])
+            elif op == "go":
+                b = self.builds.get(rid)
+                if b is not None:
+                    b[1].append(bool(a))
+                    b[0].set()
+            elif op == "open":
+                self.do_open(rid, *a)
+            elif op == "close":
+                self.do_close(rid, a)
+
+    def send(self, rid: int, kind: str, payload: object) -> None:
+        data = pickle.dumps((rid, kind, payload, self._envs_rebuilt()),
+                            protocol=pickle.HIGHEST_PROTOCOL)
+        with self.send_lock:
+            self.conn.send_bytes(data)
+
+    def answer(self, rid: int, fn: Callable[[], object], env_ids_of=None) -> None:
         """Runs fn (on a session's thread) and sends its outcome."""
         try:
-            send(rid, "ok", fn())
-        except (SessionError, TaskError) as e:
-            send(rid, "err", (e.code, e.message, env_ids_of() if env_ids_of else None))
+            self.send(rid, "ok", fn())
+        except self._errors as e:
+            self.send(rid, "err", (e.code, e.message, env_ids_of() if env_ids_of else None))
         except _AbandonedError:
-            send(rid, "err", ("ABORTED", "abandoned", None))
+            self.send(rid, "err", ("ABORTED", "abandoned", None))
         except Exception as e:
             log.exception("job %d failed", rid)
-            send(rid, "err", ("INTERNAL", f"internal error: {type(e).__name__}: {e}", None))
+            self.send(rid, "err", ("INTERNAL", f"internal error: {type(e).__name__}: {e}", None))
 
-    def do_open(rid: int, sid: str, task: str, opts: Options) -> None:
+    def do_open(self, rid: int, sid: str, task: str, opts) -> None:
+        from .session import Session, Worker
+
         worker = Worker(f"session-{sid[:8]}")
-        sessions[sid] = (None, worker)
+        self.sessions[sid] = (None, worker)
 
         def after_env(k: int) -> None:
             ev, box = threading.Event(), []
-            builds[rid] = (ev, box)
-            send(rid, "progress", (opts.env_offset + k, _rss_of(os.getpid())))
+            self.builds[rid] = (ev, box)
+            self.send(rid, "progress", (opts.env_offset + k, _rss_of(os.getpid())))
             ev.wait()
-            builds.pop(rid, None)
+            self.builds.pop(rid, None)
             if not box or not box[0]:
                 raise _AbandonedError()
 
         def build():
-            s = Session(sid, registry.entry(task), opts, pb2)
+            s = Session(sid, self.registry.entry(task), opts, self.pb2)
             try:
                 s.build(after_env)
             except BaseException:
-                sessions.pop(sid, None)
+                self.sessions.pop(sid, None)
                 worker.stop()
                 raise
-            sessions[sid] = (s, worker)
+            self.sessions[sid] = (s, worker)
             return s.spec
 
-        worker.submit(lambda: answer(rid, build))
+        worker.submit(lambda: self.answer(rid, build))
 
-    def do_close(rid: int, sid: str) -> None:
-        entry = sessions.pop(sid, None)
+    def do_close(self, rid: int, sid: str) -> None:
+        from .budget import release_free_memory
+
+        entry = self.sessions.pop(sid, None)
         if entry is None:
-            send(rid, "ok", None)
+            self.send(rid, "ok", None)
             return
         s, worker = entry
 
@@ -190,51 +231,36 @@ def worker_main(argv: list[str] | None = None) -> int:
                 s.close()
             release_free_memory()
 
-        worker.submit(lambda: answer(rid, close))
+        worker.submit(lambda: self.answer(rid, close))
         worker.stop()
 
-    def do_job(rid: int, sid: str, op: str, env_ids: list[int], extra) -> None:
-        entry = sessions.get(sid)
+    def do_job(self, rid: int, sid: str, op: str, env_ids: list[int], extra) -> None:
+        entry = self.sessions.get(sid)
         if entry is None or entry[0] is None:
-            send(rid, "err", ("NOT_FOUND", f"session_id: session {sid!r} is closed", None))
+            self.send(rid, "err", ("NOT_FOUND", f"session_id: session {sid!r} is closed", None))
             return
         s, worker = entry
+        worker.submit(lambda: self.answer(rid, lambda: self._run(s, op, env_ids, extra),
+                                          lambda: _flags(s, env_ids)))
 
-        def run():
-            if s.opts.packed:  # the pieces: the server builds the one TimestepBatch
-                b = Batch()
-                if op == "step":
-                    s.step(env_ids, extra, b)
-                else:
-                    s.reset(env_ids, extra, b)
-                return b.compact(), _flags(s, env_ids)
+    def _run(self, s, op: str, env_ids: list[int], extra):
+        """A Step or Reset of a shard: its serialized reply, or (packed) the pieces the server
+        builds the one TimestepBatch from; with the flags of its unusable envs."""
+        if s.opts.packed:
+            b = self._batch()
             if op == "step":
-                resp = pb2.StepResponse()
-                s.step(env_ids, extra, resp.timesteps)
+                s.step(env_ids, extra, b)
             else:
-                resp = pb2.ResetResponse()
-                s.reset(env_ids, extra, resp.timesteps)
-            return resp.SerializeToString(), _flags(s, env_ids)
-
-        worker.submit(lambda: answer(rid, run, lambda: _flags(s, env_ids)))
-
-    send(0, "ready", os.getpid())
-    while True:
-        try:
-            rid, op, a = pickle.loads(conn.recv_bytes())
-        except (EOFError, OSError):
-            os._exit(0)  # the server is gone (or closed us): nothing left to serve
-        if op == "step" or op == "reset":
-            do_job(rid, a[0], op, a[1], a[2])
-        elif op == "go":
-            b = builds.get(rid)
-            if b is not None:
-                b[1].append(bool(a))
-                b[0].set()
-        elif op == "open":
-            do_open(rid, *a)
-        elif op == "close":
-            do_close(rid, a)
+                s.reset(env_ids, extra, b)
+            return b.compact(), _flags(s, env_ids)
+        pb2 = self.pb2
+        if op == "step":
+            resp = pb2.StepResponse()
+            s.step(env_ids, extra, resp.timesteps)
+        else:
+            resp = pb2.ResetResponse()
+            s.reset(env_ids, extra, resp.timesteps)
+        return resp.SerializeToString(), _flags(s, env_ids)
 
 
 # -- the server side ---------------------------------------------------------------------------

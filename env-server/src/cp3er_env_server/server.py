@@ -13,6 +13,8 @@ probes): see `cp3er-env-server probe --help`.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import hmac
 import ipaddress
 import logging
@@ -97,6 +99,118 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
+def _wait_s(context) -> float:
+    """How long an open may wait (for the worker processes, for another open's measurement):
+    the caller's deadline, at most 300 s."""
+    remaining = context.time_remaining() if context is not None else None
+    return 300.0 if remaining is None else max(0.0, min(300.0, remaining))
+
+
+def _frame_bytes(opts) -> int:
+    """Bytes per env beyond what the measured cost covers: the stack, the observation and the
+    response copies of every env's frames, and its share of the offscreen buffers."""
+    size = opts.image_size
+    return size * size * (9 * opts.frame_stack + 16) if opts.pixels else 0
+
+
+@dataclasses.dataclass
+class _Placement:
+    """Where a session's shards go: their sizes and (with worker processes) their workers;
+    `first_fresh`: shard 0's worker has not run the task yet."""
+
+    sizes: list[int]
+    placed: list
+    first_fresh: bool
+
+
+class _BuildWatch:
+    """Called after each env of a build (its session-wide index k): measures the task's cost
+    per env from the RSS (over envs 1 and 2 of shard 0, then over the whole build), records it
+    in the registry, re-checks the reservation with it, and abandons the build when the caller
+    gave up or the next env would take the RSS over the budget."""
+
+    def __init__(self, servicer: Servicer, sid: str, opts, plan, placement: _Placement,
+                 gave_up) -> None:
+        from .budget import rss_bytes
+
+        self._rss_bytes = rss_bytes
+        self.s, self.sid, self.opts, self.plan, self.placement = (servicer, sid, opts, plan,
+                                                                  placement)
+        self.gave_up = gave_up
+        self.per_env = plan.per_env  # the estimate the reservation holds
+        self.measured = False  # this build measured the cost (and released plan.measuring)
+        self.before = rss_bytes()
+        self.first = 0
+        self.gen = 0
+        self.rss_after: list[int] = []
+
+    def __call__(self, k: int) -> None:
+        rss = self._rss_bytes()
+        self.rss_after.append(rss)
+        n = self.plan.envs
+        if k == 0:
+            self._first_env(rss)
+        if self.plan.measuring is not None and not self.measured:
+            self._measure(k, rss)
+        if k == n - 1:
+            self._whole_build()
+        if self.gave_up():
+            raise self.s._SessionError(
+                "DEADLINE_EXCEEDED",
+                "the caller gave up (deadline or cancel) while the session was built; "
+                "the build was abandoned",
+            )
+        if k < n - 1:
+            self.s.budget.check_build(self.sid, k + 1, n, self.per_env + self.plan.frames)
+
+    def _first_env(self, rss: int) -> None:
+        s, key = self.s, self.plan.cost_key
+        self.first = rss
+        if self.placement.first_fresh:  # what a worker's first env of the task takes
+            s._first_growth[key] = max(s._first_growth.get(key, 0), rss - self.before)
+        with s.lock:
+            self.gen = s._build_gen
+
+    def _measure(self, k: int, rss: int) -> None:
+        """Envs after the first of shard 0 (the first carries one-time costs; the first env of
+        another shard carries its worker's)."""
+        from .budget import COST_MARGIN, FLOOR_ENV_BYTES
+
+        m = min(self.placement.sizes[0] - 1, 2)
+        if m == 0:  # one env in shard 0: its cost includes one-time costs; provisional
+            cost, over = max(FLOOR_ENV_BYTES, rss - self.before), 0
+        elif k == m:
+            cost, over = max(FLOOR_ENV_BYTES, (rss - self.first) // m), m
+        else:
+            return
+        self.measured = True
+        self.s.registry.record_cost(self.plan.task, self.opts.pixels, cost, over,
+                                    self.opts.fast_render)
+        self.plan.measuring.release()
+        self.per_env = int(cost * COST_MARGIN)
+        self.s.budget.resize(self.sid, self.plan.need(self.per_env),
+                             self.plan.what(self.per_env))
+
+    def _whole_build(self) -> None:
+        """A better estimate from the whole build, unless another build ran meanwhile (its
+        growth would count as this one's)."""
+        from .budget import FLOOR_ENV_BYTES
+
+        sizes = self.placement.sizes
+        over = self.plan.envs - len(sizes)  # envs that are not the first of their shard
+        if over < 2:
+            return
+        with self.s.lock:
+            alone = self.s._building == 1 and self.s._build_gen == self.gen
+        if alone:
+            starts = [sum(sizes[:j]) for j in range(len(sizes))]
+            growth = sum(self.rss_after[a + c - 1] - self.rss_after[a]
+                         for a, c in zip(starts, sizes, strict=True))
+            cost = max(FLOOR_ENV_BYTES, growth // over)
+            self.s.registry.record_cost(self.plan.task, self.opts.pixels, cost, over,
+                                        self.opts.fast_render)
+
+
 class Servicer:
     """Implements cp3er.env.v1.EnvService."""
 
@@ -158,8 +272,6 @@ class Servicer:
         # Set on SIGTERM/SIGINT: each StepStream answers what it has taken and ends UNAVAILABLE,
         # so a drain lasts one step, not the whole --drain-seconds a long-lived stream would hold.
         self.draining = threading.Event()
-        # One build at a time measures a task's unknown cost; others of that task wait for it.
-        self._measuring: dict[str, threading.Lock] = {}
         self._building = 0  # builds running now
         self._build_gen = 0  # builds started so far
         # Sessions to close, handed over by grpcio callbacks (which must never block).
@@ -357,19 +469,31 @@ class Servicer:
         return self._call(context, lambda: self._open(request, context))
 
     def _open(self, request, context=None):
-        from .budget import COST_MARGIN, FLOOR_ENV_BYTES, BudgetError, fmt_bytes, rss_bytes
-        from .pool import shard_sizes
-        from .session import Options, Session, SessionHandle, Worker
+        """OpenSession: validate -> plan (the registry) -> admit (the budget, one call) ->
+        build, measuring and recording the task's cost on the way -> respond."""
+        self._wait_for_workers(context)
+        entry, opts, kind = self._options(request)
+        plan = self.registry.plan(request.task, opts.num_envs, opts.pixels, opts.fast_render,
+                                  _frame_bytes(opts), _wait_s(context), self._build_slot)
+        placement = self._place(plan, opts)
+        sid = self._admit(plan)
+        handle, where = self._build(sid, entry, opts, plan, placement, context)
+        self._register(handle, where)
+        return self._response(handle, kind)
 
-        session_error = self._SessionError
-        remaining = context.time_remaining() if context is not None else None
-        if self.pool is not None and not self.pool.wait_ready(
-                300.0 if remaining is None else max(0.0, min(300.0, remaining))):
-            # (Only right after start: the budget measures a build's memory with the
-            # workers' own imports done.)
-            raise session_error("UNAVAILABLE", "env worker processes are still starting; "
-                                "try again")
-        pb2 = self.pb2
+    def _wait_for_workers(self, context) -> None:
+        """Only right after start: the budget measures a build's memory with the workers' own
+        imports done."""
+        if self.pool is not None and not self.pool.wait_ready(_wait_s(context)):
+            raise self._SessionError("UNAVAILABLE", "env worker processes are still starting; "
+                                     "try again")
+
+    def _options(self, request):
+        """(task entry, session Options, observation kind) of a valid request, or raises the
+        error naming the first field that is not."""
+        from .session import Options
+
+        session_error, pb2 = self._SessionError, self.pb2
         entry = self.registry.entry(request.task)
         vals = {}
         for f, (lo, hi) in LIMITS.items():
@@ -381,11 +505,8 @@ class Servicer:
                 )
             vals[f] = v
         kind = request.observations or pb2.OBSERVATION_KIND_PIXELS
-        if kind not in (
-            pb2.OBSERVATION_KIND_PIXELS,
-            pb2.OBSERVATION_KIND_STATE,
-            pb2.OBSERVATION_KIND_PIXELS_AND_STATE,
-        ):
+        if kind not in (pb2.OBSERVATION_KIND_PIXELS, pb2.OBSERVATION_KIND_STATE,
+                        pb2.OBSERVATION_KIND_PIXELS_AND_STATE):
             raise session_error(
                 "INVALID_ARGUMENT",
                 f"observations: unknown value {kind}; allowed PIXELS (1), STATE (2), "
@@ -398,236 +519,230 @@ class Servicer:
                 "observations: this server has no working render backend (egl, osmesa); "
                 "open the session with observations=STATE",
             )
+        fast = self._fast_render(request) and pixels  # (an unknown quality: refused even so)
+        seed = request.seed if request.HasField("seed") else secrets.randbits(63)
+        opts = Options(
+            num_envs=vals["num_envs"], seed=seed, frame_stack=vals["frame_stack"],
+            action_repeat=vals["action_repeat"], image_size=vals["image_size"],
+            camera=request.camera, pixels=pixels, state=kind != pb2.OBSERVATION_KIND_PIXELS,
+            newest_frame_only=pixels and request.newest_frame_only,
+            packed=request.packed_timesteps, fast_render=fast,
+        )
+        self._check_message_size(request.task, opts)
+        return entry, opts, kind
+
+    def _fast_render(self, request) -> bool:
+        """Whether the session draws FAST frames (its render_quality, or the server's)."""
+        pb2 = self.pb2
         quality = request.render_quality or (
             pb2.RENDER_QUALITY_FAST if self.args.render_quality == "fast"
             else pb2.RENDER_QUALITY_SUITE)
         if quality not in (pb2.RENDER_QUALITY_SUITE, pb2.RENDER_QUALITY_FAST):
-            raise session_error(
+            raise self._SessionError(
                 "INVALID_ARGUMENT",
                 f"render_quality: unknown value {request.render_quality}; allowed UNSPECIFIED "
                 "(0, the server's default), SUITE (1), FAST (2)",
             )
-        fast = pixels and quality == pb2.RENDER_QUALITY_FAST
-        seed = request.seed if request.HasField("seed") else secrets.randbits(63)
-        opts = Options(
-            num_envs=vals["num_envs"],
-            seed=seed,
-            frame_stack=vals["frame_stack"],
-            action_repeat=vals["action_repeat"],
-            image_size=vals["image_size"],
-            camera=request.camera,
-            pixels=pixels,
-            state=kind != pb2.OBSERVATION_KIND_PIXELS,
-            newest_frame_only=pixels and request.newest_frame_only,
-            packed=request.packed_timesteps,
-            fast_render=fast,
-        )
-        # The largest possible Step response: every env ends an episode (two observations).
-        size = vals["image_size"]
-        pix_bytes = 3 * vals["frame_stack"] * size * size if pixels else 0
-        known = self.registry.known_spec(request.task)
+        return quality == pb2.RENDER_QUALITY_FAST
+
+    def _check_message_size(self, task: str, opts) -> None:
+        """The largest possible Step response (every env ends an episode: two observations)
+        must fit --max-message-bytes."""
+        size = opts.image_size
+        pix_bytes = 3 * opts.frame_stack * size * size if opts.pixels else 0
+        known = self.registry.known_spec(task)
         state_bytes = 5 * (known.state_dim if known else 512) if opts.state else 0
         worst = opts.num_envs * (2 * (pix_bytes + state_bytes) + _TIMESTEP_OVERHEAD)
         if worst > self.args.max_message_bytes:
-            raise session_error(
+            raise self._SessionError(
                 "RESOURCE_EXHAUSTED",
                 f"num_envs: a Step response of {opts.num_envs} envs could reach {worst} bytes, "
                 f"over the server's --max-message-bytes {self.args.max_message_bytes}; "
                 "use fewer envs per session or a smaller image_size",
             )
 
-        def gave_up() -> bool:
-            return context is not None and not context.is_active()
+    def _place(self, plan, opts) -> _Placement:
+        """Where the shards go (one in-process session without worker processes, else min(n,
+        N) contiguous ones, pool.py), and, into the plan, what the workers that have not run
+        this task yet will take once (imports, a first GL context; it stays in them)."""
+        from .pool import shard_sizes
 
-        n = opts.num_envs
-        cost_key = self.registry.cost_key(request.task, pixels, fast)
-        # Frames beyond what the measured cost covers: the stack, the observation and the
-        # response copies of every env, and its share of the offscreen buffers.
-        extra = size * size * (9 * vals["frame_stack"] + 16) if pixels else 0
-        measuring: threading.Lock | None = None
-        known = self.registry.env_cost(request.task, pixels, fast)
-        if known is None:
-            with self.lock:
-                m_lock = self._measuring.setdefault(cost_key, threading.Lock())
-            remaining = context.time_remaining() if context is not None else None
-            wait = 300.0 if remaining is None else max(0.0, min(300.0, remaining))
-            if not m_lock.acquire(timeout=wait):
-                raise session_error(
-                    "UNAVAILABLE",
-                    f"task: another session of {request.task} is being built to measure its "
-                    "memory per env; try again",
-                )
-            known = self.registry.env_cost(request.task, pixels, fast)
-            if known is None:
-                measuring = m_lock
-            else:
-                m_lock.release()
-        # With worker processes: where the shards go, and what the workers that have not run
-        # this task yet will take once (imports, a first GL context; it stays in them).
-        pool = self.pool
+        pool, n = self.pool, plan.envs
         sizes = shard_sizes(n, len(pool)) if pool is not None else [n]
         placed = pool.place(len(sizes)) if pool is not None else []
-        fresh = [w for w in placed if cost_key not in w.warm]
-        once = len(fresh) * self._first_growth.get(
-            cost_key, FIRST_ENV_PIXELS_BYTES if pixels else FIRST_ENV_STATE_BYTES)
-        once_what = (f" + {len(fresh)} x {fmt_bytes(once // len(fresh))} once for env worker "
-                     f"processes that have not run {request.task} yet" if fresh else "")
+        fresh = [w for w in placed if plan.cost_key not in w.warm]
+        plan.fresh = len(fresh)
+        plan.once = len(fresh) * self._first_growth.get(
+            plan.cost_key, FIRST_ENV_PIXELS_BYTES if opts.pixels else FIRST_ENV_STATE_BYTES)
+        return _Placement(sizes, placed, bool(placed) and placed[0] in fresh)
+
+    def _admit(self, plan) -> str:
+        """Reserves a session (--max-sessions) and the plan's envs and memory (one budget call);
+        returns the new session's id, or raises RESOURCE_EXHAUSTED."""
+        from .budget import BudgetError
+
+        sid = secrets.token_hex(12)
         try:
-            per_env = int(known[0] * COST_MARGIN) if known else FLOOR_ENV_BYTES
-            need = n * (per_env + extra) + once
-            what = (f"{n} envs x {fmt_bytes(per_env + extra)} per env of {request.task}"
-                    + ("" if known else ", not measured yet") + once_what)
-            sid = secrets.token_hex(12)
             with self.lock:
                 if len(self.sessions) + self.reserved >= self.args.max_sessions:
-                    raise session_error(
+                    raise self._SessionError(
                         "RESOURCE_EXHAUSTED",
                         f"session: the server already holds {self.args.max_sessions} sessions "
                         "(--max-sessions); close one first",
                     )
-                self.budget.admit(sid, n, need, what)
+                self.budget.admit(sid, plan)
                 self.reserved += 1
             self._update_health()
-        except BaseException:
-            if measuring is not None:
-                measuring.release()
+        except BaseException as e:
+            if plan.measuring is not None:
+                plan.measuring.release()
+            if isinstance(e, BudgetError) and e.on_floor:
+                log.warning("refused session of %s x%d: %s", plan.task, plan.envs, e.message)
             raise
-        if gave_up():
-            self._unreserve(sid, measuring)
-            raise session_error("DEADLINE_EXCEEDED", "the caller gave up before the build")
-        if measuring is not None:
-            # Cost not measured yet: check a lower bound of it first (the MuJoCo model and data
-            # of one bare env, tasks.Registry.env_floor), so that what cannot fit even at that
-            # is refused before any env of the session is built.
-            try:
-                with self.lock:
-                    self._building += 1  # its RSS growth must not count as another build's
-                    self._build_gen += 1
-                try:
-                    floor = self.registry.env_floor(request.task)
-                finally:
-                    with self.lock:
-                        self._building -= 1
-                if floor > per_env:
-                    per_env = floor
-                    self.budget.resize(
-                        sid, n * (per_env + extra) + once,
-                        f"{n} envs x {fmt_bytes(per_env + extra)} per env of {request.task}"
-                        + once_what,
-                        basis="not measured yet: at least the MuJoCo model and data buffers "
-                        "of one env of the task, measured on a bare env",
-                        outcome="nothing was built")
-            except BaseException as e:
-                self._unreserve(sid, measuring)
-                if isinstance(e, BudgetError):
-                    log.warning("refused session of %s x%d: %s", request.task, n, e.message)
-                raise
-        # The shards of the session: one in-process Session (no pool), or min(n, N) contiguous
-        # ones on the env worker processes (pool.py).
-        starts = [sum(sizes[:j]) for j in range(len(sizes))]
-        marks: dict[str, int] = {"before": rss_bytes()}
-        est = {"per_env": per_env}
-        rss_after: list[int] = []
+        return sid
 
-        def after_env(k: int) -> None:
-            """Runs after env k (session-wide) is built: measure, re-check, guard."""
-            rss = rss_bytes()
-            rss_after.append(rss)
-            if k == 0:
-                marks["first"] = rss
-                if placed and placed[0] in fresh:  # what a worker's first env of it takes
-                    self._first_growth[cost_key] = max(self._first_growth.get(cost_key, 0),
-                                                       rss - marks["before"])
-                with self.lock:
-                    marks["gen"] = self._build_gen
-            if measuring is not None and "measured" not in marks:
-                # Envs after the first of shard 0 (the first carries one-time costs; the
-                # first env of another shard carries its worker's).
-                m = min(sizes[0] - 1, 2)
-                if m == 0:  # one env in shard 0: its cost includes one-time costs; provisional
-                    cost, over = max(FLOOR_ENV_BYTES, rss - marks["before"]), 0
-                elif k == m:
-                    cost, over = max(FLOOR_ENV_BYTES, (rss - marks["first"]) // m), m
-                else:
-                    cost = 0
-                if cost:
-                    marks["measured"] = 1
-                    self.registry.record_cost(request.task, pixels, cost, over, fast)
-                    measuring.release()
-                    cost = int(cost * COST_MARGIN)
-                    est["per_env"] = cost
-                    self.budget.resize(
-                        sid, n * (cost + extra) + once,
-                        f"{n} envs x {fmt_bytes(cost + extra)} per env of {request.task}"
-                        + once_what)
-            over = n - len(sizes)  # envs that are not the first of their shard
-            if k == n - 1 and over >= 2:  # the whole build: a better estimate, unless another
-                with self.lock:  # build ran meanwhile (its growth would count as ours)
-                    alone = self._building == 1 and self._build_gen == marks["gen"]
-                if alone:
-                    growth = sum(rss_after[a + c - 1] - rss_after[a]
-                                 for a, c in zip(starts, sizes, strict=True))
-                    cost = max(FLOOR_ENV_BYTES, growth // over)
-                    self.registry.record_cost(request.task, pixels, cost, over, fast)
+    @contextlib.contextmanager
+    def _build_slot(self):
+        """Counts a build (or a bare env's, tasks.Registry.env_floor) while it runs: the RSS
+        growth of a build that ran beside another is not taken as its cost."""
+        with self.lock:
+            self._building += 1
+            self._build_gen += 1
+        try:
+            yield
+        finally:
+            with self.lock:
+                self._building -= 1
+
+    def _build(self, sid: str, entry, opts, plan, placement: _Placement, context):
+        """Builds the admitted session (its shards on the worker processes, or one Session on a
+        thread of its own), measuring its memory on the way (_BuildWatch); returns (its handle,
+        where it runs). On any failure the reservation is released."""
+        def gave_up() -> bool:
+            return context is not None and not context.is_active()
+
+        if gave_up():
+            self._unreserve(sid, plan.measuring)
+            raise self._SessionError("DEADLINE_EXCEEDED", "the caller gave up before the build")
+        watch = _BuildWatch(self, sid, opts, plan, placement, gave_up)
+        if self.pool is not None:
+            return self._build_remote(sid, opts, plan, placement, watch, gave_up)
+        return self._build_local(sid, entry, opts, plan, watch, gave_up)
+
+    def _build_local(self, sid: str, entry, opts, plan, watch, gave_up):
+        """The session as one Session on its own thread in this process."""
+        from .budget import release_free_memory
+        from .session import Session, SessionHandle, Worker
+
+        worker = Worker(f"session-{sid[:8]}")
+        handle = SessionHandle(sid, opts, worker)
+
+        def build():
+            with self._build_slot():
+                s = Session(sid, entry, opts, self.pb2)
+                s.build(watch)
+                return s
+
+        try:
+            session = worker.submit(build).result()
             if gave_up():
-                raise session_error(
+                # Nobody will read the response: close at once, never leave an orphan.
+                worker.submit(session.close).result(timeout=30)
+                raise self._SessionError(
                     "DEADLINE_EXCEEDED",
                     "the caller gave up (deadline or cancel) while the session was built; "
-                    "the build was abandoned",
+                    "it was closed",
                 )
-            if k < n - 1:
-                self.budget.check_build(sid, k + 1, n, est["per_env"] + extra)
+        except BaseException as e:
+            worker.stop()
+            worker.join(30)  # the abandoned envs are freed on it (Session.build closes them)
+            release_free_memory()
+            self._build_failed(sid, plan, watch, e)
+            raise
+        handle.session = session
+        handle.spec = session.spec
+        return handle, f"thread {worker.ident}"
 
-        if pool is not None:
-            handle = SessionHandle(sid, opts, None)
-            for w in placed:  # what a build leaves in a worker stays there, even if it fails
-                w.warm.add(cost_key)
-            remote = self._build_remote(sid, request.task, opts, sizes, placed, after_env,
-                                        gave_up, measuring, marks)
-            handle.session = handle.remote = remote
-            spec = remote.spec
-            where = "worker processes " + ", ".join(
-                f"{sh.worker.index} (envs {sh.offset}..{sh.offset + sh.count - 1})"
-                for sh in remote.shards)
-        else:
-            worker = Worker(f"session-{sid[:8]}")
-            handle = SessionHandle(sid, opts, worker)
-            try:
+    def _build_failed(self, sid: str, plan, watch, e: BaseException) -> None:
+        from .budget import BudgetError
 
-                def build():
-                    with self.lock:
-                        self._building += 1
-                        self._build_gen += 1
-                    try:
-                        s = Session(sid, entry, opts, pb2)
-                        s.build(after_env)
-                        return s
-                    finally:
-                        with self.lock:
-                            self._building -= 1
+        released = plan.measuring is not None and not watch.measured
+        self._unreserve(sid, plan.measuring if released else None)
+        if isinstance(e, BudgetError):
+            log.warning("refused session of %s x%d: %s", plan.task, plan.envs, e.message)
 
-                session = worker.submit(build).result()
+    def _build_remote(self, sid: str, opts, plan, placement: _Placement, watch, gave_up):
+        """Builds the shards of a session on the env worker processes, one after the other
+        (so that `watch` measures one env's memory at a time). On any failure the shards built
+        are closed and the reservation released."""
+
+        from .budget import release_free_memory
+        from .pool import RemoteSession, Shard
+        from .session import SessionHandle
+
+        pool = self.pool
+        for w in placement.placed:  # what a build leaves in a worker stays there, even if it fails
+            w.warm.add(plan.cost_key)
+        shards: list[Shard] = []
+        try:
+            with self._build_slot():
+                offset = 0
+                for w, count in zip(placement.placed, placement.sizes, strict=True):
+                    shard_opts = dataclasses.replace(opts, num_envs=count, env_offset=offset)
+                    gen, spec = self._open_shard(w, sid, plan.task, shard_opts, watch)
+                    with pool.lock:
+                        w.envs += count
+                    shards.append(Shard(w, gen, offset, count))
+                    offset += count
+                remote = RemoteSession(sid, opts.num_envs, shards, self.pb2, pool)
+                remote.spec = spec
                 if gave_up():
-                    # Nobody will read the response: close at once, never leave an orphan.
-                    worker.submit(session.close).result(timeout=30)
-                    raise session_error(
+                    remote.close()
+                    shards = []
+                    raise self._SessionError(
                         "DEADLINE_EXCEEDED",
                         "the caller gave up (deadline or cancel) while the session was built; "
                         "it was closed",
                     )
-            except BaseException as e:
-                worker.stop()
-                worker.join(30)  # the abandoned envs are freed on it (Session.build closes them)
-                from .budget import release_free_memory
-
-                release_free_memory()
-                self._build_failed(sid, request.task, n, measuring, marks, e)
-                raise
-            handle.session = session
-            spec = session.spec
-            where = f"thread {worker.ident}"
-        self.registry.remember(spec)
+        except BaseException as e:
+            if shards:
+                RemoteSession(sid, opts.num_envs, shards, self.pb2, pool).close()
+            release_free_memory()
+            self._build_failed(sid, plan, watch, e)
+            raise
+        handle = SessionHandle(sid, opts, None)
+        handle.session = handle.remote = remote
         handle.spec = spec
+        return handle, "worker processes " + ", ".join(
+            f"{sh.worker.index} (envs {sh.offset}..{sh.offset + sh.count - 1})"
+            for sh in remote.shards)
+
+    def _open_shard(self, w, sid: str, task: str, shard_opts, watch):
+        """Opens one shard on worker process `w`, calling `watch` after each of its envs;
+        returns (the worker's generation, the task's spec)."""
+        failure: list[BaseException] = []
+
+        def progress(payload) -> bool:
+            try:
+                watch(payload[0])
+                return True
+            except BaseException as e:  # raised again below, on the handler thread
+                failure.append(e)
+                return False
+
+        call, gen = w.call("open", (sid, task, shard_opts), progress)
+        call.wait()
+        if call.error is not None:
+            if failure:
+                raise failure[0]
+            raise self._SessionError(call.error[0], call.error[1])
+        return gen, call.payload
+
+    def _register(self, handle, where: str) -> None:
+        """Holds the built session: its spec's action bounds for the checks, the session
+        table, the spec cache."""
+        spec, opts = handle.spec, handle.opts
+        self.registry.remember(spec)
         handle.action_low = np.asarray(spec.action_low, dtype=np.float64)
         handle.action_high = np.asarray(spec.action_high, dtype=np.float64)
         if spec.integer_actions:  # finite integer bounds (Discrete / MultiDiscrete)
@@ -637,26 +752,25 @@ class Servicer:
             np.isfinite(handle.action_low).all() and np.isfinite(handle.action_high).all())
         with self.lock:
             self.reserved -= 1
-            self.sessions[sid] = handle
+            self.sessions[handle.id] = handle
             self.stats["opened"] += 1
         self._update_health()
         log.info(
             "opened session %s: %s x%d (seed %d, stack %d, repeat %d, size %d, camera %r, "
             "pixels %s, state %s) on %s",
-            sid, spec.name, opts.num_envs, opts.seed, opts.frame_stack, opts.action_repeat,
-            opts.image_size, opts.camera or spec.default_camera, opts.pixels, opts.state, where,
+            handle.id, spec.name, opts.num_envs, opts.seed, opts.frame_stack,
+            opts.action_repeat, opts.image_size, opts.camera or spec.default_camera,
+            opts.pixels, opts.state, where,
         )
+
+    def _response(self, handle, kind):
+        """The OpenSessionResponse of a registered session."""
+        pb2, spec, opts = self.pb2, handle.spec, handle.opts
         obs_specs = []
-        if pixels:
-            obs_specs.append(
-                pb2.TensorSpec(
-                    name="pixels",
-                    shape=[3 * opts.frame_stack, size, size],
-                    dtype=pb2.DTYPE_UINT8,
-                    minimum=[],
-                    maximum=[],
-                )
-            )
+        if opts.pixels:
+            obs_specs.append(pb2.TensorSpec(
+                name="pixels", shape=[3 * opts.frame_stack, opts.image_size, opts.image_size],
+                dtype=pb2.DTYPE_UINT8, minimum=[], maximum=[]))
         if opts.state:
             obs_specs.append(
                 pb2.TensorSpec(name="state", shape=[spec.state_dim], dtype=pb2.DTYPE_FLOAT32)
@@ -664,7 +778,7 @@ class Servicer:
         info = self._task_info(spec)
         limit = spec.max_episode_env_steps
         return pb2.OpenSessionResponse(
-            session_id=sid,
+            session_id=handle.id,
             num_envs=opts.num_envs,
             observation_specs=obs_specs,
             action_spec=info.action,
@@ -681,78 +795,6 @@ class Servicer:
             render_quality=(0 if not opts.pixels else pb2.RENDER_QUALITY_FAST
                             if opts.fast_render else pb2.RENDER_QUALITY_SUITE),
         )
-
-    def _build_failed(self, sid: str, task: str, n: int, measuring, marks: dict,
-                      e: BaseException) -> None:
-        from .budget import BudgetError
-
-        released = measuring is not None and "measured" not in marks
-        self._unreserve(sid, measuring if released else None)
-        if isinstance(e, BudgetError):
-            log.warning("refused session of %s x%d: %s", task, n, e.message)
-
-    def _build_remote(self, sid: str, task: str, opts, sizes: list[int], placed: list,
-                      after_env, gave_up, measuring, marks: dict):
-        """Builds the shards of a session on the env worker processes, one after the other
-        (so that `after_env` measures one env's memory at a time); returns its RemoteSession.
-        On any failure the shards built are closed and the reservation released."""
-        import dataclasses
-
-        from .pool import RemoteSession, Shard
-
-        pool = self.pool
-        shards: list[Shard] = []
-        spec = None
-        with self.lock:
-            self._building += 1
-            self._build_gen += 1
-        try:
-            offset = 0
-            for w, count in zip(placed, sizes, strict=True):
-                shard_opts = dataclasses.replace(opts, num_envs=count, env_offset=offset)
-                failure: list[BaseException] = []
-
-                def progress(payload, failure=failure) -> bool:
-                    try:
-                        after_env(payload[0])
-                        return True
-                    except BaseException as e:  # raised again below, on the handler thread
-                        failure.append(e)
-                        return False
-
-                call, gen = w.call("open", (sid, task, shard_opts), progress)
-                call.wait()
-                if call.error is not None:
-                    if failure:
-                        raise failure[0]
-                    raise self._SessionError(call.error[0], call.error[1])
-                with pool.lock:
-                    w.envs += count
-                shards.append(Shard(w, gen, offset, count))
-                spec = call.payload
-                offset += count
-            remote = RemoteSession(sid, opts.num_envs, shards, self.pb2, pool)
-            remote.spec = spec
-            if gave_up():
-                remote.close()
-                shards = []
-                raise self._SessionError(
-                    "DEADLINE_EXCEEDED",
-                    "the caller gave up (deadline or cancel) while the session was built; "
-                    "it was closed",
-                )
-            return remote
-        except BaseException as e:
-            if shards:
-                RemoteSession(sid, opts.num_envs, shards, self.pb2, pool).close()
-            from .budget import release_free_memory
-
-            release_free_memory()
-            self._build_failed(sid, task, opts.num_envs, measuring, marks, e)
-            raise
-        finally:
-            with self.lock:
-                self._building -= 1
 
     def _unreserve(self, sid: str, measuring: threading.Lock | None) -> None:
         with self.lock:
@@ -1238,26 +1280,53 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`cp3er-env-server`: parse the flags, build the server, serve until SIGTERM or SIGINT
+    (then drain). `cp3er-env-server probe ...` is the health probe (probe.py)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "probe":
         from .probe import main as probe_main
 
         return probe_main(argv[1:])
     args = build_parser().parse_args(argv)
+    auth = _check_flags(args)
+    if auth is None:
+        return 2
+    built = _build_servicer(args)
+    if built is None:
+        return 2
+    servicer, pb2 = built
+    server = _grpc_server(args, servicer, pb2, auth)
+    if server is None:
+        return 2
+    return _serve(args, servicer, auth, *server)
+
+
+@dataclasses.dataclass
+class _Auth:
+    """How callers are checked: the shared token ("" for none) and whether TLS is on."""
+
+    token: str
+    tls: bool
+
+
+def _check_flags(args: argparse.Namespace) -> _Auth | None:
+    """Checks the flags that go together, sets up logging and resolves --workers 0; returns
+    the server's auth, or None (logged) when the flags cannot run."""
     if args.max_envs < 1:
         log.error("--max-envs must be >= 1")
-        return 2
+        return None
     if args.workers < 0 or args.handler_threads < 0:
         log.error("--workers and --handler-threads must be >= 0 (0: the default)")
-        return 2
+        return None
     from .pool import usable_cpus
 
-    cores = usable_cpus()
+    args.cores = usable_cpus()
     if args.workers > 256:
         log.error("--workers %d: at most 256 env worker processes (this process may use %d "
-                  "cores); the gRPC handler threads are --handler-threads", args.workers, cores)
-        return 2
-    args.workers = args.workers or cores
+                  "cores); the gRPC handler threads are --handler-threads", args.workers,
+                  args.cores)
+        return None
+    args.workers = args.workers or args.cores
     logging.basicConfig(
         level=args.log_level,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
@@ -1269,23 +1338,31 @@ def main(argv: list[str] | None = None) -> int:
     tls = args.tls_cert is not None or args.tls_key is not None
     if tls and (args.tls_cert is None or args.tls_key is None):
         log.error("--tls-cert and --tls-key go together")
-        return 2
+        return None
     if tls and not token:
         log.error("TLS needs a shared token: --token-file or CP3ER_ENV_TOKEN")
-        return 2
+        return None
     if not _is_loopback(args.listen):
         if not (tls and token) and not args.insecure:
             log.error(
                 "refusing to listen on non-loopback address %s without TLS and a token; give "
                 "--tls-cert, --tls-key and --token-file, or --insecure", args.listen)
-            return 2
+            return None
         if not (tls and token):
             log.warning(
                 "INSECURE: listening on %s with no TLS and no token; anyone who reaches this "
                 "port can drive the server", args.listen)
     if token and not tls:
         log.warning("a token without TLS travels in clear text; give --tls-cert/--tls-key")
+    return _Auth(token, tls)
 
+
+def _build_servicer(args: argparse.Namespace):
+    """The render backend, the env worker processes (started first, so that they import
+    meanwhile), the task registry with the tasks modules, and the Servicer; returns
+    (servicer, pb2), or None (logged) when a tasks module cannot be loaded."""
+    from . import taskmodules
+    from .proto import load
     from .render import configure_backend, last_gl_renderer
 
     backend, how = configure_backend(args.render_backend)
@@ -1293,13 +1370,6 @@ def main(argv: list[str] | None = None) -> int:
         log.warning("render backend: %s", how)
     else:
         log.info("render backend: %s", how)
-
-    import grpc
-    from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-    from grpc_reflection.v1alpha import reflection
-
-    from . import taskmodules
-    from .proto import load
     from .tasks import Registry
 
     args.tasks_module = [taskmodules.resolve(m) for m in args.tasks_module]
@@ -1313,7 +1383,6 @@ def main(argv: list[str] | None = None) -> int:
             if box:
                 box[0].worker_died(worker, why)
 
-        # Started before this process builds its registry, so that they import meanwhile.
         pool = Pool(args.workers, args.gym_ids, args.tasks_module, args.log_level, on_death)
     registry = Registry(tuple(x for x in args.gym_ids.split(",") if x))
     try:
@@ -1322,23 +1391,34 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", e)
         if pool is not None:
             pool.stop()
-        return 2
+        return None
     servicer = Servicer(args, pb2, registry, backend is not None,
                         render_backend=backend or "", gl_renderer=last_gl_renderer(), pool=pool)
     box.append(servicer)
     if pool is not None:
         log.info("env worker processes: %d (pids %s)", len(pool),
                  ", ".join(str(p) for p in pool.pids()))
-        if len(pool) > cores:
+        if len(pool) > args.cores:
             log.warning("--workers %d is more than the %d cores this process may use",
-                        len(pool), cores)
+                        len(pool), args.cores)
     else:
         log.info("env worker processes: none (--workers 1): envs step in this process")
     b = servicer.budget
     log.info("budget: %d envs (--max-envs), memory %d bytes (%s; resident at start %d)",
              b.max_envs, b.budget_bytes, b.source, b.base_rss)
+    return servicer, pb2
+
+
+def _grpc_server(args: argparse.Namespace, servicer: Servicer, pb2, auth: _Auth):
+    """The gRPC server with the service, health and reflection, bound to --listen:--port;
+    returns (server, health servicer, health_pb2, shown host, port), or None (logged) when it
+    cannot listen."""
+    import grpc
+    from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+    from grpc_reflection.v1alpha import reflection
+
     workers = args.handler_threads or 2 * args.max_sessions + 8
-    interceptors = [_auth_interceptor(token)] if token else []
+    interceptors = [_auth_interceptor(auth.token)] if auth.token else []
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="grpc"),
         interceptors=interceptors,
@@ -1367,7 +1447,7 @@ def main(argv: list[str] | None = None) -> int:
     addr = f"[{host}]:{args.port}" if ":" in host and not host.startswith("[") else \
         f"{host}:{args.port}"
     try:
-        if tls:
+        if auth.tls:
             creds = grpc.ssl_server_credentials(
                 [(args.tls_key.read_bytes(), args.tls_cert.read_bytes())]
             )
@@ -1376,20 +1456,26 @@ def main(argv: list[str] | None = None) -> int:
             port = server.add_insecure_port(addr)
     except RuntimeError as e:
         log.error("cannot listen on %s: %s", addr, e)
-        return 2
+        return None
     if port == 0:
         log.error("cannot listen on %s", addr)
-        return 2
+        return None
+    return server, health_servicer, health_pb2, addr.rsplit(":", 1)[0], port
+
+
+def _serve(args: argparse.Namespace, servicer: Servicer, auth: _Auth, server, health_servicer,
+           health_pb2, shown: str, port: int) -> int:
+    """Serves, announces the port (stdout, --port-file), and on SIGTERM/SIGINT drains for
+    --drain-seconds and stops; returns 0."""
     server.start()
     health_servicer.set("", health_pb2.HealthCheckResponse.SERVING)
     servicer.health = (health_servicer, health_pb2)
     servicer._update_health()
     threading.Thread(target=servicer.monitor, name="health-monitor", daemon=True).start()
-    shown = addr.rsplit(":", 1)[0]
     print(f"listening on {shown}:{port}", flush=True)
     log.info(
         "listening on %s:%d (%s; max sessions %d, idle timeout %s s, max message %d bytes)",
-        shown, port, "TLS + token" if tls else ("token" if token else "no auth"),
+        shown, port, "TLS + token" if auth.tls else ("token" if auth.token else "no auth"),
         args.max_sessions, args.idle_timeout, args.max_message_bytes)
     if args.port_file:
         tmp = args.port_file.with_name(args.port_file.name + ".tmp")
@@ -1410,8 +1496,8 @@ def main(argv: list[str] | None = None) -> int:
     health_servicer.enter_graceful_shutdown()
     server.stop(args.drain_seconds).wait()
     servicer.shutdown()
-    if pool is not None:
-        pool.stop()
+    if servicer.pool is not None:
+        servicer.pool.stop()
     log.info("stopped")
     return 0
 

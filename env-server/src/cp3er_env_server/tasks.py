@@ -10,6 +10,7 @@ Import this module only after `render.configure_backend()` has set MUJOCO_GL.
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import functools
 import json
@@ -17,6 +18,7 @@ import logging
 import os
 import threading
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -24,6 +26,7 @@ import numpy as np
 
 from . import _compat  # noqa: F401  (NumPy aliases the simulators need)
 from .adapter import EnvAdapter, StepResult, TaskError, TaskSpec
+from .budget import COST_MARGIN, FLOOR_ENV_BYTES, LOWER_BOUND, MEASURED, UNKNOWN, Plan
 from .render import MjRenderer, resolve_camera
 from .synthetic import PointReachEnv
 
@@ -430,6 +433,8 @@ class Registry:
         # task -> lower bound of one env's memory (bytes), see env_floor; kept in memory only
         self._floors: dict[str, int] = {}
         self._floor_lock = threading.Lock()  # one bare env built at a time
+        # cost key -> held by the one open that measures it (see `plan`)
+        self._measuring: dict[str, threading.Lock] = {}
         self._lock = threading.Lock()
         self._cache_path = _spec_cache_path()
         self._load_cache()
@@ -558,6 +563,42 @@ class Registry:
             with self._lock:
                 self._floors[name] = floor
             return floor
+
+    def plan(self, name: str, envs: int, pixels: bool, fast: bool, frames: int, wait_s: float,
+             building: Callable[[], AbstractContextManager] = contextlib.nullcontext) -> Plan:
+        """The plan of an OpenSession of `envs` envs of the task (`frames`: its bytes per env
+        beyond the measured cost) for the budget to admit: the task's measured cost times
+        COST_MARGIN, or, not measured yet, the larger of FLOOR_ENV_BYTES and its lower bound
+        (`env_floor`, built under `building()`). An unmeasured task is measured by one open at
+        a time: the plan holds `measuring` until its build records the cost (the caller releases
+        it when the open fails first); another open of it waits up to `wait_s` seconds for that,
+        then is refused (UNAVAILABLE) or planned on the measured cost."""
+        key = self.cost_key(name, pixels, fast)
+        known = self.env_cost(name, pixels, fast)
+        measuring = None
+        if known is None:
+            with self._lock:
+                lock = self._measuring.setdefault(key, threading.Lock())
+            if not lock.acquire(timeout=wait_s):
+                raise TaskError("UNAVAILABLE", f"task: another session of {name} is being built "
+                                "to measure its memory per env; try again")
+            known = self.env_cost(name, pixels, fast)
+            if known is None:
+                measuring = lock
+            else:
+                lock.release()
+        if known is not None:
+            return Plan(name, envs, key, int(known[0] * COST_MARGIN), MEASURED, frames)
+        plan = Plan(name, envs, key, FLOOR_ENV_BYTES, UNKNOWN, frames, measuring=measuring)
+        try:
+            with building():
+                floor = self.env_floor(name)
+        except BaseException:
+            lock.release()
+            raise
+        if floor > plan.per_env:
+            plan.per_env, plan.basis = floor, LOWER_BOUND
+        return plan
 
     def env_cost(self, name: str, pixels: bool, fast: bool = False) -> tuple[int, int] | None:
         """(bytes per env, envs measured over) of the task, or None if never measured."""
