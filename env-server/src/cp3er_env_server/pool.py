@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import itertools
 import logging
 import os
@@ -461,6 +462,9 @@ class Pool:
             argv += ["--tasks-module", module]
         self.lock = threading.Lock()
         self.workers = [WorkerProcess(j, argv, on_death) for j in range(n)]
+        # cost key -> the most the first env of it grew a worker process that had not run it
+        # (imports, a GL context): charged once per such worker at admission (`place`).
+        self.first_growth: dict[str, int] = {}
 
     def __len__(self) -> int:
         return len(self.workers)
@@ -637,6 +641,90 @@ class RemoteResult:
         for i in self._env_ids:
             out.timesteps.add().CopyFrom(by_id[i])
         return out.SerializeToString()
+
+
+# What a worker process's first env of a task takes beyond the env, until measured (the
+# first growth of a fresh worker: about 60 MiB with pixels, a GL context and llvmpipe's state).
+FIRST_ENV_PIXELS_BYTES = 96 << 20
+FIRST_ENV_STATE_BYTES = 16 << 20
+
+
+@dataclasses.dataclass
+class Placement:
+    """Where a session's shards go: their sizes and (with worker processes) their workers;
+    `first_fresh`: shard 0's worker has not run the task yet."""
+
+    sizes: list[int]
+    workers: list[WorkerProcess]
+    first_fresh: bool = False
+
+
+def place(pool: Pool | None, plan, pixels: bool) -> Placement:
+    """Where the shards of a planned session (budget.Plan) go: one in-process session without
+    worker processes, else min(n, N) contiguous shards from the least loaded worker on. Sets
+    the plan's `fresh` and `once`: what the workers that have not run the task yet will take
+    once (imports, a first GL context; it stays in them)."""
+    if pool is None:
+        return Placement([plan.envs], [])
+    sizes = shard_sizes(plan.envs, len(pool))
+    workers = pool.place(len(sizes))
+    fresh = [w for w in workers if plan.cost_key not in w.warm]
+    plan.fresh = len(fresh)
+    plan.once = len(fresh) * pool.first_growth.get(
+        plan.cost_key, FIRST_ENV_PIXELS_BYTES if pixels else FIRST_ENV_STATE_BYTES)
+    return Placement(sizes, workers, workers[0] in fresh)
+
+
+def build_shards(pool: Pool, sid: str, task: str, cost_key: str, opts, placement: Placement,
+                 after_env: Callable[[int], None], pb2) -> RemoteSession:
+    """Opens the shards of a session on their worker processes, one after the other (so that
+    `after_env`, called with each env's session-wide index, measures one env's memory at a
+    time); returns the RemoteSession. On any failure the shards opened are closed and the
+    error raised (`after_env`'s own, or the worker's as a SessionError)."""
+    for w in placement.workers:  # what a build leaves in a worker stays there, even if it fails
+        w.warm.add(cost_key)
+    shards: list[Shard] = []
+    try:
+        offset = 0
+        for w, count in zip(placement.workers, placement.sizes, strict=True):
+            shard_opts = dataclasses.replace(opts, num_envs=count, env_offset=offset)
+            gen, spec = _open_shard(w, sid, task, shard_opts, after_env)
+            with pool.lock:
+                w.envs += count
+            shards.append(Shard(w, gen, offset, count))
+            offset += count
+    except BaseException:
+        if shards:
+            RemoteSession(sid, opts.num_envs, shards, pb2, pool).close()
+        raise
+    remote = RemoteSession(sid, opts.num_envs, shards, pb2, pool)
+    remote.spec = spec
+    return remote
+
+
+def _open_shard(w: WorkerProcess, sid: str, task: str, shard_opts,
+                after_env: Callable[[int], None]) -> tuple[int, object]:
+    """Opens one shard on worker process `w`, calling `after_env` after each of its envs;
+    returns (the worker's generation, the task's spec)."""
+    from .session import SessionError
+
+    failure: list[BaseException] = []
+
+    def progress(payload) -> bool:
+        try:
+            after_env(payload[0])
+            return True
+        except BaseException as e:  # raised again below, on the handler thread
+            failure.append(e)
+            return False
+
+    call, gen = w.call("open", (sid, task, shard_opts), progress)
+    call.wait()
+    if call.error is not None:
+        if failure:
+            raise failure[0]
+        raise SessionError(call.error[0], call.error[1])
+    return gen, call.payload
 
 
 def shard_sizes(num_envs: int, n: int) -> list[int]:

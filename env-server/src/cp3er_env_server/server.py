@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from .batch import Batch
+from .pool import place
 
 log = logging.getLogger("cp3er_env_server")
 
@@ -47,10 +48,6 @@ LIMITS = {
     "image_size": (16, 512),
 }
 DEFAULTS = {"num_envs": 1, "frame_stack": 3, "action_repeat": 2, "image_size": 84}
-# What a worker process's first env of a task takes beyond the env, until measured (the
-# first growth of a fresh worker: about 60 MiB with pixels, a GL context and llvmpipe's state).
-FIRST_ENV_PIXELS_BYTES = 96 << 20
-FIRST_ENV_STATE_BYTES = 16 << 20
 # Bytes of protobuf framing per Timestep beyond its payloads (generous upper bound).
 _TIMESTEP_OVERHEAD = 512
 # The versions GetServerInfo reports (distribution names).
@@ -113,23 +110,13 @@ def _frame_bytes(opts) -> int:
     return size * size * (9 * opts.frame_stack + 16) if opts.pixels else 0
 
 
-@dataclasses.dataclass
-class _Placement:
-    """Where a session's shards go: their sizes and (with worker processes) their workers;
-    `first_fresh`: shard 0's worker has not run the task yet."""
-
-    sizes: list[int]
-    placed: list
-    first_fresh: bool
-
-
 class _BuildWatch:
     """Called after each env of a build (its session-wide index k): measures the task's cost
     per env from the RSS (over envs 1 and 2 of shard 0, then over the whole build), records it
     in the registry, re-checks the reservation with it, and abandons the build when the caller
     gave up or the next env would take the RSS over the budget."""
 
-    def __init__(self, servicer: Servicer, sid: str, opts, plan, placement: _Placement,
+    def __init__(self, servicer: Servicer, sid: str, opts, plan, placement,
                  gave_up) -> None:
         from .budget import rss_bytes
 
@@ -167,7 +154,8 @@ class _BuildWatch:
         s, key = self.s, self.plan.cost_key
         self.first = rss
         if self.placement.first_fresh:  # what a worker's first env of the task takes
-            s._first_growth[key] = max(s._first_growth.get(key, 0), rss - self.before)
+            growth = s.pool.first_growth
+            growth[key] = max(growth.get(key, 0), rss - self.before)
         with s.lock:
             self.gen = s._build_gen
 
@@ -246,9 +234,6 @@ class Servicer:
         self.pool = pool
         # Sessions lost with a worker process that died: id -> why (their calls say so).
         self._lost: dict[str, str] = {}
-        # "<task>|pixels|state" -> the most the first env of it grew a worker process that had
-        # not run it (imports, a GL context): charged once per such worker at admission.
-        self._first_growth: dict[str, int] = {}
         if pool is not None:
             from .budget import set_worker_rss
 
@@ -475,10 +460,10 @@ class Servicer:
         entry, opts, kind = self._options(request)
         plan = self.registry.plan(request.task, opts.num_envs, opts.pixels, opts.fast_render,
                                   _frame_bytes(opts), _wait_s(context), self._build_slot)
-        placement = self._place(plan, opts)
+        placement = place(self.pool, plan, opts.pixels)
         sid = self._admit(plan)
-        handle, where = self._build(sid, entry, opts, plan, placement, context)
-        self._register(handle, where)
+        handle = self._build(sid, entry, opts, plan, placement, context)
+        self._register(handle)
         return self._response(handle, kind)
 
     def _wait_for_workers(self, context) -> None:
@@ -561,21 +546,6 @@ class Servicer:
                 "use fewer envs per session or a smaller image_size",
             )
 
-    def _place(self, plan, opts) -> _Placement:
-        """Where the shards go (one in-process session without worker processes, else min(n,
-        N) contiguous ones, pool.py), and, into the plan, what the workers that have not run
-        this task yet will take once (imports, a first GL context; it stays in them)."""
-        from .pool import shard_sizes
-
-        pool, n = self.pool, plan.envs
-        sizes = shard_sizes(n, len(pool)) if pool is not None else [n]
-        placed = pool.place(len(sizes)) if pool is not None else []
-        fresh = [w for w in placed if plan.cost_key not in w.warm]
-        plan.fresh = len(fresh)
-        plan.once = len(fresh) * self._first_growth.get(
-            plan.cost_key, FIRST_ENV_PIXELS_BYTES if opts.pixels else FIRST_ENV_STATE_BYTES)
-        return _Placement(sizes, placed, bool(placed) and placed[0] in fresh)
-
     def _admit(self, plan) -> str:
         """Reserves a session (--max-sessions) and the plan's envs and memory (one budget call);
         returns the new session's id, or raises RESOURCE_EXHAUSTED."""
@@ -614,10 +584,15 @@ class Servicer:
             with self.lock:
                 self._building -= 1
 
-    def _build(self, sid: str, entry, opts, plan, placement: _Placement, context):
-        """Builds the admitted session (its shards on the worker processes, or one Session on a
-        thread of its own), measuring its memory on the way (_BuildWatch); returns (its handle,
-        where it runs). On any failure the reservation is released."""
+    def _build(self, sid: str, entry, opts, plan, placement, context):
+        """Builds the admitted session: its shards on the env worker processes
+        (pool.build_shards), or one Session on a thread of its own (session.build_on_thread),
+        measuring its memory on the way (_BuildWatch); returns its handle. On any failure the
+        reservation is released."""
+        from .budget import release_free_memory
+        from .pool import build_shards
+        from .session import SessionHandle, build_on_thread
+
         def gave_up() -> bool:
             return context is not None and not context.is_active()
 
@@ -625,43 +600,44 @@ class Servicer:
             self._unreserve(sid, plan.measuring)
             raise self._SessionError("DEADLINE_EXCEEDED", "the caller gave up before the build")
         watch = _BuildWatch(self, sid, opts, plan, placement, gave_up)
-        if self.pool is not None:
-            return self._build_remote(sid, opts, plan, placement, watch, gave_up)
-        return self._build_local(sid, entry, opts, plan, watch, gave_up)
-
-    def _build_local(self, sid: str, entry, opts, plan, watch, gave_up):
-        """The session as one Session on its own thread in this process."""
-        from .budget import release_free_memory
-        from .session import Session, SessionHandle, Worker
-
-        worker = Worker(f"session-{sid[:8]}")
-        handle = SessionHandle(sid, opts, worker)
-
-        def build():
-            with self._build_slot():
-                s = Session(sid, entry, opts, self.pb2)
-                s.build(watch)
-                return s
-
         try:
-            session = worker.submit(build).result()
+            if self.pool is not None:
+                with self._build_slot():
+                    remote = build_shards(self.pool, sid, plan.task, plan.cost_key, opts,
+                                          placement, watch, self.pb2)
+                handle = SessionHandle(sid, opts, None)
+                handle.session = handle.remote = remote
+            else:
+                session, worker = build_on_thread(sid, entry, opts, self.pb2, watch,
+                                                  self._build_slot)
+                handle = SessionHandle(sid, opts, worker)
+                handle.session = session
+            handle.spec = handle.session.spec
             if gave_up():
                 # Nobody will read the response: close at once, never leave an orphan.
-                worker.submit(session.close).result(timeout=30)
+                self._discard(handle)
                 raise self._SessionError(
                     "DEADLINE_EXCEEDED",
                     "the caller gave up (deadline or cancel) while the session was built; "
                     "it was closed",
                 )
         except BaseException as e:
-            worker.stop()
-            worker.join(30)  # the abandoned envs are freed on it (Session.build closes them)
             release_free_memory()
             self._build_failed(sid, plan, watch, e)
             raise
-        handle.session = session
-        handle.spec = session.spec
-        return handle, f"thread {worker.ident}"
+        return handle
+
+    @staticmethod
+    def _discard(handle) -> None:
+        """Closes a session built for a caller who is gone (it was never registered)."""
+        if handle.remote is not None:
+            handle.remote.close()
+            return
+        try:
+            handle.worker.submit(handle.session.close).result(timeout=30)
+        finally:
+            handle.worker.stop()
+            handle.worker.join(30)
 
     def _build_failed(self, sid: str, plan, watch, e: BaseException) -> None:
         from .budget import BudgetError
@@ -671,77 +647,16 @@ class Servicer:
         if isinstance(e, BudgetError):
             log.warning("refused session of %s x%d: %s", plan.task, plan.envs, e.message)
 
-    def _build_remote(self, sid: str, opts, plan, placement: _Placement, watch, gave_up):
-        """Builds the shards of a session on the env worker processes, one after the other
-        (so that `watch` measures one env's memory at a time). On any failure the shards built
-        are closed and the reservation released."""
-
-        from .budget import release_free_memory
-        from .pool import RemoteSession, Shard
-        from .session import SessionHandle
-
-        pool = self.pool
-        for w in placement.placed:  # what a build leaves in a worker stays there, even if it fails
-            w.warm.add(plan.cost_key)
-        shards: list[Shard] = []
-        try:
-            with self._build_slot():
-                offset = 0
-                for w, count in zip(placement.placed, placement.sizes, strict=True):
-                    shard_opts = dataclasses.replace(opts, num_envs=count, env_offset=offset)
-                    gen, spec = self._open_shard(w, sid, plan.task, shard_opts, watch)
-                    with pool.lock:
-                        w.envs += count
-                    shards.append(Shard(w, gen, offset, count))
-                    offset += count
-                remote = RemoteSession(sid, opts.num_envs, shards, self.pb2, pool)
-                remote.spec = spec
-                if gave_up():
-                    remote.close()
-                    shards = []
-                    raise self._SessionError(
-                        "DEADLINE_EXCEEDED",
-                        "the caller gave up (deadline or cancel) while the session was built; "
-                        "it was closed",
-                    )
-        except BaseException as e:
-            if shards:
-                RemoteSession(sid, opts.num_envs, shards, self.pb2, pool).close()
-            release_free_memory()
-            self._build_failed(sid, plan, watch, e)
-            raise
-        handle = SessionHandle(sid, opts, None)
-        handle.session = handle.remote = remote
-        handle.spec = spec
-        return handle, "worker processes " + ", ".join(
-            f"{sh.worker.index} (envs {sh.offset}..{sh.offset + sh.count - 1})"
-            for sh in remote.shards)
-
-    def _open_shard(self, w, sid: str, task: str, shard_opts, watch):
-        """Opens one shard on worker process `w`, calling `watch` after each of its envs;
-        returns (the worker's generation, the task's spec)."""
-        failure: list[BaseException] = []
-
-        def progress(payload) -> bool:
-            try:
-                watch(payload[0])
-                return True
-            except BaseException as e:  # raised again below, on the handler thread
-                failure.append(e)
-                return False
-
-        call, gen = w.call("open", (sid, task, shard_opts), progress)
-        call.wait()
-        if call.error is not None:
-            if failure:
-                raise failure[0]
-            raise self._SessionError(call.error[0], call.error[1])
-        return gen, call.payload
-
-    def _register(self, handle, where: str) -> None:
+    def _register(self, handle) -> None:
         """Holds the built session: its spec's action bounds for the checks, the session
         table, the spec cache."""
         spec, opts = handle.spec, handle.opts
+        if handle.remote is not None:
+            where = "worker processes " + ", ".join(
+                f"{sh.worker.index} (envs {sh.offset}..{sh.offset + sh.count - 1})"
+                for sh in handle.remote.shards)
+        else:
+            where = f"thread {handle.worker.ident}"
         self.registry.remember(spec)
         handle.action_low = np.asarray(spec.action_low, dtype=np.float64)
         handle.action_high = np.asarray(spec.action_high, dtype=np.float64)
@@ -1370,6 +1285,12 @@ def _build_servicer(args: argparse.Namespace):
         log.warning("render backend: %s", how)
     else:
         log.info("render backend: %s", how)
+    # gRPC's modules (_grpc_server's) are imported before the env worker processes start, so
+    # that this process is done with them while the workers import their simulators.
+    import grpc  # noqa: F401
+    from grpc_health.v1 import health  # noqa: F401
+    from grpc_reflection.v1alpha import reflection  # noqa: F401
+
     from .tasks import Registry
 
     args.tasks_module = [taskmodules.resolve(m) for m in args.tasks_module]

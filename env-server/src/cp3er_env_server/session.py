@@ -491,6 +491,29 @@ class Session:
             out.add_reset(frames if frames else None, slot.state if self.opts.state else None)
 
 
+def build_on_thread(sid: str, entry: TaskEntry, opts: Options, pb2,
+                    after_env: Callable[[int], None] | None = None,
+                    slot: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext,
+                    ) -> tuple[Session, Worker]:
+    """Builds a Session on a Worker thread of its own (its envs, renderers and GL context live
+    there), inside `slot()`; returns both. On failure the worker is stopped (the abandoned envs
+    are freed on it: Session.build closes them) and the error raised."""
+    worker = Worker(f"session-{sid[:8]}")
+
+    def build() -> Session:
+        with slot():
+            s = Session(sid, entry, opts, pb2)
+            s.build(after_env)
+            return s
+
+    try:
+        return worker.submit(build).result(), worker
+    except BaseException:
+        worker.stop()
+        worker.join(30)
+        raise
+
+
 class SessionHandle:
     """What handler threads hold: immutable facts plus the worker to send jobs to."""
 

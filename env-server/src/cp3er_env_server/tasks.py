@@ -424,9 +424,6 @@ class Registry:
         self._gym_ids = tuple(gym_ids)
         for gid in self._gym_ids:
             self._add(f"gym/{gid}", "gym", self._gym(gid), functools.partial(_gym_floor, gid))
-        # Tasks of tasks modules (add_task): their specs and costs are not kept on disk, since
-        # the module's code may change between runs.
-        self._uncached: set[str] = set()
         self._specs: dict[str, TaskSpec] = {}
         # "<task>|pixels" or "<task>|state" -> (bytes per env, envs it was measured over)
         self._costs: dict[str, tuple[int, int]] = {}
@@ -470,11 +467,6 @@ class Registry:
         if name in self._entries:
             raise ValueError(f"task name {name!r} is already registered")
         self._add(name, suite, make_env, floor, spec)
-        with self._lock:
-            self._uncached.add(name)
-            self._specs.pop(name, None)
-            for kind in ("pixels", "pixels-fast", "state"):
-                self._costs.pop(f"{name}|{kind}", None)
 
     def names(self) -> list[str]:
         return sorted(self._entries)
@@ -641,10 +633,8 @@ class Registry:
         try:
             self._cache_path.parent.mkdir(parents=True, exist_ok=True)
             tmp = self._cache_path.with_suffix(f".{os.getpid()}.tmp")
-            skip = self._uncached
-            data = {"specs": {k: asdict(v) for k, v in self._specs.items() if k not in skip},
-                    "costs": {k: list(v) for k, v in self._costs.items()
-                              if k.rsplit("|", 1)[0] not in skip}}
+            data = {"specs": {k: asdict(v) for k, v in self._specs.items()},
+                    "costs": {k: list(v) for k, v in self._costs.items()}}
             tmp.write_text(json.dumps(data))
             os.replace(tmp, self._cache_path)
         except OSError:
