@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import itertools
 import logging
 import os
@@ -102,11 +103,13 @@ def _flags(session, env_ids: list[int]) -> list[tuple[int, bool, str | None]]:
 
 
 def worker_main(argv: list[str] | None = None) -> int:
+    """`python -m cp3er_env_server.pool --fd N ...`: one env worker process. Parse, build (the
+    registry with the server's tasks modules), serve the server's calls until it is gone."""
     p = argparse.ArgumentParser(prog="cp3er_env_server.pool")
     p.add_argument("--fd", type=int, required=True)
     p.add_argument("--index", type=int, default=0)
     p.add_argument("--gym-ids", default="")
-    p.add_argument("--test-tasks", action="store_true")
+    p.add_argument("--tasks-module", action="append", default=[])
     p.add_argument("--log-level", default="INFO")
     args = p.parse_args(argv)
     logging.basicConfig(
@@ -121,65 +124,106 @@ def worker_main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # The render backend: MUJOCO_GL / PYOPENGL_PLATFORM come from the server's environment
     # (render.configure_backend set them before starting this process).
-    from .batch import Batch
-    from .budget import release_free_memory
-    from .proto import load
-    from .session import Options, Session, SessionError, Worker, envs_rebuilt
-    from .tasks import Registry, TaskError
+    from . import taskmodules
+    from .tasks import Registry
 
-    pb2, _ = load()
-    registry = Registry(tuple(x for x in args.gym_ids.split(",") if x), args.test_tasks)
-    send_lock = threading.Lock()
-    sessions: dict[str, tuple[Session | None, Worker]] = {}
-    builds: dict[int, tuple[threading.Event, list[bool]]] = {}
+    registry = Registry(tuple(x for x in args.gym_ids.split(",") if x))
+    taskmodules.load(registry, args.tasks_module)  # the server loaded them: they load here too
+    _EnvWorker(conn, registry).serve()
+    return 0
 
-    def send(rid: int, kind: str, payload: object) -> None:
-        data = pickle.dumps((rid, kind, payload, envs_rebuilt()), protocol=pickle.HIGHEST_PROTOCOL)
-        with send_lock:
-            conn.send_bytes(data)
 
-    def answer(rid: int, fn: Callable[[], object], env_ids_of=None) -> None:
+class _EnvWorker:
+    """The sessions (shards) of one worker process and the server's calls on them: `serve`
+    reads `(rid, op, args)` and answers each from the session's own thread."""
+
+    def __init__(self, conn: Connection, registry) -> None:
+        from .batch import Batch
+        from .proto import load
+        from .session import SessionError, envs_rebuilt
+        from .tasks import TaskError
+
+        self.pb2, _ = load()
+        self._batch = Batch
+        self._envs_rebuilt = envs_rebuilt
+        self._errors = (SessionError, TaskError)  # answered as their status
+        self.conn = conn
+        self.registry = registry
+        self.send_lock = threading.Lock()
+        self.sessions: dict[str, tuple[object | None, object]] = {}  # sid -> (Session, Worker)
+        self.builds: dict[int, tuple[threading.Event, list[bool]]] = {}
+
+    def serve(self) -> None:
+        self.send(0, "ready", os.getpid())
+        while True:
+            try:
+                rid, op, a = pickle.loads(self.conn.recv_bytes())
+            except (EOFError, OSError):
+                os._exit(0)  # the server is gone (or closed us): nothing left to serve
+            if op == "step" or op == "reset":
+                self.do_job(rid, a[0], op, a[1], a[2])
+            elif op == "go":
+                b = self.builds.get(rid)
+                if b is not None:
+                    b[1].append(bool(a))
+                    b[0].set()
+            elif op == "open":
+                self.do_open(rid, *a)
+            elif op == "close":
+                self.do_close(rid, a)
+
+    def send(self, rid: int, kind: str, payload: object) -> None:
+        data = pickle.dumps((rid, kind, payload, self._envs_rebuilt()),
+                            protocol=pickle.HIGHEST_PROTOCOL)
+        with self.send_lock:
+            self.conn.send_bytes(data)
+
+    def answer(self, rid: int, fn: Callable[[], object], env_ids_of=None) -> None:
         """Runs fn (on a session's thread) and sends its outcome."""
         try:
-            send(rid, "ok", fn())
-        except (SessionError, TaskError) as e:
-            send(rid, "err", (e.code, e.message, env_ids_of() if env_ids_of else None))
+            self.send(rid, "ok", fn())
+        except self._errors as e:
+            self.send(rid, "err", (e.code, e.message, env_ids_of() if env_ids_of else None))
         except _AbandonedError:
-            send(rid, "err", ("ABORTED", "abandoned", None))
+            self.send(rid, "err", ("ABORTED", "abandoned", None))
         except Exception as e:
             log.exception("job %d failed", rid)
-            send(rid, "err", ("INTERNAL", f"internal error: {type(e).__name__}: {e}", None))
+            self.send(rid, "err", ("INTERNAL", f"internal error: {type(e).__name__}: {e}", None))
 
-    def do_open(rid: int, sid: str, task: str, opts: Options) -> None:
+    def do_open(self, rid: int, sid: str, task: str, opts) -> None:
+        from .session import Session, Worker
+
         worker = Worker(f"session-{sid[:8]}")
-        sessions[sid] = (None, worker)
+        self.sessions[sid] = (None, worker)
 
         def after_env(k: int) -> None:
             ev, box = threading.Event(), []
-            builds[rid] = (ev, box)
-            send(rid, "progress", (opts.env_offset + k, _rss_of(os.getpid())))
+            self.builds[rid] = (ev, box)
+            self.send(rid, "progress", (opts.env_offset + k, _rss_of(os.getpid())))
             ev.wait()
-            builds.pop(rid, None)
+            self.builds.pop(rid, None)
             if not box or not box[0]:
                 raise _AbandonedError()
 
         def build():
-            s = Session(sid, registry.entry(task), opts, pb2)
+            s = Session(sid, self.registry.entry(task), opts, self.pb2)
             try:
                 s.build(after_env)
             except BaseException:
-                sessions.pop(sid, None)
+                self.sessions.pop(sid, None)
                 worker.stop()
                 raise
-            sessions[sid] = (s, worker)
+            self.sessions[sid] = (s, worker)
             return s.spec
 
-        worker.submit(lambda: answer(rid, build))
+        worker.submit(lambda: self.answer(rid, build))
 
-    def do_close(rid: int, sid: str) -> None:
-        entry = sessions.pop(sid, None)
+    def do_close(self, rid: int, sid: str) -> None:
+        from .budget import release_free_memory
+
+        entry = self.sessions.pop(sid, None)
         if entry is None:
-            send(rid, "ok", None)
+            self.send(rid, "ok", None)
             return
         s, worker = entry
 
@@ -188,51 +232,36 @@ def worker_main(argv: list[str] | None = None) -> int:
                 s.close()
             release_free_memory()
 
-        worker.submit(lambda: answer(rid, close))
+        worker.submit(lambda: self.answer(rid, close))
         worker.stop()
 
-    def do_job(rid: int, sid: str, op: str, env_ids: list[int], extra) -> None:
-        entry = sessions.get(sid)
+    def do_job(self, rid: int, sid: str, op: str, env_ids: list[int], extra) -> None:
+        entry = self.sessions.get(sid)
         if entry is None or entry[0] is None:
-            send(rid, "err", ("NOT_FOUND", f"session_id: session {sid!r} is closed", None))
+            self.send(rid, "err", ("NOT_FOUND", f"session_id: session {sid!r} is closed", None))
             return
         s, worker = entry
+        worker.submit(lambda: self.answer(rid, lambda: self._run(s, op, env_ids, extra),
+                                          lambda: _flags(s, env_ids)))
 
-        def run():
-            if s.opts.packed:  # the pieces: the server builds the one TimestepBatch
-                b = Batch()
-                if op == "step":
-                    s.step(env_ids, extra, b)
-                else:
-                    s.reset(env_ids, extra, b)
-                return b.compact(), _flags(s, env_ids)
+    def _run(self, s, op: str, env_ids: list[int], extra):
+        """A Step or Reset of a shard: its serialized reply, or (packed) the pieces the server
+        builds the one TimestepBatch from; with the flags of its unusable envs."""
+        if s.opts.packed:
+            b = self._batch()
             if op == "step":
-                resp = pb2.StepResponse()
-                s.step(env_ids, extra, resp.timesteps)
+                s.step(env_ids, extra, b)
             else:
-                resp = pb2.ResetResponse()
-                s.reset(env_ids, extra, resp.timesteps)
-            return resp.SerializeToString(), _flags(s, env_ids)
-
-        worker.submit(lambda: answer(rid, run, lambda: _flags(s, env_ids)))
-
-    send(0, "ready", os.getpid())
-    while True:
-        try:
-            rid, op, a = pickle.loads(conn.recv_bytes())
-        except (EOFError, OSError):
-            os._exit(0)  # the server is gone (or closed us): nothing left to serve
-        if op == "step" or op == "reset":
-            do_job(rid, a[0], op, a[1], a[2])
-        elif op == "go":
-            b = builds.get(rid)
-            if b is not None:
-                b[1].append(bool(a))
-                b[0].set()
-        elif op == "open":
-            do_open(rid, *a)
-        elif op == "close":
-            do_close(rid, a)
+                s.reset(env_ids, extra, b)
+            return b.compact(), _flags(s, env_ids)
+        pb2 = self.pb2
+        if op == "step":
+            resp = pb2.StepResponse()
+            s.step(env_ids, extra, resp.timesteps)
+        else:
+            resp = pb2.ResetResponse()
+            s.reset(env_ids, extra, resp.timesteps)
+        return resp.SerializeToString(), _flags(s, env_ids)
 
 
 # -- the server side ---------------------------------------------------------------------------
@@ -425,14 +454,17 @@ class WorkerProcess:
 class Pool:
     """N env worker processes; the server places sessions' shards on them."""
 
-    def __init__(self, n: int, gym_ids: str, test_tasks: bool, log_level: str,
+    def __init__(self, n: int, gym_ids: str, tasks_modules: list[str], log_level: str,
                  on_death: Callable[[WorkerProcess, str], None]) -> None:
         argv = [sys.executable, "-m", "cp3er_env_server.pool", "--gym-ids", gym_ids,
                 "--log-level", log_level]
-        if test_tasks:
-            argv.append("--test-tasks")
+        for module in tasks_modules:  # absolute paths (taskmodules.resolve)
+            argv += ["--tasks-module", module]
         self.lock = threading.Lock()
         self.workers = [WorkerProcess(j, argv, on_death) for j in range(n)]
+        # cost key -> the most the first env of it grew a worker process that had not run it
+        # (imports, a GL context): charged once per such worker at admission (`place`).
+        self.first_growth: dict[str, int] = {}
 
     def __len__(self) -> int:
         return len(self.workers)
@@ -609,6 +641,90 @@ class RemoteResult:
         for i in self._env_ids:
             out.timesteps.add().CopyFrom(by_id[i])
         return out.SerializeToString()
+
+
+# What a worker process's first env of a task takes beyond the env, until measured (the
+# first growth of a fresh worker: about 60 MiB with pixels, a GL context and llvmpipe's state).
+FIRST_ENV_PIXELS_BYTES = 96 << 20
+FIRST_ENV_STATE_BYTES = 16 << 20
+
+
+@dataclasses.dataclass
+class Placement:
+    """Where a session's shards go: their sizes and (with worker processes) their workers;
+    `first_fresh`: shard 0's worker has not run the task yet."""
+
+    sizes: list[int]
+    workers: list[WorkerProcess]
+    first_fresh: bool = False
+
+
+def place(pool: Pool | None, plan, pixels: bool) -> Placement:
+    """Where the shards of a planned session (budget.Plan) go: one in-process session without
+    worker processes, else min(n, N) contiguous shards from the least loaded worker on. Sets
+    the plan's `fresh` and `once`: what the workers that have not run the task yet will take
+    once (imports, a first GL context; it stays in them)."""
+    if pool is None:
+        return Placement([plan.envs], [])
+    sizes = shard_sizes(plan.envs, len(pool))
+    workers = pool.place(len(sizes))
+    fresh = [w for w in workers if plan.cost_key not in w.warm]
+    plan.fresh = len(fresh)
+    plan.once = len(fresh) * pool.first_growth.get(
+        plan.cost_key, FIRST_ENV_PIXELS_BYTES if pixels else FIRST_ENV_STATE_BYTES)
+    return Placement(sizes, workers, workers[0] in fresh)
+
+
+def build_shards(pool: Pool, sid: str, task: str, cost_key: str, opts, placement: Placement,
+                 after_env: Callable[[int], None], pb2) -> RemoteSession:
+    """Opens the shards of a session on their worker processes, one after the other (so that
+    `after_env`, called with each env's session-wide index, measures one env's memory at a
+    time); returns the RemoteSession. On any failure the shards opened are closed and the
+    error raised (`after_env`'s own, or the worker's as a SessionError)."""
+    for w in placement.workers:  # what a build leaves in a worker stays there, even if it fails
+        w.warm.add(cost_key)
+    shards: list[Shard] = []
+    try:
+        offset = 0
+        for w, count in zip(placement.workers, placement.sizes, strict=True):
+            shard_opts = dataclasses.replace(opts, num_envs=count, env_offset=offset)
+            gen, spec = _open_shard(w, sid, task, shard_opts, after_env)
+            with pool.lock:
+                w.envs += count
+            shards.append(Shard(w, gen, offset, count))
+            offset += count
+    except BaseException:
+        if shards:
+            RemoteSession(sid, opts.num_envs, shards, pb2, pool).close()
+        raise
+    remote = RemoteSession(sid, opts.num_envs, shards, pb2, pool)
+    remote.spec = spec
+    return remote
+
+
+def _open_shard(w: WorkerProcess, sid: str, task: str, shard_opts,
+                after_env: Callable[[int], None]) -> tuple[int, object]:
+    """Opens one shard on worker process `w`, calling `after_env` after each of its envs;
+    returns (the worker's generation, the task's spec)."""
+    from .session import SessionError
+
+    failure: list[BaseException] = []
+
+    def progress(payload) -> bool:
+        try:
+            after_env(payload[0])
+            return True
+        except BaseException as e:  # raised again below, on the handler thread
+            failure.append(e)
+            return False
+
+    call, gen = w.call("open", (sid, task, shard_opts), progress)
+    call.wait()
+    if call.error is not None:
+        if failure:
+            raise failure[0]
+        raise SessionError(call.error[0], call.error[1])
+    return gen, call.payload
 
 
 def shard_sizes(num_envs: int, n: int) -> list[int]:

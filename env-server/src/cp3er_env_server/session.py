@@ -32,9 +32,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .adapter import EnvAdapter, TaskError, TaskSpec
 from .batch import TERMINATED, TRUNCATED, WHOLE_STACK, Batch, finite_info
 from .render import CameraError, ThreadGLContext
-from .tasks import EnvAdapter, TaskEntry, TaskError, TaskSpec
+from .tasks import TaskEntry
 
 log = logging.getLogger(__name__)
 
@@ -488,6 +489,29 @@ class Session:
         if self._autoreset(slot, i, error):
             frames, _ = self._frames(slot)
             out.add_reset(frames if frames else None, slot.state if self.opts.state else None)
+
+
+def build_on_thread(sid: str, entry: TaskEntry, opts: Options, pb2,
+                    after_env: Callable[[int], None] | None = None,
+                    slot: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext,
+                    ) -> tuple[Session, Worker]:
+    """Builds a Session on a Worker thread of its own (its envs, renderers and GL context live
+    there), inside `slot()`; returns both. On failure the worker is stopped (the abandoned envs
+    are freed on it: Session.build closes them) and the error raised."""
+    worker = Worker(f"session-{sid[:8]}")
+
+    def build() -> Session:
+        with slot():
+            s = Session(sid, entry, opts, pb2)
+            s.build(after_env)
+            return s
+
+    try:
+        return worker.submit(build).result(), worker
+    except BaseException:
+        worker.stop()
+        worker.join(30)
+        raise
 
 
 class SessionHandle:

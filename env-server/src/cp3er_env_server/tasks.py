@@ -10,6 +10,7 @@ Import this module only after `render.configure_backend()` has set MUJOCO_GL.
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import functools
 import json
@@ -17,13 +18,17 @@ import logging
 import os
 import threading
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from contextlib import AbstractContextManager
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from . import _compat  # noqa: F401  (NumPy aliases the simulators need)
-from .render import MjRenderer, ThreadGLContext, resolve_camera
+from .adapter import EnvAdapter, StepResult, TaskError, TaskSpec
+from .budget import COST_MARGIN, FLOOR_ENV_BYTES, LOWER_BOUND, MEASURED, UNKNOWN, Plan
+from .render import MjRenderer, resolve_camera
+from .synthetic import PointReachEnv
 
 log = logging.getLogger(__name__)
 
@@ -33,81 +38,6 @@ METAWORLD_CORNER2_POS = (0.75, 0.075, 0.7)
 METAWORLD_EPISODE_ENV_STEPS = 500
 # Gymnasium ids advertised by ListTasks by default (the paper's state-based comparison).
 DEFAULT_GYM_IDS = ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5")
-
-
-class TaskError(Exception):
-    """A task cannot be opened as asked; `code` is a grpc.StatusCode name."""
-
-    def __init__(self, code: str, message: str) -> None:
-        super().__init__(message)
-        self.code = code
-        self.message = message
-
-
-@dataclass
-class StepResult:
-    reward: float
-    discount: float
-    terminated: bool
-    truncated: bool
-    info: dict[str, float] = field(default_factory=dict)
-    # Set when the simulator failed; the env must be reset before it is stepped again.
-    failure: str | None = None
-
-
-@dataclass
-class TaskSpec:
-    """What ListTasks reports about a task (computed once from a real env, then cached)."""
-
-    name: str
-    suite: str
-    action_low: list[float]
-    action_high: list[float]
-    state_dim: int
-    max_episode_env_steps: int
-    default_camera: str
-    info_keys: list[str]
-    # "float32" (continuous actions) or "int64" (Gymnasium Discrete / MultiDiscrete: integer
-    # actions, every integer of [action_low[i], action_high[i]] allowed).
-    action_dtype: str = "float32"
-    # The action's shape; None means [len(action_low)]. Discrete: [] (a scalar);
-    # MultiDiscrete: the shape of its nvec.
-    action_shape: list[int] | None = None
-
-    @property
-    def integer_actions(self) -> bool:
-        return self.action_dtype == "int64"
-
-    def action_shape_list(self) -> list[int]:
-        return list(self.action_shape) if self.action_shape is not None else [len(self.action_low)]
-
-
-class EnvAdapter:
-    """One simulator instance. All methods run on the owning session's worker thread."""
-
-    spec: TaskSpec
-
-    def reset(self, seed: int) -> None:
-        raise NotImplementedError
-
-    def step(self, action: np.ndarray) -> StepResult:
-        raise NotImplementedError
-
-    def state(self) -> np.ndarray:
-        raise NotImplementedError
-
-    def setup_render(self, gl: ThreadGLContext | None, size: int, camera: str,
-                     fast: bool = False) -> None:
-        raise NotImplementedError
-
-    def render(self) -> np.ndarray:
-        """The current frame, [3, size, size] uint8."""
-        raise NotImplementedError
-
-    def close(self) -> None:
-        pass
-
-    uses_gl_context = True
 
 
 def _resize_nearest(img: np.ndarray, size: int) -> np.ndarray:
@@ -477,7 +407,7 @@ class Registry:
     """Knows every task name; builds envs; caches task specs and measured env costs (bytes of
     resident memory per env, see budget.py) in memory and on disk."""
 
-    def __init__(self, gym_ids: tuple[str, ...] = DEFAULT_GYM_IDS, test_tasks: bool = False):
+    def __init__(self, gym_ids: tuple[str, ...] = DEFAULT_GYM_IDS):
         from dm_control import suite
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
@@ -490,22 +420,18 @@ class Registry:
             self._add(f"metaworld/{name}", "metaworld", self._mw(name),
                       functools.partial(_metaworld_floor, name),
                       functools.partial(metaworld_bare_spec, name))
-        self._add("synthetic/point_reach", "synthetic", self._point_reach)
+        self._add("synthetic/point_reach", "synthetic", lambda size, cam: PointReachEnv())
         self._gym_ids = tuple(gym_ids)
         for gid in self._gym_ids:
             self._add(f"gym/{gid}", "gym", self._gym(gid), functools.partial(_gym_floor, gid))
-        if test_tasks:  # failure injection for the tests only (--test-tasks)
-            from .testtasks import TEST_TASKS, register_gym_test_ids
-
-            register_gym_test_ids()
-            for name, factory in TEST_TASKS.items():
-                self._add(name, "test", factory)
         self._specs: dict[str, TaskSpec] = {}
         # "<task>|pixels" or "<task>|state" -> (bytes per env, envs it was measured over)
         self._costs: dict[str, tuple[int, int]] = {}
         # task -> lower bound of one env's memory (bytes), see env_floor; kept in memory only
         self._floors: dict[str, int] = {}
         self._floor_lock = threading.Lock()  # one bare env built at a time
+        # cost key -> held by the one open that measures it (see `plan`)
+        self._measuring: dict[str, threading.Lock] = {}
         self._lock = threading.Lock()
         self._cache_path = _spec_cache_path()
         self._load_cache()
@@ -513,12 +439,6 @@ class Registry:
     @staticmethod
     def _dmc(domain, task):
         return lambda size, cam: DmcEnv(domain, task)
-
-    @staticmethod
-    def _point_reach(size, cam):
-        from .synthetic import PointReachEnv
-
-        return PointReachEnv()
 
     @staticmethod
     def _mw(name):
@@ -530,6 +450,23 @@ class Registry:
 
     def _add(self, name: str, suite: str, factory, floor=None, spec_of=None) -> None:
         self._entries[name] = TaskEntry(name, suite, factory, floor, spec_of)
+
+    def add_task(self, name: str, make_env: Callable[[int | None, str], EnvAdapter], *,
+                 floor: Callable[[], int] | None = None,
+                 spec: Callable[[], TaskSpec] | None = None) -> None:
+        """Adds a task: the hook of a tasks module (`--tasks-module`, README "Your own tasks").
+
+        `name` is `<suite>/<task>` and new to this registry; `make_env(render_size, camera)`
+        returns a fresh `EnvAdapter` (`render_size` None for a state-only session, `camera`
+        the session's camera string, "" for the task's default). Optional: `floor()`, a lower
+        bound of one env's resident bytes (see `env_floor`), and `spec()`, the task's
+        `TaskSpec` without building an env. Raises ValueError for a malformed or taken name."""
+        suite, _, task = name.partition("/")
+        if not suite or not task:
+            raise ValueError(f"task name {name!r}: expected <suite>/<task>")
+        if name in self._entries:
+            raise ValueError(f"task name {name!r} is already registered")
+        self._add(name, suite, make_env, floor, spec)
 
     def names(self) -> list[str]:
         return sorted(self._entries)
@@ -618,6 +555,42 @@ class Registry:
             with self._lock:
                 self._floors[name] = floor
             return floor
+
+    def plan(self, name: str, envs: int, pixels: bool, fast: bool, frames: int, wait_s: float,
+             building: Callable[[], AbstractContextManager] = contextlib.nullcontext) -> Plan:
+        """The plan of an OpenSession of `envs` envs of the task (`frames`: its bytes per env
+        beyond the measured cost) for the budget to admit: the task's measured cost times
+        COST_MARGIN, or, not measured yet, the larger of FLOOR_ENV_BYTES and its lower bound
+        (`env_floor`, built under `building()`). An unmeasured task is measured by one open at
+        a time: the plan holds `measuring` until its build records the cost (the caller releases
+        it when the open fails first); another open of it waits up to `wait_s` seconds for that,
+        then is refused (UNAVAILABLE) or planned on the measured cost."""
+        key = self.cost_key(name, pixels, fast)
+        known = self.env_cost(name, pixels, fast)
+        measuring = None
+        if known is None:
+            with self._lock:
+                lock = self._measuring.setdefault(key, threading.Lock())
+            if not lock.acquire(timeout=wait_s):
+                raise TaskError("UNAVAILABLE", f"task: another session of {name} is being built "
+                                "to measure its memory per env; try again")
+            known = self.env_cost(name, pixels, fast)
+            if known is None:
+                measuring = lock
+            else:
+                lock.release()
+        if known is not None:
+            return Plan(name, envs, key, int(known[0] * COST_MARGIN), MEASURED, frames)
+        plan = Plan(name, envs, key, FLOOR_ENV_BYTES, UNKNOWN, frames, measuring=measuring)
+        try:
+            with building():
+                floor = self.env_floor(name)
+        except BaseException:
+            lock.release()
+            raise
+        if floor > plan.per_env:
+            plan.per_env, plan.basis = floor, LOWER_BOUND
+        return plan
 
     def env_cost(self, name: str, pixels: bool, fast: bool = False) -> tuple[int, int] | None:
         """(bytes per env, envs measured over) of the task, or None if never measured."""
