@@ -57,16 +57,16 @@ import json
 import os
 import platform
 import shlex
-import signal
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from collections import deque
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
+
+from cp3er_env_server.launch import PYTHON_COMMAND, LocalServer
 
 from jsonl_proc import JsonLinesProcess, lscpu_model, write_doc_section
 
@@ -349,32 +349,20 @@ class Worker(JsonLinesProcess):
 
 
 class Server:
-    """Our server, pinned, on a free port."""
+    """Our server, pinned, on a free port (the server package's launcher)."""
 
     def __init__(self, cpus: str | None, extra: list[str]) -> None:
-        self.tmp = tempfile.TemporaryDirectory()
-        pf = Path(self.tmp.name) / "port"
-        self.p = subprocess.Popen(
-            [*_pin(cpus), sys.executable, "-m", "cp3er_env_server.server", "--port", "0",
-             "--port-file", str(pf), "--log-level", "WARNING", "--idle-timeout", "0", *extra],
-            stdout=subprocess.DEVNULL, env=_env([]), cwd=ROOT)
-        deadline = time.monotonic() + 120
-        while not pf.is_file():
-            if self.p.poll() is not None or time.monotonic() > deadline:
-                self.stop()
-                raise SystemExit("bench_envs: our server did not start")
-            time.sleep(0.05)
-        self.port = int(pf.read_text())
+        try:
+            self.server = LocalServer("--log-level", "WARNING", "--idle-timeout", "0", *extra,
+                                      command=[*_pin(cpus), *PYTHON_COMMAND], base_env=_env([]),
+                                      cwd=ROOT)
+        except (RuntimeError, TimeoutError) as e:
+            raise SystemExit(f"bench_envs: our server did not start: {e}") from e
+        self.p = self.server.proc
+        self.port = self.server.port
 
     def stop(self) -> None:
-        if self.p.poll() is None:
-            self.p.send_signal(signal.SIGTERM)
-            try:
-                self.p.wait(30)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-                self.p.wait()
-        self.tmp.cleanup()
+        self.server.stop()
 
 
 class Echo:

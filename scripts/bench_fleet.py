@@ -29,6 +29,8 @@ from pathlib import Path
 
 from jsonl_proc import write_doc_section
 
+from cp3er_env_server.launch import LocalServer
+
 ROOT = Path(__file__).resolve().parents[1]
 BINARY = ROOT / "target" / "release" / "cp3er"
 SERVER = ROOT / ".venv" / "bin" / "cp3er-env-server"
@@ -91,26 +93,11 @@ class DelayProxy:
 
 
 def start_server(tmp: Path, name: str) -> tuple[subprocess.Popen[bytes], str]:
-    port_file = tmp / f"{name}.port"
-    proc = subprocess.Popen(
-        [
-            str(SERVER),
-            "--listen",
-            "127.0.0.1",
-            "--port",
-            "0",
-            "--port-file",
-            str(port_file),
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.time() + 120
-    while not (port_file.exists() and port_file.read_text().strip()):
-        if proc.poll() is not None or time.time() > deadline:
-            raise SystemExit(f"env server {name} did not start")
-        time.sleep(0.1)
-    return proc, f"127.0.0.1:{port_file.read_text().strip()}"
+    try:
+        server = LocalServer(command=[str(SERVER)], log_path=tmp / f"{name}.log")
+    except (RuntimeError, TimeoutError) as e:
+        raise SystemExit(f"env server {name} did not start: {e}") from e
+    return server.proc, server.address
 
 
 def train(

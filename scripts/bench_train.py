@@ -20,6 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from cp3er_env_server.launch import LocalServer
+
 ROOT = Path(__file__).resolve().parents[1]
 BINARY = ROOT / "target" / "release" / "cp3er"
 SERVER = ROOT / ".venv" / "bin" / "cp3er-env-server"
@@ -46,15 +48,11 @@ def machine() -> str:
 
 
 def start_server(tmp: Path, i: int) -> tuple[subprocess.Popen[bytes], str]:
-    port_file = tmp / f"port{i}"
-    proc = subprocess.Popen([str(SERVER), "--listen", "127.0.0.1", "--port", "0", "--port-file", str(port_file)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while not (port_file.exists() and port_file.read_text().strip()):
-        if proc.poll() is not None or time.time() > deadline:
-            raise SystemExit(f"env server {i} did not start")
-        time.sleep(0.1)
-    return proc, f"127.0.0.1:{port_file.read_text().strip()}"
+    try:
+        server = LocalServer(command=[str(SERVER)], log_path=tmp / f"server{i}.log")
+    except (RuntimeError, TimeoutError) as e:
+        raise SystemExit(f"env server {i} did not start: {e}") from e
+    return server.proc, server.address
 
 
 def one(n_servers: int, frames: int, seed_frames: int, device: str, tmp: Path) -> dict[str, float]:

@@ -4,43 +4,28 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import time
 from pathlib import Path
+
+from cp3er_env_server.launch import LocalServer
 
 ROOT = Path(__file__).resolve().parents[1]
 BINARY = ROOT / "target" / "release" / "cp3er"
 SERVER = ROOT / ".venv" / "bin" / "cp3er-env-server"
 
 
-class Server:
-    """A cp3er-env-server subprocess on a free loopback port."""
+class Server(LocalServer):
+    """A cp3er-env-server subprocess on a free loopback port (the server package's launcher),
+    logging to `tmp/<name>.log`, with FAST frames unless a test chooses."""
 
     def __init__(self, tmp: Path, name: str, *args: str) -> None:
-        port_file = tmp / f"{name}.port"
-        self.log = tmp / f"{name}.log"
-        listen = [] if "--listen" in args else ["--listen", "127.0.0.1"]
         # FAST frames unless a test chooses (env-server/tests/envserver_testlib.py says why)
         if "--render-quality" not in args:
             args = (*args, "--render-quality", "fast")
-        self.proc = subprocess.Popen(
-            [str(SERVER), *listen, "--port", "0", "--port-file", str(port_file), *args],
-            stdout=self.log.open("w"),
-            stderr=subprocess.STDOUT,
-        )
-        deadline = time.time() + 120
-        while not (port_file.exists() and port_file.read_text().strip()):
-            if self.proc.poll() is not None or time.time() > deadline:
-                raise RuntimeError(f"server {name} did not start:\n{self.log.read_text()}")
-            time.sleep(0.1)
-        self.port = int(port_file.read_text().strip())
-        self.addr = f"127.0.0.1:{self.port}"
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGKILL)
-            self.proc.wait(10)
+        super().__init__(*args, command=[str(SERVER)], log_path=tmp / f"{name}.log")
+        self.log = self.log_path
+        self.addr = self.address
 
 
 def train_cmd(binary: Path, out: Path, *extra: str, frames: int = 1000, task: str = "dmc/cartpole_swingup") -> list[str]:

@@ -5,17 +5,13 @@ Named uniquely (not `conftest`) because one pytest run also collects other folde
 
 from __future__ import annotations
 
-import contextlib
 import os
-import signal
-import subprocess
-import sys
-import tempfile
 import time
 from pathlib import Path
 
 import grpc
 
+from cp3er_env_server.launch import LocalServer
 from cp3er_env_server.proto import load
 
 pb2, pb2_grpc = load()
@@ -38,37 +34,13 @@ def with_test_render_quality(args) -> list[str]:
     return list(args) if "--render-quality" in args else [*args, *TEST_RENDER_QUALITY]
 
 
-class ServerProcess:
-    """`python -m cp3er_env_server.server --port 0 ...` with its port read from --port-file
-    (and FAST frames unless `args` choose: see TEST_RENDER_QUALITY)."""
+class ServerProcess(LocalServer):
+    """`python -m cp3er_env_server.server --port 0 ...` (the package's launcher) with FAST
+    frames unless `args` choose (see TEST_RENDER_QUALITY), and the tests' calls on it."""
 
     def __init__(self, *args: str, env: dict[str, str] | None = None, wait: bool = True,
                  cwd: str | os.PathLike[str] | None = None):
-        self.tmp = tempfile.TemporaryDirectory()
-        self.port_file = Path(self.tmp.name) / "port"
-        self.log_path = Path(self.tmp.name) / "server.log"
-        self.args = [sys.executable, "-m", "cp3er_env_server.server", "--port", "0",
-                     "--port-file", str(self.port_file), *with_test_render_quality(args)]
-        self._log = open(self.log_path, "w")  # noqa: SIM115
-        full_env = dict(os.environ)
-        full_env.update(env or {})
-        self.proc = subprocess.Popen(
-            self.args, stdout=self._log, stderr=subprocess.STDOUT, env=full_env, cwd=cwd
-        )
-        self.port = 0
-        if wait:
-            self.wait_ready()
-
-    def wait_ready(self, timeout: float = 120.0) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.port_file.is_file():
-                self.port = int(self.port_file.read_text())
-                return
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log()}")
-            time.sleep(0.05)
-        raise TimeoutError(f"server not ready after {timeout} s:\n{self.log()}")
+        super().__init__(*with_test_render_quality(args), env=env, wait=wait, cwd=cwd)
 
     def wait_workers(self, timeout: float = 120.0) -> None:
         """Waits until the env worker processes have imported their simulators (the server
@@ -80,10 +52,6 @@ class ServerProcess:
                 raise TimeoutError(f"env workers not ready after {timeout} s:\n{self.log()}")
             time.sleep(0.05)
 
-    @property
-    def address(self) -> str:
-        return f"127.0.0.1:{self.port}"
-
     def channel(self, **opts) -> grpc.Channel:
         options = [("grpc.max_receive_message_length", 64 << 20),
                    ("grpc.max_send_message_length", 64 << 20)]
@@ -94,24 +62,7 @@ class ServerProcess:
         return pb2_grpc.EnvServiceStub(self.channel())
 
     def log(self) -> str:
-        self._log.flush()
-        return self.log_path.read_text()
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self, timeout: float = 30.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._log.close()
-        with contextlib.suppress(Exception):
-            self.tmp.cleanup()
-        return self.proc.returncode
+        return self.output
 
 
 def open_session(stub, task: str, **kw) -> pb2.OpenSessionResponse:
