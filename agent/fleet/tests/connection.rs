@@ -149,7 +149,7 @@ fn packed_sessions_give_the_timesteps_of_unpacked_sessions() {
         );
         assert!(!plain.packed_timesteps && packed.packed_timesteps);
         // env 1 raises in step at env step 3, env 2 in render at 16, env 3's autoreset
-        // raises after its episode ends at env step 7 (see testtasks.py)
+        // raises after its episode ends at env step 7 (see env-server/tests/fixtures/test_tasks.py)
         let base = 7_000_000;
         let seeds = vec![5, base + 103, base + 216, base + 407];
         let w = c

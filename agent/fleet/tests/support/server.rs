@@ -2,12 +2,18 @@
 use cp3er_fleet::LocalServer;
 use std::time::Duration;
 
-/// The command line of a test server: the test tasks (`test/...`, see the server's
-/// `testtasks.py`) when `test_tasks`, then `extra`.
+/// The env server tests' tasks module (`test/...` tasks that fail on purpose).
+pub const TEST_TASKS: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../env-server/tests/fixtures/test_tasks.py"
+);
+
+/// The command line of a test server: the test tasks (`--tasks-module` [`TEST_TASKS`]) when
+/// `test_tasks`, then `extra`.
 pub fn server_args(test_tasks: bool, extra: &[&str]) -> Vec<String> {
     let mut args = Vec::new();
     if test_tasks {
-        args.push("--test-tasks".to_string());
+        args.extend(["--tasks-module".to_string(), TEST_TASKS.to_string()]);
     }
     args.extend(extra.iter().map(|a| a.to_string()));
     args
