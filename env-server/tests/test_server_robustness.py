@@ -7,6 +7,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import grpc
 import pytest
@@ -14,6 +15,8 @@ from envserver_testlib import ServerProcess, code_of, open_session, pb2, record
 
 from cp3er_env_server.session import env_seed
 from cp3er_env_server.testtasks import FAULT_BASE
+
+SEED_VECTORS = Path(__file__).resolve().parents[2] / "proto" / "testdata" / "env_seed_vectors.csv"
 
 C = grpc.StatusCode
 STATE = pb2.OBSERVATION_KIND_STATE
@@ -77,10 +80,16 @@ def test_env_seeds_of_nearby_session_seeds_are_disjoint():
         b = {env_seed(s + 1, i) for i in range(256)}
         assert len(a) == len(b) == 256
         assert not a & b, s
-    # the documented formula: for seed 0, env 0 gets SplitMix64's well-known first output for
-    # state 0 (0xE220A8397B1DCDAF), env 1 its second
-    assert env_seed(0, 0) == 0xE220A8397B1DCDAF
-    assert env_seed(0, 1) == 0x6E789E6AA1B965F4
+
+
+def test_env_seed_matches_the_protocols_fixed_vectors():
+    # proto/testdata/env_seed_vectors.csv: the same vectors the Rust agent and the Node client
+    # are tested against (env.proto documents the formula)
+    rows = [line.split(",") for line in SEED_VECTORS.read_text().splitlines()
+            if line and not line.startswith(("#", "seed,"))]
+    assert len(rows) >= 8
+    for seed, index, want in rows:
+        assert env_seed(int(seed), int(index)) == int(want), (seed, index)
 
 
 def test_sessions_with_consecutive_seeds_share_no_env_seed(stub):

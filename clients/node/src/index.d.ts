@@ -180,6 +180,8 @@ export function encodeActions(
   integer?: boolean,
 ): { actions: number[] } | { int_actions: string[] };
 export function seededRandom(seed: number): () => number;
+/** The seed env `envIndex` of a session opened with `seed` starts from (env.proto's env_seed). */
+export function envSeed(seed: bigint | string | number, envIndex: bigint | string | number): bigint;
 /** The decimal string of a uint64 seed; throws RangeError/TypeError naming `field`. */
 export function toSeed(value: Seed, field?: string): string;
 export function loadService(): any;

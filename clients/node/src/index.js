@@ -513,6 +513,29 @@ async function runEpisode(client, task, { seed, random, stream = false, ...optio
   }
 }
 
+const MASK64 = (1n << 64n) - 1n;
+
+/** One SplitMix64 step on a BigInt: the output for state `z` (env.proto's mix). */
+function splitmix64(z) {
+  z = (z + 0x9e3779b97f4a7c15n) & MASK64;
+  z = ((z ^ (z >> 30n)) * 0xbf58476d1ce4e5b9n) & MASK64;
+  z = ((z ^ (z >> 27n)) * 0x94d049bb133111ebn) & MASK64;
+  return z ^ (z >> 31n);
+}
+
+/**
+ * The seed env `envIndex` of a session opened with `seed` starts from (env.proto,
+ * OpenSessionRequest.seed): mix(mix(0x63703365725F7365 ^ mix(seed)) ^ mix(i)), as a BigInt.
+ * The server and the Rust agent compute the same (proto/testdata/env_seed_vectors.csv).
+ */
+function envSeed(seed, envIndex) {
+  let h = 0x63703365725f7365n;
+  for (const part of [BigInt(toSeed(seed)), BigInt(toSeed(envIndex, 'envIndex'))]) {
+    h = splitmix64(h ^ splitmix64(part));
+  }
+  return h;
+}
+
 module.exports = {
   DEFAULT_ADDRESS,
   EnvClient,
@@ -521,6 +544,7 @@ module.exports = {
   RemoteError,
   StepStream,
   encodeActions,
+  envSeed,
   loadService,
   randomAction,
   runEpisode,

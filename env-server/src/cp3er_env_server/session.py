@@ -42,21 +42,28 @@ MASK64 = (1 << 64) - 1
 _GOLDEN = 0x9E3779B97F4A7C15
 
 
+_SEED_KEY = 0x63703365725F7365  # "cp3er_se"
+
+
 def splitmix64(z: int) -> int:
-    """The SplitMix64 finalizer (a bijection of 64-bit integers)."""
-    z &= MASK64
+    """One SplitMix64 step: the output for state `z` (a bijection of 64-bit integers)."""
+    z = (z + _GOLDEN) & MASK64
     z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & MASK64
     z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & MASK64
     return z ^ (z >> 31)
 
 
 def env_seed(session_seed: int, env_index: int) -> int:
-    """The seed of env `env_index` of a session opened with `session_seed` (see env.proto):
-    splitmix64((splitmix64(session_seed) + (env_index + 1) * 0x9E3779B97F4A7C15) mod 2^64).
+    """The seed of env `env_index` of a session opened with `session_seed` (env.proto,
+    OpenSessionRequest.seed): mix(mix(0x63703365725F7365 ^ mix(seed)) ^ mix(i)), mix being
+    `splitmix64`; the Rust agent derives its envs' seeds the same way.
 
     A hash, not `session_seed + env_index`, so that sessions with nearby seeds (s and s + 1)
     share no env seed stream."""
-    return splitmix64(splitmix64(session_seed) + (env_index + 1) * _GOLDEN)
+    h = _SEED_KEY
+    for part in (session_seed & MASK64, env_index & MASK64):
+        h = splitmix64(h ^ splitmix64(part))
+    return h
 
 
 # Envs rebuilt after an error, since the process started (GetServerInfo reports it).
