@@ -24,8 +24,9 @@ pub fn session_seed(run_seed: u64, server: u64, generation: u64, epoch: u64) -> 
     hash_seed(&[run_seed, server, generation, epoch])
 }
 
-/// The seed of env `env` of a session seeded `session_seed` (sent with the session's first Reset,
-/// so the fleet, not the server's own per-env hash, decides every env's stream).
+/// The seed of env `env` of a session seeded `session_seed`: env.proto's `env_seed`, which the
+/// server derives the same way (proto/testdata/env_seed_vectors.csv). The fleet sends it with
+/// the session's first Reset all the same, so every env's stream is the fleet's choice.
 pub fn env_seed(session_seed: u64, env: u64) -> u64 {
     hash_seed(&[session_seed, env])
 }
@@ -46,6 +47,22 @@ mod tests {
         assert_eq!(env_seed(s, 0), 0x4c2f_92ff_16d4_863f);
         assert_eq!(env_seed(s, 3), 0x3f3e_dd57_b1c5_8be8);
         assert_eq!(session_seed(7, 2, 5, 25_000), 0x0d58_8e9c_a1ef_6f02);
+    }
+
+    #[test]
+    fn env_seed_gives_the_protocols_fixed_vectors() {
+        // env.proto's env_seed: the vectors the server (Python) and the Node client are tested
+        // against too.
+        let text = include_str!("../../../proto/testdata/env_seed_vectors.csv");
+        let rows: Vec<Vec<u64>> = text
+            .lines()
+            .filter(|l| !l.is_empty() && !l.starts_with('#') && !l.starts_with("seed,"))
+            .map(|l| l.split(',').map(|x| x.parse().expect("a u64")).collect())
+            .collect();
+        assert!(rows.len() >= 8);
+        for r in rows {
+            assert_eq!(env_seed(r[0], r[1]), r[2], "env_seed({}, {})", r[0], r[1]);
+        }
     }
 
     #[test]
