@@ -76,8 +76,23 @@ def test_the_cpu_preset_draws_fast_frames(cp3er: Path, tmp_path: Path) -> None:
     cfg = tomllib.loads((out / "config.toml").read_text())
     want = {"name": "dmc-cpu", "encoder_channels": 16, "hidden_dim": 128, "batch_size": 128,
             "lr": 3e-4, "critic_init_scale": 0.1, "exploration_frames": 2000,
-            "stddev_schedule": "linear(1.0,0.1,500000)", "feature_dim": 50}
+            "stddev_schedule": "linear(1.0,0.1,100000)", "feature_dim": 50}
+    # (cartpole_balance is in the releases' easy group: DrQ-v2's linear(1.0,0.1,100000))
     assert {k: cfg[k] for k in want} == want
+
+
+def test_config_prints_what_train_runs(cp3er: Path) -> None:
+    """`cp3er config` prints the effective TOML: the preset, the task's release settings, then
+    --set; an unknown field is refused by name."""
+    p = run([str(cp3er), "config", "--task", "dmc/walker_walk", "--preset", "dmc-medium",
+             "--set", "hidden_dim=256"])
+    assert p.returncode == 0, p.stderr
+    cfg = tomllib.loads(p.stdout)
+    assert (cfg["nstep"], cfg["batch_size"], cfg["hidden_dim"]) == (1, 512, 256)
+    assert cfg["stddev_schedule"] == "linear(1.0,0.1,100000)"
+    assert "per-task settings of walker_walk (group easy" in p.stdout
+    p = run([str(cp3er), "config", "--set", "hiden_dim=3"])
+    assert p.returncode == 1 and "hiden_dim" in p.stderr and "hidden_dim" in p.stderr
 
 
 def test_state_run_metrics_and_eval(cp3er: Path, tmp_path: Path) -> None:

@@ -3,6 +3,7 @@ use anyhow::Result;
 use clap::{Parser, Subcommand, ValueEnum};
 use std::path::PathBuf;
 
+mod config_cmd;
 mod eval;
 mod fleet;
 mod frames;
@@ -32,6 +33,8 @@ struct Cli {
 enum Command {
     /// Train an agent (Algorithm 1 of the paper).
     Train(Box<TrainArgs>),
+    /// Print the effective config of a run as TOML: what `train` with the same options runs.
+    Config(config_cmd::ConfigArgs),
     /// Evaluate a checkpoint: episodes' returns (and success rate), optionally a video.
     Eval(EvalArgs),
     /// Plot eval-return curves of one or more run directories into a PNG.
@@ -134,12 +137,15 @@ pub struct TrainArgs {
     #[arg(long, value_enum)]
     pub algo: Option<AlgoChoice>,
     /// Hyperparameter preset: dmc-medium, dmc-hard, metaworld, dmc-cpu or tiny. Default:
-    /// metaworld for metaworld/ tasks, dmc-hard for dog and humanoid, else dmc-medium; for
-    /// pixels without a GPU, dmc-cpu (the paper's method at CPU-sized networks and schedules,
-    /// 32x32 images, fast frames: about half an hour per 100k frames on one core).
+    /// metaworld for metaworld/ tasks, dmc-hard for the DMC hard group (dog, humanoid), else
+    /// dmc-medium; for pixels without a GPU, dmc-cpu (the paper's method at CPU-sized networks
+    /// and schedules, 32x32 images, fast frames: about half an hour per 100k frames on one
+    /// core). The DMC presets add the task's release settings (walker: nstep 1, batch 512;
+    /// DrQ-v2's noise schedule by task group); `cp3er config` prints the result.
     #[arg(long)]
     pub preset: Option<String>,
-    /// A TOML config file (fields not in it keep the preset's values).
+    /// A TOML config file, taken as given: fields not in it take the dmc-medium defaults, and
+    /// no per-task settings are added.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Override one config field, e.g. --set hidden_dim=256 (repeatable).
@@ -294,6 +300,7 @@ fn main() {
     tracing::debug!(?heap, "C heap thresholds");
     let result = match &cli.command {
         Command::Train(a) => train::run(a),
+        Command::Config(a) => config_cmd::run_cmd(a),
         Command::Eval(a) => eval::run_cmd(a),
         Command::Plot(a) => plot::run_cmd(a),
         Command::Info(a) => info(a),

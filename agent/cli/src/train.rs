@@ -158,53 +158,24 @@ impl Window {
 }
 
 /// The preset a CPU-only pixel run gets when no --preset or --config is given, and its image side.
-pub(crate) const CPU_PRESET: &str = "dmc-cpu";
+pub(crate) const CPU_PRESET: &str = cp3er_agent::resolve::CPU_PRESET;
 pub(crate) const CPU_IMAGE_SIZE: u32 = 32;
 
-/// The run's config: --config or the preset (by default the task's paper preset, or the CPU
-/// preset for pixels without a GPU), then --set overrides, --algo and --frames.
-fn resolve_config(a: &TrainArgs, cpu_pixels: bool) -> Result<Config> {
-    let preset = a.preset.clone().unwrap_or_else(|| {
-        if cpu_pixels && a.config.is_none() && !a.task.starts_with("metaworld/") {
-            CPU_PRESET.into()
-        } else if a.task.starts_with("metaworld/") {
-            "metaworld".into()
-        } else if a.task.contains("dog_") || a.task.contains("humanoid_") {
-            "dmc-hard".into()
-        } else {
-            "dmc-medium".into()
-        }
-    });
-    let mut cfg = match &a.config {
-        Some(f) => Config::from_file(f).with_context(|| format!("--config {}", f.display()))?,
-        None => Config::preset(&preset).map_err(|e| anyhow!("--preset: {e}"))?,
-    };
-    if !a.set.is_empty() {
-        let mut table: toml::Table = toml::from_str(&cfg.to_toml())?;
-        for kv in &a.set {
-            let Some((k, v)) = kv.split_once('=') else {
-                bail!("--set {kv:?}: expected KEY=VALUE, e.g. --set hidden_dim=256");
-            };
-            let (k, v) = (k.trim(), v.trim());
-            if !table.contains_key(k) {
-                let keys: Vec<&String> = table.keys().collect();
-                bail!("--set: unknown config field {k:?}; fields are: {keys:?}");
-            }
-            let value: toml::Value = toml::from_str::<toml::Table>(&format!("x = {v}"))
-                .ok()
-                .and_then(|mut t| t.remove("x"))
-                .unwrap_or_else(|| toml::Value::String(v.to_string()));
-            table.insert(k.to_string(), value);
-        }
-        cfg = Config::from_toml(&toml::to_string(&table)?).map_err(|e| anyhow!("--set: {e}"))?;
-    }
-    if let Some(algo) = a.algo {
-        cfg.algo = algo.into();
-    }
-    if let Some(f) = a.frames {
-        cfg.num_train_frames = f;
-    }
-    Ok(cfg)
+/// The run's config, as `cp3er config` prints it ([`cp3er_agent::resolve`]): --config or the
+/// preset (by default the task's paper preset, or the CPU preset for pixels without a GPU), the
+/// task's release settings, then --set overrides, --algo and --frames.
+pub(crate) fn resolve_config(a: &TrainArgs, cpu_pixels: bool) -> Result<Config> {
+    let r = cp3er_agent::resolve(&cp3er_agent::ConfigRequest {
+        task: &a.task,
+        preset: a.preset.as_deref(),
+        config_file: a.config.as_deref(),
+        set: &a.set,
+        algo: a.algo.map(Into::into),
+        frames: a.frames,
+        cpu_pixels,
+    })?;
+    tracing::info!("{}", r.task_settings);
+    Ok(r.config)
 }
 
 fn default_out(task: &str) -> PathBuf {

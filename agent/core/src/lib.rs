@@ -1,7 +1,8 @@
 //! CP3ER (NeurIPS 2024): a consistency policy for visual RL, regularized by prioritized
 //! proximal experience. One module per concept of the paper.
 //!
-//! - [`config`]: every hyperparameter, presets, ablation switches.
+//! - [`config`]: every hyperparameter, presets, ablation switches. [`task_settings`]: the
+//!   releases' per-task settings of the DMC tasks. [`resolve`]: the effective config of a run.
 //! - [`encoder`]: the DrQ-v2 conv encoder. [`augment`]: random shift.
 //! - [`consistency`]: Karras noise levels, boundary scalings, denoiser, sampling, eq. 7.
 //! - [`critic`]: the mixture-of-Gaussians critic, eq. 9.
@@ -43,12 +44,16 @@ pub mod encoder;
 pub mod heap;
 pub mod noise;
 pub mod replay;
+pub mod resolve;
+pub mod task_settings;
 
 pub use agent::{Agent, UpdateMetrics};
 pub use algo::{load_algorithm, new_algorithm, Algorithm};
 pub use config::{ActorInput, Algo, Config, ConsistencyTarget, DenoiserClamp, Proxy};
 pub use drqv2::DrqV2;
 pub use replay::{Batch, ObsRef, Replay, Sampler};
+pub use resolve::{resolve, ConfigRequest, Resolved};
+pub use task_settings::TaskGroup;
 
 use std::path::{Path, PathBuf};
 
@@ -86,6 +91,9 @@ pub enum Error {
     UnknownPreset(String),
     #[error("invalid config: {0}")]
     Config(String),
+    /// A bad command-line request; the message names the option (`--set`, `--preset`, ...).
+    #[error("{0}")]
+    Request(String),
     #[error("invalid observation spec: {0}")]
     ObsSpec(String),
     #[error("{path}: {source}")]

@@ -1,0 +1,186 @@
+//! `cp3er config`: prints the effective config of a run as TOML, exactly what `cp3er train` with
+//! the same options would train with and record in its run directory's `config.toml`.
+use anyhow::Result;
+use std::path::PathBuf;
+
+use crate::{AlgoChoice, DeviceArg, ObsChoice};
+
+#[derive(clap::Args, Debug)]
+pub struct ConfigArgs {
+    /// Task, as the server names it: dmc/<domain>_<task>, metaworld/<name>-v3, gym/<id>.
+    #[arg(long, default_value = "dmc/cheetah_run")]
+    pub task: String,
+    /// Algorithm: cp3er or drqv2. Default: the config's (cp3er).
+    #[arg(long, value_enum)]
+    pub algo: Option<AlgoChoice>,
+    /// Hyperparameter preset (as `cp3er train --preset`; default: the task's, or dmc-cpu for
+    /// pixels without a GPU).
+    #[arg(long)]
+    pub preset: Option<String>,
+    /// A TOML config file, taken as given (no per-task settings are added to it).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override one config field, e.g. --set hidden_dim=256 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Training budget in environment frames; default: the preset's.
+    #[arg(long)]
+    pub frames: Option<u64>,
+    /// Observations: pixels or state (pixels without a GPU default to the dmc-cpu preset).
+    #[arg(long, value_enum, default_value = "pixels")]
+    pub obs: ObsChoice,
+    #[command(flatten)]
+    pub device: DeviceArg,
+}
+
+/// True for pixels on a machine where training would use the CPU (the dmc-cpu default).
+fn cpu_pixels(device: tch::Device, obs: ObsChoice) -> bool {
+    matches!(device, tch::Device::Cpu) && obs == ObsChoice::Pixels
+}
+
+/// The effective config of `a`, with a comment header naming the task and its per-task settings.
+pub fn render(a: &ConfigArgs) -> Result<String> {
+    let device = crate::device(a.device.device)?;
+    let r = cp3er_agent::resolve(&cp3er_agent::ConfigRequest {
+        task: &a.task,
+        preset: a.preset.as_deref(),
+        config_file: a.config.as_deref(),
+        set: &a.set,
+        algo: a.algo.map(Into::into),
+        frames: a.frames,
+        cpu_pixels: cpu_pixels(device, a.obs),
+    })?;
+    Ok(format!(
+        "# cp3er config --task {}: the config `cp3er train` runs with these options\n# {}\n{}",
+        a.task,
+        r.task_settings,
+        r.config.to_toml()
+    ))
+}
+
+/// Runs `cp3er config`.
+pub fn run_cmd(a: &ConfigArgs) -> Result<()> {
+    print!("{}", render(a)?);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        a: ConfigArgs,
+    }
+
+    /// The printed config of `cp3er config ARGS`, parsed back.
+    fn printed(args: &[&str]) -> Result<toml::Table> {
+        let cli = Cli::try_parse_from(std::iter::once("config").chain(args.iter().copied()))?;
+        Ok(toml::from_str(&render(&cli.a)?)?)
+    }
+
+    fn get<'a>(t: &'a toml::Table, k: &str) -> &'a toml::Value {
+        t.get(k).unwrap_or_else(|| panic!("{k} missing"))
+    }
+
+    #[test]
+    fn walker_walk_at_the_paper_preset_takes_the_release_walker_settings() {
+        let t = printed(&["--task", "dmc/walker_walk", "--preset", "dmc-medium"]).unwrap();
+        assert_eq!(get(&t, "nstep").as_integer(), Some(1));
+        assert_eq!(get(&t, "batch_size").as_integer(), Some(512));
+        assert_eq!(get(&t, "num_train_frames").as_integer(), Some(2_000_000));
+        // dmc-cpu keeps its batch (a CPU deviation) and takes the walker's n-step.
+        let t = printed(&["--task", "dmc/walker_walk", "--preset", "dmc-cpu"]).unwrap();
+        assert_eq!(get(&t, "nstep").as_integer(), Some(1));
+        assert_eq!(get(&t, "batch_size").as_integer(), Some(128));
+    }
+
+    #[test]
+    fn drqv2_noise_schedules_follow_the_task_group() {
+        for (task, want) in [
+            ("dmc/finger_spin", "linear(1.0,0.1,100000)"),
+            ("dmc/cheetah_run", "linear(1.0,0.1,500000)"),
+            ("dmc/dog_run", "linear(1.0,0.1,2000000)"),
+        ] {
+            let t = printed(&["--task", task, "--algo", "drqv2", "--obs", "state"]).unwrap();
+            assert_eq!(get(&t, "stddev_schedule").as_str(), Some(want), "{task}");
+            assert_eq!(get(&t, "algo").as_str(), Some("drqv2"));
+        }
+        // Without a GPU, pixels default to dmc-cpu, which keeps the group's schedule too.
+        let t = printed(&["--task", "dmc/finger_spin", "--device", "cpu"]).unwrap();
+        assert_eq!(get(&t, "name").as_str(), Some("dmc-cpu"));
+        assert_eq!(
+            get(&t, "stddev_schedule").as_str(),
+            Some("linear(1.0,0.1,100000)")
+        );
+    }
+
+    #[test]
+    fn set_wins_over_the_preset_and_the_task() {
+        let t = printed(&[
+            "--task",
+            "dmc/walker_walk",
+            "--preset",
+            "dmc-medium",
+            "--set",
+            "nstep=3",
+            "--set",
+            "stddev_schedule=linear(1.0,0.1,7)",
+            "--frames",
+            "1000",
+        ])
+        .unwrap();
+        assert_eq!(get(&t, "nstep").as_integer(), Some(3));
+        assert_eq!(get(&t, "batch_size").as_integer(), Some(512));
+        assert_eq!(
+            get(&t, "stddev_schedule").as_str(),
+            Some("linear(1.0,0.1,7)")
+        );
+        assert_eq!(get(&t, "num_train_frames").as_integer(), Some(1000));
+    }
+
+    #[test]
+    fn an_unknown_task_gets_no_per_task_settings_and_says_so() {
+        let cli = Cli::try_parse_from([
+            "config",
+            "--task",
+            "dmc/walker_walkk",
+            "--preset",
+            "dmc-medium",
+        ])
+        .unwrap();
+        let text = render(&cli.a).unwrap();
+        assert!(
+            text.contains("no per-task settings: dmc/walker_walkk is not a task"),
+            "{text}"
+        );
+        let t: toml::Table = toml::from_str(&text).unwrap();
+        let paper = cp3er_agent::Config::preset("dmc-medium").unwrap();
+        assert_eq!(get(&t, "nstep").as_integer(), Some(paper.nstep as i64));
+        assert_eq!(
+            get(&t, "stddev_schedule").as_str(),
+            Some(paper.stddev_schedule.as_str())
+        );
+    }
+
+    #[test]
+    fn bad_set_keys_and_values_name_the_field() {
+        let e = printed(&["--set", "hiden_dim=3", "--obs", "state"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("hiden_dim") && e.contains("hidden_dim"), "{e}");
+        let e = printed(&["--set", "batch_size=0", "--obs", "state"])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("--set") && e.contains("batch_size must be >= 1"),
+            "{e}"
+        );
+        let e = printed(&["--set", "nstep", "--obs", "state"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("expected KEY=VALUE"), "{e}");
+    }
+}
