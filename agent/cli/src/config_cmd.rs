@@ -3,7 +3,7 @@
 use anyhow::Result;
 use std::path::PathBuf;
 
-use crate::{AlgoChoice, DeviceArg, ObsChoice};
+use crate::{AlgoChoice, DeviceArg, ObsChoice, RenderChoice};
 
 #[derive(clap::Args, Debug)]
 pub struct ConfigArgs {
@@ -26,6 +26,12 @@ pub struct ConfigArgs {
     /// Training budget in environment frames; default: the preset's.
     #[arg(long)]
     pub frames: Option<u64>,
+    /// Rendered image side in pixels; default: the config's `image_size`.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(16..=512))]
+    pub image_size: Option<u32>,
+    /// How the servers draw the frames: suite or fast; default: the config's `render_quality`.
+    #[arg(long, value_enum)]
+    pub render_quality: Option<RenderChoice>,
     /// Observations: pixels or state (pixels without a GPU default to the dmc-cpu preset).
     #[arg(long, value_enum, default_value = "pixels")]
     pub obs: ObsChoice,
@@ -48,6 +54,8 @@ pub fn render(a: &ConfigArgs) -> Result<String> {
         set: &a.set,
         algo: a.algo.map(Into::into),
         frames: a.frames,
+        image_size: a.image_size,
+        render_quality: a.render_quality.map(Into::into),
         cpu_pixels: cpu_pixels(device, a.obs),
     })?;
     Ok(format!(
@@ -163,6 +171,27 @@ mod tests {
             get(&t, "stddev_schedule").as_str(),
             Some(paper.stddev_schedule.as_str())
         );
+    }
+
+    #[test]
+    fn image_size_and_render_quality_come_from_the_preset_and_the_flags_win() {
+        let t = printed(&["--task", "dmc/walker_walk", "--preset", "dmc-cpu"]).unwrap();
+        assert_eq!(get(&t, "image_size").as_integer(), Some(32));
+        assert_eq!(get(&t, "render_quality").as_str(), Some("fast"));
+        let t = printed(&["--preset", "dmc-medium"]).unwrap();
+        assert_eq!(get(&t, "image_size").as_integer(), Some(84));
+        assert_eq!(get(&t, "render_quality").as_str(), Some("suite"));
+        let t = printed(&[
+            "--preset",
+            "dmc-cpu",
+            "--image-size",
+            "48",
+            "--render-quality",
+            "suite",
+        ])
+        .unwrap();
+        assert_eq!(get(&t, "image_size").as_integer(), Some(48));
+        assert_eq!(get(&t, "render_quality").as_str(), Some("suite"));
     }
 
     #[test]

@@ -95,6 +95,24 @@ pub enum RenderChoice {
     Fast,
 }
 
+impl From<RenderChoice> for cp3er_agent::RenderQuality {
+    fn from(r: RenderChoice) -> Self {
+        match r {
+            RenderChoice::Suite => cp3er_agent::RenderQuality::Suite,
+            RenderChoice::Fast => cp3er_agent::RenderQuality::Fast,
+        }
+    }
+}
+
+impl From<cp3er_agent::RenderQuality> for RenderChoice {
+    fn from(r: cp3er_agent::RenderQuality) -> Self {
+        match r {
+            cp3er_agent::RenderQuality::Suite => RenderChoice::Suite,
+            cp3er_agent::RenderQuality::Fast => RenderChoice::Fast,
+        }
+    }
+}
+
 #[derive(clap::Args, Debug)]
 pub struct DeviceArg {
     /// Device: auto (CUDA if available), cpu or cuda.
@@ -165,12 +183,13 @@ pub struct TrainArgs {
     /// Observations: pixels (the paper) or state (proprioceptive vector, fast on CPU).
     #[arg(long, value_enum, default_value = "pixels")]
     pub obs: ObsChoice,
-    /// Rendered image side in pixels. Default: 84 (the paper), or 64 with the CPU preset.
+    /// Rendered image side in pixels. Default: the config's `image_size` (84, the paper; 32
+    /// in dmc-cpu).
     #[arg(long, value_parser = clap::value_parser!(u32).range(16..=512))]
     pub image_size: Option<u32>,
     /// How the servers draw the frames (a resumed run keeps its own): suite (shadows and
     /// multisampling, the paper's frames) or fast (neither: 8-18x cheaper without a GPU).
-    /// Default: suite, or fast with the CPU preset.
+    /// Default: the config's `render_quality` (suite; fast in dmc-cpu).
     #[arg(long, value_enum)]
     pub render_quality: Option<RenderChoice>,
     #[command(flatten)]

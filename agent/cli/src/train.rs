@@ -157,13 +157,13 @@ impl Window {
     }
 }
 
-/// The preset a CPU-only pixel run gets when no --preset or --config is given, and its image side.
+/// The preset a CPU-only pixel run gets when no --preset or --config is given.
 pub(crate) const CPU_PRESET: &str = cp3er_agent::resolve::CPU_PRESET;
-pub(crate) const CPU_IMAGE_SIZE: u32 = 32;
 
 /// The run's config, as `cp3er config` prints it ([`cp3er_agent::resolve`]): --config or the
 /// preset (by default the task's paper preset, or the CPU preset for pixels without a GPU), the
-/// task's release settings, then --set overrides, --algo and --frames.
+/// task's release settings, then --set overrides, --algo, --frames, --image-size and
+/// --render-quality.
 pub(crate) fn resolve_config(a: &TrainArgs, cpu_pixels: bool) -> Result<Config> {
     let r = cp3er_agent::resolve(&cp3er_agent::ConfigRequest {
         task: &a.task,
@@ -172,6 +172,8 @@ pub(crate) fn resolve_config(a: &TrainArgs, cpu_pixels: bool) -> Result<Config> 
         set: &a.set,
         algo: a.algo.map(Into::into),
         frames: a.frames,
+        image_size: a.image_size,
+        render_quality: a.render_quality.map(Into::into),
         cpu_pixels,
     })?;
     tracing::info!("{}", r.task_settings);
@@ -457,24 +459,15 @@ fn setup(a: &TrainArgs) -> Result<Setup> {
             let device = crate::device(a.device.device)?;
             let cpu_pixels = matches!(device, Device::Cpu) && a.obs == ObsChoice::Pixels;
             let cfg = resolve_config(a, cpu_pixels)?;
-            let image_size = a.image_size.unwrap_or(if cfg.name == CPU_PRESET {
-                CPU_IMAGE_SIZE
-            } else {
-                84
-            });
             let info = RunInfo {
                 task: a.task.clone(),
                 seed: a.seed,
                 obs: a.obs,
-                image_size,
+                image_size: cfg.image_size,
                 envs_per_server: a.envs_per_server,
                 servers: a.servers.servers.clone(),
                 save_replay: a.save_replay,
-                render_quality: a.render_quality.unwrap_or(if cfg.name == CPU_PRESET {
-                    RenderChoice::Fast
-                } else {
-                    RenderChoice::Suite
-                }),
+                render_quality: cfg.render_quality.into(),
                 version: env!("CARGO_PKG_VERSION").into(),
             };
             let out = a.out.clone().unwrap_or_else(|| default_out(&a.task));

@@ -52,6 +52,17 @@ pub enum ConsistencyTarget {
     Ema,
 }
 
+/// How the env servers draw MuJoCo frames (env.proto `RenderQuality`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum RenderQuality {
+    /// The model's own shadows and multisampling, as the suite renders them (the paper's frames).
+    #[default]
+    Suite,
+    /// No shadows and no multisampling: frames 8-18x cheaper on a machine without a GPU.
+    Fast,
+}
+
 /// Which learning algorithm `cp3er train` runs on the shared loop, encoder, replay and fleet.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -191,6 +202,13 @@ pub struct Config {
     /// Compute the policy's dormant ratio every this many updates (0 = never).
     pub dormant_every: u64,
 
+    // ---- Observations (read by the cp3er binary) ----
+    /// Rendered image side in pixels (84, the paper; 32 in `dmc-cpu`). `--image-size` wins.
+    pub image_size: u32,
+    /// How the env servers draw frames: `suite` (the paper's) or `fast` (no shadows, no
+    /// multisampling; `dmc-cpu`). `--render-quality` wins.
+    pub render_quality: RenderQuality,
+
     // ---- Loop (read by the cp3er binary) ----
     /// Environment frames collected before the first update.
     pub seed_frames: u64,
@@ -250,6 +268,8 @@ impl Default for Config {
             gamma: 0.99,
             ppe_alpha: 2.0,
             shift_pad: 4,
+            image_size: 84,
+            render_quality: RenderQuality::Suite,
             dormant_tau: 0.025,
             dormant_every: 1000,
             seed_frames: 4000,
@@ -290,9 +310,16 @@ impl Config {
                 ..base
             },
             // The paper's DMC-medium method at sizes a 2-core CPU trains in about half an hour
-            // per 100k frames (with 32x32 FAST images, the CLI's defaults for this preset): the
-            // settings measured to learn DMC tasks from pixels here (docs/results.md, 7). DrQ-v2
-            // keeps its release's DMC-medium noise schedule, which the same section measured.
+            // per 100k frames: the settings measured to learn DMC tasks from pixels here
+            // (docs/results.md, 7). Each deviation from dmc-medium is a CPU one:
+            // - lr 3e-4 (paper 1e-4), batch_size 128 (paper 256; walker's release 512, which
+            //   it does not take: 4x the CPU cost of an update), hidden_dim 128 (1024),
+            //   encoder_channels 16 (32), critic_init_scale 0.1 (1e-3);
+            // - seed_frames 1000 (4000), exploration_frames 2000 (10000), num_train_frames
+            //   100k (2M), checkpoint_every_frames 10k (100k);
+            // - image_size 32 (84) and render_quality fast (suite).
+            // It takes the task's release settings otherwise (crate::task_settings: DrQ-v2's
+            // noise schedule by group, walker's nstep 1, ...), but not the hard group's lr.
             "dmc-cpu" => Config {
                 name: name.into(),
                 lr: 3e-4,
@@ -304,6 +331,8 @@ impl Config {
                 exploration_frames: 2000,
                 num_train_frames: 100_000,
                 checkpoint_every_frames: 10_000,
+                image_size: 32,
+                render_quality: RenderQuality::Fast,
                 ..base
             },
             "tiny" => Config {
@@ -334,9 +363,22 @@ impl Config {
         Config::from_toml(&text)
     }
 
-    /// Parses a TOML config; missing fields take the `dmc-medium` defaults.
+    /// Parses a TOML config; missing fields take the `dmc-medium` defaults, except
+    /// `image_size` and `render_quality` in a file from before they were fields, which take the
+    /// values of the preset it names (as the CLI chose them then: 32 and fast for `dmc-cpu`).
     pub fn from_toml(text: &str) -> Result<Config, Error> {
-        let c: Config = toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
+        let table: toml::Table = toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
+        let mut c: Config = toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
+        if !table.contains_key("image_size") || !table.contains_key("render_quality") {
+            if let Ok(p) = Config::preset(&c.name) {
+                if !table.contains_key("image_size") {
+                    c.image_size = p.image_size;
+                }
+                if !table.contains_key("render_quality") {
+                    c.render_quality = p.render_quality;
+                }
+            }
+        }
         c.validate()?;
         Ok(c)
     }
@@ -477,6 +519,9 @@ impl Config {
         at_least("checkpoint_every_frames", self.checkpoint_every_frames, 1)?;
         u32_at_least("action_repeat", self.action_repeat, 1)?;
         u32_at_least("frame_stack", self.frame_stack as u64, 1)?;
+        if !(16..=512).contains(&self.image_size) {
+            return bad("image_size", "in [16, 512] pixels", self.image_size);
+        }
         Ok(())
     }
 }
@@ -499,6 +544,46 @@ mod tests {
         for name in Config::PRESETS {
             Config::preset(name).unwrap().validate().unwrap();
         }
+    }
+
+    #[test]
+    fn image_size_and_render_quality_are_preset_fields_old_files_keep_theirs() {
+        let cpu = Config::preset("dmc-cpu").unwrap();
+        assert_eq!(
+            (cpu.image_size, cpu.render_quality),
+            (32, RenderQuality::Fast)
+        );
+        let paper = Config::preset("dmc-medium").unwrap();
+        assert_eq!(
+            (paper.image_size, paper.render_quality),
+            (84, RenderQuality::Suite)
+        );
+        // A config.toml from before the fields: the preset it names (the CLI's old rule).
+        let old = Config::from_toml("name = \"dmc-cpu\"\nhidden_dim = 128").unwrap();
+        assert_eq!(
+            (old.image_size, old.render_quality),
+            (32, RenderQuality::Fast)
+        );
+        let old = Config::from_toml("name = \"dmc-cpu\"\nimage_size = 48").unwrap();
+        assert_eq!(
+            (old.image_size, old.render_quality),
+            (48, RenderQuality::Fast)
+        );
+        let other = Config::from_toml("name = \"mine\"").unwrap();
+        assert_eq!(
+            (other.image_size, other.render_quality),
+            (84, RenderQuality::Suite)
+        );
+        // Written and read back unchanged.
+        assert_eq!(Config::from_toml(&cpu.to_toml()).unwrap(), cpu);
+        refused(
+            Config {
+                image_size: 8,
+                ..Config::default()
+            },
+            "image_size",
+            "in [16, 512]",
+        );
     }
 
     #[test]

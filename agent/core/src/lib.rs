@@ -49,7 +49,9 @@ pub mod task_settings;
 
 pub use agent::{Agent, UpdateMetrics};
 pub use algo::{load_algorithm, new_algorithm, Algorithm};
-pub use config::{ActorInput, Algo, Config, ConsistencyTarget, DenoiserClamp, Proxy};
+pub use config::{
+    ActorInput, Algo, Config, ConsistencyTarget, DenoiserClamp, Proxy, RenderQuality,
+};
 pub use drqv2::DrqV2;
 pub use replay::{Batch, ObsRef, Replay, Sampler};
 pub use resolve::{resolve, ConfigRequest, Resolved};

@@ -5,14 +5,14 @@
 //!    `dmc-cpu` for pixels without a GPU (not for Meta-World tasks);
 //! 2. the task's release settings ([`crate::task_settings::apply`]);
 //! 3. `--set KEY=VALUE` overrides, in order;
-//! 4. `--algo` and `--frames`.
+//! 4. `--algo`, `--frames`, `--image-size` and `--render-quality`.
 //!
 //! A `--config FILE` replaces steps 1 and 2: the file is taken as given (fields it lacks take the
 //! `dmc-medium` defaults, no per-task settings are added); steps 3 and 4 still apply.
 use std::path::Path;
 
 use crate::task_settings::{self, Applied};
-use crate::{Algo, Config, Error, Result};
+use crate::{Algo, Config, Error, RenderQuality, Result};
 
 /// The preset a CPU-only pixel run gets when neither `--preset` nor `--config` is given.
 pub const CPU_PRESET: &str = "dmc-cpu";
@@ -32,6 +32,10 @@ pub struct ConfigRequest<'a> {
     pub algo: Option<Algo>,
     /// `--frames`.
     pub frames: Option<u64>,
+    /// `--image-size`.
+    pub image_size: Option<u32>,
+    /// `--render-quality`.
+    pub render_quality: Option<RenderQuality>,
     /// Pixels on a machine without a GPU (picks [`CPU_PRESET`] when no preset is named).
     pub cpu_pixels: bool,
 }
@@ -70,6 +74,13 @@ pub fn resolve(req: &ConfigRequest) -> Result<Resolved> {
     if let Some(f) = req.frames {
         config.num_train_frames = f;
     }
+    if let Some(s) = req.image_size {
+        config.image_size = s;
+    }
+    if let Some(q) = req.render_quality {
+        config.render_quality = q;
+    }
+    config.validate()?;
     Ok(Resolved {
         config,
         task_settings,

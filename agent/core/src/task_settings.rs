@@ -213,10 +213,12 @@ pub fn settings(task: &str) -> Option<TaskSettings> {
 /// What [`apply`] did to a config, for the log and `cp3er config`.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Applied {
-    /// The task's settings were applied; the fields changed, as `field = value` lines.
+    /// The task's settings were applied; the fields changed, as `field = value` lines, and
+    /// those the preset keeps (the CPU deviations of `dmc-cpu`).
     Task {
         settings: TaskSettings,
         changed: Vec<String>,
+        kept: Vec<String>,
     },
     /// The task (named) is not in the suite: no per-task settings.
     UnknownTask(String),
@@ -229,17 +231,27 @@ pub enum Applied {
 impl std::fmt::Display for Applied {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            Applied::Task { settings, changed } => write!(
-                f,
-                "per-task settings of {} (group {}; facebookresearch/drqv2 cfgs/task): {}",
-                settings.task,
-                settings.group.key(),
-                if changed.is_empty() {
-                    "nothing changed".to_string()
-                } else {
-                    changed.join(", ")
+            Applied::Task {
+                settings,
+                changed,
+                kept,
+            } => {
+                write!(
+                    f,
+                    "per-task settings of {} (group {}; facebookresearch/drqv2 cfgs/task): {}",
+                    settings.task,
+                    settings.group.key(),
+                    if changed.is_empty() {
+                        "nothing changed".to_string()
+                    } else {
+                        changed.join(", ")
+                    }
+                )?;
+                if !kept.is_empty() {
+                    write!(f, "; kept (CPU deviations): {}", kept.join(", "))?;
                 }
-            ),
+                Ok(())
+            }
             Applied::UnknownTask(t) => {
                 write!(
                     f,
@@ -277,13 +289,18 @@ pub fn apply(cfg: &mut Config, task: &str) -> Applied {
         &mut cfg.replay_capacity,
         s.replay_capacity,
     ));
+    let mut kept = Vec::new();
     if paper {
         changed.extend(swap("batch_size", &mut cfg.batch_size, s.batch_size));
         changed.extend(swap("lr", &mut cfg.lr, s.lr));
+    } else {
+        kept.extend(keep("batch_size", cfg.batch_size, s.batch_size));
+        kept.extend(keep("lr", cfg.lr, s.lr));
     }
     Applied::Task {
         settings: s,
         changed,
+        kept,
     }
 }
 
@@ -295,6 +312,12 @@ where
     let v = value.filter(|v| v != field)?;
     *field = v;
     Some(format!("{name} = {v}"))
+}
+
+/// `name = kept (release value)` when the release's `value` differs from the preset's `kept`.
+fn keep<T: PartialEq + std::fmt::Display>(name: &str, kept: T, value: Option<T>) -> Option<String> {
+    let v = value.filter(|v| *v != kept)?;
+    Some(format!("{name} = {kept} (release {v})"))
 }
 
 #[cfg(test)]
@@ -329,8 +352,12 @@ mod tests {
     #[test]
     fn the_cpu_preset_keeps_its_batch_and_lr() {
         let mut c = Config::preset("dmc-cpu").unwrap();
-        apply(&mut c, "dmc/walker_walk");
+        let applied = apply(&mut c, "dmc/walker_walk").to_string();
         assert_eq!((c.nstep, c.batch_size), (1, 128));
+        assert!(
+            applied.contains("kept (CPU deviations): batch_size = 128 (release 512)"),
+            "{applied}"
+        );
         let mut c = Config::preset("dmc-cpu").unwrap();
         apply(&mut c, "dmc/dog_run");
         assert_eq!((c.lr, c.feature_dim), (3e-4, 100));
