@@ -700,68 +700,106 @@ impl Agent {
         clock.mark("augment");
         let (h, next_h) = self.encode(&obs, &next_obs);
         clock.mark("encoder");
+        let critic = self.critic_step(&inp, &h, &next_h, &mut clock);
+        // The actor sees h from before the critic step, detached.
+        let actor = self.actor_step(&inp, &h.detach(), &mut clock);
+        self.update_targets();
+        clock.mark("target_update");
+        let m = self.read_back(&critic, &actor);
+        clock.mark("readback");
+        self.phases = clock.times;
+        self.count(m)
+    }
 
-        // Algorithm 2: encoder and critic.
-        let y = self.critic_targets(&inp, &next_h);
+    /// Algorithm 2: encoder and critic step on eq. 9 (skipped on the device when the loss or a
+    /// gradient is not finite).
+    fn critic_step(
+        &mut self,
+        inp: &Inputs,
+        h: &Tensor,
+        next_h: &Tensor,
+        clock: &mut PhaseClock,
+    ) -> Step {
+        let y = self.critic_targets(inp, next_h);
         clock.mark("critic_target");
-        let (critic_loss, mean_q) = self.critic_objective(&inp, &h, &y);
+        let (loss, mean_q) = self.critic_objective(inp, h, &y);
         clock.mark("critic_forward");
         let n_enc = self.enc_opt.params.len();
         let mut params = self.enc_opt.tensors();
         params.extend(self.critic_opt.tensors());
-        let grads = Tensor::run_backward(&[&critic_loss], &params, false, false);
+        let grads = Tensor::run_backward(&[&loss], &params, false, false);
         clock.mark("critic_backward");
         if self.recording {
             self.grads.clear();
             self.record("encoder", Which::Encoder, &grads[..n_enc]);
             self.record("critic", Which::Critic, &grads[n_enc..]);
         }
-        let critic_inf = Adam::found_inf(&critic_loss, &grads);
-        self.enc_opt.step_unless(&grads[..n_enc], &critic_inf);
-        self.critic_opt.step_unless(&grads[n_enc..], &critic_inf);
-        drop(grads);
+        let inf = Adam::found_inf(&loss, &grads);
+        self.enc_opt.step_unless(&grads[..n_enc], &inf);
+        self.critic_opt.step_unless(&grads[n_enc..], &inf);
         clock.mark("critic_step");
+        Step {
+            loss,
+            q: mean_q,
+            lc: None,
+            inf,
+            acts: Vec::new(),
+        }
+    }
 
-        // Algorithm 3: the actor on the detached h from before the critic step.
-        let h = h.detach();
-        let (actor_loss, actor_q, lc, acts) = self.actor_objective(&inp, &h);
+    /// Algorithm 3: the actor step on eq. 6 with the detached encoder output `h`.
+    fn actor_step(&mut self, inp: &Inputs, h: &Tensor, clock: &mut PhaseClock) -> Step {
+        let (loss, q, lc, acts) = self.actor_objective(inp, h);
         clock.mark("actor_forward");
-        let grads = Tensor::run_backward(&[&actor_loss], &self.actor_opt.tensors(), false, false);
+        let grads = Tensor::run_backward(&[&loss], &self.actor_opt.tensors(), false, false);
         clock.mark("actor_backward");
         self.record("actor", Which::Actor, &grads);
-        let actor_inf = Adam::found_inf(&actor_loss, &grads);
-        self.actor_opt.step_unless(&grads, &actor_inf);
-        drop(grads);
+        let inf = Adam::found_inf(&loss, &grads);
+        self.actor_opt.step_unless(&grads, &inf);
         clock.mark("actor_step");
+        Step {
+            loss,
+            q,
+            lc: Some(lc),
+            inf,
+            acts,
+        }
+    }
 
-        let tau = self.cfg.tau;
+    /// The soft updates of the target critic (and of the EMA policy), in one multi-tensor lerp.
+    fn update_targets(&self) {
         let (mut ts, mut os) = lerp_pairs(&self.critic_target_vs, &self.critic_vs);
         if let Some(vs) = &self.actor_target_vs {
             let (t, o) = lerp_pairs(vs, &self.actor_vs);
             ts.extend(t);
             os.extend(o);
         }
-        foreach_lerp_(&ts, &os, tau);
-        clock.mark("target_update");
+        foreach_lerp_(&ts, &os, self.cfg.tau);
+    }
 
-        // The one read-back: every metric, both skip flags and (on its updates) the dormant
-        // ratio together.
+    /// The update's one read-back: every metric, both skip flags and (on its updates) the
+    /// dormant ratio together; then the optimizers commit or roll back their steps.
+    fn read_back(&mut self, critic: &Step, actor: &Step) -> UpdateMetrics {
         let every = self.cfg.dormant_every;
         let dormant = every > 0 && (self.updates + 1).is_multiple_of(every);
         let v = tch::no_grad(|| {
+            let lc = actor
+                .lc
+                .as_ref()
+                .map_or_else(|| actor.loss.zeros_like(), |t| t.detach());
             let mut all = vec![
-                critic_loss.detach(),
-                mean_q.detach(),
-                critic_inf.to_kind(self.kind),
-                actor_loss.detach(),
-                actor_q.detach(),
-                lc.detach(),
-                actor_inf.to_kind(self.kind),
+                critic.loss.detach(),
+                critic.q.detach(),
+                critic.inf.to_kind(self.kind),
+                actor.loss.detach(),
+                actor.q.detach(),
+                lc,
+                actor.inf.to_kind(self.kind),
             ];
             all.iter_mut()
                 .for_each(|t| *t = t.to_kind(Kind::Double).reshape([1]));
             if dormant {
-                all.push(dormant_ratio_on_device(&acts, self.cfg.dormant_tau).reshape([1]));
+                all.push(dormant_ratio_on_device(&actor.acts, self.cfg.dormant_tau).reshape([1]));
             }
             Vec::<f64>::try_from(Tensor::cat(&all, 0).to_device(Device::Cpu))
         })
@@ -771,7 +809,7 @@ impl Agent {
         self.enc_opt.commit(!critic_skipped);
         self.critic_opt.commit(!critic_skipped);
         self.actor_opt.commit(!actor_skipped);
-        let mut m = UpdateMetrics {
+        UpdateMetrics {
             critic_loss: v[0],
             mean_q: v[1],
             critic_skipped,
@@ -779,14 +817,13 @@ impl Agent {
             actor_q: v[4],
             consistency_loss: v[5],
             actor_skipped,
+            dormant_ratio: if dormant { v.get(7).copied() } else { None },
             ..Default::default()
-        };
-        if dormant {
-            m.dormant_ratio = v.get(7).copied();
         }
-        clock.mark("readback");
-        self.phases = clock.times;
+    }
 
+    /// Counts the update and its skipped steps into `m`.
+    fn count(&mut self, mut m: UpdateMetrics) -> UpdateMetrics {
         self.updates += 1;
         if m.critic_skipped || m.actor_skipped {
             self.skipped += 1;
@@ -804,6 +841,17 @@ impl Agent {
         m.skipped_in_a_row = self.skipped_in_a_row;
         m
     }
+}
+
+/// One optimizer step's results, still on the device: its loss, its Q term (mean Q of the
+/// replay actions for the critic, of the policy's actions for the actor), L_c and the policy's
+/// hidden activations (actor only), and the device flag of a skipped step.
+struct Step {
+    loss: Tensor,
+    q: Tensor,
+    lc: Option<Tensor>,
+    inf: Tensor,
+    acts: Vec<Tensor>,
 }
 
 #[cfg(test)]

@@ -8,6 +8,7 @@ use std::io::Write;
 use std::path::Path;
 use tch::{Device, Kind, Tensor};
 
+use crate::adam::Adam;
 use crate::agent::Agent;
 use crate::{noise, Config, Error, ObsSpec, Result};
 
@@ -154,103 +155,207 @@ pub fn read_file(path: &Path) -> Result<(HashMap<String, Tensor>, BTreeMap<Strin
     Ok((out, meta))
 }
 
+/// A training state on its way to a checkpoint file: named tensors and string metadata.
+pub(crate) struct StateWriter {
+    tensors: Vec<(String, Tensor)>,
+    meta: BTreeMap<String, String>,
+}
+
+impl StateWriter {
+    /// A state of format `format` holding the agent's `weights` (named as `named_weights`).
+    pub(crate) fn new(format: &str, weights: Vec<(String, Tensor)>) -> StateWriter {
+        let mut meta = BTreeMap::new();
+        meta.insert("format".into(), format.into());
+        StateWriter {
+            tensors: weights,
+            meta,
+        }
+    }
+
+    /// Adam's moments as `adam.<name>.m.<param>` / `.v.<param>` and its step count.
+    pub(crate) fn adam(&mut self, name: &str, opt: &Adam) {
+        for (i, (p, _)) in opt.params.iter().enumerate() {
+            self.tensors
+                .push((format!("adam.{name}.m.{p}"), opt.m[i].shallow_clone()));
+            self.tensors
+                .push((format!("adam.{name}.v.{p}"), opt.v[i].shallow_clone()));
+        }
+        self.meta(&format!("adam.{name}.step"), opt.step);
+    }
+
+    /// One metadata entry.
+    pub(crate) fn meta(&mut self, key: &str, value: impl ToString) {
+        self.meta.insert(key.into(), value.to_string());
+    }
+
+    /// What every agent saves: config, observation spec, action dim, update counters, RNG and
+    /// the caller's `extra`.
+    pub(crate) fn common(&mut self, c: &Common, rng: &noise::AgentRng, extra: &serde_json::Value) {
+        // An ObsSpec of options and integers always serializes.
+        let spec = serde_json::to_string(&c.spec).unwrap_or_default();
+        self.meta("config", c.cfg.to_toml());
+        self.meta("obs_spec", spec);
+        self.meta("action_dim", c.action_dim);
+        self.meta("updates", c.updates);
+        self.meta("skipped_in_a_row", c.skipped_in_a_row);
+        self.meta("rng", noise::rng_state(rng));
+        self.meta("extra", extra);
+    }
+
+    /// Writes the state to `path` atomically ([`write_file`]).
+    pub(crate) fn write(self, path: &Path) -> Result<()> {
+        write_file(path, &self.tensors, self.meta)
+    }
+}
+
+/// The fields both agents' checkpoints share.
+pub(crate) struct Common {
+    pub cfg: Config,
+    pub spec: ObsSpec,
+    pub action_dim: usize,
+    pub updates: u64,
+    pub skipped_in_a_row: u64,
+}
+
+/// A checkpoint file read back and checked ([`read_file`]), of a known format.
+pub(crate) struct StateReader<'a> {
+    path: &'a Path,
+    tensors: HashMap<String, Tensor>,
+    meta: BTreeMap<String, String>,
+}
+
+impl<'a> StateReader<'a> {
+    /// Reads `path`, refusing a file of another format than `format`.
+    pub(crate) fn open(path: &'a Path, format: &str) -> Result<StateReader<'a>> {
+        let (tensors, meta) = read_file(path)?;
+        let r = StateReader {
+            path,
+            tensors,
+            meta,
+        };
+        let got = r.get("format")?;
+        if got != format {
+            return Err(err(path, format!("format {got:?}, expected {format}")));
+        }
+        Ok(r)
+    }
+
+    /// A metadata entry.
+    pub(crate) fn get(&self, k: &str) -> Result<&str> {
+        self.meta
+            .get(k)
+            .map(String::as_str)
+            .ok_or_else(|| err(self.path, format!("metadata {k} missing")))
+    }
+
+    /// A metadata entry that is a number.
+    pub(crate) fn num(&self, k: &str) -> Result<u64> {
+        self.get(k)?
+            .parse()
+            .map_err(|_| err(self.path, format!("metadata {k} is not a number")))
+    }
+
+    /// The config, observation spec, action dim and update counters.
+    pub(crate) fn common(&self) -> Result<Common> {
+        let spec = serde_json::from_str(self.get("obs_spec")?)
+            .map_err(|e| err(self.path, e.to_string()))?;
+        Ok(Common {
+            cfg: Config::from_toml(self.get("config")?)?,
+            spec,
+            action_dim: self.num("action_dim")? as usize,
+            updates: self.num("updates")?,
+            skipped_in_a_row: self.num("skipped_in_a_row")?,
+        })
+    }
+
+    /// Copies tensor `name` into `dst`, which must have its shape.
+    fn fetch(&self, name: &str, dst: &Tensor) -> Result<()> {
+        let src = self
+            .tensors
+            .get(name)
+            .ok_or_else(|| err(self.path, format!("tensor {name} missing")))?;
+        if src.size() != dst.size() {
+            let msg = format!(
+                "tensor {name}: shape {:?}, expected {:?}",
+                src.size(),
+                dst.size()
+            );
+            return Err(err(self.path, msg));
+        }
+        tch::no_grad(|| dst.shallow_clone().copy_(src));
+        Ok(())
+    }
+
+    /// Copies every saved weight into the agent's (named as `named_weights`).
+    pub(crate) fn weights(&self, named: Vec<(String, Tensor)>) -> Result<()> {
+        for (name, t) in named {
+            self.fetch(&name, &t)?;
+        }
+        Ok(())
+    }
+
+    /// Restores an optimizer saved by [`StateWriter::adam`].
+    pub(crate) fn adam(&self, name: &str, opt: &mut Adam) -> Result<()> {
+        for (i, (p, _)) in opt.params.iter().enumerate() {
+            self.fetch(&format!("adam.{name}.m.{p}"), &opt.m[i])?;
+            self.fetch(&format!("adam.{name}.v.{p}"), &opt.v[i])?;
+        }
+        opt.step = self.num(&format!("adam.{name}.step"))?;
+        Ok(())
+    }
+
+    /// The agent's RNG.
+    pub(crate) fn rng(&self) -> Result<noise::AgentRng> {
+        noise::rng_from_state(self.get("rng")?).ok_or_else(|| err(self.path, "bad rng state"))
+    }
+
+    /// The caller's `extra` value.
+    pub(crate) fn extra(&self) -> Result<serde_json::Value> {
+        serde_json::from_str(self.get("extra")?).map_err(|e| err(self.path, e.to_string()))
+    }
+}
+
 impl Agent {
     /// Saves everything needed to continue training exactly, plus the caller's `extra` (the
     /// loop's counters), atomically to `path`.
     pub fn save(&self, path: impl AsRef<Path>, extra: &serde_json::Value) -> Result<()> {
-        let path = path.as_ref();
-        let mut tensors = self.named_weights();
-        let mut meta = BTreeMap::new();
-        for (name, opt) in [
-            ("encoder", &self.enc_opt),
-            ("critic", &self.critic_opt),
-            ("actor", &self.actor_opt),
-        ] {
-            for (i, (pname, _)) in opt.params.iter().enumerate() {
-                tensors.push((format!("adam.{name}.m.{pname}"), opt.m[i].shallow_clone()));
-                tensors.push((format!("adam.{name}.v.{pname}"), opt.v[i].shallow_clone()));
-            }
-            meta.insert(format!("adam.{name}.step"), opt.step.to_string());
-        }
-        let spec = serde_json::to_string(&self.spec).map_err(|e| err(path, e.to_string()))?;
-        meta.insert("format".into(), FORMAT.into());
-        meta.insert("config".into(), self.cfg.to_toml());
-        meta.insert("obs_spec".into(), spec);
-        meta.insert("action_dim".into(), self.action_dim.to_string());
-        meta.insert("kind".into(), format!("{:?}", self.kind));
-        meta.insert("updates".into(), self.updates.to_string());
-        meta.insert("skipped".into(), self.skipped.to_string());
-        meta.insert("skipped_in_a_row".into(), self.skipped_in_a_row.to_string());
-        meta.insert("rng".into(), noise::rng_state(&self.rng));
-        meta.insert("extra".into(), extra.to_string());
-        write_file(path, &tensors, meta)
+        let mut w = StateWriter::new(FORMAT, self.named_weights());
+        w.adam("encoder", &self.enc_opt);
+        w.adam("critic", &self.critic_opt);
+        w.adam("actor", &self.actor_opt);
+        w.common(&self.common(), &self.rng, extra);
+        w.meta("kind", format!("{:?}", self.kind));
+        w.meta("skipped", self.skipped);
+        w.write(path.as_ref())
     }
 
     /// Loads a checkpoint written by [`Agent::save`] onto `device`; returns the agent and the
     /// `extra` value saved with it.
     pub fn load(path: impl AsRef<Path>, device: Device) -> Result<(Agent, serde_json::Value)> {
-        let path = path.as_ref();
-        let (tensors, meta) = read_file(path)?;
-        let get = |k: &str| {
-            meta.get(k)
-                .ok_or_else(|| err(path, format!("metadata {k} missing")))
-        };
-        let num = |k: &str| -> Result<u64> {
-            get(k)?
-                .parse()
-                .map_err(|_| err(path, format!("metadata {k} is not a number")))
-        };
-        if get("format")? != FORMAT {
-            return Err(err(
-                path,
-                format!("format {:?}, expected {FORMAT}", get("format")?),
-            ));
-        }
-        let cfg = Config::from_toml(get("config")?)?;
-        let spec: ObsSpec =
-            serde_json::from_str(get("obs_spec")?).map_err(|e| err(path, e.to_string()))?;
-        let action_dim = num("action_dim")? as usize;
-        let mut agent = Agent::new(&cfg, spec, action_dim, device, 0)?;
-        if get("kind")? == "Double" {
+        let r = StateReader::open(path.as_ref(), FORMAT)?;
+        let c = r.common()?;
+        let mut agent = Agent::new(&c.cfg, c.spec, c.action_dim, device, 0)?;
+        if r.get("kind")? == "Double" {
             agent.set_kind(Kind::Double);
         }
-        let fetch = |name: &str, dst: &Tensor| -> Result<()> {
-            let src = tensors
-                .get(name)
-                .ok_or_else(|| err(path, format!("tensor {name} missing")))?;
-            if src.size() != dst.size() {
-                return Err(err(
-                    path,
-                    format!(
-                        "tensor {name}: shape {:?}, expected {:?}",
-                        src.size(),
-                        dst.size()
-                    ),
-                ));
-            }
-            let mut d = dst.shallow_clone();
-            tch::no_grad(|| d.copy_(src));
-            Ok(())
-        };
-        for (name, t) in agent.named_weights() {
-            fetch(&name, &t)?;
+        r.weights(agent.named_weights())?;
+        r.adam("encoder", &mut agent.enc_opt)?;
+        r.adam("critic", &mut agent.critic_opt)?;
+        r.adam("actor", &mut agent.actor_opt)?;
+        agent.updates = c.updates;
+        agent.skipped = r.num("skipped")?;
+        agent.skipped_in_a_row = c.skipped_in_a_row;
+        agent.rng = r.rng()?;
+        Ok((agent, r.extra()?))
+    }
+
+    fn common(&self) -> Common {
+        Common {
+            cfg: self.cfg.clone(),
+            spec: self.spec,
+            action_dim: self.action_dim,
+            updates: self.updates,
+            skipped_in_a_row: self.skipped_in_a_row,
         }
-        for (oname, opt) in [
-            ("encoder", &mut agent.enc_opt),
-            ("critic", &mut agent.critic_opt),
-            ("actor", &mut agent.actor_opt),
-        ] {
-            for (i, (pname, _)) in opt.params.iter().enumerate() {
-                fetch(&format!("adam.{oname}.m.{pname}"), &opt.m[i])?;
-                fetch(&format!("adam.{oname}.v.{pname}"), &opt.v[i])?;
-            }
-            opt.step = num(&format!("adam.{oname}.step"))?;
-        }
-        agent.updates = num("updates")?;
-        agent.skipped = num("skipped")?;
-        agent.skipped_in_a_row = num("skipped_in_a_row")?;
-        agent.rng = noise::rng_from_state(get("rng")?).ok_or_else(|| err(path, "bad rng state"))?;
-        let extra = serde_json::from_str(get("extra")?).map_err(|e| err(path, e.to_string()))?;
-        Ok((agent, extra))
     }
 }

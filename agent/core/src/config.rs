@@ -419,69 +419,30 @@ impl Config {
     /// training loop that never ends (`update_every_steps = 0` owes infinitely many updates,
     /// `action_repeat = 0` never advances a frame).
     pub fn validate(&self) -> Result<(), Error> {
-        fn bad(field: &str, range: &str, got: impl std::fmt::Display) -> Result<(), Error> {
-            Err(Error::Config(format!("{field} must be {range}, got {got}")))
-        }
-        // Floats: finite and inside an interval (NaN fails every comparison below).
-        let positive = |field: &str, v: f64| {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                bad(field, "a finite number > 0", v)
-            }
-        };
-        let non_negative = |field: &str, v: f64| {
-            if v.is_finite() && v >= 0.0 {
-                Ok(())
-            } else {
-                bad(field, "a finite number >= 0", v)
-            }
-        };
-        let unit_closed = |field: &str, v: f64| {
-            if (0.0..=1.0).contains(&v) {
-                Ok(())
-            } else {
-                bad(field, "in [0, 1]", v)
-            }
-        };
-        let unit_open = |field: &str, v: f64| {
-            if (0.0..1.0).contains(&v) {
-                Ok(())
-            } else {
-                bad(field, "in [0, 1)", v)
-            }
-        };
-        let at_least = |field: &str, v: u64, min: u64| {
-            if v >= min {
-                Ok(())
-            } else {
-                bad(field, &format!(">= {min}"), v)
-            }
-        };
-        // Loop counters are sent to the env server as uint32.
-        let u32_at_least = |field: &str, v: u64, min: u64| {
-            if (min..=u32::MAX as u64).contains(&v) {
-                Ok(())
-            } else {
-                bad(field, &format!("in [{min}, {}]", u32::MAX), v)
-            }
-        };
+        self.validate_networks()?;
+        self.validate_policy()?;
+        self.validate_replay()?;
+        self.validate_loop()
+    }
 
+    /// Optimizer, network sizes and the MoG critic (eq. 9).
+    fn validate_networks(&self) -> Result<(), Error> {
         positive("lr", self.lr)?;
         unit_open("adam_beta1", self.adam_beta1)?;
         unit_open("adam_beta2", self.adam_beta2)?;
         positive("adam_eps", self.adam_eps)?;
         at_least("batch_size", self.batch_size as u64, 1)?;
         unit_closed("tau", self.tau)?;
-
         at_least("feature_dim", self.feature_dim as u64, 1)?;
         at_least("hidden_dim", self.hidden_dim as u64, 1)?;
         at_least("encoder_channels", self.encoder_channels as u64, 1)?;
-
         at_least("num_mixtures", self.num_mixtures as u64, 1)?;
         at_least("num_target_samples", self.num_target_samples as u64, 1)?;
-        positive("critic_init_scale", self.critic_init_scale)?;
+        positive("critic_init_scale", self.critic_init_scale)
+    }
 
+    /// The consistency policy's noise levels and eq. 6's eta; DrQ-v2's exploration noise.
+    fn validate_policy(&self) -> Result<(), Error> {
         at_least("num_noise_levels", self.num_noise_levels as u64, 2)?;
         positive("sigma_min", self.sigma_min)?;
         if !(self.sigma_max.is_finite() && self.sigma_max > self.sigma_min) {
@@ -497,23 +458,28 @@ impl Config {
             return bad("time_embed_dim", "even and >= 4", self.time_embed_dim);
         }
         non_negative("eta", self.eta)?;
+        if let Err(e) = parse_schedule(&self.stddev_schedule) {
+            return Err(Error::Config(format!("stddev_schedule: {e}")));
+        }
+        non_negative("stddev_clip", self.stddev_clip)
+    }
 
+    /// Replay, returns, PPE (eq. 8), augmentation and the dormant threshold.
+    fn validate_replay(&self) -> Result<(), Error> {
         at_least("replay_capacity", self.replay_capacity as u64, 1)?;
         at_least("nstep", self.nstep as u64, 1)?;
         unit_closed("gamma", self.gamma)?;
         // eq. 8's rejection sampler is exact for alpha >= 0 (beta >= 1/2 inside the buffer).
         non_negative("ppe_alpha", self.ppe_alpha)?;
-
         if self.shift_pad < 0 {
             return bad("shift_pad", ">= 0 pixels", self.shift_pad);
         }
-        if let Err(e) = parse_schedule(&self.stddev_schedule) {
-            return Err(Error::Config(format!("stddev_schedule: {e}")));
-        }
-        non_negative("stddev_clip", self.stddev_clip)?;
+        non_negative("dormant_tau", self.dormant_tau)
+    }
 
-        non_negative("dormant_tau", self.dormant_tau)?;
-
+    /// The loop's counters and the image side (action repeat and frame stack are sent to the env
+    /// server as uint32).
+    fn validate_loop(&self) -> Result<(), Error> {
         at_least("update_every_steps", self.update_every_steps, 1)?;
         at_least("eval_every_frames", self.eval_every_frames, 1)?;
         at_least("checkpoint_every_frames", self.checkpoint_every_frames, 1)?;
@@ -523,6 +489,65 @@ impl Config {
             return bad("image_size", "in [16, 512] pixels", self.image_size);
         }
         Ok(())
+    }
+}
+
+/// The error for `field`, which must be `range`, but is `got`.
+fn bad(field: &str, range: &str, got: impl std::fmt::Display) -> Result<(), Error> {
+    Err(Error::Config(format!("{field} must be {range}, got {got}")))
+}
+
+/// A finite float > 0 (NaN fails every comparison below).
+fn positive(field: &str, v: f64) -> Result<(), Error> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        bad(field, "a finite number > 0", v)
+    }
+}
+
+/// A finite float >= 0.
+fn non_negative(field: &str, v: f64) -> Result<(), Error> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        bad(field, "a finite number >= 0", v)
+    }
+}
+
+/// A float in [0, 1].
+fn unit_closed(field: &str, v: f64) -> Result<(), Error> {
+    if (0.0..=1.0).contains(&v) {
+        Ok(())
+    } else {
+        bad(field, "in [0, 1]", v)
+    }
+}
+
+/// A float in [0, 1).
+fn unit_open(field: &str, v: f64) -> Result<(), Error> {
+    if (0.0..1.0).contains(&v) {
+        Ok(())
+    } else {
+        bad(field, "in [0, 1)", v)
+    }
+}
+
+/// A count >= `min`.
+fn at_least(field: &str, v: u64, min: u64) -> Result<(), Error> {
+    if v >= min {
+        Ok(())
+    } else {
+        bad(field, &format!(">= {min}"), v)
+    }
+}
+
+/// A count in [`min`, u32::MAX] (a value the env server receives as uint32).
+fn u32_at_least(field: &str, v: u64, min: u64) -> Result<(), Error> {
+    if (min..=u32::MAX as u64).contains(&v) {
+        Ok(())
+    } else {
+        bad(field, &format!("in [{min}, {}]", u32::MAX), v)
     }
 }
 

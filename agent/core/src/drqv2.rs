@@ -3,14 +3,13 @@
 //! twin Q critic whose target is the minimum of the two target heads. As its release (`drqv2.py`):
 //! `update_critic` (encoder and critic), then `update_actor` (encoder output detached), then the
 //! soft update of the target critic.
-use std::collections::BTreeMap;
 use std::path::Path;
 use tch::{nn, Device, Kind, Tensor};
 
 use crate::adam::Adam;
 use crate::agent::{soft_update, UpdateMetrics};
 use crate::augment::random_shift;
-use crate::checkpoint::{read_file, write_file};
+use crate::checkpoint::{Common, StateReader, StateWriter};
 use crate::config::{parse_schedule, Config};
 use crate::consistency::ortho_linear;
 use crate::encoder::Encoder;
@@ -452,99 +451,35 @@ impl DrqV2 {
         (self.stddev(), self.cfg.stddev_clip)
     }
 
-    fn opts(&self) -> [(&'static str, &Adam); 3] {
-        [
-            ("encoder", &self.enc_opt),
-            ("actor", &self.actor_opt),
-            ("critic", &self.critic_opt),
-        ]
-    }
-
     /// Saves weights, Adam states, counters, RNG and config (and the caller's `extra`) to `path`.
     pub fn save(&self, path: impl AsRef<Path>, extra: &serde_json::Value) -> Result<()> {
-        let path = path.as_ref();
-        let mut tensors = self.named_weights();
-        let mut meta = BTreeMap::new();
-        for (name, opt) in self.opts() {
-            for (i, (p, _)) in opt.params.iter().enumerate() {
-                tensors.push((format!("adam.{name}.m.{p}"), opt.m[i].shallow_clone()));
-                tensors.push((format!("adam.{name}.v.{p}"), opt.v[i].shallow_clone()));
-            }
-            meta.insert(format!("adam.{name}.step"), opt.step.to_string());
-        }
-        let spec = serde_json::to_string(&self.spec)
-            .map_err(|e| Error::Config(format!("obs spec: {e}")))?;
-        meta.insert("format".into(), FORMAT.into());
-        meta.insert("config".into(), self.cfg.to_toml());
-        meta.insert("obs_spec".into(), spec);
-        meta.insert("action_dim".into(), self.action_dim.to_string());
-        meta.insert("updates".into(), self.updates.to_string());
-        meta.insert("skipped_in_a_row".into(), self.skipped_in_a_row.to_string());
-        meta.insert("rng".into(), noise::rng_state(&self.rng));
-        meta.insert("extra".into(), extra.to_string());
-        write_file(path, &tensors, meta)
+        let mut w = StateWriter::new(FORMAT, self.named_weights());
+        w.adam("encoder", &self.enc_opt);
+        w.adam("actor", &self.actor_opt);
+        w.adam("critic", &self.critic_opt);
+        let common = Common {
+            cfg: self.cfg.clone(),
+            spec: self.spec,
+            action_dim: self.action_dim,
+            updates: self.updates,
+            skipped_in_a_row: self.skipped_in_a_row,
+        };
+        w.common(&common, &self.rng, extra);
+        w.write(path.as_ref())
     }
 
     /// Loads a checkpoint written by [`DrqV2::save`]; returns the agent and its `extra`.
     pub fn load(path: impl AsRef<Path>, device: Device) -> Result<(DrqV2, serde_json::Value)> {
-        let path = path.as_ref();
-        let err = |msg: String| Error::Checkpoint {
-            path: path.to_path_buf(),
-            msg,
-        };
-        let (tensors, meta) = read_file(path)?;
-        let get = |k: &str| {
-            meta.get(k)
-                .ok_or_else(|| err(format!("metadata {k} missing")))
-        };
-        let num = |k: &str| -> Result<u64> {
-            get(k)?
-                .parse()
-                .map_err(|_| err(format!("metadata {k} is not a number")))
-        };
-        if get("format")? != FORMAT {
-            return Err(err(format!(
-                "format {:?}, expected {FORMAT}",
-                get("format")?
-            )));
-        }
-        let cfg = Config::from_toml(get("config")?)?;
-        let spec: ObsSpec =
-            serde_json::from_str(get("obs_spec")?).map_err(|e| err(e.to_string()))?;
-        let mut agent = DrqV2::new(&cfg, spec, num("action_dim")? as usize, device, 0)?;
-        let fetch = |name: &str, dst: &Tensor| -> Result<()> {
-            let src = tensors
-                .get(name)
-                .ok_or_else(|| err(format!("tensor {name} missing")))?;
-            if src.size() != dst.size() {
-                return Err(err(format!(
-                    "tensor {name}: shape {:?}, expected {:?}",
-                    src.size(),
-                    dst.size()
-                )));
-            }
-            tch::no_grad(|| dst.shallow_clone().copy_(src));
-            Ok(())
-        };
-        for (name, t) in agent.named_weights() {
-            fetch(&name, &t)?;
-        }
-        let mut steps = Vec::new();
-        for (name, opt) in agent.opts() {
-            for (i, (p, _)) in opt.params.iter().enumerate() {
-                fetch(&format!("adam.{name}.m.{p}"), &opt.m[i])?;
-                fetch(&format!("adam.{name}.v.{p}"), &opt.v[i])?;
-            }
-            steps.push(num(&format!("adam.{name}.step"))?);
-        }
-        agent.enc_opt.step = steps[0];
-        agent.actor_opt.step = steps[1];
-        agent.critic_opt.step = steps[2];
-        agent.updates = num("updates")?;
-        agent.skipped_in_a_row = num("skipped_in_a_row")?;
-        agent.rng =
-            noise::rng_from_state(get("rng")?).ok_or_else(|| err("bad rng state".into()))?;
-        let extra = serde_json::from_str(get("extra")?).map_err(|e| err(e.to_string()))?;
-        Ok((agent, extra))
+        let r = StateReader::open(path.as_ref(), FORMAT)?;
+        let c = r.common()?;
+        let mut agent = DrqV2::new(&c.cfg, c.spec, c.action_dim, device, 0)?;
+        r.weights(agent.named_weights())?;
+        r.adam("encoder", &mut agent.enc_opt)?;
+        r.adam("actor", &mut agent.actor_opt)?;
+        r.adam("critic", &mut agent.critic_opt)?;
+        agent.updates = c.updates;
+        agent.skipped_in_a_row = c.skipped_in_a_row;
+        agent.rng = r.rng()?;
+        Ok((agent, r.extra()?))
     }
 }

@@ -595,6 +595,115 @@ impl<R: std::io::Read> HashReader<R> {
     }
 }
 
+/// The per-transition arrays of a replay file, in file order.
+struct StoredTransitions {
+    frame_prev: Vec<u64>,
+    obs: Vec<u64>,
+    next_frame: Vec<u64>,
+    oldest: Vec<u64>,
+    next: Vec<u64>,
+    action: Vec<f32>,
+    reward: Vec<f32>,
+    discount: Vec<f32>,
+    flags: Vec<u8>,
+    ready: Vec<bool>,
+}
+
+/// Frame storage of a replay file: pixel chunks or state chunks.
+type StoredFrames = (Vec<Vec<u8>>, Vec<Vec<f32>>);
+
+impl<R: std::io::Read> HashReader<R> {
+    /// The magic and the JSON header, checked for consistency (errors are messages).
+    fn header(&mut self) -> std::result::Result<ReplayHeader, String> {
+        let io = |e: std::io::Error| format!("truncated or unreadable: {e}");
+        let mut magic = [0u8; 16];
+        self.take(&mut magic).map_err(io)?;
+        if &magic != REPLAY_MAGIC {
+            return Err("not a cp3er replay file".into());
+        }
+        let mut n = [0u8; 8];
+        self.take(&mut n).map_err(io)?;
+        let n = u64::from_le_bytes(n) as usize;
+        if n > 1 << 20 {
+            return Err("header too large (corrupt file)".into());
+        }
+        let mut hb = vec![0u8; n];
+        self.take(&mut hb).map_err(io)?;
+        let h: ReplayHeader =
+            serde_json::from_slice(&hb).map_err(|e| format!("bad header: {e}"))?;
+        let (nt, nf) = (h.transitions_stored, h.frames_stored);
+        if nt > h.capacity || nf > h.frame_cap || h.frame_stack == 0 || h.capacity == 0 {
+            return Err("inconsistent header (corrupt file)".into());
+        }
+        Ok(h)
+    }
+
+    /// The frame links and the transitions' arrays.
+    fn transitions(&mut self, h: &ReplayHeader) -> std::io::Result<StoredTransitions> {
+        let nt = h.transitions_stored;
+        let frame_prev = self.u64s(h.frames_stored)?;
+        let (obs, next_frame) = (self.u64s(nt)?, self.u64s(nt)?);
+        let (oldest, next) = (self.u64s(nt)?, self.u64s(nt)?);
+        let action = self.f32s(nt * h.action_dim)?;
+        let (reward, discount) = (self.f32s(nt)?, self.f32s(nt)?);
+        let mut flags = vec![0u8; nt];
+        self.take(&mut flags)?;
+        let mut ready = vec![0u8; nt];
+        self.take(&mut ready)?;
+        Ok(StoredTransitions {
+            frame_prev,
+            obs,
+            next_frame,
+            oldest,
+            next,
+            action,
+            reward,
+            discount,
+            flags,
+            ready: ready.iter().map(|&x| x != 0).collect(),
+        })
+    }
+
+    /// The stored frames, into chunks of [`CHUNK`] frames.
+    fn frames(&mut self, h: &ReplayHeader) -> std::io::Result<StoredFrames> {
+        let fl = h.frame_len;
+        let (mut pix_chunks, mut state_chunks) = (Vec::new(), Vec::new());
+        for f in 0..h.frames_stored {
+            let (c, o) = (f / CHUNK, f % CHUNK);
+            if h.pixel_frame.is_some() {
+                if pix_chunks.len() <= c {
+                    pix_chunks.push(vec![0u8; CHUNK * fl]);
+                }
+                self.take(&mut pix_chunks[c][o * fl..(o + 1) * fl])?;
+            } else {
+                if state_chunks.len() <= c {
+                    state_chunks.push(vec![0f32; CHUNK * fl]);
+                }
+                let v = self.f32s(fl)?;
+                state_chunks[c][o * fl..(o + 1) * fl].copy_from_slice(&v);
+            }
+        }
+        Ok((pix_chunks, state_chunks))
+    }
+
+    /// The SHA-256 trailer over everything read, then the end of the file.
+    fn trailer(&mut self) -> std::result::Result<(), String> {
+        use sha2::Digest;
+        let io = |e: std::io::Error| format!("truncated or unreadable: {e}");
+        let want = self.hash.clone().finalize();
+        let mut got = [0u8; 32];
+        self.inner.read_exact(&mut got).map_err(io)?;
+        if got[..] != want[..] {
+            return Err("checksum mismatch (corrupt file)".into());
+        }
+        let mut rest = [0u8; 1];
+        if self.inner.read(&mut rest).map_err(io)? != 0 {
+            return Err("trailing bytes (corrupt file)".into());
+        }
+        Ok(())
+    }
+}
+
 #[derive(serde::Serialize, serde::Deserialize)]
 struct ReplayHeader {
     capacity: usize,
@@ -717,70 +826,12 @@ impl Replay {
             inner: std::io::BufReader::with_capacity(1 << 22, file),
             hash: Default::default(),
         };
-        let mut magic = [0u8; 16];
-        r.take(&mut magic).map_err(io)?;
-        if &magic != REPLAY_MAGIC {
-            return Err(bad("not a cp3er replay file".into()));
-        }
-        let mut n = [0u8; 8];
-        r.take(&mut n).map_err(io)?;
-        let n = u64::from_le_bytes(n) as usize;
-        if n > 1 << 20 {
-            return Err(bad("header too large (corrupt file)".into()));
-        }
-        let mut hb = vec![0u8; n];
-        r.take(&mut hb).map_err(io)?;
-        let h: ReplayHeader =
-            serde_json::from_slice(&hb).map_err(|e| bad(format!("bad header: {e}")))?;
-        let (nt, nf) = (h.transitions_stored, h.frames_stored);
-        if nt > h.capacity || nf > h.frame_cap || h.frame_stack == 0 || h.capacity == 0 {
-            return Err(bad("inconsistent header (corrupt file)".into()));
-        }
-        let frame_prev = r.u64s(nf).map_err(io)?;
-        let t_obs = r.u64s(nt).map_err(io)?;
-        let t_next_frame = r.u64s(nt).map_err(io)?;
-        let t_oldest = r.u64s(nt).map_err(io)?;
-        let t_next = r.u64s(nt).map_err(io)?;
-        let t_action = r.f32s(nt * h.action_dim).map_err(io)?;
-        let t_reward = r.f32s(nt).map_err(io)?;
-        let t_discount = r.f32s(nt).map_err(io)?;
-        let mut t_flags = vec![0u8; nt];
-        r.take(&mut t_flags).map_err(io)?;
-        let mut ready = vec![0u8; nt];
-        r.take(&mut ready).map_err(io)?;
-        let fl = h.frame_len;
-        let (mut pix_chunks, mut state_chunks) = (Vec::new(), Vec::new());
-        for f in 0..nf {
-            let (c, o) = (f / CHUNK, f % CHUNK);
-            if h.pixel_frame.is_some() {
-                if pix_chunks.len() <= c {
-                    pix_chunks.push(vec![0u8; CHUNK * fl]);
-                }
-                r.take(&mut pix_chunks[c][o * fl..(o + 1) * fl])
-                    .map_err(io)?;
-            } else {
-                if state_chunks.len() <= c {
-                    state_chunks.push(vec![0f32; CHUNK * fl]);
-                }
-                let v = r.f32s(fl).map_err(io)?;
-                state_chunks[c][o * fl..(o + 1) * fl].copy_from_slice(&v);
-            }
-        }
-        use sha2::Digest;
-        use std::io::Read;
-        let want = r.hash.clone().finalize();
-        let mut got = [0u8; 32];
-        r.inner.read_exact(&mut got).map_err(io)?;
-        if got[..] != want[..] {
-            return Err(bad("checksum mismatch (corrupt file)".into()));
-        }
-        let mut rest = [0u8; 1];
-        if r.inner.read(&mut rest).map_err(io)? != 0 {
-            return Err(bad("trailing bytes (corrupt file)".into()));
-        }
-        let t_ready: Vec<bool> = ready.iter().map(|&x| x != 0).collect();
+        let h = r.header().map_err(bad)?;
+        let t = r.transitions(&h).map_err(io)?;
+        let (pix_chunks, state_chunks) = r.frames(&h).map_err(io)?;
+        r.trailer().map_err(bad)?;
         // Every stored slot holds a live transition, so the ready ones are the sampleable ones.
-        let num_ready = t_ready.iter().filter(|&&x| x).count();
+        let num_ready = t.ready.iter().filter(|&&x| x).count();
         if num_ready != h.num_ready {
             return Err(bad("inconsistent ready count (corrupt file)".into()));
         }
@@ -796,20 +847,20 @@ impl Replay {
                 None => Sampler::Uniform,
             },
             pixel_frame: h.pixel_frame,
-            frame_len: fl,
+            frame_len: h.frame_len,
             pix_chunks,
             state_chunks,
-            frame_prev,
+            frame_prev: t.frame_prev,
             frames_added: h.frames_added,
-            t_obs,
-            t_next_frame,
-            t_oldest,
-            t_next,
-            t_action,
-            t_reward,
-            t_discount,
-            t_flags,
-            t_ready,
+            t_obs: t.obs,
+            t_next_frame: t.next_frame,
+            t_oldest: t.oldest,
+            t_next: t.next,
+            t_action: t.action,
+            t_reward: t.reward,
+            t_discount: t.discount,
+            t_flags: t.flags,
+            t_ready: t.ready,
             added: h.added,
             num_ready,
             streams: Vec::new(),
