@@ -3,6 +3,7 @@ use anyhow::Result;
 use clap::{Parser, Subcommand, ValueEnum};
 use std::path::PathBuf;
 
+mod config_cmd;
 mod eval;
 mod plot;
 mod progress;
@@ -39,6 +40,8 @@ struct Cli {
 enum Command {
     /// Train an agent (Algorithm 1 of the paper).
     Train(Box<TrainArgs>),
+    /// Print the effective config of a run as TOML: what `train` with the same options runs.
+    Config(config_cmd::ConfigArgs),
     /// Evaluate a checkpoint: episodes' returns (and success rate), optionally a video.
     Eval(EvalArgs),
     /// Plot eval-return curves of one or more run directories into a PNG.
@@ -128,6 +131,24 @@ impl From<RenderChoice> for cp3er_proto::RenderQuality {
     }
 }
 
+impl From<RenderChoice> for cp3er_agent::RenderQuality {
+    fn from(r: RenderChoice) -> Self {
+        match r {
+            RenderChoice::Suite => cp3er_agent::RenderQuality::Suite,
+            RenderChoice::Fast => cp3er_agent::RenderQuality::Fast,
+        }
+    }
+}
+
+impl From<cp3er_agent::RenderQuality> for RenderChoice {
+    fn from(r: cp3er_agent::RenderQuality) -> Self {
+        match r {
+            cp3er_agent::RenderQuality::Suite => RenderChoice::Suite,
+            cp3er_agent::RenderQuality::Fast => RenderChoice::Fast,
+        }
+    }
+}
+
 #[derive(clap::Args, Debug)]
 pub struct DeviceArg {
     /// Device: auto (CUDA if available), cpu or cuda.
@@ -171,12 +192,15 @@ pub struct TrainArgs {
     #[arg(long, value_enum)]
     pub algo: Option<AlgoChoice>,
     /// Hyperparameter preset: dmc-medium, dmc-hard, metaworld, dmc-cpu or tiny. Default:
-    /// metaworld for metaworld/ tasks, dmc-hard for dog and humanoid, else dmc-medium; for
-    /// pixels without a GPU, dmc-cpu (the paper's method at CPU-sized networks and schedules,
-    /// 32x32 images, fast frames: about half an hour per 100k frames on one core).
+    /// metaworld for metaworld/ tasks, dmc-hard for the DMC hard group (dog, humanoid), else
+    /// dmc-medium; for pixels without a GPU, dmc-cpu (the paper's method at CPU-sized networks
+    /// and schedules, 32x32 images, fast frames: about half an hour per 100k frames on one
+    /// core). The DMC presets add the task's release settings (walker: nstep 1, batch 512;
+    /// DrQ-v2's noise schedule by task group); `cp3er config` prints the result.
     #[arg(long)]
     pub preset: Option<String>,
-    /// A TOML config file (fields not in it keep the preset's values).
+    /// A TOML config file, taken as given: fields not in it take the dmc-medium defaults, and
+    /// no per-task settings are added.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Override one config field, e.g. --set hidden_dim=256 (repeatable).
@@ -196,12 +220,13 @@ pub struct TrainArgs {
     /// Observations: pixels (the paper) or state (proprioceptive vector, fast on CPU).
     #[arg(long, value_enum, default_value = "pixels")]
     pub obs: ObsChoice,
-    /// Rendered image side in pixels. Default: 84 (the paper), or 64 with the CPU preset.
+    /// Rendered image side in pixels. Default: the config's `image_size` (84, the paper; 32
+    /// in dmc-cpu).
     #[arg(long, value_parser = clap::value_parser!(u32).range(16..=512))]
     pub image_size: Option<u32>,
     /// How the servers draw the frames (a resumed run keeps its own): suite (shadows and
     /// multisampling, the paper's frames) or fast (neither: 8-18x cheaper without a GPU).
-    /// Default: suite, or fast with the CPU preset.
+    /// Default: the config's `render_quality` (suite; fast in dmc-cpu).
     #[arg(long, value_enum)]
     pub render_quality: Option<RenderChoice>,
     #[command(flatten)]
@@ -349,6 +374,7 @@ fn main() {
     tracing::debug!(?heap, "C heap thresholds");
     let result = match &cli.command {
         Command::Train(a) => train::run(a),
+        Command::Config(a) => config_cmd::run_cmd(a),
         Command::Eval(a) => eval::run_cmd(a),
         Command::Plot(a) => plot::run_cmd(a),
         Command::Info(a) => info(a),
