@@ -2,7 +2,7 @@
 //! the session's `StepStream` (several may be in flight, replies come back in order) or as a
 //! unary `Step` call, and each reply goes to the learner as `Event::Stepped`.
 use crate::connection::{CallError, Connection};
-use crate::fleet::Command;
+use crate::messages::{Command, Served};
 use crate::options::StepRpc;
 use crate::server_task::{Inbox, ServerTask};
 use crate::stream::StepStream;
@@ -11,16 +11,6 @@ use std::collections::VecDeque;
 use std::time::Duration;
 use tokio::time::Instant;
 use tonic::Code;
-
-/// How a session's stepping ended.
-pub(crate) enum Served {
-    /// The fleet closed (or its learner is gone): close the session and end.
-    Closed,
-    /// The server left its name's resolution: close the session, report Removed and end.
-    Removed,
-    /// A step failed or timed out: the server is down.
-    Lost(CallError),
-}
 
 /// What the driver keeps between two events of a session.
 struct Driver {

@@ -2,8 +2,7 @@
 //! connections, open, reset, step on command (see `driver`); on failure report `Down`, ask for
 //! the names to be resolved again, back off and reconnect with a new session seed.
 use crate::connection::{CallError, Connection};
-use crate::driver::Served;
-use crate::fleet::{Command, Event};
+use crate::messages::{Command, Event, Served};
 use crate::options::{ClientOptions, SessionOptions};
 use crate::seed::{env_seed, session_seed};
 use cp3er_proto::{OpenSessionResponse, Timestep};

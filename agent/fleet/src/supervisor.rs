@@ -1,7 +1,7 @@
 //! The fleet's supervisor: it starts a task per server and follows the server names of the
 //! list, adding a server for each new address and removing those whose address is gone.
 use crate::addresses::{Resolver, ServerEntry};
-use crate::fleet::{lock, Event, Shared};
+use crate::messages::{lock, Event, Shared};
 use crate::options::{ClientOptions, SessionOptions};
 use crate::server_task::ServerTask;
 use std::sync::Arc;
