@@ -44,6 +44,8 @@ MARKER = re.compile(r"<!-- BEGIN data:(?P<name>[^ ]+) -->\n(?P<body>.*?)<!-- END
                     re.S)
 #: Config fields that never change what is learned (bookkeeping), left out of `deviations`.
 BOOKKEEPING = {"name", "checkpoint_every_frames"}
+#: Fields an algorithm does not read, left out of its runs' `deviations`.
+UNREAD = {"cp3er": {"stddev_schedule", "stddev_clip"}, "drqv2": set()}
 
 
 @dataclass(frozen=True)
@@ -166,14 +168,13 @@ def reference_setting(rows: list[dict[str, str]], task: str, algo: str) -> dict[
 
 
 def summary_table(rows: list[dict[str, str]]) -> str:
-    """At 100k frames, every task with a run at its preset: ours against the published mean."""
+    """At 100k frames, every task of the data: our runs at their preset (no deviation, from run
+    files) against the published mean; `not run` where none reached 100k frames."""
     pub = published()
     out = ["| task | CP3ER (ours) | DrQ-v2 (ours) | DrQ-v2, published (84x84) | CP3ER / published |\n",
            "|---|---:|---:|---:|---:|\n"]
     for task in sorted({r["task"] for r in rows}):
         cp, dq = (reference_setting(rows, task, a) for a in ("cp3er", "drqv2"))
-        if cp is None and dq is None:
-            continue
         p = pub.get((task.split("/", 1)[1], 100_000))
         ratio = "–"
         if cp is not None and p is not None:
@@ -181,8 +182,9 @@ def summary_table(rows: list[dict[str, str]]) -> str:
             if finals and p[1] > 0:
                 ratio = f"{statistics.fmean(finals) / p[1]:.2f}"
         pub_text = f"{p[1]:.1f} ± {p[2]:.1f}" if p else "–"
-        out.append(f"| {task} | {cell(cp, 100_000) if cp else 'not run'} | "
-                   f"{cell(dq, 100_000) if dq else 'not run'} | {pub_text} | {ratio} |\n")
+        at_100k = [cell(s, 100_000) if s else "–" for s in (cp, dq)]
+        mine = [c if c != "–" else "not run" for c in at_100k]
+        out.append(f"| {task} | {mine[0]} | {mine[1]} | {pub_text} | {ratio} |\n")
     return "".join(out)
 
 
@@ -249,17 +251,19 @@ def deviations_of(run: Path, task: str, preset: str, algo: str, cp3er: Path) -> 
         sys.exit(f"`cp3er config` failed ({out.stderr.strip()}): pass --deviations TEXT")
     want = tomllib.loads(out.stdout)
     have = tomllib.loads((run / "config.toml").read_text())
-    diff = [f"{k}={have[k]}" for k in sorted(have) if k not in BOOKKEEPING and have[k] != want.get(k)]
+    skip = BOOKKEEPING | UNREAD.get(algo, set())
+    diff = [f"{k}={have[k]}" for k in sorted(have) if k not in skip and have[k] != want.get(k)]
     return "; ".join(d.replace(" ", "") for d in diff)
 
 
-def export(runs: list[Path], deviations: str, cp3er: Path) -> None:
+def export(runs: list[Path], deviations: str, cp3er: Path, note: str = "") -> None:
     """Append the eval rows of `runs` to their data files, replacing earlier rows of the same runs."""
     for run in runs:
         info = json.loads((run / "run.json").read_text())
         cfg = tomllib.loads((run / "config.toml").read_text())
         task, algo, seed = info["task"], cfg.get("algo", "cp3er"), int(info["seed"])
         dev = deviations if deviations != "auto" else deviations_of(run, task, cfg["name"], algo, cp3er)
+        dev = "; ".join(x for x in (dev, note) if x)
         when = dt.datetime.fromtimestamp((run / "metrics.jsonl").stat().st_mtime, dt.timezone.utc)
         evals = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()
                  if line.strip() and '"eval"' in line]
@@ -295,13 +299,14 @@ def main() -> int:
     e.add_argument("--deviations", default="auto",
                    help="'auto' (diff against `cp3er config`) or the text to record")
     e.add_argument("--cp3er", type=Path, default=ROOT / "target" / "release" / "cp3er")
+    e.add_argument("--note", default="", help="appended to the deviations (e.g. 'stopped at 26564 frames')")
     sub.add_parser("build", help="rewrite the generated tables and figures")
     sub.add_parser("check", help="exit 1 when a generated table differs from the data")
     a = p.parse_args()
     rows = all_rows()
     doc = DOC.read_text()
     if a.cmd == "export":
-        export(a.runs, a.deviations, a.cp3er)
+        export(a.runs, a.deviations, a.cp3er, a.note)
     elif a.cmd == "build":
         DOC.write_text(rebuild(doc, rows))
         for m in MARKER.finditer(doc):

@@ -5,10 +5,19 @@
 set -uo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$ROOT"
+setup_started=$SECONDS
 bash scripts/setup.sh || exit 1
+echo "=== setup: $((SECONDS - setup_started)) s"
 source scripts/env.sh
 failed=()
-step() { local name=$1; shift; echo "=== $name: $*"; "$@" || failed+=("$name"); }
+started=$SECONDS
+times=()
+step() {
+  local name=$1 t0=$SECONDS; shift
+  echo "=== $name: $*"
+  "$@" || failed+=("$name")
+  times+=("$name $((SECONDS - t0)) s")
+}
 
 # The long tests that do not time anything (the two learning tests, about 3 and 10 minutes of
 # one core each with one torch thread; the GPU check's CPU path; the wheels' build; two CLI
@@ -26,9 +35,10 @@ background_log=$(mktemp)
 echo "=== pytest-background: python -m pytest -q ${BACKGROUND[*]} ${BACKGROUND_CLI[*]}; cargo test --test bandit --test consistency_learns"
 (
   rc=0
-  python -m pytest -q -p no:cacheprovider --durations=5 "${BACKGROUND[@]}" \
+  python -m pytest -q -p no:cacheprovider --durations=10 "${BACKGROUND[@]}" \
     "${BACKGROUND_CLI[@]/#/tests/test_cli.py::}" || rc=1
   cargo test --release --workspace --test bandit --test consistency_learns || rc=1
+  echo "=== pytest-background took $((SECONDS - started)) s"
   exit $rc
 ) >"$background_log" 2>&1 &
 background_pid=$!
@@ -52,6 +62,7 @@ cat "$background_log"
 rm -f "$background_log"
 [ "$background_rc" -eq 0 ] || failed+=(pytest-background)
 
+echo "=== times: ${times[*]/%/;} all: $((SECONDS - started)) s after setup"
 if [ ${#failed[@]} -gt 0 ]; then
   echo "FAILED: ${failed[*]}"
   exit 1
