@@ -11,13 +11,14 @@
 # Environment knobs (defaults in brackets):
 #   TASKS ["synthetic/point_reach"]   ALGOS ["cp3er drqv2"]   SEEDS ["1 2 3"]
 #   FRAMES [16000]  IMAGE [32]  PRESET [dmc-medium]
-#   SMALL [1]       1: the pixel test's small settings (16 conv channels, hidden 128, batch 128,
-#                   lr 3e-4, 1000 seed / 2000 exploration frames, eval every 4000 frames x 10)
+#   SMALL [1]       1: the pixel test's settings: the dmc-cpu preset (whatever PRESET says),
+#                   eval every 4000 frames x 10, and DrQ-v2's noise linear(1.0,0.1,10000) steps
+#                   (its easy-task schedule shortened to these budgets)
 #   PARALLEL [2]    runs at once, one torch thread each   OUT [runs/pixels]   EXTRA [""]
-#   DrQ-v2's noise schedule is linear(1.0,0.1,10000) steps with SMALL=1 (its easy-task schedule,
-#   shortened to the budget), its release's linear(1.0,0.1,500000) otherwise. On walker_walk at
-#   100k frames the short schedule left one DrQ-v2 seed of three stuck (docs/results.md, 7);
-#   the dmc-cpu preset keeps the release's.
+#   Without SMALL, a DMC task gets the release's per-task settings of its preset (`cp3er config
+#   --task T --preset P` prints them). On walker_walk at 100k frames the short schedule left one
+#   DrQ-v2 seed of three stuck (docs/results.md, 7). scripts/experiments/published.sh runs the
+#   published-record tables' runs (the preset as it is, data exported to docs/data/).
 set -uo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 cd "$ROOT"
@@ -37,9 +38,9 @@ CP3ER=target/release/cp3er
 [ -x "$CP3ER" ] || cargo build --release -p cp3er || exit 1
 small=()
 if [ "$SMALL" = 1 ]; then
-  small=(--set encoder_channels=16 --set hidden_dim=128 --set batch_size=128 --set lr=3e-4
-    --set seed_frames=1000 --set exploration_frames=2000 --set eval_every_frames=4000
-    --set eval_episodes=10 --set 'stddev_schedule=linear(1.0,0.1,10000)')
+  PRESET=dmc-cpu
+  small=(--set eval_every_frames=4000 --set eval_episodes=10
+    --set 'stddev_schedule=linear(1.0,0.1,10000)')
 fi
 
 run_one() { # task algo seed
