@@ -63,15 +63,10 @@ pub struct UpdateNoise {
     pub proxy_action: Option<Tensor>,
 }
 
-/// The losses of one update at the current weights (for reference checks).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Losses {
-    pub critic: f64,
-    pub mean_q: f64,
-    pub actor_q: f64,
-    pub consistency: f64,
-    pub actor: f64,
-}
+#[cfg(feature = "introspection")]
+mod introspection;
+#[cfg(feature = "introspection")]
+pub use introspection::Losses;
 
 pub use crate::encoder::MIN_IMAGE_SIDE;
 
@@ -101,12 +96,21 @@ pub struct Agent {
     pub(crate) updates: u64,
     pub(crate) skipped: u64,
     pub(crate) skipped_in_a_row: u64,
+    hooks: Hooks,
+}
+
+/// What updates keep for the hooks of the `introspection` feature (agent/introspection.rs: the
+/// reference tests and the update benchmark). Without the feature nothing turns profiling or
+/// recording on, and the sync count and phase times are kept but not read.
+#[derive(Default)]
+#[cfg_attr(not(feature = "introspection"), allow(dead_code))]
+struct Hooks {
     /// Device-to-host reads done by updates so far (each one a host sync on a GPU).
     host_syncs: u64,
-    /// Time the phases of each update (see [`Agent::set_profiling`]).
+    /// Time the phases of each update.
     profiling: bool,
     phases: Vec<(&'static str, f64)>,
-    /// Keep the gradients of each update (see [`Agent::set_recording_gradients`]).
+    /// Keep the gradients of each update.
     recording: bool,
     grads: Vec<(String, Tensor)>,
 }
@@ -179,7 +183,7 @@ enum Which {
     Actor,
 }
 
-/// Wall time per phase of the last update (when profiling is on; see [`Agent::set_profiling`]).
+/// Wall time per phase of the last update (when profiling is on: `Agent::set_profiling`).
 struct PhaseClock {
     on: bool,
     device: Device,
@@ -302,11 +306,7 @@ impl Agent {
             updates: 0,
             skipped: 0,
             skipped_in_a_row: 0,
-            host_syncs: 0,
-            profiling: false,
-            phases: Vec::new(),
-            recording: false,
-            grads: Vec::new(),
+            hooks: Hooks::default(),
         })
     }
 
@@ -344,42 +344,9 @@ impl Agent {
         self.cfg.max_skipped_in_a_row > 0 && self.skipped_in_a_row >= self.cfg.max_skipped_in_a_row
     }
 
-    /// Device-to-host reads done by the updates so far: one per update (its metrics, skip flags
-    /// and dormant ratio, read together). Each is a host sync on a GPU; host-to-device copies are
-    /// non-blocking from pinned memory there.
-    pub fn host_syncs(&self) -> u64 {
-        self.host_syncs
-    }
-
-    /// Turns the per-phase timing of updates on or off (on CUDA, timing waits for the device at
-    /// the end of every phase, which adds syncs: leave it off outside benchmarks).
-    pub fn set_profiling(&mut self, on: bool) {
-        self.profiling = on;
-    }
-
-    /// Seconds per phase of the last update when profiling was on: `upload`, `augment`,
-    /// `encoder`, `critic_target`, `critic_forward`, `critic_backward`, `critic_step`,
-    /// `actor_forward`, `actor_backward`, `actor_step`, `target_update`, `readback`.
-    pub fn phase_times(&self) -> &[(&'static str, f64)] {
-        &self.phases
-    }
-
-    /// Keeps the gradients of every update for [`Agent::last_gradients`] (for reference checks).
-    pub fn set_recording_gradients(&mut self, on: bool) {
-        self.recording = on;
-        self.grads.clear();
-    }
-
-    /// The gradients the last update stepped with, when recording: the critic loss's (eq. 9)
-    /// for `encoder.*` and `critic.*`, then the actor loss's (eq. 6, after the critic step) for
-    /// `actor.*`, named as in [`Agent::named_weights`]; an undefined gradient (a variable the
-    /// loss does not reach) comes back as zeros.
-    pub fn last_gradients(&self) -> &[(String, Tensor)] {
-        &self.grads
-    }
-
+    /// Keeps `grads` (named `prefix.*` as the parameters of `which`) when recording.
     fn record(&mut self, prefix: &str, which: Which, grads: &[Tensor]) {
-        if !self.recording {
+        if !self.hooks.recording {
             return;
         }
         let opt = match which {
@@ -400,15 +367,7 @@ impl Agent {
                 (format!("{prefix}.{n}"), g)
             })
             .collect();
-        self.grads.extend(named);
-    }
-
-    /// Uses channels-last (NHWC) tensors in the encoder's convolutions (the same values; only
-    /// the memory layout and so the speed change).
-    pub fn set_channels_last(&mut self, on: bool) {
-        if let Some(e) = self.encoder.as_mut() {
-            e.channels_last = on;
-        }
+        self.hooks.grads.extend(named);
     }
 
     /// Switches every network and optimizer state to `kind` (Float by default; Double for
@@ -656,31 +615,6 @@ impl Agent {
         (loss, q, lc, acts)
     }
 
-    /// The losses of an update on `batch` with `noise`, at the current weights, without a step.
-    pub fn losses(&self, batch: &Batch, noise: &UpdateNoise) -> Losses {
-        tch::no_grad(|| {
-            let inp = self.inputs(batch, noise);
-            let (obs, next_obs) = self.augment(&inp);
-            let (h, next_h) = self.encode(&obs, &next_obs);
-            let y = self.critic_targets(&inp, &next_h);
-            let (cl, mq) = self.critic_objective(&inp, &h, &y);
-            let (al, aq, lc, _) = self.actor_objective(&inp, &h);
-            let v = Vec::<f64>::try_from(
-                Tensor::stack(&[cl, mq, aq, lc, al], 0)
-                    .to_kind(Kind::Double)
-                    .to_device(Device::Cpu),
-            )
-            .unwrap_or_default();
-            Losses {
-                critic: v[0],
-                mean_q: v[1],
-                actor_q: v[2],
-                consistency: v[3],
-                actor: v[4],
-            }
-        })
-    }
-
     /// One update on `batch`, with noise from the agent's RNG.
     pub fn update(&mut self, batch: &Batch) -> UpdateMetrics {
         let b = batch.action.size()[0] as usize;
@@ -693,7 +627,7 @@ impl Agent {
     /// non-finite checks and the skipping of a step happen on the device; the metrics are read
     /// back together at the end, the update's one host sync.
     pub fn update_with_noise(&mut self, batch: &Batch, noise: &UpdateNoise) -> UpdateMetrics {
-        let mut clock = PhaseClock::new(self.profiling, self.device);
+        let mut clock = PhaseClock::new(self.hooks.profiling, self.device);
         let inp = self.inputs(batch, noise);
         clock.mark("upload");
         let (obs, next_obs) = self.augment(&inp);
@@ -707,7 +641,7 @@ impl Agent {
         clock.mark("target_update");
         let m = self.read_back(&critic, &actor);
         clock.mark("readback");
-        self.phases = clock.times;
+        self.hooks.phases = clock.times;
         self.count(m)
     }
 
@@ -729,8 +663,8 @@ impl Agent {
         params.extend(self.critic_opt.tensors());
         let grads = Tensor::run_backward(&[&loss], &params, false, false);
         clock.mark("critic_backward");
-        if self.recording {
-            self.grads.clear();
+        if self.hooks.recording {
+            self.hooks.grads.clear();
             self.record("encoder", Which::Encoder, &grads[..n_enc]);
             self.record("critic", Which::Critic, &grads[n_enc..]);
         }
@@ -804,7 +738,7 @@ impl Agent {
             Vec::<f64>::try_from(Tensor::cat(&all, 0).to_device(Device::Cpu))
         })
         .unwrap_or_else(|_| vec![f64::NAN, f64::NAN, 1.0, f64::NAN, f64::NAN, f64::NAN, 1.0]);
-        self.host_syncs += 1;
+        self.hooks.host_syncs += 1;
         let (critic_skipped, actor_skipped) = (v[2] != 0.0, v[6] != 0.0);
         self.enc_opt.commit(!critic_skipped);
         self.critic_opt.commit(!critic_skipped);
@@ -927,7 +861,7 @@ mod tests {
             "{ratios:?}"
         );
         assert!(ratios[3].is_some(), "{ratios:?}");
-        assert_eq!(a.host_syncs(), 4);
+        assert_eq!(a.hooks.host_syncs, 4);
         assert_eq!(a.enc_opt.step, 4);
     }
 

@@ -398,17 +398,13 @@ impl DrqV2 {
 
     /// One update with given noise: critic, actor, soft update of the target critic.
     pub fn update_with_noise(&mut self, batch: &Batch, noise: &DrqNoise) -> UpdateMetrics {
-        self.update_with_grads(batch, noise).0
+        self.update_steps(batch, noise).0
     }
 
-    /// [`DrqV2::update_with_noise`], also returning the gradients it stepped on, named like
-    /// [`DrqV2::named_weights`] (encoder and critic from the critic loss, actor from the actor
-    /// loss), for reference checks.
-    pub fn update_with_grads(
-        &mut self,
-        batch: &Batch,
-        noise: &DrqNoise,
-    ) -> (UpdateMetrics, Vec<(String, Tensor)>) {
+    /// [`DrqV2::update_with_noise`], also returning the gradients it stepped on: the encoder's
+    /// and the critic's from the critic loss, then the actor's from the actor loss, in the
+    /// optimizers' parameter order.
+    fn update_steps(&mut self, batch: &Batch, noise: &DrqNoise) -> (UpdateMetrics, Vec<Tensor>) {
         let (h, [critic_loss, mean_q], critic_skipped, cg) = self.update_critic(batch, noise);
         let ([actor_loss, actor_q], actor_skipped, ag) = self.update_actor(&h, noise);
         soft_update(&self.critic_target_vs, &self.critic_vs, self.cfg.tau);
@@ -422,15 +418,6 @@ impl DrqV2 {
         } else {
             self.skipped_in_a_row = 0;
         }
-        let mut names = Vec::new();
-        for (prefix, opt) in [
-            ("encoder", &self.enc_opt),
-            ("critic", &self.critic_opt),
-            ("actor", &self.actor_opt),
-        ] {
-            names.extend(opt.params.iter().map(|(n, _)| format!("{prefix}.{n}")));
-        }
-        let grads = names.into_iter().zip(cg.into_iter().chain(ag)).collect();
         let m = UpdateMetrics {
             update: self.updates,
             critic_loss,
@@ -443,12 +430,28 @@ impl DrqV2 {
             actor_skipped,
             skipped_in_a_row: self.skipped_in_a_row,
         };
-        (m, grads)
+        (m, cg.into_iter().chain(ag).collect())
     }
 
-    /// The exploration std and clip the update uses now, for reference checks.
-    pub fn noise_settings(&self) -> (f64, f64) {
-        (self.stddev(), self.cfg.stddev_clip)
+    /// [`DrqV2::update_with_noise`], also returning the gradients it stepped on, named like
+    /// [`DrqV2::named_weights`] (encoder and critic from the critic loss, actor from the actor
+    /// loss): a hook of the `introspection` feature for the reference test, not part of the API.
+    #[cfg(feature = "introspection")]
+    pub fn update_with_grads(
+        &mut self,
+        batch: &Batch,
+        noise: &DrqNoise,
+    ) -> (UpdateMetrics, Vec<(String, Tensor)>) {
+        let (m, grads) = self.update_steps(batch, noise);
+        let mut names = Vec::new();
+        for (prefix, opt) in [
+            ("encoder", &self.enc_opt),
+            ("critic", &self.critic_opt),
+            ("actor", &self.actor_opt),
+        ] {
+            names.extend(opt.params.iter().map(|(n, _)| format!("{prefix}.{n}")));
+        }
+        (m, names.into_iter().zip(grads).collect())
     }
 
     /// Saves weights, Adam states, counters, RNG and config (and the caller's `extra`) to `path`.

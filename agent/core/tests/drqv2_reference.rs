@@ -87,7 +87,7 @@ fn run_case(tag: &str, cfg: Config, spec: ObsSpec, action_dim: usize, step: u64)
         tensors.push((format!("noise.{i}.next_z"), f64t(&n.next_z)));
         tensors.push((format!("noise.{i}.actor_z"), f64t(&n.actor_z)));
     }
-    let (std, clip) = agent.noise_settings();
+    let (std, clip) = (agent.stddev(), cfg.stddev_clip);
     let settings = serde_json::json!({
         "pixels": spec.pixels.is_some(), "updates": UPDATES, "pad": cfg.shift_pad,
         "std": std, "clip": clip, "tau": cfg.tau,
