@@ -13,7 +13,8 @@ use crate::critic::MogCritic;
 use crate::encoder::Encoder;
 use crate::noise::{self, AgentRng};
 use crate::replay::Batch;
-use crate::{Error, ObsSpec, Result};
+use crate::setup::{adam, Setup};
+use crate::{ObsSpec, Result};
 
 /// What one update reports.
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
@@ -250,49 +251,31 @@ impl Agent {
         device: Device,
         seed: u64,
     ) -> Result<Agent> {
-        cfg.validate()?;
-        if action_dim == 0 {
-            return Err(Error::ObsSpec("action_dim must be > 0".into()));
-        }
-        // Weight init draws from torch's process-wide generator: hold it while seeding and
-        // initializing so that agents built on several threads still get their seed's weights.
-        let _init = crate::init_lock();
-        tch::manual_seed(seed as i64);
-        let a = action_dim as i64;
-        let enc_vs = nn::VarStore::new(device);
-        let (encoder, repr_dim) =
-            Encoder::for_spec(&enc_vs.root(), spec, cfg.encoder_channels, device)?;
-        let critic_vs = nn::VarStore::new(device);
-        let critic = MogCritic::new(&critic_vs.root(), cfg, repr_dim, a);
-        let mut critic_target_vs = nn::VarStore::new(device);
-        let critic_target = MogCritic::new(&critic_target_vs.root(), cfg, repr_dim, a);
-        critic_target_vs.copy(&critic_vs)?;
-        critic_target_vs.freeze();
-        let actor_vs = nn::VarStore::new(device);
-        let actor = ConsistencyPolicy::new(&actor_vs.root(), cfg, repr_dim, a);
+        // Init order: encoder, critic, target critic, policy, EMA policy.
+        let s = Setup::new(cfg, spec, action_dim, device, seed)?;
+        let (repr, a) = (s.repr_dim, action_dim as i64);
+        let (critic_vs, critic) = s.network(|p| MogCritic::new(p, cfg, repr, a));
+        let (critic_target_vs, critic_target) =
+            s.target(&critic_vs, |p| MogCritic::new(p, cfg, repr, a))?;
+        let (actor_vs, actor) = s.network(|p| ConsistencyPolicy::new(p, cfg, repr, a));
         let (actor_target_vs, actor_target) = match cfg.consistency_target {
             ConsistencyTarget::Ema => {
-                let mut vs = nn::VarStore::new(device);
-                let p = ConsistencyPolicy::new(&vs.root(), cfg, repr_dim, a);
-                vs.copy(&actor_vs)?;
-                vs.freeze();
+                let (vs, p) = s.target(&actor_vs, |p| ConsistencyPolicy::new(p, cfg, repr, a))?;
                 (Some(vs), Some(p))
             }
             ConsistencyTarget::Online => (None, None),
         };
-        let adam =
-            |vs: &nn::VarStore| Adam::new(vs, cfg.lr, cfg.adam_beta1, cfg.adam_beta2, cfg.adam_eps);
         Ok(Agent {
             cfg: cfg.clone(),
             spec,
             action_dim,
             device,
             kind: Kind::Float,
-            enc_opt: adam(&enc_vs),
-            critic_opt: adam(&critic_vs),
-            actor_opt: adam(&actor_vs),
-            enc_vs,
-            encoder,
+            enc_opt: adam(cfg, &s.enc_vs),
+            critic_opt: adam(cfg, &critic_vs),
+            actor_opt: adam(cfg, &actor_vs),
+            enc_vs: s.enc_vs,
+            encoder: s.encoder,
             critic_vs,
             critic,
             critic_target_vs,

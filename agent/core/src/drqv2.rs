@@ -15,6 +15,7 @@ use crate::consistency::ortho_linear;
 use crate::encoder::Encoder;
 use crate::noise::{self, AgentRng};
 use crate::replay::Batch;
+use crate::setup::{adam, Setup};
 use crate::{Error, ObsSpec, Result};
 
 /// Checkpoint format tag of a DrQ-v2 agent.
@@ -170,38 +171,26 @@ impl DrqV2 {
         device: Device,
         seed: u64,
     ) -> Result<DrqV2> {
-        cfg.validate()?;
-        if action_dim == 0 {
-            return Err(Error::ObsSpec("action_dim must be > 0".into()));
-        }
+        // Init order: encoder, actor, critic, target critic.
+        let s = Setup::new(cfg, spec, action_dim, device, seed)?;
+        // Validated by `Setup::new`: cannot fail here.
         let schedule = parse_schedule(&cfg.stddev_schedule).map_err(Error::Config)?;
-        let _init = crate::init_lock();
-        tch::manual_seed(seed as i64);
-        let a = action_dim as i64;
-        let enc_vs = nn::VarStore::new(device);
-        let (encoder, repr) =
-            Encoder::for_spec(&enc_vs.root(), spec, cfg.encoder_channels, device)?;
-        let actor_vs = nn::VarStore::new(device);
-        let actor = Actor::new(&actor_vs.root(), cfg, repr, a);
-        let critic_vs = nn::VarStore::new(device);
-        let critic = TwinCritic::new(&critic_vs.root(), cfg, repr, a);
-        let mut critic_target_vs = nn::VarStore::new(device);
-        let critic_target = TwinCritic::new(&critic_target_vs.root(), cfg, repr, a);
-        critic_target_vs.copy(&critic_vs)?;
-        critic_target_vs.freeze();
-        let adam =
-            |vs: &nn::VarStore| Adam::new(vs, cfg.lr, cfg.adam_beta1, cfg.adam_beta2, cfg.adam_eps);
+        let (repr, a) = (s.repr_dim, action_dim as i64);
+        let (actor_vs, actor) = s.network(|p| Actor::new(p, cfg, repr, a));
+        let (critic_vs, critic) = s.network(|p| TwinCritic::new(p, cfg, repr, a));
+        let (critic_target_vs, critic_target) =
+            s.target(&critic_vs, |p| TwinCritic::new(p, cfg, repr, a))?;
         Ok(DrqV2 {
             cfg: cfg.clone(),
             spec,
             action_dim,
             device,
             kind: Kind::Float,
-            enc_opt: adam(&enc_vs),
-            actor_opt: adam(&actor_vs),
-            critic_opt: adam(&critic_vs),
-            enc_vs,
-            encoder,
+            enc_opt: adam(cfg, &s.enc_vs),
+            actor_opt: adam(cfg, &actor_vs),
+            critic_opt: adam(cfg, &critic_vs),
+            enc_vs: s.enc_vs,
+            encoder: s.encoder,
             actor_vs,
             actor,
             critic_vs,

@@ -45,6 +45,7 @@ pub mod heap;
 pub mod noise;
 pub mod replay;
 pub mod resolve;
+mod setup;
 pub mod task_settings;
 
 pub use agent::{Agent, UpdateMetrics};
@@ -122,7 +123,8 @@ impl Error {
 
 /// Held while a network is seeded and initialized: weight init draws from torch's process-wide
 /// generator, so agents built on several threads at once would otherwise get each other's draws.
-/// Code that builds networks outside [`Agent::new`] and [`DrqV2::new`] takes it too.
+/// Code that builds networks outside [`Agent::new`] and [`DrqV2::new`] (which take it in their
+/// shared setup) takes it too.
 pub fn init_lock() -> std::sync::MutexGuard<'static, ()> {
     static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
     INIT.lock().unwrap_or_else(|e| e.into_inner())
