@@ -1,63 +1,80 @@
 //! `cp3er config`: prints the effective config of a run as TOML, exactly what `cp3er train` with
-//! the same options would train with and record in its run directory's `config.toml`.
+//! the same options would train with and record in its run directory's `config.toml`: both
+//! commands take [`ConfigFlags`] and resolve it with [`ConfigFlags::resolve`].
 use anyhow::Result;
 use std::path::PathBuf;
 
 use crate::{AlgoChoice, DeviceArg, ObsChoice, RenderChoice};
 
+/// The options that decide a run's config: `cp3er config`'s, and flattened into `cp3er train`'s.
 #[derive(clap::Args, Debug)]
-pub struct ConfigArgs {
+pub struct ConfigFlags {
     /// Task, as the server names it: dmc/<domain>_<task>, metaworld/<name>-v3, gym/<id>.
     #[arg(long, default_value = "dmc/cheetah_run")]
     pub task: String,
-    /// Algorithm: cp3er or drqv2. Default: the config's (cp3er).
+    /// Algorithm: cp3er (the paper's method) or drqv2 (its baseline, on the same encoder,
+    /// replay, loop and env fleet). Default: the config's (cp3er).
     #[arg(long, value_enum)]
     pub algo: Option<AlgoChoice>,
-    /// Hyperparameter preset (as `cp3er train --preset`; default: the task's, or dmc-cpu for
-    /// pixels without a GPU).
+    /// Hyperparameter preset: dmc-medium, dmc-hard, metaworld, dmc-cpu or tiny. Default:
+    /// metaworld for metaworld/ tasks, dmc-hard for the DMC hard group (dog, humanoid), else
+    /// dmc-medium; for pixels without a GPU, dmc-cpu (the paper's method at CPU-sized networks
+    /// and schedules, 32x32 images, fast frames: about half an hour per 100k frames on one
+    /// core). The DMC presets add the task's release settings (walker: nstep 1, batch 512;
+    /// DrQ-v2's noise schedule by task group); `cp3er config` prints the result.
     #[arg(long)]
     pub preset: Option<String>,
-    /// A TOML config file, taken as given (no per-task settings are added to it).
+    /// A TOML config file, taken as given: fields not in it take the dmc-medium defaults, and
+    /// no per-task settings are added.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Override one config field, e.g. --set hidden_dim=256 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
-    /// Training budget in environment frames; default: the preset's.
+    /// Training budget in environment frames (agent steps x action repeat); default: the preset's.
     #[arg(long)]
     pub frames: Option<u64>,
-    /// Rendered image side in pixels; default: the config's `image_size`.
-    #[arg(long, value_parser = clap::value_parser!(u32).range(16..=512))]
-    pub image_size: Option<u32>,
-    /// How the servers draw the frames: suite or fast; default: the config's `render_quality`.
-    #[arg(long, value_enum)]
-    pub render_quality: Option<RenderChoice>,
-    /// Observations: pixels or state (pixels without a GPU default to the dmc-cpu preset).
+    /// Observations: pixels (the paper) or state (proprioceptive vector, fast on CPU).
     #[arg(long, value_enum, default_value = "pixels")]
     pub obs: ObsChoice,
+    /// Rendered image side in pixels. Default: the config's `image_size` (84, the paper; 32
+    /// in dmc-cpu).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(16..=512))]
+    pub image_size: Option<u32>,
+    /// How the servers draw the frames (a resumed run keeps its own): suite (shadows and
+    /// multisampling, the paper's frames) or fast (neither: 8-18x cheaper without a GPU).
+    /// Default: the config's `render_quality` (suite; fast in dmc-cpu).
+    #[arg(long, value_enum)]
+    pub render_quality: Option<RenderChoice>,
     #[command(flatten)]
     pub device: DeviceArg,
 }
 
-/// True for pixels on a machine where training would use the CPU (the dmc-cpu default).
-fn cpu_pixels(device: tch::Device, obs: ObsChoice) -> bool {
-    matches!(device, tch::Device::Cpu) && obs == ObsChoice::Pixels
+impl ConfigFlags {
+    /// The run's config ([`cp3er_agent::resolve`]): --config or the preset (by default the
+    /// task's paper preset, or the CPU preset for pixels on a machine where training would use
+    /// the CPU), the task's release settings, then --set overrides, --algo, --frames,
+    /// --image-size and --render-quality; with the line naming the task's settings.
+    pub fn resolve(&self) -> Result<cp3er_agent::Resolved> {
+        let device = crate::device(self.device.device)?;
+        let cpu_pixels = matches!(device, tch::Device::Cpu) && self.obs == ObsChoice::Pixels;
+        Ok(cp3er_agent::resolve(&cp3er_agent::ConfigRequest {
+            task: &self.task,
+            preset: self.preset.as_deref(),
+            config_file: self.config.as_deref(),
+            set: &self.set,
+            algo: self.algo.map(Into::into),
+            frames: self.frames,
+            image_size: self.image_size,
+            render_quality: self.render_quality.map(Into::into),
+            cpu_pixels,
+        })?)
+    }
 }
 
 /// The effective config of `a`, with a comment header naming the task and its per-task settings.
-pub fn render(a: &ConfigArgs) -> Result<String> {
-    let device = crate::device(a.device.device)?;
-    let r = cp3er_agent::resolve(&cp3er_agent::ConfigRequest {
-        task: &a.task,
-        preset: a.preset.as_deref(),
-        config_file: a.config.as_deref(),
-        set: &a.set,
-        algo: a.algo.map(Into::into),
-        frames: a.frames,
-        image_size: a.image_size,
-        render_quality: a.render_quality.map(Into::into),
-        cpu_pixels: cpu_pixels(device, a.obs),
-    })?;
+pub fn render(a: &ConfigFlags) -> Result<String> {
+    let r = a.resolve()?;
     Ok(format!(
         "# cp3er config --task {}: the config `cp3er train` runs with these options\n# {}\n{}",
         a.task,
@@ -67,7 +84,7 @@ pub fn render(a: &ConfigArgs) -> Result<String> {
 }
 
 /// Runs `cp3er config`.
-pub fn run_cmd(a: &ConfigArgs) -> Result<()> {
+pub fn run_cmd(a: &ConfigFlags) -> Result<()> {
     print!("{}", render(a)?);
     Ok(())
 }
@@ -80,7 +97,7 @@ mod tests {
     #[derive(Parser)]
     struct Cli {
         #[command(flatten)]
-        a: ConfigArgs,
+        a: ConfigFlags,
     }
 
     /// The printed config of `cp3er config ARGS`, parsed back.

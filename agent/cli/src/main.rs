@@ -41,7 +41,7 @@ enum Command {
     /// Train an agent (Algorithm 1 of the paper).
     Train(Box<TrainArgs>),
     /// Print the effective config of a run as TOML: what `train` with the same options runs.
-    Config(config_cmd::ConfigArgs),
+    Config(config_cmd::ConfigFlags),
     /// Evaluate a checkpoint: episodes' returns (and success rate), optionally a video.
     Eval(EvalArgs),
     /// Plot eval-return curves of one or more run directories into a PNG.
@@ -184,31 +184,9 @@ pub struct ServerArgs {
 
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
-    /// Task, as the server names it: dmc/<domain>_<task>, metaworld/<name>-v3, gym/<id>.
-    #[arg(long, default_value = "dmc/cheetah_run")]
-    pub task: String,
-    /// Algorithm: cp3er (the paper's method) or drqv2 (its baseline, on the same encoder,
-    /// replay, loop and env fleet). Default: the config's (cp3er).
-    #[arg(long, value_enum)]
-    pub algo: Option<AlgoChoice>,
-    /// Hyperparameter preset: dmc-medium, dmc-hard, metaworld, dmc-cpu or tiny. Default:
-    /// metaworld for metaworld/ tasks, dmc-hard for the DMC hard group (dog, humanoid), else
-    /// dmc-medium; for pixels without a GPU, dmc-cpu (the paper's method at CPU-sized networks
-    /// and schedules, 32x32 images, fast frames: about half an hour per 100k frames on one
-    /// core). The DMC presets add the task's release settings (walker: nstep 1, batch 512;
-    /// DrQ-v2's noise schedule by task group); `cp3er config` prints the result.
-    #[arg(long)]
-    pub preset: Option<String>,
-    /// A TOML config file, taken as given: fields not in it take the dmc-medium defaults, and
-    /// no per-task settings are added.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Override one config field, e.g. --set hidden_dim=256 (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub set: Vec<String>,
-    /// Training budget in environment frames (agent steps x action repeat); default: the preset's.
-    #[arg(long)]
-    pub frames: Option<u64>,
+    /// The options that decide the config (those `cp3er config` takes).
+    #[command(flatten)]
+    pub flags: config_cmd::ConfigFlags,
     /// Random seed of the agent and the env sessions.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -217,20 +195,6 @@ pub struct TrainArgs {
     /// Environments per server session; each agent step feeds servers x K transitions.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=256))]
     pub envs_per_server: u32,
-    /// Observations: pixels (the paper) or state (proprioceptive vector, fast on CPU).
-    #[arg(long, value_enum, default_value = "pixels")]
-    pub obs: ObsChoice,
-    /// Rendered image side in pixels. Default: the config's `image_size` (84, the paper; 32
-    /// in dmc-cpu).
-    #[arg(long, value_parser = clap::value_parser!(u32).range(16..=512))]
-    pub image_size: Option<u32>,
-    /// How the servers draw the frames (a resumed run keeps its own): suite (shadows and
-    /// multisampling, the paper's frames) or fast (neither: 8-18x cheaper without a GPU).
-    /// Default: the config's `render_quality` (suite; fast in dmc-cpu).
-    #[arg(long, value_enum)]
-    pub render_quality: Option<RenderChoice>,
-    #[command(flatten)]
-    pub device: DeviceArg,
     /// Run directory; default runs/<task>/<time>.
     #[arg(long)]
     pub out: Option<PathBuf>,

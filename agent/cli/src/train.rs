@@ -163,26 +163,6 @@ impl Window {
 /// The preset a CPU-only pixel run gets when no --preset or --config is given.
 pub(crate) const CPU_PRESET: &str = cp3er_agent::resolve::CPU_PRESET;
 
-/// The run's config, as `cp3er config` prints it ([`cp3er_agent::resolve`]): --config or the
-/// preset (by default the task's paper preset, or the CPU preset for pixels without a GPU), the
-/// task's release settings, then --set overrides, --algo, --frames, --image-size and
-/// --render-quality.
-pub(crate) fn resolve_config(a: &TrainArgs, cpu_pixels: bool) -> Result<Config> {
-    let r = cp3er_agent::resolve(&cp3er_agent::ConfigRequest {
-        task: &a.task,
-        preset: a.preset.as_deref(),
-        config_file: a.config.as_deref(),
-        set: &a.set,
-        algo: a.algo.map(Into::into),
-        frames: a.frames,
-        image_size: a.image_size,
-        render_quality: a.render_quality.map(Into::into),
-        cpu_pixels,
-    })?;
-    tracing::info!("{}", r.task_settings);
-    Ok(r.config)
-}
-
 fn default_out(task: &str) -> PathBuf {
     let secs = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -453,7 +433,7 @@ struct Setup {
 fn setup(a: &TrainArgs) -> Result<Setup> {
     let (info, cfg, out, resume) = open_run(a)?;
     let mut run_dir = RunDir::open(&out)?;
-    let device = crate::device(a.device.device)?;
+    let device = crate::device(a.flags.device.device)?;
     let (local, mut fleet) = connect_servers(a, &info, &cfg, &run_dir, resume)?;
     let addrs = fleet.initial_addrs();
     let k = info.envs_per_server as usize;
@@ -495,17 +475,18 @@ fn open_run(a: &TrainArgs) -> Result<(RunInfo, Config, PathBuf, bool)> {
     match &a.resume {
         Some(dir) => {
             let (info, mut cfg) = RunDir::load_info(dir)?;
-            if let Some(f) = a.frames {
+            if let Some(f) = a.flags.frames {
                 cfg.num_train_frames = f; // extend (or shorten) the budget of a resumed run
             }
             Ok((info, cfg, dir.clone(), true))
         }
         None => {
-            let device = crate::device(a.device.device)?;
-            let cpu_pixels = matches!(device, Device::Cpu) && a.obs == ObsChoice::Pixels;
-            let cfg = resolve_config(a, cpu_pixels)?;
+            // The config `cp3er config` prints for the same options.
+            let r = a.flags.resolve()?;
+            tracing::info!("{}", r.task_settings);
+            let cfg = r.config;
             let info = new_run_info(a, &cfg);
-            let out = a.out.clone().unwrap_or_else(|| default_out(&a.task));
+            let out = a.out.clone().unwrap_or_else(|| default_out(&a.flags.task));
             Ok((info, cfg, out, false))
         }
     }
@@ -515,9 +496,9 @@ fn open_run(a: &TrainArgs) -> Result<(RunInfo, Config, PathBuf, bool)> {
 /// size and render quality of the resolved config, where --image-size/--render-quality won).
 fn new_run_info(a: &TrainArgs, cfg: &Config) -> RunInfo {
     RunInfo {
-        task: a.task.clone(),
+        task: a.flags.task.clone(),
         seed: a.seed,
-        obs: a.obs,
+        obs: a.flags.obs,
         image_size: cfg.image_size,
         envs_per_server: a.envs_per_server,
         servers: a.servers.servers.clone(),
