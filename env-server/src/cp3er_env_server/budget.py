@@ -190,8 +190,11 @@ class Plan:
     frames: int = 0  # bytes per env beyond the measured cost: frame stack, copies, buffers
     once: int = 0  # bytes once for `fresh` env worker processes that have not run the task yet
     fresh: int = 0
-    # Held while this open is the one that measures the task's cost (released once it did).
+    # Held while this open is the one that measures the task's cost (released, and set to None,
+    # once it did).
     measuring: threading.Lock | None = None
+    # The task's tasks.TaskEntry (what an in-process build makes its envs with).
+    entry: object = None
 
     def need(self, per_env: int | None = None) -> int:
         """Bytes the session needs at `per_env` bytes per env (the plan's own by default)."""

@@ -457,12 +457,12 @@ class Servicer:
         """OpenSession: validate -> plan (the registry) -> admit (the budget, one call) ->
         build, measuring and recording the task's cost on the way -> respond."""
         self._wait_for_workers(context)
-        entry, opts, kind = self._options(request)
-        plan = self.registry.plan(request.task, opts.num_envs, opts.pixels, opts.fast_render,
-                                  _frame_bytes(opts), _wait_s(context), self._build_slot)
+        opts, kind = self._options(request)
+        plan = self.registry.plan(request.task, opts, _frame_bytes(opts), self._step_bound(opts),
+                                  _wait_s(context), self._build_slot)
         placement = place(self.pool, plan, opts.pixels)
         sid = self._admit(plan)
-        handle = self._build(sid, entry, opts, plan, placement, context)
+        handle = self._build(sid, plan.entry, opts, plan, placement, context)
         self._register(handle)
         return self._response(handle, kind)
 
@@ -474,12 +474,11 @@ class Servicer:
                                      "try again")
 
     def _options(self, request):
-        """(task entry, session Options, observation kind) of a valid request, or raises the
-        error naming the first field that is not."""
+        """(session Options, observation kind) of a valid request, or raises the error naming
+        the first field that is not (the task is the registry's: `Registry.plan`)."""
         from .session import Options
 
         session_error, pb2 = self._SessionError, self.pb2
-        entry = self.registry.entry(request.task)
         vals = {}
         for f, (lo, hi) in LIMITS.items():
             v = getattr(request, f) or DEFAULTS[f]
@@ -513,8 +512,7 @@ class Servicer:
             newest_frame_only=pixels and request.newest_frame_only,
             packed=request.packed_timesteps, fast_render=fast,
         )
-        self._check_message_size(request.task, opts)
-        return entry, opts, kind
+        return opts, kind
 
     def _fast_render(self, request) -> bool:
         """Whether the session draws FAST frames (its render_quality, or the server's)."""
@@ -530,21 +528,17 @@ class Servicer:
             )
         return quality == pb2.RENDER_QUALITY_FAST
 
-    def _check_message_size(self, task: str, opts) -> None:
-        """The largest possible Step response (every env ends an episode: two observations)
-        must fit --max-message-bytes."""
-        size = opts.image_size
+    def _step_bound(self, opts):
+        """The largest possible Step response of the session (every env ends an episode: two
+        observations) against --max-message-bytes; the registry checks it with the task's state
+        size (`tasks.StepBound`)."""
+        from .tasks import StepBound
+
+        size, n = opts.image_size, opts.num_envs
         pix_bytes = 3 * opts.frame_stack * size * size if opts.pixels else 0
-        known = self.registry.known_spec(task)
-        state_bytes = 5 * (known.state_dim if known else 512) if opts.state else 0
-        worst = opts.num_envs * (2 * (pix_bytes + state_bytes) + _TIMESTEP_OVERHEAD)
-        if worst > self.args.max_message_bytes:
-            raise self._SessionError(
-                "RESOURCE_EXHAUSTED",
-                f"num_envs: a Step response of {opts.num_envs} envs could reach {worst} bytes, "
-                f"over the server's --max-message-bytes {self.args.max_message_bytes}; "
-                "use fewer envs per session or a smaller image_size",
-            )
+        per_state = 2 * 5 * n if opts.state else 0  # 5 bytes per float of two observations
+        return StepBound(n, n * (2 * pix_bytes + _TIMESTEP_OVERHEAD), per_state,
+                         self.args.max_message_bytes)
 
     def _admit(self, plan) -> str:
         """Reserves a session (--max-sessions) and the plan's envs and memory (one budget call);

@@ -350,6 +350,35 @@ class GymEnv(EnvAdapter):
         self._env.close()
 
 
+# The state size a Step-size check assumes for a task whose spec is not known yet.
+UNKNOWN_STATE_DIM = 512
+
+
+@dataclass(frozen=True)
+class StepBound:
+    """The largest Step response a session can send (every env ends an episode: two
+    observations), as the server bounds it for its --max-message-bytes `limit`: `fixed` bytes
+    plus `per_state` bytes per element of the task's state. `Registry.plan` checks it against
+    the task's spec."""
+
+    envs: int
+    fixed: int
+    per_state: int
+    limit: int
+
+    def check(self, spec: TaskSpec | None) -> None:
+        """Raises RESOURCE_EXHAUSTED when the bound, at the spec's state size (or
+        UNKNOWN_STATE_DIM without a spec), is over the limit."""
+        worst = self.fixed + self.per_state * (spec.state_dim if spec else UNKNOWN_STATE_DIM)
+        if worst > self.limit:
+            raise TaskError(
+                "RESOURCE_EXHAUSTED",
+                f"num_envs: a Step response of {self.envs} envs could reach {worst} bytes, "
+                f"over the server's --max-message-bytes {self.limit}; "
+                "use fewer envs per session or a smaller image_size",
+            )
+
+
 # ----------------------------------------------------------------------------------------------
 # The registry
 
@@ -556,15 +585,21 @@ class Registry:
                 self._floors[name] = floor
             return floor
 
-    def plan(self, name: str, envs: int, pixels: bool, fast: bool, frames: int, wait_s: float,
+    def plan(self, name: str, opts, frames: int, step: StepBound, wait_s: float,
              building: Callable[[], AbstractContextManager] = contextlib.nullcontext) -> Plan:
-        """The plan of an OpenSession of `envs` envs of the task (`frames`: its bytes per env
-        beyond the measured cost) for the budget to admit: the task's measured cost times
-        COST_MARGIN, or, not measured yet, the larger of FLOOR_ENV_BYTES and its lower bound
-        (`env_floor`, built under `building()`). An unmeasured task is measured by one open at
-        a time: the plan holds `measuring` until its build records the cost (the caller releases
-        it when the open fails first); another open of it waits up to `wait_s` seconds for that,
-        then is refused (UNAVAILABLE) or planned on the measured cost."""
+        """The whole plan of an OpenSession of the task for the budget to admit, from the
+        session's options `opts` (session.Options: its envs, pixels or state, render quality):
+        the task's entry (NOT_FOUND naming close matches), the Step-size check `step` on the
+        task's spec if known (RESOURCE_EXHAUSTED), and the cost per env (`frames`: bytes per
+        env beyond the measured cost): the task's measured cost times COST_MARGIN, or, not
+        measured yet, the larger of FLOOR_ENV_BYTES and its lower bound (`env_floor`, built
+        under `building()`). An unmeasured task is measured by one open at a time: the plan
+        holds `measuring` until its build records the cost (the caller releases it when the
+        open fails first); another open of it waits up to `wait_s` seconds for that, then is
+        refused (UNAVAILABLE) or planned on the measured cost."""
+        entry = self.entry(name)
+        step.check(self.known_spec(name))
+        envs, pixels, fast = opts.num_envs, opts.pixels, opts.fast_render
         key = self.cost_key(name, pixels, fast)
         known = self.env_cost(name, pixels, fast)
         measuring = None
@@ -580,8 +615,10 @@ class Registry:
             else:
                 lock.release()
         if known is not None:
-            return Plan(name, envs, key, int(known[0] * COST_MARGIN), MEASURED, frames)
-        plan = Plan(name, envs, key, FLOOR_ENV_BYTES, UNKNOWN, frames, measuring=measuring)
+            return Plan(name, envs, key, int(known[0] * COST_MARGIN), MEASURED, frames,
+                        entry=entry)
+        plan = Plan(name, envs, key, FLOOR_ENV_BYTES, UNKNOWN, frames, measuring=measuring,
+                    entry=entry)
         try:
             with building():
                 floor = self.env_floor(name)
