@@ -15,7 +15,8 @@ import pytest
 from envserver_testlib import TEST_TASKS, ServerProcess, code_of, open_session, pb2, record
 from fixtures.test_tasks import FAULT_BASE
 
-from cp3er_env_server.pool import shard_sizes, usable_cpus
+from cp3er_env_server.budget import shard_sizes
+from cp3er_env_server.pool import usable_cpus
 
 C = grpc.StatusCode
 STATE = pb2.OBSERVATION_KIND_STATE

@@ -209,6 +209,47 @@ class Plan:
         return f"{self.envs} envs x {fmt_bytes(per)} per env of {self.task}{note}{once}"
 
 
+# What a worker process's first env of a task takes beyond the env, until measured (the
+# first growth of a fresh worker: about 60 MiB with pixels, a GL context and llvmpipe's state).
+FIRST_ENV_PIXELS_BYTES = 96 << 20
+FIRST_ENV_STATE_BYTES = 16 << 20
+
+
+@dataclass
+class Placement:
+    """Where a session's shards go: their sizes and (with env worker processes) their workers;
+    `first_fresh`: shard 0's worker has not run the task yet."""
+
+    sizes: list[int]
+    workers: list
+    first_fresh: bool = False
+
+
+def shard_sizes(num_envs: int, n: int) -> list[int]:
+    """Envs of each of a session's min(num_envs, n) contiguous shards (sizes differ by <= 1)."""
+    k = min(num_envs, n)
+    base, extra = divmod(num_envs, k)
+    return [base + (1 if j < extra else 0) for j in range(k)]
+
+
+def place(pool, plan: Plan, pixels: bool) -> Placement:
+    """Where the shards of a planned session go, as part of its admission (what it costs depends
+    on where it runs): one in-process session without env worker processes (`pool` None), else
+    min(n, N) contiguous shards from the least loaded worker on (`pool.ring()`, pool.py). Sets
+    the plan's `fresh` and `once`: what the workers that have not run the task yet will take
+    once (imports, a first GL context; it stays in them)."""
+    if pool is None:
+        return Placement([plan.envs], [])
+    ring = pool.ring()
+    sizes = shard_sizes(plan.envs, len(ring))
+    workers = ring[:len(sizes)]
+    fresh = [w for w in workers if plan.cost_key not in w.warm]
+    plan.fresh = len(fresh)
+    plan.once = len(fresh) * pool.first_growth.get(
+        plan.cost_key, FIRST_ENV_PIXELS_BYTES if pixels else FIRST_ENV_STATE_BYTES)
+    return Placement(sizes, workers, workers[0] in fresh)
+
+
 class Budget:
     """Envs and bytes of the admitted sessions; thread-safe."""
 

@@ -31,7 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from .batch import Batch
-from .pool import place
+from .budget import BudgetError, place
+from .pool import open_session
 
 log = logging.getLogger("cp3er_env_server")
 
@@ -103,100 +104,16 @@ def _wait_s(context) -> float:
     return 300.0 if remaining is None else max(0.0, min(300.0, remaining))
 
 
+def _gave_up(context):
+    """Whether the caller is gone (deadline or cancel), as a function."""
+    return lambda: context is not None and not context.is_active()
+
+
 def _frame_bytes(opts) -> int:
     """Bytes per env beyond what the measured cost covers: the stack, the observation and the
     response copies of every env's frames, and its share of the offscreen buffers."""
     size = opts.image_size
     return size * size * (9 * opts.frame_stack + 16) if opts.pixels else 0
-
-
-class _BuildWatch:
-    """Called after each env of a build (its session-wide index k): measures the task's cost
-    per env from the RSS (over envs 1 and 2 of shard 0, then over the whole build), records it
-    in the registry, re-checks the reservation with it, and abandons the build when the caller
-    gave up or the next env would take the RSS over the budget."""
-
-    def __init__(self, servicer: Servicer, sid: str, opts, plan, placement,
-                 gave_up) -> None:
-        from .budget import rss_bytes
-
-        self._rss_bytes = rss_bytes
-        self.s, self.sid, self.opts, self.plan, self.placement = (servicer, sid, opts, plan,
-                                                                  placement)
-        self.gave_up = gave_up
-        self.per_env = plan.per_env  # the estimate the reservation holds
-        self.measured = False  # this build measured the cost (and released plan.measuring)
-        self.before = rss_bytes()
-        self.first = 0
-        self.gen = 0
-        self.rss_after: list[int] = []
-
-    def __call__(self, k: int) -> None:
-        rss = self._rss_bytes()
-        self.rss_after.append(rss)
-        n = self.plan.envs
-        if k == 0:
-            self._first_env(rss)
-        if self.plan.measuring is not None and not self.measured:
-            self._measure(k, rss)
-        if k == n - 1:
-            self._whole_build()
-        if self.gave_up():
-            raise self.s._SessionError(
-                "DEADLINE_EXCEEDED",
-                "the caller gave up (deadline or cancel) while the session was built; "
-                "the build was abandoned",
-            )
-        if k < n - 1:
-            self.s.budget.check_build(self.sid, k + 1, n, self.per_env + self.plan.frames)
-
-    def _first_env(self, rss: int) -> None:
-        s, key = self.s, self.plan.cost_key
-        self.first = rss
-        if self.placement.first_fresh:  # what a worker's first env of the task takes
-            growth = s.pool.first_growth
-            growth[key] = max(growth.get(key, 0), rss - self.before)
-        with s.lock:
-            self.gen = s._build_gen
-
-    def _measure(self, k: int, rss: int) -> None:
-        """Envs after the first of shard 0 (the first carries one-time costs; the first env of
-        another shard carries its worker's)."""
-        from .budget import COST_MARGIN, FLOOR_ENV_BYTES
-
-        m = min(self.placement.sizes[0] - 1, 2)
-        if m == 0:  # one env in shard 0: its cost includes one-time costs; provisional
-            cost, over = max(FLOOR_ENV_BYTES, rss - self.before), 0
-        elif k == m:
-            cost, over = max(FLOOR_ENV_BYTES, (rss - self.first) // m), m
-        else:
-            return
-        self.measured = True
-        self.s.registry.record_cost(self.plan.task, self.opts.pixels, cost, over,
-                                    self.opts.fast_render)
-        self.plan.measuring.release()
-        self.per_env = int(cost * COST_MARGIN)
-        self.s.budget.resize(self.sid, self.plan.need(self.per_env),
-                             self.plan.what(self.per_env))
-
-    def _whole_build(self) -> None:
-        """A better estimate from the whole build, unless another build ran meanwhile (its
-        growth would count as this one's)."""
-        from .budget import FLOOR_ENV_BYTES
-
-        sizes = self.placement.sizes
-        over = self.plan.envs - len(sizes)  # envs that are not the first of their shard
-        if over < 2:
-            return
-        with self.s.lock:
-            alone = self.s._building == 1 and self.s._build_gen == self.gen
-        if alone:
-            starts = [sum(sizes[:j]) for j in range(len(sizes))]
-            growth = sum(self.rss_after[a + c - 1] - self.rss_after[a]
-                         for a, c in zip(starts, sizes, strict=True))
-            cost = max(FLOOR_ENV_BYTES, growth // over)
-            self.s.registry.record_cost(self.plan.task, self.opts.pixels, cost, over,
-                                        self.opts.fast_render)
 
 
 class Servicer:
@@ -309,24 +226,6 @@ class Servicer:
                 "NOT_FOUND", f"session_id: unknown or closed session {session_id!r}"
             )
         return h
-
-    def _task_info(self, spec):
-        pb2 = self.pb2
-        return pb2.TaskInfo(
-            name=spec.name,
-            suite=spec.suite,
-            action=pb2.TensorSpec(
-                name="action",
-                shape=spec.action_shape_list(),
-                dtype=pb2.DTYPE_INT64 if spec.integer_actions else pb2.DTYPE_FLOAT32,
-                minimum=spec.action_low,
-                maximum=spec.action_high,
-            ),
-            state=pb2.TensorSpec(name="state", shape=[spec.state_dim], dtype=pb2.DTYPE_FLOAT32),
-            max_episode_env_steps=spec.max_episode_env_steps,
-            default_camera=spec.default_camera,
-            info_keys=spec.info_keys,
-        )
 
     def _env_ids(self, req_ids, n: int) -> list[int]:
         if not req_ids:
@@ -442,10 +341,12 @@ class Servicer:
     # -- RPCs ------------------------------------------------------------------------------
 
     def ListTasks(self, request, context):
+        from .session import task_info
+
         def run():
             names = [n for n in self.registry.names() if n.startswith(request.prefix)]
             return self.pb2.ListTasksResponse(
-                tasks=[self._task_info(self.registry.spec(n)) for n in names]
+                tasks=[task_info(self.pb2, self.registry.spec(n)) for n in names]
             )
 
         return self._call(context, run)
@@ -454,17 +355,42 @@ class Servicer:
         return self._call(context, lambda: self._open(request, context))
 
     def _open(self, request, context=None):
-        """OpenSession: validate -> plan (the registry) -> admit (the budget, one call) ->
-        build, measuring and recording the task's cost on the way -> respond."""
+        """OpenSession, the request's data going one way through the modules: checked here
+        (_options, the Step-size bound) -> planned by the registry (tasks.py, one call: the
+        task, the Step-size check, the cost per env) -> placed and admitted by the budget
+        (budget.py) -> built (pool.open_session, then session.py), measuring and recording
+        the task's cost on the way -> held in the session table and answered. A failure
+        releases what the open holds here: its reservation, the task's measuring."""
+        from .session import open_response
+
         self._wait_for_workers(context)
         opts, kind = self._options(request)
         plan = self.registry.plan(request.task, opts, _frame_bytes(opts), self._step_bound(opts),
                                   _wait_s(context), self._build_slot)
         placement = place(self.pool, plan, opts.pixels)
-        sid = self._admit(plan)
-        handle = self._build(sid, plan.entry, opts, plan, placement, context)
-        self._register(handle)
-        return self._response(handle, kind)
+        sid, admitted = secrets.token_hex(12), False
+        try:
+            with self._session_slot():
+                self.budget.admit(sid, plan)
+            admitted = True
+            handle = open_session(self, sid, plan, opts, placement, _gave_up(context))
+        except BaseException as e:
+            if admitted:
+                self._unreserve(sid)
+            if plan.measuring is not None:  # not measured: the next open of the task will
+                plan.measuring.release()
+            if isinstance(e, BudgetError) and (admitted or e.on_floor):
+                log.warning("refused session of %s x%d: %s", plan.task, plan.envs, e.message)
+            raise
+        with self.lock:
+            self.reserved -= 1
+            self.sessions[sid] = handle
+            self.stats["opened"] += 1
+        self._update_health()
+        log.info("opened session %s: %s", sid, handle.describe())
+        response = open_response(self.pb2, handle, kind)
+        self.registry.remember(handle.spec)  # what the build taught the registry
+        return response
 
     def _wait_for_workers(self, context) -> None:
         """Only right after start: the budget measures a build's memory with the workers' own
@@ -540,30 +466,21 @@ class Servicer:
         return StepBound(n, n * (2 * pix_bytes + _TIMESTEP_OVERHEAD), per_state,
                          self.args.max_message_bytes)
 
-    def _admit(self, plan) -> str:
-        """Reserves a session (--max-sessions) and the plan's envs and memory (one budget call);
-        returns the new session's id, or raises RESOURCE_EXHAUSTED."""
-        from .budget import BudgetError
-
-        sid = secrets.token_hex(12)
-        try:
-            with self.lock:
-                if len(self.sessions) + self.reserved >= self.args.max_sessions:
-                    raise self._SessionError(
-                        "RESOURCE_EXHAUSTED",
-                        f"session: the server already holds {self.args.max_sessions} sessions "
-                        "(--max-sessions); close one first",
-                    )
-                self.budget.admit(sid, plan)
-                self.reserved += 1
-            self._update_health()
-        except BaseException as e:
-            if plan.measuring is not None:
-                plan.measuring.release()
-            if isinstance(e, BudgetError) and e.on_floor:
-                log.warning("refused session of %s x%d: %s", plan.task, plan.envs, e.message)
-            raise
-        return sid
+    @contextlib.contextmanager
+    def _session_slot(self):
+        """Around the budget's admission of a session, under the lock: refuses it over
+        --max-sessions (RESOURCE_EXHAUSTED), and counts an admitted one as reserved until it
+        is registered or `_unreserve`d."""
+        with self.lock:
+            if len(self.sessions) + self.reserved >= self.args.max_sessions:
+                raise self._SessionError(
+                    "RESOURCE_EXHAUSTED",
+                    f"session: the server already holds {self.args.max_sessions} sessions "
+                    "(--max-sessions); close one first",
+                )
+            yield
+            self.reserved += 1
+        self._update_health()
 
     @contextlib.contextmanager
     def _build_slot(self):
@@ -578,139 +495,11 @@ class Servicer:
             with self.lock:
                 self._building -= 1
 
-    def _build(self, sid: str, entry, opts, plan, placement, context):
-        """Builds the admitted session: its shards on the env worker processes
-        (pool.build_shards), or one Session on a thread of its own (session.build_on_thread),
-        measuring its memory on the way (_BuildWatch); returns its handle. On any failure the
-        reservation is released."""
-        from .budget import release_free_memory
-        from .pool import build_shards
-        from .session import SessionHandle, build_on_thread
-
-        def gave_up() -> bool:
-            return context is not None and not context.is_active()
-
-        if gave_up():
-            self._unreserve(sid, plan.measuring)
-            raise self._SessionError("DEADLINE_EXCEEDED", "the caller gave up before the build")
-        watch = _BuildWatch(self, sid, opts, plan, placement, gave_up)
-        try:
-            if self.pool is not None:
-                with self._build_slot():
-                    remote = build_shards(self.pool, sid, plan.task, plan.cost_key, opts,
-                                          placement, watch, self.pb2)
-                handle = SessionHandle(sid, opts, None)
-                handle.session = handle.remote = remote
-            else:
-                session, worker = build_on_thread(sid, entry, opts, self.pb2, watch,
-                                                  self._build_slot)
-                handle = SessionHandle(sid, opts, worker)
-                handle.session = session
-            handle.spec = handle.session.spec
-            if gave_up():
-                # Nobody will read the response: close at once, never leave an orphan.
-                self._discard(handle)
-                raise self._SessionError(
-                    "DEADLINE_EXCEEDED",
-                    "the caller gave up (deadline or cancel) while the session was built; "
-                    "it was closed",
-                )
-        except BaseException as e:
-            release_free_memory()
-            self._build_failed(sid, plan, watch, e)
-            raise
-        return handle
-
-    @staticmethod
-    def _discard(handle) -> None:
-        """Closes a session built for a caller who is gone (it was never registered)."""
-        if handle.remote is not None:
-            handle.remote.close()
-            return
-        try:
-            handle.worker.submit(handle.session.close).result(timeout=30)
-        finally:
-            handle.worker.stop()
-            handle.worker.join(30)
-
-    def _build_failed(self, sid: str, plan, watch, e: BaseException) -> None:
-        from .budget import BudgetError
-
-        released = plan.measuring is not None and not watch.measured
-        self._unreserve(sid, plan.measuring if released else None)
-        if isinstance(e, BudgetError):
-            log.warning("refused session of %s x%d: %s", plan.task, plan.envs, e.message)
-
-    def _register(self, handle) -> None:
-        """Holds the built session: its spec's action bounds for the checks, the session
-        table, the spec cache."""
-        spec, opts = handle.spec, handle.opts
-        if handle.remote is not None:
-            where = "worker processes " + ", ".join(
-                f"{sh.worker.index} (envs {sh.offset}..{sh.offset + sh.count - 1})"
-                for sh in handle.remote.shards)
-        else:
-            where = f"thread {handle.worker.ident}"
-        self.registry.remember(spec)
-        handle.action_low = np.asarray(spec.action_low, dtype=np.float64)
-        handle.action_high = np.asarray(spec.action_high, dtype=np.float64)
-        if spec.integer_actions:  # finite integer bounds (Discrete / MultiDiscrete)
-            handle.action_low_int = handle.action_low.astype(np.int64)
-            handle.action_high_int = handle.action_high.astype(np.int64)
-        handle.finite_bounds = bool(
-            np.isfinite(handle.action_low).all() and np.isfinite(handle.action_high).all())
-        with self.lock:
-            self.reserved -= 1
-            self.sessions[handle.id] = handle
-            self.stats["opened"] += 1
-        self._update_health()
-        log.info(
-            "opened session %s: %s x%d (seed %d, stack %d, repeat %d, size %d, camera %r, "
-            "pixels %s, state %s) on %s",
-            handle.id, spec.name, opts.num_envs, opts.seed, opts.frame_stack,
-            opts.action_repeat, opts.image_size, opts.camera or spec.default_camera,
-            opts.pixels, opts.state, where,
-        )
-
-    def _response(self, handle, kind):
-        """The OpenSessionResponse of a registered session."""
-        pb2, spec, opts = self.pb2, handle.spec, handle.opts
-        obs_specs = []
-        if opts.pixels:
-            obs_specs.append(pb2.TensorSpec(
-                name="pixels", shape=[3 * opts.frame_stack, opts.image_size, opts.image_size],
-                dtype=pb2.DTYPE_UINT8, minimum=[], maximum=[]))
-        if opts.state:
-            obs_specs.append(
-                pb2.TensorSpec(name="state", shape=[spec.state_dim], dtype=pb2.DTYPE_FLOAT32)
-            )
-        info = self._task_info(spec)
-        limit = spec.max_episode_env_steps
-        return pb2.OpenSessionResponse(
-            session_id=handle.id,
-            num_envs=opts.num_envs,
-            observation_specs=obs_specs,
-            action_spec=info.action,
-            max_episode_steps=-(-limit // opts.action_repeat) if limit else 0,
-            task=info,
-            frame_stack=opts.frame_stack,
-            action_repeat=opts.action_repeat,
-            image_size=opts.image_size,
-            camera=opts.camera or spec.default_camera,
-            observations=kind,
-            seed=opts.seed,
-            newest_frame_only=opts.newest_frame_only,
-            packed_timesteps=opts.packed,
-            render_quality=(0 if not opts.pixels else pb2.RENDER_QUALITY_FAST
-                            if opts.fast_render else pb2.RENDER_QUALITY_SUITE),
-        )
-
-    def _unreserve(self, sid: str, measuring: threading.Lock | None) -> None:
+    def _unreserve(self, sid: str) -> None:
+        """Releases the reservation of an open that failed after its admission."""
         with self.lock:
             self.reserved -= 1
         self.budget.release(sid)
-        if measuring is not None:
-            measuring.release()
         self._update_health()
 
     def worker_died(self, worker, why: str) -> None:

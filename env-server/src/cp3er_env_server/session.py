@@ -521,6 +521,26 @@ def build_on_thread(sid: str, entry: TaskEntry, opts: Options, pb2,
         raise
 
 
+# Why an open fails when its caller is gone once the session is built.
+GAVE_UP_CLOSED = ("the caller gave up (deadline or cancel) while the session was built; "
+                  "it was closed")
+
+
+def open_local(sid: str, entry: TaskEntry, opts: Options, pb2,
+               after_env: Callable[[int], None] | None = None,
+               slot: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext,
+               gave_up: Callable[[], bool] = lambda: False) -> SessionHandle:
+    """An in-process session, built on its own thread (`build_on_thread`); returns its handle.
+    Closes it at once (DEADLINE_EXCEEDED) when the caller gave up meanwhile."""
+    session, worker = build_on_thread(sid, entry, opts, pb2, after_env, slot)
+    handle = SessionHandle(sid, opts, worker)
+    handle.hold(session)
+    if gave_up():  # nobody will read the response: close at once, never leave an orphan
+        handle.discard()
+        raise SessionError("DEADLINE_EXCEEDED", GAVE_UP_CLOSED)
+    return handle
+
+
 class SessionHandle:
     """What handler threads hold: immutable facts plus the worker to send jobs to."""
 
@@ -543,6 +563,44 @@ class SessionHandle:
         self.last_used = time.monotonic()
         self.lock = threading.Lock()
 
+    def hold(self, session, remote=None) -> None:
+        """Holds the built session (a Session, or with env worker processes its `remote`
+        RemoteSession, pool.py) and its spec's action bounds, for the checks of Step."""
+        self.session, self.remote = session, remote
+        spec = self.spec = session.spec
+        self.action_low = np.asarray(spec.action_low, dtype=np.float64)
+        self.action_high = np.asarray(spec.action_high, dtype=np.float64)
+        if spec.integer_actions:  # finite integer bounds (Discrete / MultiDiscrete)
+            self.action_low_int = self.action_low.astype(np.int64)
+            self.action_high_int = self.action_high.astype(np.int64)
+        self.finite_bounds = bool(
+            np.isfinite(self.action_low).all() and np.isfinite(self.action_high).all())
+
+    def discard(self) -> None:
+        """Closes a session built for a caller who is gone (it was never registered)."""
+        if self.remote is not None:
+            self.remote.close()
+            return
+        try:
+            self.worker.submit(self.session.close).result(timeout=30)
+        finally:
+            self.worker.stop()
+            self.worker.join(30)
+
+    def describe(self) -> str:
+        """The session's task, options and where its envs run, for the log."""
+        spec, opts = self.spec, self.opts
+        if self.remote is not None:
+            where = "worker processes " + ", ".join(
+                f"{sh.worker.index} (envs {sh.offset}..{sh.offset + sh.count - 1})"
+                for sh in self.remote.shards)
+        else:
+            where = f"thread {self.worker.ident}"
+        return (f"{spec.name} x{opts.num_envs} (seed {opts.seed}, stack {opts.frame_stack}, "
+                f"repeat {opts.action_repeat}, size {opts.image_size}, camera "
+                f"{opts.camera or spec.default_camera!r}, pixels {opts.pixels}, state "
+                f"{opts.state}) on {where}")
+
     def run(self, fn: Callable[[Session], object], inline: bool = False) -> Future | Done:
         """Submits fn(session) to the session's thread; NOT_FOUND once the session is closed.
         `inline`: a state-only session runs it on this thread instead (see the module doc)."""
@@ -563,3 +621,56 @@ class SessionHandle:
 
     def touch(self) -> None:
         self.last_used = time.monotonic()
+
+
+def task_info(pb2, spec: TaskSpec):
+    """The TaskInfo message of a task's spec."""
+    return pb2.TaskInfo(
+        name=spec.name,
+        suite=spec.suite,
+        action=pb2.TensorSpec(
+            name="action",
+            shape=spec.action_shape_list(),
+            dtype=pb2.DTYPE_INT64 if spec.integer_actions else pb2.DTYPE_FLOAT32,
+            minimum=spec.action_low,
+            maximum=spec.action_high,
+        ),
+        state=pb2.TensorSpec(name="state", shape=[spec.state_dim], dtype=pb2.DTYPE_FLOAT32),
+        max_episode_env_steps=spec.max_episode_env_steps,
+        default_camera=spec.default_camera,
+        info_keys=spec.info_keys,
+    )
+
+
+def open_response(pb2, handle: SessionHandle, kind: int):
+    """The OpenSessionResponse of a built session (`kind`: its ObservationKind)."""
+    spec, opts = handle.spec, handle.opts
+    obs_specs = []
+    if opts.pixels:
+        obs_specs.append(pb2.TensorSpec(
+            name="pixels", shape=[3 * opts.frame_stack, opts.image_size, opts.image_size],
+            dtype=pb2.DTYPE_UINT8, minimum=[], maximum=[]))
+    if opts.state:
+        obs_specs.append(
+            pb2.TensorSpec(name="state", shape=[spec.state_dim], dtype=pb2.DTYPE_FLOAT32)
+        )
+    info = task_info(pb2, spec)
+    limit = spec.max_episode_env_steps
+    return pb2.OpenSessionResponse(
+        session_id=handle.id,
+        num_envs=opts.num_envs,
+        observation_specs=obs_specs,
+        action_spec=info.action,
+        max_episode_steps=-(-limit // opts.action_repeat) if limit else 0,
+        task=info,
+        frame_stack=opts.frame_stack,
+        action_repeat=opts.action_repeat,
+        image_size=opts.image_size,
+        camera=opts.camera or spec.default_camera,
+        observations=kind,
+        seed=opts.seed,
+        newest_frame_only=opts.newest_frame_only,
+        packed_timesteps=opts.packed,
+        render_quality=(0 if not opts.pixels else pb2.RENDER_QUALITY_FAST
+                        if opts.fast_render else pb2.RENDER_QUALITY_SUITE),
+    )
