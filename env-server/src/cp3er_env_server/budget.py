@@ -1,15 +1,15 @@
 """The server's resource budget: envs across sessions and bytes of resident memory.
 
-An OpenSession's plan (`Plan`: its envs and bytes, made by `tasks.Registry.plan`) is admitted or
-refused in one call (`Budget.admit`), which counts as in use the larger of an account and the
-live RSS. The account is the resident memory the process had when it started serving plus the
-estimated cost of every admitted session (its envs times the task's measured bytes per env,
-plus its frame buffers); the RSS covers what the account misses (allocator slack, leaks of a
-simulator). The live RSS also guards the build itself (`Budget.check_build`): a build whose
-next env would take the process over the budget is abandoned. Closing a session returns the
-allocator's free memory to the OS (`release_free_memory`), so the RSS falls back after a
-close. With env worker processes (`--workers N`, pool.py) the RSS is the server's plus its
-workers' (`set_worker_rss`).
+An OpenSession's plan (`Plan`: its envs and bytes, made by `tasks.Registry.plan`) is placed
+(`place`: its shards on the env worker processes, and what the workers new to the task take once)
+and then admitted or refused in one call (`Budget.admit`), which counts as in use the larger of an
+account and the live RSS. The account is the resident memory the process had when it started
+serving plus the estimated cost of every admitted session (its envs times the task's measured bytes
+per env, plus its frame buffers); the RSS covers what the account misses (allocator slack, leaks of
+a simulator). The live RSS also guards the build itself (`Budget.check_build`): a build whose next
+env would take the process over the budget is abandoned. Closing a session returns the allocator's
+free memory to the OS (`release_free_memory`), so the RSS falls back after a close. With env worker
+processes (`--workers N`, pool.py) the RSS is the server's plus its workers' (`set_worker_rss`).
 
 Costs are measured while sessions are built (the growth of the RSS per env after the first one,
 which also carries one-time costs such as imports) and kept with the task specs in the
