@@ -1,15 +1,15 @@
 """The server's resource budget: envs across sessions and bytes of resident memory.
 
-An OpenSession's plan (`Plan`: its envs and bytes, made by `tasks.Registry.plan`) is admitted or
-refused in one call (`Budget.admit`), which counts as in use the larger of an account and the
-live RSS. The account is the resident memory the process had when it started serving plus the
-estimated cost of every admitted session (its envs times the task's measured bytes per env,
-plus its frame buffers); the RSS covers what the account misses (allocator slack, leaks of a
-simulator). The live RSS also guards the build itself (`Budget.check_build`): a build whose
-next env would take the process over the budget is abandoned. Closing a session returns the
-allocator's free memory to the OS (`release_free_memory`), so the RSS falls back after a
-close. With env worker processes (`--workers N`, pool.py) the RSS is the server's plus its
-workers' (`set_worker_rss`).
+An OpenSession's plan (`Plan`: its envs and bytes, made by `tasks.Registry.plan`) is placed
+(`place`: its shards on the env worker processes, and what the workers new to the task take once)
+and then admitted or refused in one call (`Budget.admit`), which counts as in use the larger of an
+account and the live RSS. The account is the resident memory the process had when it started
+serving plus the estimated cost of every admitted session (its envs times the task's measured bytes
+per env, plus its frame buffers); the RSS covers what the account misses (allocator slack, leaks of
+a simulator). The live RSS also guards the build itself (`Budget.check_build`): a build whose next
+env would take the process over the budget is abandoned. Closing a session returns the allocator's
+free memory to the OS (`release_free_memory`), so the RSS falls back after a close. With env worker
+processes (`--workers N`, pool.py) the RSS is the server's plus its workers' (`set_worker_rss`).
 
 Costs are measured while sessions are built (the growth of the RSS per env after the first one,
 which also carries one-time costs such as imports) and kept with the task specs in the
@@ -190,8 +190,11 @@ class Plan:
     frames: int = 0  # bytes per env beyond the measured cost: frame stack, copies, buffers
     once: int = 0  # bytes once for `fresh` env worker processes that have not run the task yet
     fresh: int = 0
-    # Held while this open is the one that measures the task's cost (released once it did).
+    # Held while this open is the one that measures the task's cost (released, and set to None,
+    # once it did).
     measuring: threading.Lock | None = None
+    # The task's tasks.TaskEntry (what an in-process build makes its envs with).
+    entry: object = None
 
     def need(self, per_env: int | None = None) -> int:
         """Bytes the session needs at `per_env` bytes per env (the plan's own by default)."""
@@ -204,6 +207,47 @@ class Plan:
         once = (f" + {self.fresh} x {fmt_bytes(self.once // self.fresh)} once for env worker "
                 f"processes that have not run {self.task} yet" if self.fresh else "")
         return f"{self.envs} envs x {fmt_bytes(per)} per env of {self.task}{note}{once}"
+
+
+# What a worker process's first env of a task takes beyond the env, until measured (the
+# first growth of a fresh worker: about 60 MiB with pixels, a GL context and llvmpipe's state).
+FIRST_ENV_PIXELS_BYTES = 96 << 20
+FIRST_ENV_STATE_BYTES = 16 << 20
+
+
+@dataclass
+class Placement:
+    """Where a session's shards go: their sizes and (with env worker processes) their workers;
+    `first_fresh`: shard 0's worker has not run the task yet."""
+
+    sizes: list[int]
+    workers: list
+    first_fresh: bool = False
+
+
+def shard_sizes(num_envs: int, n: int) -> list[int]:
+    """Envs of each of a session's min(num_envs, n) contiguous shards (sizes differ by <= 1)."""
+    k = min(num_envs, n)
+    base, extra = divmod(num_envs, k)
+    return [base + (1 if j < extra else 0) for j in range(k)]
+
+
+def place(pool, plan: Plan, pixels: bool) -> Placement:
+    """Where the shards of a planned session go, as part of its admission (what it costs depends
+    on where it runs): one in-process session without env worker processes (`pool` None), else
+    min(n, N) contiguous shards from the least loaded worker on (`pool.ring()`, pool.py). Sets
+    the plan's `fresh` and `once`: what the workers that have not run the task yet will take
+    once (imports, a first GL context; it stays in them)."""
+    if pool is None:
+        return Placement([plan.envs], [])
+    ring = pool.ring()
+    sizes = shard_sizes(plan.envs, len(ring))
+    workers = ring[:len(sizes)]
+    fresh = [w for w in workers if plan.cost_key not in w.warm]
+    plan.fresh = len(fresh)
+    plan.once = len(fresh) * pool.first_growth.get(
+        plan.cost_key, FIRST_ENV_PIXELS_BYTES if pixels else FIRST_ENV_STATE_BYTES)
+    return Placement(sizes, workers, workers[0] in fresh)
 
 
 class Budget:
