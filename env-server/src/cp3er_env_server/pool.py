@@ -798,18 +798,17 @@ def open_session(server, sid: str, plan, opts, placement: Placement,
         raise SessionError("DEADLINE_EXCEEDED", "the caller gave up before the build")
     watch = BuildWatch(server, sid, opts, plan, placement, gave_up)
     try:
-        if server.pool is None:
-            return open_local(sid, plan.entry, opts, server.pb2, watch, server._build_slot,
-                              gave_up)
-        with server._build_slot():
-            remote = build_shards(server.pool, sid, plan.task, plan.cost_key, opts, placement,
-                                  watch, server.pb2)
-        if gave_up():  # nobody will read the response: close at once, never leave an orphan
-            remote.close()
-            raise SessionError("DEADLINE_EXCEEDED", GAVE_UP_CLOSED)
-        handle = SessionHandle(sid, opts, None)
-        handle.hold(remote, remote)
-        return handle
+        if server.pool is not None:
+            with server._build_slot():
+                remote = build_shards(server.pool, sid, plan.task, plan.cost_key, opts,
+                                      placement, watch, server.pb2)
+            if gave_up():  # nobody will read the response: close at once, never an orphan
+                remote.close()
+                raise SessionError("DEADLINE_EXCEEDED", GAVE_UP_CLOSED)
+            handle = SessionHandle(sid, opts, None)
+            handle.hold(remote, remote)
+            return handle
+        return open_local(sid, plan.entry, opts, server.pb2, watch, server._build_slot, gave_up)
     except BaseException:
         release_free_memory()
         raise

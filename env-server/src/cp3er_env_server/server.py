@@ -365,8 +365,9 @@ class Servicer:
 
         self._wait_for_workers(context)
         opts, kind = self._options(request)
-        plan = self.registry.plan(request.task, opts, _frame_bytes(opts), self._step_bound(opts),
-                                  _wait_s(context), self._build_slot)
+        frame_bytes, bound = _frame_bytes(opts), self._step_bound(opts)
+        plan = self.registry.plan(request.task, opts, frame_bytes, bound, _wait_s(context),
+                                  self._build_slot)
         placement = place(self.pool, plan, opts.pixels)
         sid, admitted = secrets.token_hex(12), False
         try:

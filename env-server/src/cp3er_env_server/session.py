@@ -248,7 +248,9 @@ class Session:
                 self.spec = env.spec
             if o.pixels:
                 if env.uses_gl_context and self.gl is None:
-                    self.gl = ThreadGLContext(o.image_size, o.image_size)
+                    # Its default surface: every renderer draws into an offscreen buffer of
+                    # its own model's size (render.MjRenderer), never into this one.
+                    self.gl = ThreadGLContext()
                 env.setup_render(self.gl, o.image_size, o.camera or self.spec.default_camera,
                                  o.fast_render)
         except BaseException:
