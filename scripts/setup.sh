@@ -3,14 +3,24 @@
 # (.venv, pinned by env-server/requirements.txt), the Python packages in editable mode, the Node
 # client's packages, and the Rust workspace in release mode. A second run with nothing changed
 # downloads and rebuilds nothing (stamps under .cache/setup record what was installed).
+#
+#   scripts/setup.sh [all|python|rust]
+# `python` does steps 1-3 (what the Python and Node tests need), `rust` step 4 (after `python`:
+# torch-sys links the venv's torch); `all`, the default, both.
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$ROOT"
+stage=${1:-all}
+case "$stage" in
+  all|python|rust) ;;
+  *) echo "usage: scripts/setup.sh [all|python|rust] (not '$stage')" >&2; exit 2 ;;
+esac
 stamps=.cache/setup
 mkdir -p "$stamps"
 say() { printf '[setup] %s\n' "$*"; }
 fingerprint() { cat "$@" 2>/dev/null | sha256sum | cut -d' ' -f1; }
 
+if [ "$stage" != rust ]; then
 # 1. System packages (Mesa EGL/OSMesa for headless MuJoCo rendering, fonts for plots).
 mapfile -t wanted < <(grep -v -E '^\s*(#|$)' scripts/apt-packages.txt)
 missing=()
@@ -55,6 +65,9 @@ if [ -f clients/node/package-lock.json ]; then
     echo "$want" > "$stamps/node"
   fi
 fi
+
+fi
+[ "$stage" = python ] && exit 0
 
 # 4. Rust workspace, release mode; torch-sys links the venv's torch.
 export LIBTORCH_USE_PYTORCH=1 PATH="$ROOT/.venv/bin:$PATH"

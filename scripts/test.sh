@@ -1,16 +1,27 @@
 #!/usr/bin/env bash
 # Sets up (scripts/setup.sh), then runs every check and test: rustfmt, clippy, ruff, the Rust
 # tests, the Node client's tests and the Python tests (env server, clients, cross-language).
-# Exits non-zero if any of them failed; the last lines are cargo's and pytest's summaries.
+# Exits non-zero if any of them failed; each group's log ends with cargo's or pytest's summary,
+# and the last line lists every step's time.
+#
+# Three groups share the 2 cores, each started as soon as what it needs is built:
+# - python: the tests that need no Rust build (the Node client, env-server/tests,
+#   clients/python/tests), from the moment the venv is ready, beside the Rust build; many of
+#   them wait on servers and sockets more than they compute.
+# - long: the tests that run training or build wheels and time nothing (the two learning tests,
+#   the GPU check's CPU path, two CLI runs, the Rust bandit and consistency-loss runs), from the
+#   moment the Rust build is done.
+# - main: the Rust build, then rustfmt, clippy, ruff, the other Rust tests and tests/.
+# The long group's cargo command takes the same --workspace features as the main one, so
+# neither rebuilds what the other built.
 set -uo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$ROOT"
-setup_started=$SECONDS
-bash scripts/setup.sh || exit 1
-echo "=== setup: $((SECONDS - setup_started)) s"
+started=$SECONDS
+bash scripts/setup.sh python || exit 1
+echo "=== setup python: $((SECONDS - started)) s"
 source scripts/env.sh
 failed=()
-started=$SECONDS
 times=()
 step() {
   local name=$1 t0=$SECONDS; shift
@@ -18,53 +29,67 @@ step() {
   "$@" || failed+=("$name")
   times+=("$name $((SECONDS - t0)) s")
 }
+logs=$(mktemp -d)
+group() { # name command...: runs in the background, its output to $logs/name, its time after it
+  local name=$1; shift
+  ( t0=$SECONDS; rc=0; "$@" || rc=1; echo "=== $name took $((SECONDS - t0)) s (rc $rc)"; exit $rc ) \
+    >"$logs/$name" 2>&1 &
+  eval "pid_$name=$!"
+}
+finish() { # name: waits for the group, prints its log, records its result
+  local name=$1 pid_var="pid_$1"
+  wait "${!pid_var}" || failed+=("$name")
+  echo "=== group $name"
+  cat "$logs/$name"
+  times+=("$name $(grep -o 'took [0-9]* s' "$logs/$name" | tail -1 | cut -d' ' -f2) s")
+}
 
-# The long tests that do not time anything (the two learning tests, about 3 and 10 minutes of
-# one core each with one torch thread; the GPU check's CPU path; the wheels' build; two CLI
-# runs; the Rust bandit and consistency-loss runs, about 1.5 and 0.7 minutes) run in a second
-# group from the start, beside the checks, the Rust tests and the other Python tests, which often
-# wait on servers and sockets: on 2 cores the two groups end at about the same time. The group's
-# cargo command takes the same --workspace features as the one below, so neither rebuilds what
-# the other built.
-BACKGROUND=(tests/test_learning.py tests/test_pixel_learning.py tests/test_gpu_check.py
-            clients/python/tests/test_pyclient_packaging.py)
-BACKGROUND_CLI=(test_eval_command_and_plot test_pixel_run_leaves_every_file)  # of tests/test_cli.py
-BACKGROUND_RUST=(short_bandit_run_shows_the_full_runs_ordering
-                 consistency_loss_alone_learns_a_bimodal_distribution)
-background_log=$(mktemp)
-echo "=== pytest-background: python -m pytest -q ${BACKGROUND[*]} ${BACKGROUND_CLI[*]}; cargo test --test bandit --test consistency_learns"
-(
-  rc=0
-  python -m pytest -q -p no:cacheprovider --durations=10 "${BACKGROUND[@]}" \
-    "${BACKGROUND_CLI[@]/#/tests/test_cli.py::}" || rc=1
+LONG=(tests/test_learning.py tests/test_pixel_learning.py tests/test_gpu_check.py)
+LONG_CLI=(test_eval_command_and_plot test_pixel_run_leaves_every_file)  # of tests/test_cli.py
+LONG_RUST=(short_bandit_run_shows_the_full_runs_ordering
+           consistency_loss_alone_learns_a_bimodal_distribution)
+
+python_group() {
+  local rc=0
+  if [ -f clients/node/package.json ]; then
+    (cd clients/node && npm test --silent) || rc=1
+  fi
+  python -m pytest -q -p no:cacheprovider --durations=10 env-server/tests \
+    $( [ -d clients/python/tests ] && echo clients/python/tests ) || rc=1
+  return $rc
+}
+long_group() {
+  local rc=0
+  python -m pytest -q -p no:cacheprovider --durations=10 "${LONG[@]}" \
+    "${LONG_CLI[@]/#/tests/test_cli.py::}" || rc=1
   cargo test --release --workspace --test bandit --test consistency_learns || rc=1
-  echo "=== pytest-background took $((SECONDS - started)) s"
-  exit $rc
-) >"$background_log" 2>&1 &
-background_pid=$!
-step rustfmt cargo fmt --all --check
-step clippy cargo clippy --release --workspace --all-targets --quiet -- -D warnings
-step ruff ruff check env-server clients tests proto/python scripts
-if [ -f clients/node/package.json ]; then
-  step node-tests bash -c 'cd clients/node && npm test --silent'
-fi
-skips=()
-for t in "${BACKGROUND_RUST[@]}"; do skips+=(--skip "$t"); done
-not_cli="not ${BACKGROUND_CLI[0]}"
-for t in "${BACKGROUND_CLI[@]:1}"; do not_cli+=" and not $t"; done
-step cargo-test cargo test --release --workspace -- "${skips[@]}"
-step pytest python -m pytest -q --durations=15 env-server/tests $( [ -d clients/python/tests ] && echo clients/python/tests ) tests \
-  "${BACKGROUND[@]/#/--ignore=}" -k "$not_cli"
-wait "$background_pid"
-background_rc=$?
-echo "=== pytest-background (ran beside cargo-test and pytest): ${BACKGROUND[*]} ${BACKGROUND_CLI[*]} ${BACKGROUND_RUST[*]}"
-cat "$background_log"
-rm -f "$background_log"
-[ "$background_rc" -eq 0 ] || failed+=(pytest-background)
+  return $rc
+}
 
-echo "=== times: ${times[*]/%/;} all: $((SECONDS - started)) s after setup"
+group python python_group
+step build bash scripts/setup.sh rust
+if [[ " ${failed[*]} " == *" build "* ]]; then
+  finish python
+  echo "FAILED: ${failed[*]}"
+  exit 1
+fi
+group long long_group
+step rustfmt cargo fmt --all --check
+step ruff ruff check env-server clients tests proto/python scripts
+step clippy cargo clippy --release --workspace --all-targets --quiet -- -D warnings
+skips=()
+for t in "${LONG_RUST[@]}"; do skips+=(--skip "$t"); done
+not_cli="not ${LONG_CLI[0]}"
+for t in "${LONG_CLI[@]:1}"; do not_cli+=" and not $t"; done
+step cargo-test cargo test --release --workspace -- "${skips[@]}"
+step pytest python -m pytest -q -p no:cacheprovider --durations=15 tests \
+  "${LONG[@]/#/--ignore=}" -k "$not_cli"
+finish python
+finish long
+rm -rf "$logs"
+
+echo "=== times: ${times[*]/%/;} all: $((SECONDS - started)) s with setup"
 if [ ${#failed[@]} -gt 0 ]; then
   echo "FAILED: ${failed[*]}"
   exit 1
 fi
-

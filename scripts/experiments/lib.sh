@@ -19,3 +19,27 @@ run_in() {
 wait_slot() {
   while [ "$(jobs -rp | wc -l)" -ge "$1" ]; do sleep 2; done
 }
+
+# train_in DIR ARGS...: `$CP3ER train ARGS --out DIR --log warn` through run_in (log DIR.log),
+# one torch thread, at niceness ${NICE:-0}.
+train_in() {
+  local dir=$1
+  shift
+  run_in "$dir" "$dir.log" nice -n "${NICE:-0}" env OMP_NUM_THREADS=1 "$CP3ER" train "$@" \
+    --out "$dir" --log warn
+}
+
+# for_each_run FN: `FN task algo seed` for each of $SEEDS x $TASKS x $ALGOS, $PARALLEL at once;
+# returns when all have ended.
+for_each_run() {
+  local fn=$1 seed task algo
+  for seed in $SEEDS; do
+    for task in $TASKS; do
+      for algo in $ALGOS; do
+        wait_slot "$PARALLEL"
+        "$fn" "$task" "$algo" "$seed" &
+      done
+    done
+  done
+  wait
+}

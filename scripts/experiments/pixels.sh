@@ -44,22 +44,11 @@ if [ "$SMALL" = 1 ]; then
 fi
 
 run_one() { # task algo seed
-  local dir="$OUT/${1//\//_}/$2-s$3"
   # shellcheck disable=SC2086
-  run_in "$dir" "$dir.log" env OMP_NUM_THREADS=1 "$CP3ER" train --algo "$2" --task "$1" \
-    --obs pixels --image-size "$IMAGE" --preset "$PRESET" --seed "$3" --frames "$FRAMES" \
-    "${small[@]}" $EXTRA --out "$dir" --log warn
+  train_in "$OUT/${1//\//_}/$2-s$3" --algo "$2" --task "$1" --obs pixels --image-size "$IMAGE" \
+    --preset "$PRESET" --seed "$3" --frames "$FRAMES" "${small[@]}" $EXTRA
 }
-
-for seed in $SEEDS; do
-  for task in $TASKS; do
-    for algo in $ALGOS; do
-      wait_slot "$PARALLEL"
-      run_one "$task" "$algo" "$seed" &
-    done
-  done
-done
-wait
+for_each_run run_one
 
 for task in $TASKS; do
   t=${task//\//_}

@@ -33,21 +33,11 @@ CP3ER=${CP3ER:-target/release/cp3er}
 run_one() { # task algo seed
   local dir="$OUT/${1//\//_}/$2-s$3"
   # shellcheck disable=SC2086
-  run_in "$dir" "$dir.log" nice -n "$NICE" env OMP_NUM_THREADS=1 "$CP3ER" train --algo "$2" \
-    --task "$1" --obs pixels --preset "$PRESET" --seed "$3" --frames "$FRAMES" $EXTRA \
-    --out "$dir" --log warn
+  train_in "$dir" --algo "$2" --task "$1" --obs pixels --preset "$PRESET" --seed "$3" \
+    --frames "$FRAMES" $EXTRA
   if [ "$EXPORT" = 1 ] && [ -f "$dir/.done" ]; then
     python scripts/results.py export "$dir" --cp3er "$CP3ER"
   fi
 }
-
-for seed in $SEEDS; do
-  for task in $TASKS; do
-    for algo in $ALGOS; do
-      wait_slot "$PARALLEL"
-      run_one "$task" "$algo" "$seed" &
-    done
-  done
-done
-wait
+for_each_run run_one
 python scripts/results.py build
