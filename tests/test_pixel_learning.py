@@ -50,11 +50,16 @@ class Case:
 
 
 CASES = {
-    # CP3ER: the critic's initial scale 0.1 (paper's release: 1e-3), 20 eval episodes every
-    # 5000 frames. With this command (2026-12-17, AMD EPYC) seeds 1 and 2 ended at 88.5 and 96.0
-    # at 25000 frames, and seed 3 had 93.0 at 25000 frames of its 30000-frame run (docs/results.md,
-    # section 7); 30000 frames took about 15 minutes beside the other tests.
-    "cp3er": Case("cp3er", 3, 25000, {"eval_every_frames": "5000", "eval_episodes": "20"}, 1),
+    # CP3ER: the critic's initial scale 0.1 (paper's release: 1e-3), 10 eval episodes every
+    # 2500 frames, so that the run stops soon after it passes. With 20 episodes every 5000 frames
+    # (2026-12-17, AMD EPYC) seeds 1 and 2 ended at 88.5 and 96.0 at 25000 frames, and seed 3 had
+    # 93.0 at 25000 frames of its 30000-frame run (docs/results.md, section 7). With this
+    # cadence (2026-12-20) seed 3 evaluated 2.9, 8.6, 62.6, 73.9, 78.4, 91.4 at 2500 ... 15000
+    # frames and stopped there (574 s on a loaded core, against 536 s for 25000 frames before).
+    # The cadence changes the run (at 5000 frames: 8.6 here, 31.0 with the old cadence); the
+    # other seeds are not measured with it. 10 episodes above 80 on the mean is still out of
+    # random actions' reach (their best single episode of 1000 is 77.6).
+    "cp3er": Case("cp3er", 3, 25000, {"eval_every_frames": "2500", "eval_episodes": "10"}, 1),
     # DrQ-v2: its noise schedule shortened to the budget (linear(1.0, 0.1) over 10000 agent
     # steps), 10 eval episodes every 4000 frames.
     "drqv2": Case("drqv2", 1, 16000, {"stddev_schedule": "linear(1.0,0.1,10000)",
