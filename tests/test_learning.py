@@ -28,14 +28,16 @@ FRAMES = 50000
 RANDOM_MAX = 509.2
 THRESHOLD = 600.0
 # Smaller networks and a larger step than the paper (hidden 1024, batch 256, lr 1e-4) so that
-# the run takes about 4 minutes on 2 lightly loaded cores; evaluation every 5000 frames, 3
-# episodes. With these settings seeds 1, 2, 3 passed 600 by 30000, 35000 and 45000 frames
-# (docs/results.md), so 50000 leaves a margin beyond this seed.
+# the run takes about 4 minutes on 2 lightly loaded cores; evaluation every 2500 frames, 3
+# episodes, so that the run stops soon after it passes. With evaluations every 5000 frames seeds
+# 1, 2, 3 passed 600 by 30000, 35000 and 45000 frames (docs/results.md), so 50000 leaves a margin
+# beyond this seed; with every 2500 (2026-12-20) seed 1 evaluated 0, 0, 0, 0, 76, 12, 915 at
+# 2500 ... 17500 frames (121 s on a loaded core) and stops there.
 CONFIG = {
     "hidden_dim": "128",
     "batch_size": "128",
     "lr": "3e-4",
-    "eval_every_frames": "5000",
+    "eval_every_frames": "2500",
     "eval_episodes": "3",
 }
 # A hang guard: about 180 s alone on 2 cores; scripts/test.sh runs it beside the other tests.
@@ -57,7 +59,7 @@ def test_learning_point_mass_easy_from_states_beats_random(
         str(cp3er), "train", "--task", TASK, "--obs", "state", "--seed", str(SEED),
         "--frames", str(FRAMES), "--out", str(out), "--log", "warn",
     ]
-    # Stopped at the first evaluation above the threshold (seed 1 passed 600 by 30000 frames).
+    # Stopped at the first evaluation above the threshold (seed 1 passes 600 at 17500 frames).
     evals, wall = train_evals(cmd, CONFIG, out, TIMEOUT_S, stop_above=THRESHOLD)
     assert evals, "no evaluation rows"
     best = max(evals, key=lambda e: e[1])
