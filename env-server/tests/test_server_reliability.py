@@ -55,13 +55,20 @@ def fuzz_server():
     assert s.stop() == 0
 
 
-floats = st.one_of(
-    st.floats(-1, 1, width=32),
-    st.floats(width=32, allow_nan=True, allow_infinity=True),
-    st.sampled_from([0.0, 1.0, -1.0, 1.0000001, float("nan"), float("inf"), 3e38]),
-)
-ids = st.lists(st.integers(0, 2**32 - 1) | st.integers(0, 4), max_size=6)
-small_lists = st.lists(floats, max_size=20)
+# Lists are drawn as raw bytes read as float32 / uint32 words: one draw a list where a list of
+# st.floats costs one (slow) draw an element, the fuzz's main cost. Random float32 words are in
+# [-1, 1] about half the time, else out of bounds, huge, subnormal, inf or NaN; the edge values
+# come from their own lists.
+EDGE_FLOATS = [0.0, 1.0, -1.0, 1.0000001, -1.0000001, float("nan"), float("inf"), 3e38]
+
+
+def _words(dtype: str, size: int):
+    return st.binary(max_size=4 * size).map(
+        lambda b: np.frombuffer(b[: len(b) // 4 * 4], dtype).tolist())
+
+
+ids = _words("<u4", 6) | st.lists(st.integers(0, 4), max_size=6)
+small_lists = _words("<f4", 20) | st.lists(st.sampled_from(EDGE_FLOATS), max_size=4)
 # Placeholders the fuzzer replaces, at send time, with the id of a live reset session and of a
 # live session never reset (re-opened whenever the fuzzing closed or reset them).
 LIVE, FRESH = "<live>", "<fresh>"
@@ -85,8 +92,8 @@ def requests(draw, sessions):
         ["step", "step", "step", "reset", "close", "open", "list", "raw", "stream"]))
     if kind == "step":
         if draw(st.integers(0, 9)) == 0:
-            # over the limit rarely: the runtime takes ~0.2 s to refuse each
-            return "Step", ("huge", sid, draw(st.sampled_from([70_000] * 7 + [300_000])))
+            # over the limit rarely: the runtime takes 0.1 to 0.2 s to refuse each
+            return "Step", ("huge", sid, draw(st.sampled_from([70_000] * 15 + [300_000])))
         acts = draw(small_lists | st.just([0.0] * 2) | st.just([]))
         return "Step", pb2.StepRequest(session_id=sid, env_ids=draw(ids), actions=acts)
     if kind == "reset":
@@ -106,6 +113,9 @@ def requests(draw, sessions):
         if task == "dmc/cartpole_balance":  # a valid open now and then: keep it cheap
             req.observations = STATE
             req.num_envs = min(req.num_envs, 3)
+            if draw(st.booleans()):  # the other options at their defaults: one that opens
+                req.frame_stack = req.action_repeat = req.image_size = 0
+                req.camera = ""
         return "OpenSession", req
     if kind == "list":
         return "ListTasks", pb2.ListTasksRequest(prefix=draw(st.sampled_from(
@@ -132,7 +142,8 @@ class Fuzzer:
         self.seconds: collections.Counter = collections.Counter()
         self.live: str | None = None
         self.fresh: str | None = None
-        self.fresh_used = False
+        self.fresh_used = False  # the "fresh" session was reset: it is fresh no more
+        self.to_fresh = False  # the request being sent targets the "fresh" session
         self.reopened = 0
         self.examples = 0
 
@@ -141,8 +152,9 @@ class Fuzzer:
         self.examples += 1
         for attr in ("live", "fresh"):
             sid = getattr(self, attr, None)
-            # a used "fresh" session is replaced every 5th example only (opening costs time)
-            stale = attr == "fresh" and self.fresh_used and self.examples % 5 == 0
+            # the "fresh" session is replaced once a Reset of it succeeded, not after every
+            # request to it (opening costs time; a refused request leaves it never reset)
+            stale = attr == "fresh" and self.fresh_used
             ok = sid is not None and not stale
             if ok:
                 try:
@@ -179,11 +191,12 @@ class Fuzzer:
         if sid == LIVE:
             return self.live
         if sid == FRESH:
-            self.fresh_used = True
+            self.to_fresh = True
             return self.fresh
         return sid
 
     def send(self, method: str, req) -> None:
+        self.to_fresh = False
         req = self.resolve(method, req)
         t0 = time.perf_counter()
         try:
@@ -212,6 +225,8 @@ class Fuzzer:
         except grpc.RpcError as e:
             code = e.code()
         self.codes[(method, code)] += 1
+        if self.to_fresh and method == "Reset" and code == C.OK:
+            self.fresh_used = True
         self.seconds[method] += time.perf_counter() - t0
         if code not in ALLOWED[method]:
             self.bad.append(f"{method} -> {code}: {req!r:.200}")
