@@ -55,11 +55,14 @@ def test_fault_at_each_point_of_a_step_reconnects_and_finishes(mode: str, cp3er:
     proxy = FaultProxy(server.addr, mode, at_step=50)  # frame 200, in training
     try:
         out = tmp_path / "run"
-        p = run(train_cmd(cp3er, out, "--servers", proxy.addr, "--envs-per-server", "2", frames=1200))
+        # one evaluation, the final one (each takes seconds; the faults hit training)
+        p = run(train_cmd(cp3er, out, "--servers", proxy.addr, "--envs-per-server", "2",
+                          "--set", "eval_every_frames=1000000", frames=1200))
     finally:
         proxy.stop()
     assert p.returncode == 0, p.stderr[-3000:]
     assert proxy.injected == 1
+    assert p.stderr.count("INFO eval frame=") == 1, "the final evaluation, after the reconnect"
     assert "injected fault" in p.stderr and "dropped out" in p.stderr
     assert p.stderr.count("env server ready") == 2, "reconnected with a new session"
     assert frames(out)[-1] == 1200 and "done: 1200 frames" in p.stdout
