@@ -9,8 +9,8 @@
 #   clients/python/tests), from the moment the venv is ready, beside the Rust build; many of
 #   them wait on servers and sockets more than they compute.
 # - long: the tests that run training or build wheels and time nothing (the two learning tests,
-#   the GPU check's CPU path, two CLI runs, the Rust bandit and consistency-loss runs), from the
-#   moment the Rust build is done.
+#   the GPU check's CPU path, two CLI runs, the Rust bandit and consistency-loss runs) and the
+#   Rust fleet's tests against real servers, from the moment the Rust build is done.
 # - main: the Rust build, then rustfmt, clippy, ruff, the other Rust tests and tests/.
 # The long group's cargo command takes the same --workspace features as the main one, so
 # neither rebuilds what the other built.
@@ -46,8 +46,23 @@ finish() { # name: waits for the group, prints its log, records its result
 
 LONG=(tests/test_learning.py tests/test_pixel_learning.py tests/test_gpu_check.py)
 LONG_CLI=(test_eval_command_and_plot test_pixel_run_leaves_every_file)  # of tests/test_cli.py
+# The Rust tests of the long group: the bandit and consistency-loss runs, and the fleet's tests
+# against real servers, which mostly wait on them (--skip'ped by name in the main group: a new
+# test in those files runs in both until it is listed here).
+LONG_RUST_FILES=(bandit consistency_learns connection failover stream)
 LONG_RUST=(short_bandit_run_shows_the_full_runs_ordering
-           consistency_loss_alone_learns_a_bimodal_distribution)
+           consistency_loss_alone_learns_a_bimodal_distribution
+           sessions_are_drawn_with_the_render_quality_they_ask_for
+           newest_frame_sessions_give_the_stacks_of_whole_stack_sessions
+           packed_sessions_give_the_timesteps_of_unpacked_sessions
+           a_name_whose_addresses_change_moves_the_fleet_to_the_new_servers
+           a_stalled_stream_is_a_down_server_within_the_call_timeout
+           a_draining_server_is_down_at_once_with_no_step_in_flight
+           a_stream_the_server_ends_while_idle_is_a_down_server
+           a_server_that_refuses_the_stream_is_stepped_with_unary_step
+           a_reconnect_closes_the_session_it_left_behind
+           the_stream_path_gives_whole_stacks_of_newest_frame_sessions
+           steps_are_pipelined_on_the_stream_through_a_slow_link)
 
 python_group() {
   local rc=0
@@ -62,7 +77,7 @@ long_group() {
   local rc=0
   python -m pytest -q -p no:cacheprovider --durations=10 "${LONG[@]}" \
     "${LONG_CLI[@]/#/tests/test_cli.py::}" || rc=1
-  cargo test --release --workspace --test bandit --test consistency_learns || rc=1
+  cargo test --release --workspace "${LONG_RUST_FILES[@]/#/--test=}" || rc=1
   return $rc
 }
 
