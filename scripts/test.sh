@@ -77,7 +77,7 @@ long_group() {
   local rc=0
   python -m pytest -q -p no:cacheprovider --durations=10 "${LONG[@]}" \
     "${LONG_CLI[@]/#/tests/test_cli.py::}" || rc=1
-  cargo test --release --workspace "${LONG_RUST_FILES[@]/#/--test=}" || rc=1
+  cargo test --release --workspace --no-fail-fast "${LONG_RUST_FILES[@]/#/--test=}" || rc=1
   return $rc
 }
 
@@ -96,7 +96,7 @@ skips=()
 for t in "${LONG_RUST[@]}"; do skips+=(--skip "$t"); done
 not_cli="not ${LONG_CLI[0]}"
 for t in "${LONG_CLI[@]:1}"; do not_cli+=" and not $t"; done
-step cargo-test cargo test --release --workspace -- "${skips[@]}"
+step cargo-test cargo test --release --workspace --no-fail-fast -- "${skips[@]}"
 step pytest python -m pytest -q -p no:cacheprovider --durations=15 tests \
   "${LONG[@]/#/--ignore=}" -k "$not_cli"
 finish python

@@ -112,7 +112,9 @@ def test_second_server_killed_mid_run_training_finishes(cp3er: Path, tmp_path: P
     a, b = start_server(), start_server()
     out = tmp_path / "run"
     proc = subprocess.Popen(
-        train_cmd(cp3er, out, "--servers", f"{a.addr},{b.addr}", "--envs-per-server", "2", frames=6000),
+        # one evaluation, the final one (11 more would cost a minute and test nothing here)
+        train_cmd(cp3er, out, "--servers", f"{a.addr},{b.addr}", "--envs-per-server", "2",
+                  "--set", "eval_every_frames=1000000", frames=6000),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     # Wait until both servers delivered data, then kill the second.

@@ -39,20 +39,22 @@ fn batch(b: i64) -> Batch {
     }
 }
 
-/// Median minor page faults of 3 updates, after 2 that warm the heap up.
+/// The fewest minor page faults of 5 updates, after 2 that warm the heap up. The fewest, not
+/// the median: on a loaded machine the kernel's proactive reclaim can page out the kept pages
+/// between two updates (the test command of 2026-12-20 saw a median of 1135 against 6881), while
+/// with glibc's defaults every update faults its pages in again.
 fn faults_per_update(agent: &mut Agent, b: &Batch) -> i64 {
     for _ in 0..2 {
         agent.update(b);
     }
-    let mut f: Vec<i64> = (0..3)
+    (0..5)
         .map(|_| {
             let before = minor_faults();
             agent.update(b);
             minor_faults() - before
         })
-        .collect();
-    f.sort_unstable();
-    f[1]
+        .min()
+        .unwrap_or(i64::MAX)
 }
 
 #[test]
