@@ -67,7 +67,7 @@ def main() -> int:
     if a.rounds < 1 or a.updates < 1:
         ap.error("--rounds and --updates must be >= 1")
     if not BIN.exists():
-        ap.error(f"{BIN} missing: cargo build --release -p cp3er-agent --example update_time")
+        ap.error(f"{BIN} missing: cargo build --release --example update_time")
     started, load0 = time.time(), os.getloadavg()[0]
     # (shape, heap) -> algo -> per-round medians; (shape, heap) -> per-round system shares
     times: dict[tuple[str, str], dict[str, list[float]]] = {}

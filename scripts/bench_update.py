@@ -14,7 +14,7 @@ online/ema x batch 256/32, at 9x84x84, action dim 6, hidden 1024, feature 50.
 Prints, per case, the median time per update of each with min and max, the ratio of medians
 (ours / PyTorch), host syncs per update, and the median time of each phase. --write replaces the
 `update-vs-pytorch` section of docs/benchmarks.md with the same tables. Build first:
-`cargo build --release -p cp3er-agent --example bench`.
+`cargo build --release --example bench`.
 """
 from __future__ import annotations
 
@@ -96,7 +96,7 @@ def main() -> int:
         if c not in ALL_CASES:
             ap.error(f"case {c!r}: one of {', '.join(ALL_CASES)}")
     if not Path(a.bench_bin).exists():
-        ap.error(f"{a.bench_bin} missing: cargo build --release -p cp3er-agent --example bench")
+        ap.error(f"{a.bench_bin} missing: cargo build --release --example bench")
 
     env = dict(os.environ)
     if a.threads > 0:

@@ -17,6 +17,10 @@
 #        end-to-end frames/s and env-wait share with 1 and 2 servers; E2E_FRAMES 4000]
 #        COMPARE_ARGS [bench_update.py's arguments; full: all 8 cases, 3 rounds of 3 updates;
 #        quick: trunk-online-32, 1 round of 1 update, 1 thread each]
+#        BUILD [1: 0 runs target/release/cp3er and target/release/examples/bench as they are,
+#        for a caller that built them already, as scripts/test.sh does]
+# Its cargo commands build the workspace's feature set (no -p: a single package resolves its
+# dependencies' features apart from the workspace and rebuilds tch and the agent).
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$ROOT"
@@ -25,7 +29,7 @@ QUICK=0
 for arg in "$@"; do
   case $arg in
     --quick) QUICK=1 ;;
-    -h|--help) sed -n '2,19p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,23p' "$0"; exit 0 ;;
     *) echo "unknown argument $arg" >&2; exit 2 ;;
   esac
 done
@@ -33,9 +37,17 @@ TASK=${TASK:-dmc/cartpole_swingup}
 OUT=${OUT:-runs/gpu_check}
 TRAIN_TIMEOUT=${TRAIN_TIMEOUT:-540}
 
-echo "=== build"
-cargo build --release -p cp3er --quiet
 CP3ER=target/release/cp3er
+BENCH=target/release/examples/bench
+if [ "${BUILD:-1}" = 1 ]; then
+  echo "=== build"
+  cargo build --release --workspace --quiet
+  [ -f agent/core/examples/bench.rs ] && cargo build --release --quiet --example bench
+else
+  for bin in "$CP3ER" "$BENCH"; do
+    [ -x "$bin" ] || { echo "BUILD=0 but $bin is not built (cargo test --release --workspace --no-run builds both)" >&2; exit 1; }
+  done
+fi
 
 echo "=== device"
 $CP3ER info --device auto | tee /tmp/cp3er_gpu_check_info.txt
@@ -59,7 +71,7 @@ if [ "${SKIP_BENCH:-0}" = 1 ]; then
 elif [ -f agent/core/examples/bench.rs ]; then
   BENCH_ARGS=(--device "$DEVICE" --no-write)
   [ $QUICK = 1 ] && BENCH_ARGS+=(--quick)
-  cargo run --release --quiet -p cp3er-agent --example bench -- "${BENCH_ARGS[@]}"
+  "$BENCH" "${BENCH_ARGS[@]}"
 else
   echo "agent/core/examples/bench.rs not found: skipping the update benchmark"
 fi
@@ -68,7 +80,6 @@ echo "=== update against PyTorch at the same shapes ($DEVICE)"
 if [ "${SKIP_BENCH:-0}" = 1 ]; then
   echo "SKIP_BENCH=1: skipping the comparison with PyTorch"
 else
-  cargo build --release --quiet -p cp3er-agent --example bench
   if [ -n "${COMPARE_ARGS:-}" ]; then
     read -r -a CMP <<<"$COMPARE_ARGS"
   elif [ $QUICK = 1 ]; then

@@ -8,12 +8,19 @@
 # - python: the tests that need no Rust build (the Node client, env-server/tests,
 #   clients/python/tests), from the moment the venv is ready, beside the Rust build; many of
 #   them wait on servers and sockets more than they compute.
-# - long: the tests that run training or build wheels and time nothing (the two learning tests,
-#   the GPU check's CPU path, two CLI runs, the Rust bandit and consistency-loss runs) and the
-#   Rust fleet's tests against real servers, from the moment the Rust build is done.
-# - main: the Rust build, then rustfmt, clippy, ruff, the other Rust tests and tests/.
-# The long group's cargo command takes the same --workspace features as the main one, so
-# neither rebuilds what the other built.
+# - long: the tests that run training and time nothing (the two learning tests, two CLI runs,
+#   the Rust bandit and consistency-loss runs, the GPU check's CPU path) and the Rust fleet's
+#   tests against real servers, from the moment the Rust build is done.
+# - main: the Rust build, then rustfmt, ruff, the Rust test build, the other Rust tests and
+#   tests/.
+# Clippy lints the Rust test build itself: `cargo test` runs with clippy-driver as the
+# workspace's compiler wrapper (RUSTC_WORKSPACE_WRAPPER, what `cargo clippy` sets), so every
+# target of the workspace (libraries, binaries, tests, examples) is linted as it is compiled,
+# with -D warnings, and no second, check-mode build of every dependency is made for clippy.
+# Only the workspace's own crates go through clippy-driver; the dependencies are the product
+# build's, and the product binary (setup.sh) is rustc's. The long group's cargo command takes
+# the same --workspace features and wrapper as the main one, so neither rebuilds what the
+# other built.
 set -uo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$ROOT"
@@ -44,7 +51,9 @@ finish() { # name: waits for the group, prints its log, records its result
   times+=("$name $(grep -o 'took [0-9]* s' "$logs/$name" | tail -1 | cut -d' ' -f2) s")
 }
 
-LONG=(tests/test_learning.py tests/test_pixel_learning.py tests/test_gpu_check.py)
+LONG=(tests/test_learning.py tests/test_pixel_learning.py)
+# The GPU check's CPU path runs the test build's examples/bench (BUILD=0): after the Rust tests.
+LONG_AFTER_RUST=(tests/test_gpu_check.py)
 LONG_CLI=(test_eval_command_and_plot test_pixel_run_leaves_every_file)  # of tests/test_cli.py
 # The Rust tests of the long group: the bandit and consistency-loss runs, and the fleet's tests
 # against real servers, which mostly wait on them (--skip'ped by name in the main group: a new
@@ -77,9 +86,18 @@ long_group() {
   local rc=0
   python -m pytest -q -p no:cacheprovider --durations=10 "${LONG[@]}" \
     "${LONG_CLI[@]/#/tests/test_cli.py::}" || rc=1
-  cargo test --release --workspace --no-fail-fast "${LONG_RUST_FILES[@]/#/--test=}" || rc=1
+  lint_cargo test --release --workspace --no-fail-fast "${LONG_RUST_FILES[@]/#/--test=}" || rc=1
+  # Fresh when the main group's test build is done (else it waits on cargo's lock, or builds).
+  lint_cargo test --release --workspace --no-run --quiet || rc=1
+  python -m pytest -q -p no:cacheprovider --durations=5 "${LONG_AFTER_RUST[@]}" || rc=1
   return $rc
 }
+
+lint_cargo() { # cargo with clippy-driver compiling the workspace's crates, warnings denied
+  RUSTC_WORKSPACE_WRAPPER="$CLIPPY_DRIVER" CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__" \
+    cargo "$@"
+}
+CLIPPY_DRIVER=$(command -v clippy-driver) || { echo "clippy-driver not found: rustup component add clippy" >&2; exit 1; }
 
 group python python_group
 step build bash scripts/setup.sh rust
@@ -91,14 +109,14 @@ fi
 group long long_group
 step rustfmt cargo fmt --all --check
 step ruff ruff check env-server clients tests proto/python scripts
-step clippy cargo clippy --release --workspace --all-targets --quiet -- -D warnings
+step clippy-test-build lint_cargo test --release --workspace --no-run --quiet
 skips=()
 for t in "${LONG_RUST[@]}"; do skips+=(--skip "$t"); done
 not_cli="not ${LONG_CLI[0]}"
 for t in "${LONG_CLI[@]:1}"; do not_cli+=" and not $t"; done
-step cargo-test cargo test --release --workspace --no-fail-fast -- "${skips[@]}"
+step cargo-test lint_cargo test --release --workspace --no-fail-fast -- "${skips[@]}"
 step pytest python -m pytest -q -p no:cacheprovider --durations=15 tests \
-  "${LONG[@]/#/--ignore=}" -k "$not_cli"
+  "${LONG[@]/#/--ignore=}" "${LONG_AFTER_RUST[@]/#/--ignore=}" -k "$not_cli"
 finish python
 finish long
 rm -rf "$logs"

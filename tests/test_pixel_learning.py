@@ -14,8 +14,10 @@ Two learners on the same harness (docs/results.md, sections 6 and 7):
   2, 3 ended at 91.3, 93.3, 91.9 with these settings).
 
 Threshold: uniformly random actions (`scripts/experiments/random_returns.py synthetic/point_reach
---episodes 500`, seeds 0 and 1: 1000 episodes) return 17.5 on average and 77.6 at best; the tests
-ask for more than 80 on the mean of the final evaluation's episodes.
+--episodes 1000 --group 10`, seeds 0 and 1: 2000 episodes) return 17.9 on average and 77.6 at
+best in one episode; their means over 10 episodes, what an evaluation reports, are 17.9 ± 4.8
+and at most 34.3 in 200 groups. The tests ask for more than 50 on the mean of the final
+evaluation's 10 episodes: 6.7 standard deviations above random, and above every random group.
 
 Run alone: .venv/bin/python -m pytest tests/test_pixel_learning.py (CP3ER_TEST_PIXEL_BASELINE=1
 for the DrQ-v2 case too)
@@ -32,8 +34,8 @@ import pytest
 from cli_support import train_evals
 
 TASK = "synthetic/point_reach"
-RANDOM_MAX = 77.6
-THRESHOLD = 80.0
+RANDOM_MAX = 34.3  # the best mean of 10 random episodes of 2000
+THRESHOLD = 50.0
 # Both on the dmc-cpu preset (agent/core/src/config.rs: 16 conv channels, hidden 128, batch 128,
 # lr 3e-4, 1000 seed frames and 2000 uniform-exploration frames, the MoG critic's initial scale
 # 0.1), whose sizes these runs chose; only the evaluation's cadence is the test's own.
@@ -55,10 +57,11 @@ CASES = {
     # (2026-12-17, AMD EPYC) seeds 1 and 2 ended at 88.5 and 96.0 at 25000 frames, and seed 3 had
     # 93.0 at 25000 frames of its 30000-frame run (docs/results.md, section 7). With this
     # cadence (2026-12-20) seed 3 evaluated 2.9, 8.6, 62.6, 73.9, 78.4, 91.4 at 2500 ... 15000
-    # frames and stopped there (574 s on a loaded core, against 536 s for 25000 frames before).
-    # The cadence changes the run (at 5000 frames: 8.6 here, 31.0 with the old cadence); the
-    # other seeds are not measured with it. 10 episodes above 80 on the mean is still out of
-    # random actions' reach (their best single episode of 1000 is 77.6).
+    # frames (574 s on a loaded core, against 536 s for 25000 frames before). The cadence
+    # changes the run (at 5000 frames: 8.6 here, 31.0 with the old cadence); the other seeds
+    # are not measured with it. With the threshold at 50 (it was 80, above random's best single
+    # episode, where the mean of 10 random episodes never passes 34.3) seed 3 stops at 7500
+    # frames, half the updates, and a learner that is slower but learns still passes later.
     "cp3er": Case("cp3er", 3, 25000, {"eval_every_frames": "2500", "eval_episodes": "10"}, 1),
     # DrQ-v2: its noise schedule shortened to the budget (linear(1.0, 0.1) over 10000 agent
     # steps), 10 eval episodes every 4000 frames.

@@ -6,6 +6,10 @@ rate, an episode counting as a success when any step reports `success`, as `cp3e
 
     .venv/bin/python scripts/experiments/random_returns.py dmc/cartpole_swingup --episodes 200
     .venv/bin/python scripts/experiments/random_returns.py metaworld/reach-v3 --episodes 100
+    .venv/bin/python scripts/experiments/random_returns.py synthetic/point_reach --episodes 1000 --group 10
+
+`--group N` also reports the means of N consecutive episodes, the figure an evaluation of N
+episodes reports.
 """
 
 import argparse
@@ -20,15 +24,16 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--action-repeat", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--group", type=int, default=0, help="also report means of this many episodes")
     a = p.parse_args()
     rng = np.random.default_rng(a.seed)
     for task in a.tasks:
         if task.startswith("synthetic/"):
-            report(task, point_reach_returns(a, rng))
+            report(task, point_reach_returns(a, rng), a.group)
             continue
         if task.startswith("metaworld/"):
             returns, successes = metaworld_returns(task.removeprefix("metaworld/"), a, rng)
-            report(task, returns)
+            report(task, returns, a.group)
             print(f"{task}: success rate {np.mean(successes):.3f} over {len(successes)} episodes")
             continue
         # Domains may contain underscores (point_mass, ball_in_cup): match the suite's names.
@@ -48,7 +53,7 @@ def main() -> None:
                     if ts.last():
                         break
             returns.append(total)
-        report(task, returns)
+        report(task, returns, a.group)
 
 
 def point_reach_returns(a: argparse.Namespace, rng: np.random.Generator) -> list[float]:
@@ -94,13 +99,19 @@ def metaworld_returns(
     return returns, successes
 
 
-def report(task: str, returns: list[float]) -> None:
+def report(task: str, returns: list[float], group: int = 0) -> None:
     r = np.array(returns)
     q = np.percentile(r, [50, 90, 99])
     print(
         f"{task}: {len(r)} random episodes: mean {r.mean():.1f} ± {r.std():.1f}, "
         f"median {q[0]:.1f}, p90 {q[1]:.1f}, p99 {q[2]:.1f}, max {r.max():.1f}"
     )
+    if group > 0 and len(r) >= group:
+        g = r[: len(r) // group * group].reshape(-1, group).mean(axis=1)
+        print(
+            f"{task}: means of {group} episodes ({len(g)} groups): {g.mean():.1f} ± {g.std():.1f}, "
+            f"max {g.max():.1f}"
+        )
 
 
 if __name__ == "__main__":

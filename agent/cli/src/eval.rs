@@ -46,6 +46,20 @@ pub fn observation_kind(obs: crate::ObsChoice, video: bool) -> ObservationKind {
     }
 }
 
+/// The flags of an embedded env server whose sessions draw `kind` with `num_envs` envs each.
+/// A server that renders nothing for one env steps it in its own process (`--workers 1`): a
+/// worker process would add only its start-up and a hop per step (2-core AMD EPYC, 2000 frames
+/// of `--preset tiny` from states: 13.6 s and 14.4 CPU-seconds against 17.8 s and 20.6 s).
+/// Pixel sessions keep the server's worker pool, which renders beside the server's gRPC work
+/// (3000 frames of `dmc-cpu` from pixels: 65.5 s against 74.5 s in-process).
+pub fn local_server_args(kind: ObservationKind, num_envs: u32) -> Vec<String> {
+    if kind == ObservationKind::State && num_envs == 1 {
+        vec!["--workers".into(), "1".into()]
+    } else {
+        vec![]
+    }
+}
+
 /// Maps policy actions in [-1, 1] to the env's bounds (clamped, so rounding never leaves them).
 pub fn to_env_actions(a: &mut [f32], low: &[f64], high: &[f64]) {
     let dim = low.len();
@@ -241,7 +255,9 @@ pub fn run_cmd(a: &crate::EvalArgs) -> Result<()> {
     let cfg = agent.config().clone();
     let _local;
     let addr = if a.servers.servers.is_empty() {
-        let server = cp3er_fleet::LocalServer::start(&[], Duration::from_secs(180))?;
+        let kind = observation_kind(info.obs, a.video.is_some());
+        let args = local_server_args(kind, a.episodes as u32);
+        let server = cp3er_fleet::LocalServer::start(&args, Duration::from_secs(180))?;
         let addr = server.addr.clone();
         _local = Some(server);
         addr
@@ -280,6 +296,15 @@ pub fn run_cmd(a: &crate::EvalArgs) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_a_one_env_state_server_steps_in_process() {
+        let in_process = vec!["--workers".to_string(), "1".to_string()];
+        assert_eq!(local_server_args(ObservationKind::State, 1), in_process);
+        assert!(local_server_args(ObservationKind::State, 3).is_empty());
+        assert!(local_server_args(ObservationKind::Pixels, 1).is_empty());
+        assert!(local_server_args(ObservationKind::PixelsAndState, 1).is_empty());
+    }
 
     #[test]
     fn actions_map_to_bounds() {

@@ -525,7 +525,9 @@ fn connect_servers(
     };
     let mut local = None;
     let server_list = if servers.is_empty() {
-        let s = LocalServer::start(&[], Duration::from_secs(180))?;
+        let kind = crate::eval::observation_kind(info.obs, false);
+        let args = crate::eval::local_server_args(kind, info.envs_per_server);
+        let s = LocalServer::start(&args, Duration::from_secs(180))?;
         let addr = s.addr.clone();
         local = Some(s);
         addr
