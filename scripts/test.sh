@@ -28,6 +28,11 @@ started=$SECONDS
 bash scripts/setup.sh python || exit 1
 echo "=== setup python: $((SECONDS - started)) s"
 source scripts/env.sh
+# One torch (OpenMP) thread per process: the three groups keep both cores busy, and OpenMP's
+# idle threads spin on a core another process needs. A 2000-frame `--preset tiny` run beside two
+# busy processes took 119 s and 114 CPU-seconds with libtorch's default of 2 threads, 22 s and
+# 15 CPU-seconds with 1 (2-core AMD EPYC, 2026-12-20). A test that wants more sets its own.
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 failed=()
 times=()
 step() {

@@ -116,7 +116,10 @@ def test_wheels_install_and_run_outside_the_repository(tmp_path: Path) -> None:
     env = _clean_env(venv)
     python = str(venv / "bin" / "python")
     _run(
-        [python, "-m", "pip", "install", "-q", "-c", str(REQUIREMENTS), *map(str, wheels)],
+        # --no-compile: no .pyc files for the dependencies' thousands of modules (the run
+        # below compiles what it imports, as a user's first run does).
+        [python, "-m", "pip", "install", "-q", "--no-compile", "-c", str(REQUIREMENTS),
+         *map(str, wheels)],
         600, env=env,
     )  # fmt: skip
     timings["fresh venv + install"] = time.monotonic() - start
