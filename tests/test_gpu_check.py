@@ -20,20 +20,20 @@ FRAMES = 1200
 BENCH = ROOT / "target" / "release" / "examples" / "bench"
 
 
-def _env(**knobs: str) -> dict[str, str]:
+@pytest.fixture()
+def built(cp3er: Path) -> dict[str, str]:
     """The script's environment: BUILD=0, the binaries as they are built, like every test here
     (scripts/test.sh builds them first; a cargo build of its own would cost a minute or more)."""
-    for binary in (ROOT / "target" / "release" / "cp3er", BENCH):
-        if not binary.exists():
-            pytest.fail(f"{binary} is missing: run cargo test --release --workspace --no-run")
-    return dict(os.environ, BUILD="0", **knobs)
+    if not BENCH.exists():
+        pytest.fail(f"{BENCH} is missing: run cargo test --release --workspace --no-run")
+    return dict(os.environ, BUILD="0")
 
 
-def test_gpu_check_cpu_path_prints_its_figures(tmp_path: Path) -> None:
+def test_gpu_check_cpu_path_prints_its_figures(tmp_path: Path, built: dict[str, str]) -> None:
     if os.path.exists("/dev/nvidia0"):
         pytest.skip("a CUDA machine runs the full check: scripts/gpu_check.sh")
     out = tmp_path / "gpu_check"
-    env = _env(FRAMES=str(FRAMES), SKIP_BENCH="1", OUT=str(out), TRAIN_TIMEOUT="400")
+    env = dict(built, FRAMES=str(FRAMES), SKIP_BENCH="1", OUT=str(out), TRAIN_TIMEOUT="400")
     proc = subprocess.run(
         ["bash", str(ROOT / "scripts" / "gpu_check.sh"), "--quick"],
         capture_output=True, text=True, timeout=500, env=env, cwd=ROOT,
@@ -58,12 +58,12 @@ def test_gpu_check_cpu_path_prints_its_figures(tmp_path: Path) -> None:
         assert printed == logged, algo
 
 
-def test_gpu_check_compares_the_update_with_pytorch(tmp_path: Path) -> None:
+def test_gpu_check_compares_the_update_with_pytorch(tmp_path: Path, built: dict[str, str]) -> None:
     """The comparison section (issue 16) on the CPU: one small case, both sides run, and the
     line it prints has both medians, the ratio and our one host sync per update."""
     if os.path.exists("/dev/nvidia0"):
         pytest.skip("a CUDA machine runs the full check: scripts/gpu_check.sh")
-    env = _env(SKIP_TRAIN="1", OUT=str(tmp_path / "gpu_check"))
+    env = dict(built, SKIP_TRAIN="1", OUT=str(tmp_path / "gpu_check"))
     proc = subprocess.run(
         ["bash", str(ROOT / "scripts" / "gpu_check.sh"), "--quick"],
         capture_output=True, text=True, timeout=900, env=env, cwd=ROOT,

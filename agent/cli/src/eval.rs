@@ -49,7 +49,8 @@ pub fn observation_kind(obs: crate::ObsChoice, video: bool) -> ObservationKind {
 /// The flags of an embedded env server whose sessions draw `kind` with `num_envs` envs each.
 /// A server that renders nothing for one env steps it in its own process (`--workers 1`): a
 /// worker process would add only its start-up and a hop per step (2-core AMD EPYC, 2000 frames
-/// of `--preset tiny` from states: 13.6 s and 14.4 CPU-seconds against 17.8 s and 20.6 s).
+/// of `--preset tiny` from states, medians of 3: 14.4 s and 14.8 CPU-seconds against 16.8 s and
+/// 19.3 with the default pool). Its evaluation sessions of several envs step in-process too.
 /// Pixel sessions keep the server's worker pool, which renders beside the server's gRPC work
 /// (3000 frames of `dmc-cpu` from pixels: 65.5 s against 74.5 s in-process).
 pub fn local_server_args(kind: ObservationKind, num_envs: u32) -> Vec<String> {
