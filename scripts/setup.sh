@@ -4,21 +4,45 @@
 # client's packages, and the Rust workspace in release mode. A second run with nothing changed
 # downloads and rebuilds nothing (stamps under .cache/setup record what was installed).
 #
-#   scripts/setup.sh [all|python|rust]
+#   scripts/setup.sh [all|python|rust|rust-deps]
 # `python` does steps 1-3 (what the Python and Node tests need), `rust` step 4 (after `python`:
-# torch-sys links the venv's torch); `all`, the default, both.
+# torch-sys links the venv's torch); `all`, the default, both. `rust-deps` builds what step 4
+# can build before torch is installed (every crate that does not link libtorch); `all` runs it
+# beside steps 1-3, so that the Rust dependencies compile while pip unpacks torch.
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$ROOT"
 stage=${1:-all}
 case "$stage" in
-  all|python|rust) ;;
-  *) echo "usage: scripts/setup.sh [all|python|rust] (not '$stage')" >&2; exit 2 ;;
+  all|python|rust|rust-deps) ;;
+  *) echo "usage: scripts/setup.sh [all|python|rust|rust-deps] (not '$stage')" >&2; exit 2 ;;
 esac
 stamps=.cache/setup
 mkdir -p "$stamps"
 say() { printf '[setup] %s\n' "$*"; }
 fingerprint() { cat "$@" 2>/dev/null | sha256sum | cut -d' ' -f1; }
+
+# 0. The Rust crates that do not link libtorch (about 500 of the workspace build's 750
+# CPU-seconds on a fresh clone, 2-core AMD EPYC), built while the venv is not ready yet: torch-sys'
+# build script is pointed at a folder that does not exist, so it fails at once, and cargo's
+# --keep-going builds everything that does not depend on it (with the whole workspace's features,
+# so that step 4 reuses it). Step 4 then builds torch-sys, tch and our crates. Its output goes to
+# .cache/setup/rust-deps.log: the failure there is expected; a real error shows again in step 4.
+# Skipped where torch-sys was built before: its build script would only rerun for nothing.
+if [ "$stage" = rust-deps ]; then
+  if compgen -G "${CARGO_TARGET_DIR:-target}/release/build/torch-sys-*/output" >/dev/null; then
+    exit 0
+  fi
+  env -u LIBTORCH_USE_PYTORCH LIBTORCH=/nonexistent/torch-is-not-installed-yet \
+    cargo build --release --workspace --keep-going >"$stamps/rust-deps.log" 2>&1 || true
+  say "built the Rust crates that do not link libtorch ($(grep -c '^ *Compiling' "$stamps/rust-deps.log") compiled)"
+  exit 0
+fi
+deps_pid=""
+if [ "$stage" = all ]; then
+  bash "$0" rust-deps &
+  deps_pid=$!
+fi
 
 if [ "$stage" != rust ]; then
 # 1. System packages (Mesa EGL/OSMesa for headless MuJoCo rendering, fonts for plots).
@@ -70,6 +94,7 @@ fi
 [ "$stage" = python ] && exit 0
 
 # 4. Rust workspace, release mode; torch-sys links the venv's torch.
+[ -z "$deps_pid" ] || wait "$deps_pid"
 export LIBTORCH_USE_PYTORCH=1 PATH="$ROOT/.venv/bin:$PATH"
 cargo build --release --workspace --quiet
 say "ready: target/release/cp3er ($(target/release/cp3er --version))"

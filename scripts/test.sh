@@ -13,18 +13,31 @@
 #   tests against real servers, from the moment the Rust build is done.
 # - main: the Rust build, then rustfmt, ruff, the Rust test build, the other Rust tests and
 #   tests/.
-# Clippy lints the Rust test build itself: `cargo test` runs with clippy-driver as the
-# workspace's compiler wrapper (RUSTC_WORKSPACE_WRAPPER, what `cargo clippy` sets), so every
-# target of the workspace (libraries, binaries, tests, examples) is linted as it is compiled,
-# with -D warnings, and no second, check-mode build of every dependency is made for clippy.
-# Only the workspace's own crates go through clippy-driver; the dependencies are the product
-# build's, and the product binary (setup.sh) is rustc's. The long group's cargo command takes
-# the same --workspace features and wrapper as the main one, so neither rebuilds what the
-# other built.
+# Clippy lints the Rust build itself: cargo runs with clippy-driver as the workspace's compiler
+# wrapper (RUSTC_WORKSPACE_WRAPPER, what `cargo clippy` sets), so every target of the workspace
+# (libraries, binaries, tests, examples) is linted as it is compiled, with -D warnings, and no
+# second, check-mode build of every dependency is made for clippy. Only the workspace's own
+# crates go through clippy-driver; the dependencies are rustc's. The build step (setup.sh rust)
+# runs under the same wrapper, so the binaries the tests run are clippy-driver's and the test
+# build reuses the workspace's libraries instead of compiling them a second time (70 s wall,
+# 136 CPU-seconds alone); a 2000-frame `--preset tiny` run took 10.3 s with it against 11.1 s
+# with rustc's (medians of 3, one core, 2-core AMD EPYC, 2026-12-21). The crates that do not
+# link libtorch compile beside the Python setup (setup.sh rust-deps), with the same wrapper.
+# The long group's cargo command takes the same --workspace features and wrapper as the main
+# one, so neither rebuilds what the other built.
 set -uo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$ROOT"
 started=$SECONDS
+linted() { # runs a command whose cargo compiles the workspace's crates with clippy-driver, warnings denied
+  RUSTC_WORKSPACE_WRAPPER="$CLIPPY_DRIVER" CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__" \
+    "$@"
+}
+lint_cargo() { linted cargo "$@"; }
+CLIPPY_DRIVER=$(command -v clippy-driver) || { echo "clippy-driver not found: rustup component add clippy" >&2; exit 1; }
+# The Rust crates that do not link libtorch compile while pip installs torch (setup.sh rust-deps).
+linted bash scripts/setup.sh rust-deps &
+deps_pid=$!
 bash scripts/setup.sh python || exit 1
 echo "=== setup python: $((SECONDS - started)) s"
 source scripts/env.sh
@@ -98,14 +111,9 @@ long_group() {
   return $rc
 }
 
-lint_cargo() { # cargo with clippy-driver compiling the workspace's crates, warnings denied
-  RUSTC_WORKSPACE_WRAPPER="$CLIPPY_DRIVER" CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__" \
-    cargo "$@"
-}
-CLIPPY_DRIVER=$(command -v clippy-driver) || { echo "clippy-driver not found: rustup component add clippy" >&2; exit 1; }
-
 group python python_group
-step build bash scripts/setup.sh rust
+wait "$deps_pid"
+step build linted bash scripts/setup.sh rust
 if [[ " ${failed[*]} " == *" build "* ]]; then
   finish python
   echo "FAILED: ${failed[*]}"
