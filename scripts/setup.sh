@@ -79,6 +79,9 @@ fi
 # editable installs above) and git-ignored; regenerate it when env.proto changed since (writes
 # nothing when it is fresh).
 .venv/bin/python proto/python/cp3er_protogen.py
+# Our packages' bytecode, once: where PYTHONDONTWRITEBYTECODE is set, every process (each env
+# server and worker) would otherwise compile them again (about 70 ms of CPU a server start).
+.venv/bin/python -m compileall -q env-server/src clients/python/src proto/python >/dev/null
 
 # 3. Node client (npm ci only when the lock file changed).
 if [ -f clients/node/package-lock.json ]; then

@@ -9,8 +9,8 @@
 #   clients/python/tests), from the moment the venv is ready, beside the Rust build; many of
 #   them wait on servers and sockets more than they compute.
 # - long: the tests that run training and time nothing (the two learning tests, two CLI runs,
-#   the Rust bandit and consistency-loss runs, the GPU check's CPU path) and the Rust fleet's
-#   tests against real servers, from the moment the Rust build is done.
+#   the Rust bandit and consistency-loss runs) and the Rust fleet's tests against real servers,
+#   from the moment the Rust build is done.
 # - main: the Rust build, then rustfmt, ruff, the Rust test build, the other Rust tests and
 #   tests/.
 # Clippy lints the Rust build itself: cargo runs with clippy-driver as the workspace's compiler
@@ -70,8 +70,6 @@ finish() { # name: waits for the group, prints its log, records its result
 }
 
 LONG=(tests/test_learning.py tests/test_pixel_learning.py)
-# The GPU check's CPU path runs the test build's examples/bench (BUILD=0): after the Rust tests.
-LONG_AFTER_RUST=(tests/test_gpu_check.py)
 LONG_CLI=(test_eval_command_and_plot test_pixel_run_leaves_every_file)  # of tests/test_cli.py
 # The Rust tests of the long group: the bandit and consistency-loss runs, and the fleet's tests
 # against real servers, which mostly wait on them (--skip'ped by name in the main group: a new
@@ -105,9 +103,6 @@ long_group() {
   python -m pytest -q -p no:cacheprovider --durations=10 "${LONG[@]}" \
     "${LONG_CLI[@]/#/tests/test_cli.py::}" || rc=1
   lint_cargo test --release --workspace --no-fail-fast "${LONG_RUST_FILES[@]/#/--test=}" || rc=1
-  # Fresh when the main group's test build is done (else it waits on cargo's lock, or builds).
-  lint_cargo test --release --workspace --no-run --quiet || rc=1
-  python -m pytest -q -p no:cacheprovider --durations=5 "${LONG_AFTER_RUST[@]}" || rc=1
   return $rc
 }
 
@@ -128,8 +123,9 @@ for t in "${LONG_RUST[@]}"; do skips+=(--skip "$t"); done
 not_cli="not ${LONG_CLI[0]}"
 for t in "${LONG_CLI[@]:1}"; do not_cli+=" and not $t"; done
 step cargo-test lint_cargo test --release --workspace --no-fail-fast -- "${skips[@]}"
+# tests/test_gpu_check.py runs the test build's examples/bench (BUILD=0), built by now.
 step pytest python -m pytest -q -p no:cacheprovider --durations=15 tests \
-  "${LONG[@]/#/--ignore=}" "${LONG_AFTER_RUST[@]/#/--ignore=}" -k "$not_cli"
+  "${LONG[@]/#/--ignore=}" -k "$not_cli"
 finish python
 finish long
 rm -rf "$logs"

@@ -133,7 +133,8 @@ def test_second_server_killed_mid_run_training_finishes(cp3er: Path, tmp_path: P
 
 def test_kill9_then_resume_continues_counters(cp3er: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
-    proc = subprocess.Popen(train_cmd(cp3er, out, frames=4000), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    # 2500 frames: killed past 1200, resumed from the 1000-frame checkpoint, 1500 frames after it
+    proc = subprocess.Popen(train_cmd(cp3er, out, frames=2500), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     ckpt = out / "checkpoints" / "latest.safetensors"
     deadline = time.time() + 300
     while time.time() < deadline and not (ckpt.exists() and any(x["frame"] >= 1200 for x in rows(out))):
@@ -151,11 +152,11 @@ def test_kill9_then_resume_continues_counters(cp3er: Path, tmp_path: Path) -> No
     r = rows(out)
     frames = [x["frame"] for x in r]
     assert frames == sorted(frames), "rows after the checkpoint were dropped and rewritten in order"
-    assert frames[-1] == 4000
-    assert killed_at <= 4000
+    assert frames[-1] == 2500
+    assert killed_at < 2500, "the run ended before the kill"
     evals = [x["frame"] for x in r if x["kind"] == "eval"]
     assert evals == sorted(set(evals)), evals  # no evaluation repeated or lost
-    assert evals[-1] == 4000
+    assert evals[-1] == 2500
 
 
 def test_saved_replay_is_restored_on_resume(cp3er: Path, tmp_path: Path) -> None:
@@ -224,7 +225,9 @@ def test_eval_command_and_plot(cp3er: Path, tmp_path: Path) -> None:
     runs = []
     for seed in (1, 2):
         out = tmp_path / f"run{seed}"
-        cmd = train_cmd(cp3er, out, frames=1000)
+        # FAST frames for the video (as every test's servers): 2 envs x 500 steps of suite frames
+        # cost 44 CPU-seconds of the eval's 15 (2-core AMD EPYC, 2026-12-21)
+        cmd = train_cmd(cp3er, out, "--render-quality", "fast", frames=1000)
         cmd[cmd.index("--seed") + 1] = str(seed)
         p = run(cmd)
         assert p.returncode == 0, p.stderr[-2000:]

@@ -43,8 +43,104 @@ print((GL.glGetString(GL.GL_RENDERER) or b"?").decode(errors="replace"))
 """
 
 
+# What a probe's answer depends on besides the backend: the environment variables that steer
+# EGL, OSMesa and their drivers, and the files that name the installed GL vendors and GPU driver.
+_PROBE_ENV_PREFIXES = ("EGL_", "MESA_", "LIBGL_", "GALLIUM_", "__EGL", "__GL", "MUJOCO_EGL",
+                       "PYOPENGL", "CUDA_VISIBLE", "NVIDIA_")
+_PROBE_ENV = ("DISPLAY", "WAYLAND_DISPLAY", "LD_LIBRARY_PATH", "LD_PRELOAD")
+_PROBE_PATHS = ("/proc/sys/kernel/random/boot_id", "/proc/driver/nvidia/version")
+_PROBE_DIRS = ("/dev/dri", "/usr/share/glvnd/egl_vendor.d", "/etc/glvnd/egl_vendor.d")
+
+
+def _probe_key(backend: str) -> str:
+    """A digest of everything a probe's answer depends on: the backend, this Python and its
+    mujoco, the GL environment variables, the boot (a driver update needs one) and the GL
+    vendor and driver files; a change of any of them probes again."""
+    import hashlib
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        mujoco_version = version("mujoco")
+    except PackageNotFoundError:
+        mujoco_version = "?"
+    parts = [backend, sys.executable, mujoco_version]
+    parts += sorted(f"{k}={v}" for k, v in os.environ.items()
+                    if k.startswith(_PROBE_ENV_PREFIXES) or k in _PROBE_ENV)
+    for path in _PROBE_PATHS:
+        try:
+            with open(path, encoding="utf-8", errors="replace") as f:
+                parts.append(f.read())
+        except OSError:
+            parts.append("-")
+    for folder in _PROBE_DIRS:
+        try:
+            parts += sorted(f"{e.name}:{e.stat().st_mtime_ns}" for e in os.scandir(folder))
+        except OSError:
+            parts.append("-")
+    return hashlib.sha256("\0".join(parts).encode()).hexdigest()
+
+
+def _probe_cache_path() -> str | None:
+    """The file of working backends this machine has probed (the spec cache's folder; none with
+    CP3ER_SPEC_CACHE=0)."""
+    if os.environ.get("CP3ER_SPEC_CACHE") == "0":
+        return None
+    cache = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(cache, "cp3er-env-server", "render-probe-v1.json")
+
+
+def _cached_probe(key: str) -> str | None:
+    import json
+
+    path = _probe_cache_path()
+    try:
+        with open(path or "", encoding="utf-8") as f:
+            hit = json.load(f).get(key)
+    except (OSError, ValueError, AttributeError):
+        return None
+    return hit if isinstance(hit, str) else None
+
+
+def _remember_probe(key: str, renderer: str) -> None:
+    import json
+
+    path = _probe_cache_path()
+    if path is None:
+        return
+    try:
+        with open(path, encoding="utf-8") as f:
+            known = json.load(f)
+        known = known if isinstance(known, dict) else {}
+    except (OSError, ValueError):
+        known = {}
+    known[key] = renderer
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        tmp = f"{path}.{os.getpid()}.tmp"
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(known, f)
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a read-only cache: probe again next time
+
+
 def probe_backend(backend: str, timeout: float = 60.0) -> str | None:
-    """Tries `backend` in a child process; returns the GL_RENDERER string, or None if it fails."""
+    """Tries `backend` in a child process; returns the GL_RENDERER string, or None if it fails.
+
+    A backend that worked is remembered (`_probe_key`: same Python, mujoco, GL environment,
+    boot and driver files), so that a server's later starts skip the child process (about a
+    second of CPU with software rendering); a failure is never remembered."""
+    key = _probe_key(backend)
+    hit = _cached_probe(key)
+    if hit is not None:
+        return hit
+    renderer = _run_probe(backend, timeout)
+    if renderer is not None:
+        _remember_probe(key, renderer)
+    return renderer
+
+
+def _run_probe(backend: str, timeout: float) -> str | None:
     try:
         out = subprocess.run(
             [sys.executable, "-c", _PROBE, backend],
