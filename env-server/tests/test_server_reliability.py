@@ -83,33 +83,56 @@ def huge_step(sid: str, n: int) -> bytes:
     return _HUGE[(sid, n)]
 
 
+# The strategies `requests` draws from, built once (a strategy built inside a draw is analysed
+# again by Hypothesis at every draw: a third of the fuzz test's time before, 2026-12-21).
+_SID_TEXT = st.text(max_size=30)
+_KIND = st.sampled_from(["step", "step", "step", "reset", "close", "open", "list", "raw", "stream"])
+_HUGE_N = st.sampled_from([70_000] * 15 + [300_000])
+_ACTS = small_lists | st.just([0.0] * 2) | st.just([])
+_SEEDS = st.lists(st.integers(0, 2**64 - 1), max_size=4)
+_TASK = st.sampled_from(["", "dmc/", "dmc/cheetah_rn", "metaworld/x", "gym/", "gym/NoSuchEnv-v0",
+                         "\x00", "dmc/cartpole_balance"]) | st.text(max_size=40)
+_U32 = st.integers(0, 2**32 - 1) | st.integers(0, 20)
+_IMAGE_SIZE = st.integers(0, 2**32 - 1) | st.sampled_from([0, 8, 16, 9000])
+_CAMERA = st.text(max_size=8)
+_PREFIX = st.sampled_from(["nothing/", "zz", "gym/NoSuch"]) | st.text(min_size=1, max_size=5).map(
+    lambda t: "~" + t)
+_RAW_METHOD = st.sampled_from(["Step", "Reset", "OpenSession", "CloseSession", "ListTasks"])
+_RAW = st.binary(max_size=200) | st.sampled_from(
+    [b"\xff" * 10, b"\x1a\x05\x00", b"\x0a\xff\xff\xff\xff\x0f", b"\x08" * 9])
+_SIDS: dict[tuple[str, ...], st.SearchStrategy] = {}
+
+
+def _sid_strategy(sessions) -> st.SearchStrategy:
+    key = tuple(sessions)
+    if key not in _SIDS:
+        known = st.sampled_from(sessions)
+        _SIDS[key] = st.one_of(known, known, known, known, _SID_TEXT, st.just(""))
+    return _SIDS[key]
+
+
 @st.composite
 def requests(draw, sessions):
     """One (method, request) pair: typed messages with odd values, or raw bytes."""
-    known = st.sampled_from(sessions)
-    sid = draw(st.one_of(known, known, known, known, st.text(max_size=30), st.just("")))
-    kind = draw(st.sampled_from(
-        ["step", "step", "step", "reset", "close", "open", "list", "raw", "stream"]))
+    sid = draw(_sid_strategy(sessions))
+    kind = draw(_KIND)
     if kind == "step":
         if draw(st.integers(0, 9)) == 0:
             # over the limit rarely: the runtime takes 0.1 to 0.2 s to refuse each
-            return "Step", ("huge", sid, draw(st.sampled_from([70_000] * 15 + [300_000])))
-        acts = draw(small_lists | st.just([0.0] * 2) | st.just([]))
+            return "Step", ("huge", sid, draw(_HUGE_N))
+        acts = draw(_ACTS)
         return "Step", pb2.StepRequest(session_id=sid, env_ids=draw(ids), actions=acts)
     if kind == "reset":
-        seeds = draw(st.lists(st.integers(0, 2**64 - 1), max_size=4))
+        seeds = draw(_SEEDS)
         return "Reset", pb2.ResetRequest(session_id=sid, env_ids=draw(ids), seeds=seeds)
     if kind == "close":
-        return "CloseSession", pb2.CloseSessionRequest(session_id=draw(st.text(max_size=30)))
+        return "CloseSession", pb2.CloseSessionRequest(session_id=draw(_SID_TEXT))
     if kind == "open":
-        task = draw(st.sampled_from(["", "dmc/", "dmc/cheetah_rn", "metaworld/x", "gym/",
-                                     "gym/NoSuchEnv-v0", "\x00", "dmc/cartpole_balance"])
-                    | st.text(max_size=40))
-        u32 = st.integers(0, 2**32 - 1) | st.integers(0, 20)
+        task = draw(_TASK)
         req = pb2.OpenSessionRequest(
-            task=task, num_envs=draw(u32), frame_stack=draw(u32), action_repeat=draw(u32),
-            image_size=draw(st.integers(0, 2**32 - 1) | st.sampled_from([0, 8, 16, 9000])),
-            camera=draw(st.text(max_size=8)), observations=draw(st.integers(0, 9)))
+            task=task, num_envs=draw(_U32), frame_stack=draw(_U32), action_repeat=draw(_U32),
+            image_size=draw(_IMAGE_SIZE), camera=draw(_CAMERA),
+            observations=draw(st.integers(0, 9)))
         if task == "dmc/cartpole_balance":  # a valid open now and then: keep it cheap
             req.observations = STATE
             req.num_envs = min(req.num_envs, 3)
@@ -118,16 +141,12 @@ def requests(draw, sessions):
                 req.camera = ""
         return "OpenSession", req
     if kind == "list":
-        return "ListTasks", pb2.ListTasksRequest(prefix=draw(st.sampled_from(
-            ["nothing/", "zz", "gym/NoSuch"]) | st.text(min_size=1, max_size=5).map(
-                lambda t: "~" + t)))
+        return "ListTasks", pb2.ListTasksRequest(prefix=draw(_PREFIX))
     if kind == "stream":
         n = draw(st.integers(0, 4))
         reqs = [pb2.StepRequest(session_id=sid, actions=draw(small_lists)) for _ in range(n)]
         return "StepStream", (reqs, draw(st.booleans()))
-    method = draw(st.sampled_from(["Step", "Reset", "OpenSession", "CloseSession", "ListTasks"]))
-    return method, draw(st.binary(max_size=200) | st.sampled_from(
-        [b"\xff" * 10, b"\x1a\x05\x00", b"\x0a\xff\xff\xff\xff\x0f", b"\x08" * 9]))
+    return draw(_RAW_METHOD), draw(_RAW)
 
 
 class Fuzzer:
