@@ -40,7 +40,7 @@ if [ "$stage" = rust-deps ]; then
 fi
 deps_pid=""
 if [ "$stage" = all ]; then
-  bash "$0" rust-deps &
+  bash "$ROOT/scripts/setup.sh" rust-deps &
   deps_pid=$!
 fi
 
