@@ -3,6 +3,8 @@
 
     scripts/results.py export RUN_DIR [RUN_DIR ...] [--deviations auto|TEXT]
         append (or replace) the eval rows of finished or running runs in docs/data/
+    scripts/results.py import-release RUN_DIR --release drqv2|cp3er --task dmc/TASK
+        append (or replace) the eval rows of a run of the authors' release (scripts/experiments/release.sh)
     scripts/results.py build
         rewrite every generated table of docs/results.md and draw the figures docs/figures/data_*.png
     scripts/results.py check
@@ -277,18 +279,50 @@ def export(runs: list[Path], deviations: str, cp3er: Path, note: str = "") -> No
             for r, e in zip(new, evals):
                 r["eval_success"] = "" if e.get("success_rate") is None else f"{e['success_rate']:.2f}"
         path = data_file(task)
-        header = [line for line in path.read_text().splitlines(keepends=True)
-                  if line.startswith("#")] if path.exists() else []
-        key = ("task", "algo", "seed", "image_size", "preset", "render_quality", "deviations", "source")
-        old = [r for r in read_rows(path) if tuple(r[k] for k in key) != tuple(new[0][k] for k in key)] \
-            if new else read_rows(path)
-        columns = COLUMNS + (["eval_success"] if task.startswith("metaworld/") else [])
-        with path.open("w", newline="") as f:
-            f.writelines(header)
-            w = csv.DictWriter(f, fieldnames=columns, lineterminator="\n", extrasaction="ignore")
-            w.writeheader()
-            w.writerows(old + new)
+        write_rows(path, new, COLUMNS + (["eval_success"] if task.startswith("metaworld/") else []))
         print(f"{run}: {len(new)} eval rows -> {path.relative_to(ROOT)} (deviations: {dev or 'none'})")
+
+
+#: What a release run is, beside dmc-cpu: the code and the patch (scripts/experiments/release.sh).
+RELEASES = {
+    "drqv2": "facebookresearch/drqv2@c0c650b with scripts/experiments/release/drqv2.patch",
+    "cp3er": "jzndd/CP3ER@1c63a42 with scripts/experiments/release/cp3er.patch",
+}
+
+
+def write_rows(path: Path, new: list[dict[str, str]], columns: list[str]) -> None:
+    """Rewrites `path` with its comment header, its rows of other runs, then `new` (rows of one
+    run: an earlier export of the same run is replaced)."""
+    header = [line for line in path.read_text().splitlines(keepends=True)
+              if line.startswith("#")] if path.exists() else []
+    key = ("task", "algo", "seed", "image_size", "preset", "render_quality", "deviations", "source")
+    old = [r for r in read_rows(path) if tuple(r[k] for k in key) != tuple(new[0][k] for k in key)] \
+        if new else read_rows(path)
+    with path.open("w", newline="") as f:
+        f.writelines(header)
+        w = csv.DictWriter(f, fieldnames=columns, lineterminator="\n", extrasaction="ignore")
+        w.writeheader()
+        w.writerows(old + new)
+
+
+def import_release(run: Path, release: str, task: str) -> None:
+    """Append the eval rows of a release run (its eval.csv, seed from its .hydra/config.yaml)."""
+    if not (run / ".hydra" / "config.yaml").is_file() or not (run / "eval.csv").is_file():
+        sys.exit(f"{run}: no .hydra/config.yaml and eval.csv: not a run of the release's train.py")
+    cfg = (run / ".hydra" / "config.yaml").read_text()
+    seed = re.search(r"^seed: (\d+)$", cfg, re.M)
+    name = re.search(r"^task_name: (\S+)$", cfg, re.M)
+    if seed is None or name is None or f"dmc/{name[1]}" != task:
+        sys.exit(f"{run}: .hydra/config.yaml names no seed, or a task other than {task}")
+    when = dt.datetime.fromtimestamp((run / "eval.csv").stat().st_mtime, dt.timezone.utc)
+    new = [{"task": task, "algo": f"release-{release}", "seed": seed[1], "frame": r["frame"],
+            "eval_return": f"{float(r['episode_reward']):.2f}", "image_size": "32",
+            "preset": "dmc-cpu", "render_quality": "fast", "deviations": RELEASES[release],
+            "date": when.date().isoformat(), "source": "run"}
+           for r in read_rows(run / "eval.csv") if int(r["frame"]) > 0]
+    path = data_file(task)
+    write_rows(path, new, COLUMNS)
+    print(f"{run}: {len(new)} eval rows -> {path.relative_to(ROOT)} ({RELEASES[release]})")
 
 
 def main() -> int:
@@ -300,6 +334,10 @@ def main() -> int:
                    help="'auto' (diff against `cp3er config`) or the text to record")
     e.add_argument("--cp3er", type=Path, default=ROOT / "target" / "release" / "cp3er")
     e.add_argument("--note", default="", help="appended to the deviations (e.g. 'stopped at 26564 frames')")
+    r = sub.add_parser("import-release", help="append a release run's eval rows to docs/data/")
+    r.add_argument("run", type=Path)
+    r.add_argument("--release", choices=sorted(RELEASES), required=True)
+    r.add_argument("--task", required=True, help="e.g. dmc/cartpole_balance")
     sub.add_parser("build", help="rewrite the generated tables and figures")
     sub.add_parser("check", help="exit 1 when a generated table differs from the data")
     a = p.parse_args()
@@ -307,6 +345,8 @@ def main() -> int:
     doc = DOC.read_text()
     if a.cmd == "export":
         export(a.runs, a.deviations, a.cp3er, a.note)
+    elif a.cmd == "import-release":
+        import_release(a.run, a.release, a.task)
     elif a.cmd == "build":
         DOC.write_text(rebuild(doc, rows))
         for m in MARKER.finditer(doc):
