@@ -36,7 +36,7 @@ DOC = ROOT / "docs" / "results.md"
 FIGURES = ROOT / "docs" / "figures"
 PUBLISHED = DATA / "drqv2_published.csv"
 COLUMNS = ["task", "algo", "seed", "frame", "eval_return", "image_size", "preset",
-           "render_quality", "deviations", "date", "source"]
+           "render_quality", "deviations", "date", "source", "wall_s"]
 #: Frames of the published-record tables (the published curves are every 20k frames).
 TABLE_FRAMES = [20_000, 40_000, 60_000, 80_000, 100_000]
 ALGO_NAMES = {"cp3er": "CP3ER (ours)", "drqv2": "DrQ-v2 (ours)",
@@ -190,8 +190,109 @@ def summary_table(rows: list[dict[str, str]]) -> str:
     return "".join(out)
 
 
+@dataclass(frozen=True)
+class FrontierPoint:
+    """One setting of one task on the cost-return plane: the return at the last evaluation every
+    seed with wall-clock times reached, and what those frames cost per 100k frames."""
+
+    task: str
+    setting: Setting
+    frame: int
+    returns: tuple[float, ...]
+    hours_per_100k: tuple[float, ...]
+
+
+def frontier_points(rows: list[dict[str, str]]) -> list[FrontierPoint]:
+    """Every (task, setting) whose runs carry wall_s, at the last frame all of those runs reached."""
+    walls: dict[tuple[str, Setting], dict[int, dict[int, float]]] = {}
+    for r in rows:
+        if not r.get("wall_s"):
+            continue
+        s = Setting(r["algo"], int(r["image_size"]), r["preset"], r["render_quality"],
+                    r["deviations"], r["source"])
+        walls.setdefault((r["task"], s), {}).setdefault(int(r["seed"]), {})[bucket(int(r["frame"]))] = \
+            float(r["wall_s"])
+    points = []
+    for task in sorted({t for t, _ in walls}):
+        for s, seeds in by_setting(rows, task).items():
+            timed = walls.get((task, s))
+            if not timed:
+                continue
+            frame = min(max(v) for v in timed.values())
+            have = [(seeds[k][frame], timed[k][frame]) for k in sorted(timed) if frame in seeds.get(k, {})]
+            points.append(FrontierPoint(task, s, frame, tuple(v for v, _ in have),
+                                        tuple(w * 100_000 / frame / 3600 for _, w in have)))
+    return points
+
+
+def frontier_table(rows: list[dict[str, str]]) -> str:
+    """The CPU frontier: hours per 100k frames against the eval return, beside the published mean."""
+    pub = published()
+    out = ["| task | runs | image | settings (beside the preset's) | frames | return | DrQ-v2 published "
+           "at those frames | h per 100k frames, median (min-max) |\n",
+           "|---|---|---:|---|---:|---:|---:|---:|\n"]
+    for p in frontier_points(rows):
+        h = p.hours_per_100k
+        cost = f"{statistics.median(h):.2f}" + (f" ({min(h):.2f}-{max(h):.2f})" if len(h) > 1 else "")
+        ret = mean_std(list(p.returns)) + (" (" + ", ".join(f"{v:.1f}" for v in p.returns) + ")"
+                                           if len(p.returns) > 1 else "")
+        q = pub.get((p.task.split("/", 1)[1], p.frame))
+        out.append(f"| {p.task} | {ALGO_NAMES.get(p.setting.algo, p.setting.algo)}, "
+                   f"{len(p.returns)} seed{'s' if len(p.returns) > 1 else ''} | {p.setting.image_size} | "
+                   f"{settings_text(p.setting)} | {p.frame // 1000}k | {ret} | "
+                   f"{f'{q[1]:.1f} ± {q[2]:.1f}' if q else '–'} | {cost} |\n")
+    return "".join(out)
+
+
+def draw_frontier(rows: list[dict[str, str]], path: Path) -> None:
+    """Return against hours per 100k frames, one marker per (task, setting): the seeds' mean
+    and min-max on both axes; the published DrQ-v2 mean at the same frames as a dashed line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    points = frontier_points(rows)
+    tasks = sorted({p.task for p in points})
+    fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(6.5 * max(1, len(tasks)), 4.2), dpi=110,
+                             squeeze=False)
+    pub = published()
+    for ax, task in zip(axes[0], tasks):
+        drawn: set[int] = set()
+        for p in (q for q in points if q.task == task):
+            x, y = statistics.median(p.hours_per_100k), statistics.fmean(p.returns)
+            ax.errorbar([x], [y], xerr=[[x - min(p.hours_per_100k)], [max(p.hours_per_100k) - x]],
+                        yerr=[[y - min(p.returns)], [max(p.returns) - y]], fmt="o", capsize=3,
+                        label=f"{ALGO_NAMES.get(p.setting.algo, p.setting.algo)}, {p.setting.image_size}px "
+                              f"{p.setting.render_quality}, {p.frame // 1000}k frames"
+                              + "".join(f", {d}" for d in changed_fields(p.setting)))
+            q = pub.get((task.split("/", 1)[1], p.frame))
+            if q and p.frame not in drawn:
+                drawn.add(p.frame)
+                ax.axhline(q[1], color="0.5", ls="--", lw=0.8)
+                ax.annotate(f"published, {p.frame // 1000}k: {q[1]:.0f}", (1.0, q[1]), xycoords=("axes fraction", "data"),
+                            ha="right", va="bottom", fontsize=7, color="0.35")
+        ax.set_xlabel("hours per 100k frames (wall clock, 2-core CPU, shared)")
+        ax.set_ylabel("eval episode return")
+        ax.set_title(f"{task} from pixels: cost against return (dashed: DrQ-v2 published)", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.15))
+    fig.tight_layout()
+    fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)
+
+
+def changed_fields(s: Setting) -> list[str]:
+    """The config fields a setting changes that alter what is learned (not its length or its
+    evaluation schedule, nor the free-text notes)."""
+    skip = ("num_train_frames=", "eval_every_frames=", "eval_episodes=", "image_size=", "render_quality=")
+    return [d for d in s.deviations.split("; ") if "=" in d and " " not in d and not d.startswith(skip)]
+
+
 def generated(name: str, rows: list[dict[str, str]]) -> str:
     """The text a marker named `name` holds."""
+    if name == "frontier":
+        return frontier_table(rows)
     return summary_table(rows) if name == "summary" else task_table(rows, name)
 
 
@@ -273,7 +374,8 @@ def export(runs: list[Path], deviations: str, cp3er: Path, note: str = "") -> No
         new = [{"task": task, "algo": algo, "seed": str(seed), "frame": str(e["frame"]),
                 "eval_return": f"{e['episode_return']:.2f}", "image_size": str(info["image_size"]),
                 "preset": cfg["name"], "render_quality": str(info.get("render_quality", "suite")),
-                "deviations": dev, "date": when.date().isoformat(), "source": "run"}
+                "deviations": dev, "date": when.date().isoformat(), "source": "run",
+                "wall_s": f"{e['wall_time']:.0f}"}
                for e in evals]
         if task.startswith("metaworld/"):
             for r, e in zip(new, evals):
@@ -318,7 +420,8 @@ def import_release(run: Path, release: str, task: str) -> None:
     new = [{"task": task, "algo": f"release-{release}", "seed": seed[1], "frame": r["frame"],
             "eval_return": f"{float(r['episode_reward']):.2f}", "image_size": "32",
             "preset": "dmc-cpu", "render_quality": "fast", "deviations": RELEASES[release],
-            "date": when.date().isoformat(), "source": "run"}
+            "date": when.date().isoformat(), "source": "run",
+            "wall_s": f"{float(r['total_time']):.0f}"}
            for r in read_rows(run / "eval.csv") if int(r["frame"]) > 0]
     path = data_file(task)
     write_rows(path, new, COLUMNS)
@@ -350,7 +453,10 @@ def main() -> int:
     elif a.cmd == "build":
         DOC.write_text(rebuild(doc, rows))
         for m in MARKER.finditer(doc):
-            if m["name"] != "summary":
+            if m["name"] == "frontier":
+                draw_frontier(rows, FIGURES / "data_frontier.png")
+                print(f"wrote {(FIGURES / 'data_frontier.png').relative_to(ROOT)}")
+            elif m["name"] != "summary":
                 out = FIGURES / f"data_{m['name'].replace('/', '_')}.png"
                 draw(rows, m["name"], out)
                 print(f"wrote {out.relative_to(ROOT)}")

@@ -67,3 +67,40 @@ def test_results_cells_are_mean_and_population_std_over_seeds() -> None:
     assert results.cell(seeds, 20_000) == "5.0 [1 of 3 seeds]"
     assert results.cell(seeds, 40_000) == "–"
     assert results.bucket(20_008) == 20_000 and results.bucket(99_996) == 100_000
+
+
+def _row(seed: int, frame: int, ret: float, wall: str, algo: str = "drqv2") -> dict[str, str]:
+    return {"task": "dmc/cartpole_balance", "algo": algo, "seed": str(seed), "frame": str(frame),
+            "eval_return": str(ret), "image_size": "32", "preset": "dmc-cpu",
+            "render_quality": "fast", "deviations": "", "date": "2026-12-21", "source": "run",
+            "wall_s": wall}
+
+
+def test_frontier_point_is_the_last_frame_every_timed_seed_reached() -> None:
+    results = _results_module()
+    # Seed 1 reached 40k frames, seed 2 only 20k: the point is at 20k, with each seed's return
+    # there and its hours per 100k frames: 720 s / 20k frames -> 1.0 h, 900 s -> 1.25 h.
+    rows = [_row(1, 20_004, 300.0, "720"), _row(1, 40_002, 500.0, "1440"), _row(2, 20_006, 350.0, "900"),
+            _row(1, 20_000, 999.0, "", algo="cp3er")]  # no wall time: not on the frontier
+    (p,) = results.frontier_points(rows)
+    assert (p.frame, p.returns, p.hours_per_100k) == (20_000, (300.0, 350.0), (1.0, 1.25))
+    line = results.frontier_table(rows).splitlines()[2]
+    assert "| 20k | 325.0 ± 25.0 (300.0, 350.0) | 374.7 ± 129.2 | 1.12 (1.00-1.25) |" in line
+
+
+def test_a_release_run_is_imported_with_its_seed_and_wall_time(tmp_path, monkeypatch) -> None:
+    results = _results_module()
+    monkeypatch.setattr(results, "ROOT", tmp_path)
+    monkeypatch.setattr(results, "DATA", tmp_path / "data")
+    (tmp_path / "data").mkdir()
+    run = tmp_path / "run"
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "config.yaml").write_text("task_name: cartpole_balance\nseed: 2\nlr: 0.0003\n")
+    (run / "eval.csv").write_text("episode,episode_length,episode_reward,frame,step,total_time\n"
+                                  "0.0,1000.0,190.0,0,0.0,0.01\n10.0,1000.0,412.345,10000,5000.0,558.6\n")
+    results.import_release(run, "drqv2", "dmc/cartpole_balance")
+    (row,) = results.read_rows(tmp_path / "data" / "dmc_pixels.csv")  # frame 0 is left out
+    assert (row["algo"], row["seed"], row["frame"], row["eval_return"], row["wall_s"]) == (
+        "release-drqv2", "2", "10000", "412.35", "559")
+    results.import_release(run, "drqv2", "dmc/cartpole_balance")  # again: replaced, not doubled
+    assert len(results.read_rows(tmp_path / "data" / "dmc_pixels.csv")) == 1
