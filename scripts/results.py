@@ -263,7 +263,8 @@ def draw_frontier(rows: list[dict[str, str]], path: Path) -> None:
             x, y = statistics.median(p.hours_per_100k), statistics.fmean(p.returns)
             ax.errorbar([x], [y], xerr=[[x - min(p.hours_per_100k)], [max(p.hours_per_100k) - x]],
                         yerr=[[y - min(p.returns)], [max(p.returns) - y]], fmt="o", capsize=3,
-                        label=f"{ALGO_NAMES.get(p.setting.algo, p.setting.algo)}, {p.setting.image_size}px "
+                        label=f"{ALGO_NAMES.get(p.setting.algo, p.setting.algo)}, {p.setting.preset}, "
+                              f"{p.setting.image_size}px "
                               f"{p.setting.render_quality}, {p.frame // 1000}k frames"
                               + "".join(f", {d}" for d in changed_fields(p.setting)))
             q = pub.get((task.split("/", 1)[1], p.frame))
@@ -276,7 +277,7 @@ def draw_frontier(rows: list[dict[str, str]], path: Path) -> None:
         ax.set_ylabel("eval episode return")
         ax.set_title(f"{task} from pixels: cost against return (dashed: DrQ-v2 published)", fontsize=9)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.15))
+        ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.2))
     fig.tight_layout()
     fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
