@@ -95,16 +95,17 @@ def bucket(frame: int) -> int:
     return int(round(frame / 1000.0)) * 1000
 
 
-def by_setting(rows: list[dict[str, str]], task: str) -> dict[Setting, dict[int, dict[int, float]]]:
-    """setting -> seed -> nominal frame -> eval return, for one task."""
+def by_setting(rows: list[dict[str, str]], task: str,
+               column: str = "eval_return") -> dict[Setting, dict[int, dict[int, float]]]:
+    """setting -> seed -> nominal frame -> `column` (eval return, or wall_s), for one task; rows
+    where the column is empty are left out."""
     out: dict[Setting, dict[int, dict[int, float]]] = {}
     for r in rows:
-        if r["task"] != task:
+        if r["task"] != task or not r.get(column):
             continue
         s = Setting(r["algo"], int(r["image_size"]), r["preset"], r["render_quality"],
                     r["deviations"], r["source"])
-        out.setdefault(s, {}).setdefault(int(r["seed"]), {})[bucket(int(r["frame"]))] = float(
-            r["eval_return"])
+        out.setdefault(s, {}).setdefault(int(r["seed"]), {})[bucket(int(r["frame"]))] = float(r[column])
     order = {a: i for i, a in enumerate(ALGO_ORDER)}
     return dict(sorted(out.items(), key=lambda kv: (order.get(kv[0].algo, 99), kv[0].source != "run",
                                                     kv[0].deviations)))
@@ -204,18 +205,11 @@ class FrontierPoint:
 
 def frontier_points(rows: list[dict[str, str]]) -> list[FrontierPoint]:
     """Every (task, setting) whose runs carry wall_s, at the last frame all of those runs reached."""
-    walls: dict[tuple[str, Setting], dict[int, dict[int, float]]] = {}
-    for r in rows:
-        if not r.get("wall_s"):
-            continue
-        s = Setting(r["algo"], int(r["image_size"]), r["preset"], r["render_quality"],
-                    r["deviations"], r["source"])
-        walls.setdefault((r["task"], s), {}).setdefault(int(r["seed"]), {})[bucket(int(r["frame"]))] = \
-            float(r["wall_s"])
     points = []
-    for task in sorted({t for t, _ in walls}):
+    for task in sorted({r["task"] for r in rows if r.get("wall_s")}):
+        walls = by_setting(rows, task, "wall_s")
         for s, seeds in by_setting(rows, task).items():
-            timed = walls.get((task, s))
+            timed = walls.get(s)
             if not timed:
                 continue
             frame = min(max(v) for v in timed.values())
