@@ -35,6 +35,8 @@ DATA = ROOT / "docs" / "data"
 DOC = ROOT / "docs" / "results.md"
 FIGURES = ROOT / "docs" / "figures"
 PUBLISHED = DATA / "drqv2_published.csv"
+#: Meta-World runs from states (docs/results.md section 8), shown beside the pixel runs of their task.
+MW_STATES = DATA / "metaworld_states.csv"
 COLUMNS = ["task", "algo", "seed", "frame", "eval_return", "image_size", "preset",
            "render_quality", "deviations", "date", "source", "wall_s"]
 #: Frames of the published-record tables (the published curves are every 20k frames).
@@ -90,6 +92,12 @@ def published() -> dict[tuple[str, int], tuple[int, float, float]]:
             for r in read_rows(PUBLISHED)}
 
 
+def metric(task: str) -> str:
+    """The column a task's tables and figures show: Meta-World's eval success rate (the paper's
+    measure there), else the eval return."""
+    return "eval_success" if task.startswith("metaworld/") else "eval_return"
+
+
 def bucket(frame: int) -> int:
     """The evaluation's nominal frame: evaluations land a few frames past it (20008 -> 20000)."""
     return int(round(frame / 1000.0)) * 1000
@@ -111,21 +119,21 @@ def by_setting(rows: list[dict[str, str]], task: str,
                                                     kv[0].deviations)))
 
 
-def mean_std(values: list[float]) -> str:
-    """`mean ± std` with one decimal (population std)."""
+def mean_std(values: list[float], digits: int = 1) -> str:
+    """`mean ± std` with `digits` decimals (population std)."""
     if len(values) == 1:
-        return f"{values[0]:.1f}"
-    return f"{statistics.fmean(values):.1f} ± {statistics.pstdev(values):.1f}"
+        return f"{values[0]:.{digits}f}"
+    return f"{statistics.fmean(values):.{digits}f} ± {statistics.pstdev(values):.{digits}f}"
 
 
-def cell(seeds: dict[int, dict[int, float]], frame: int) -> str:
+def cell(seeds: dict[int, dict[int, float]], frame: int, digits: int = 1) -> str:
     """Mean ± std over the seeds that reached `frame`, then each seed's value."""
     have = [(s, v[frame]) for s, v in sorted(seeds.items()) if frame in v]
     if not have:
         return "–"
-    text = mean_std([v for _, v in have])
+    text = mean_std([v for _, v in have], digits)
     if len(have) > 1:
-        text += " (" + ", ".join(f"{v:.1f}" for _, v in have) + ")"
+        text += " (" + ", ".join(f"{v:.{digits}f}" for _, v in have) + ")"
     if len(have) < len(seeds):
         text += f" [{len(have)} of {len(seeds)} seeds]"
     return text
@@ -133,22 +141,29 @@ def cell(seeds: dict[int, dict[int, float]], frame: int) -> str:
 
 def settings_text(s: Setting) -> str:
     """What a row's runs changed from their preset, and where their numbers come from."""
-    parts = [f"`{s.preset}`", f"{s.render_quality} frames"]
+    parts = [f"`{s.preset}`", f"{s.render_quality} frames" if s.image_size else "from states"]
     parts.append(s.deviations.replace("; ", ", ") if s.deviations else "no other change")
     if s.source != "run":
         parts.append("*transcribed: run files not kept*")
     return "; ".join(parts)
 
 
+def task_rows(rows: list[dict[str, str]], task: str) -> list[dict[str, str]]:
+    """The rows a task's table and figure show: its pixel runs, and on Meta-World the runs from
+    states beside them."""
+    return rows + (read_rows(MW_STATES) if task.startswith("metaworld/") else [])
+
+
 def task_table(rows: list[dict[str, str]], task: str) -> str:
-    """The published-record table of one task."""
+    """The published-record table of one task (on Meta-World: the eval success rate)."""
+    digits = 2 if metric(task) == "eval_success" else 1
     head = ("| runs | seeds | image | settings (beside the preset's, `cp3er config`) | "
             + " | ".join(f"{f // 1000}k" for f in TABLE_FRAMES) + " |\n")
     lines = [head, "|---|---|---|---|" + "---:|" * len(TABLE_FRAMES) + "\n"]
-    for s, seeds in by_setting(rows, task).items():
-        cells = " | ".join(cell(seeds, f) for f in TABLE_FRAMES)
+    for s, seeds in by_setting(task_rows(rows, task), task, metric(task)).items():
+        cells = " | ".join(cell(seeds, f, digits) for f in TABLE_FRAMES)
         seed_list = ", ".join(str(k) for k in sorted(seeds))
-        lines.append(f"| {ALGO_NAMES.get(s.algo, s.algo)} | {seed_list} | {s.image_size} | "
+        lines.append(f"| {ALGO_NAMES.get(s.algo, s.algo)} | {seed_list} | {s.image_size or 'states'} | "
                      f"{settings_text(s)} | {cells} |\n")
     pub = published()
     name = task.split("/", 1)[1]
@@ -176,7 +191,7 @@ def summary_table(rows: list[dict[str, str]]) -> str:
     pub = published()
     out = ["| task | CP3ER (ours) | DrQ-v2 (ours) | DrQ-v2, published (84x84) | CP3ER / published |\n",
            "|---|---:|---:|---:|---:|\n"]
-    for task in sorted({r["task"] for r in rows}):
+    for task in sorted({r["task"] for r in rows if r["task"].startswith("dmc/")}):
         cp, dq = (reference_setting(rows, task, a) for a in ("cp3er", "drqv2"))
         p = pub.get((task.split("/", 1)[1], 100_000))
         ratio = "–"
@@ -206,7 +221,7 @@ class FrontierPoint:
 def frontier_points(rows: list[dict[str, str]]) -> list[FrontierPoint]:
     """Every (task, setting) whose runs carry wall_s, at the last frame all of those runs reached."""
     points = []
-    for task in sorted({r["task"] for r in rows if r.get("wall_s")}):
+    for task in sorted({r["task"] for r in rows if r.get("wall_s") and r["task"].startswith("dmc/")}):
         walls = by_setting(rows, task, "wall_s")
         for s, seeds in by_setting(rows, task).items():
             timed = walls.get(s)
@@ -303,8 +318,8 @@ def stale_tables(doc: str, rows: list[dict[str, str]]) -> list[str]:
 
 
 def draw(rows: list[dict[str, str]], task: str, path: Path) -> None:
-    """Eval return against frames: each setting's mean over seeds (band: min to max), and the
-    published DrQ-v2 mean ± std as a grey band."""
+    """Eval return (Meta-World: success rate) against frames: each setting's mean over seeds
+    (band: min to max), and the published DrQ-v2 mean ± std as a grey band."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -318,10 +333,11 @@ def draw(rows: list[dict[str, str]], task: str, path: Path) -> None:
         ax.fill_between(f, [a - b for a, b in zip(m, s)], [a + b for a, b in zip(m, s)],
                         color="0.8", label="DrQ-v2 published, mean ± std (84x84)")
         ax.plot(f, m, color="0.45", lw=1.2)
-    for s, seeds in by_setting(rows, task).items():
+    for s, seeds in by_setting(task_rows(rows, task), task, metric(task)).items():
         frames = sorted({f for v in seeds.values() for f in v})
         vals = [[v[f] for v in seeds.values() if f in v] for f in frames]
-        label = f"{ALGO_NAMES.get(s.algo, s.algo)}, seeds {', '.join(map(str, sorted(seeds)))}, {s.image_size}px"
+        label = (f"{ALGO_NAMES.get(s.algo, s.algo)}, seeds {', '.join(map(str, sorted(seeds)))}, "
+                 + (f"{s.image_size}px" if s.image_size else "states"))
         if s.deviations:
             label += ", " + s.deviations.replace("stddev_schedule=", "noise ")
         if s.source != "run":
@@ -330,7 +346,7 @@ def draw(rows: list[dict[str, str]], task: str, path: Path) -> None:
         ax.fill_between(frames, [min(v) for v in vals], [max(v) for v in vals],
                         color=line.get_color(), alpha=0.15)
     ax.set_xlabel("environment frames")
-    ax.set_ylabel("eval episode return")
+    ax.set_ylabel("eval success rate" if metric(task) == "eval_success" else "eval episode return")
     ax.set_title(f"{task} from pixels")
     ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
     ax.grid(alpha=0.3)
@@ -411,10 +427,16 @@ def import_release(run: Path, release: str, task: str) -> None:
     name = re.search(r"^task_name: (\S+)$", cfg, re.M)
     if seed is None or name is None or f"dmc/{name[1]}" != task:
         sys.exit(f"{run}: .hydra/config.yaml names no seed, or a task other than {task}")
+    # The settings release.sh ran it at, recorded as `+cp3er_*` Hydra keys.
+    ours = {k: re.search(rf"^cp3er_{k}: (\S+)$", cfg, re.M) for k in ("image_size", "preset", "render_quality")}
+    missing = [f"cp3er_{k}" for k, v in ours.items() if v is None]
+    if missing:
+        sys.exit(f"{run}: .hydra/config.yaml lacks {', '.join(missing)}: not run by scripts/experiments/release.sh")
     when = dt.datetime.fromtimestamp((run / "eval.csv").stat().st_mtime, dt.timezone.utc)
     new = [{"task": task, "algo": f"release-{release}", "seed": seed[1], "frame": r["frame"],
-            "eval_return": f"{float(r['episode_reward']):.2f}", "image_size": "32",
-            "preset": "dmc-cpu", "render_quality": "fast", "deviations": RELEASES[release],
+            "eval_return": f"{float(r['episode_reward']):.2f}", "image_size": ours["image_size"][1],
+            "preset": ours["preset"][1], "render_quality": ours["render_quality"][1],
+            "deviations": RELEASES[release],
             "date": when.date().isoformat(), "source": "run",
             "wall_s": f"{float(r['total_time']):.0f}"}
            for r in read_rows(run / "eval.csv") if int(r["frame"]) > 0]

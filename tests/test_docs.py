@@ -6,6 +6,8 @@ from __future__ import annotations
 import re
 import sys
 
+import pytest
+
 from cli_support import ROOT
 
 
@@ -98,9 +100,33 @@ def test_a_release_run_is_imported_with_its_seed_and_wall_time(tmp_path, monkeyp
     (run / ".hydra" / "config.yaml").write_text("task_name: cartpole_balance\nseed: 2\nlr: 0.0003\n")
     (run / "eval.csv").write_text("episode,episode_length,episode_reward,frame,step,total_time\n"
                                   "0.0,1000.0,190.0,0,0.0,0.01\n10.0,1000.0,412.345,10000,5000.0,558.6\n")
+    with pytest.raises(SystemExit, match="lacks cp3er_image_size, cp3er_preset, cp3er_render_quality"):
+        results.import_release(run, "drqv2", "dmc/cartpole_balance")  # settings not recorded
+    (run / ".hydra" / "config.yaml").write_text(
+        "task_name: cartpole_balance\nseed: 2\nlr: 0.0003\ncp3er_image_size: 48\ncp3er_preset: dmc-cpu\n"
+        "cp3er_render_quality: suite\n")
     results.import_release(run, "drqv2", "dmc/cartpole_balance")
     (row,) = results.read_rows(tmp_path / "data" / "dmc_pixels.csv")  # frame 0 is left out
     assert (row["algo"], row["seed"], row["frame"], row["eval_return"], row["wall_s"]) == (
         "release-drqv2", "2", "10000", "412.35", "559")
+    assert (row["image_size"], row["preset"], row["render_quality"]) == ("48", "dmc-cpu", "suite")
     results.import_release(run, "drqv2", "dmc/cartpole_balance")  # again: replaced, not doubled
     assert len(results.read_rows(tmp_path / "data" / "dmc_pixels.csv")) == 1
+
+
+def test_a_metaworld_table_shows_success_rates_beside_the_state_runs(tmp_path, monkeypatch) -> None:
+    results = _results_module()
+    states = tmp_path / "metaworld_states.csv"
+    states.write_text("task,algo,seed,frame,eval_return,image_size,preset,render_quality,deviations,date,"
+                      "source,wall_s,eval_success\n"
+                      "metaworld/reach-v3,cp3er,1,20000,,0,metaworld,-,obs=state,2026-12-14,transcribed,,0.40\n")
+    monkeypatch.setattr(results, "MW_STATES", states)
+    pixels = [dict(_row(seed, 20_000, ret, "600", "cp3er"), task="metaworld/reach-v3", eval_success=ok)
+              for seed, ret, ok in ((1, 900.0, "0.50"), (2, 1100.0, "1.00"))]
+    table = results.task_table(pixels, "metaworld/reach-v3").splitlines()
+    # success rates, not returns: mean 0.75, population std 0.25, two decimals
+    assert table[2].startswith("| CP3ER (ours) | 1, 2 | 32 |") and "| 0.75 ± 0.25 (0.50, 1.00) | – |" in table[2]
+    assert table[3].startswith("| CP3ER (ours) | 1 | states | `metaworld`; from states; obs=state;")
+    assert "| 0.40 | – |" in table[3] and len(table) == 4  # no published DrQ-v2 line
+    # the DMC summary and frontier leave Meta-World out
+    assert "metaworld" not in results.summary_table(pixels) and results.frontier_points(pixels) == []

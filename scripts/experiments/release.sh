@@ -66,14 +66,19 @@ if [ ! -f "$WORK/.patched" ]; then
   touch "$WORK/.patched"
 fi
 
+# dmc-cpu's image size and frames, passed to the patch and recorded in the run's
+# .hydra/config.yaml (the `+cp3er_*` keys, which the release does not read), from where
+# `results.py import-release` labels the rows.
+IMAGE_SIZE=32
 run_release() { # task algo seed (algo unused: one release per call)
   local dir
   dir=$(realpath -m "$OUT/$1/$RELEASE-s$3")
   run_in "$dir" "$dir.log" env -C "$WORK" OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MUJOCO_GL=egl \
-    REL_IMAGE_SIZE=32 REL_ENCODER_CHANNELS=16 REL_FAST_RENDER=1 REL_INIT_SCALE=0.1 \
+    REL_IMAGE_SIZE=$IMAGE_SIZE REL_ENCODER_CHANNELS=16 REL_FAST_RENDER=1 REL_INIT_SCALE=0.1 \
     "$(cd "$VENV" && pwd)/bin/python" train.py "${TASK_ARGS[@]}" "seed=$3" device=cpu lr=3e-4 \
     batch_size=128 agent.hidden_dim=128 num_seed_frames=1000 agent.num_expl_steps=1000 \
     "num_train_frames=$((FRAMES + 10))" save_video=false use_tb=false replay_buffer_num_workers=1 \
+    "+cp3er_image_size=$IMAGE_SIZE" +cp3er_preset=dmc-cpu +cp3er_render_quality=fast \
     "hydra.run.dir=$dir"
   if [ "$EXPORT" = 1 ] && [ -f "$dir/.done" ]; then
     python scripts/results.py import-release "$dir" --release "$RELEASE" --task "dmc/$1"
