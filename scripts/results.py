@@ -334,12 +334,13 @@ def draw(rows: list[dict[str, str]], task: str, path: Path) -> None:
                         color="0.8", label="DrQ-v2 published, mean ± std (84x84)")
         ax.plot(f, m, color="0.45", lw=1.2)
     for s, seeds in by_setting(task_rows(rows, task), task, metric(task)).items():
-        frames = sorted({f for v in seeds.values() for f in v})
+        frames = sorted({f for v in seeds.values() for f in v if f <= TABLE_FRAMES[-1]})
         vals = [[v[f] for v in seeds.values() if f in v] for f in frames]
         label = (f"{ALGO_NAMES.get(s.algo, s.algo)}, seeds {', '.join(map(str, sorted(seeds)))}, "
-                 + (f"{s.image_size}px" if s.image_size else "states"))
-        if s.deviations:
-            label += ", " + s.deviations.replace("stddev_schedule=", "noise ")
+                 + (f"{s.image_size}px" if s.image_size else "from states"))
+        dev = s.deviations if s.image_size else "; ".join(d for d in changed_fields(s) if d != "obs=state")
+        if dev:
+            label += ", " + dev.replace("stddev_schedule=", "noise ")
         if s.source != "run":
             label += " (transcribed)"
         line, = ax.plot(frames, [statistics.fmean(v) for v in vals], lw=1.6, label=label)
@@ -347,7 +348,8 @@ def draw(rows: list[dict[str, str]], task: str, path: Path) -> None:
                         color=line.get_color(), alpha=0.15)
     ax.set_xlabel("environment frames")
     ax.set_ylabel("eval success rate" if metric(task) == "eval_success" else "eval episode return")
-    ax.set_title(f"{task} from pixels")
+    ax.set_title(f"{task} from pixels" + (" (and from states)" if any(r["task"] == task and r["image_size"] == "0"
+                                                                         for r in task_rows(rows, task)) else ""))
     ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper left")
