@@ -11,9 +11,10 @@
         exit 1, naming the table, when a generated table of docs/results.md differs from the data
 
 Generated tables sit between `<!-- BEGIN data:NAME -->` and `<!-- END data:NAME -->` in
-docs/results.md; NAME is a task (`dmc/walker_walk`) or `summary`. Each task's table sets our runs
-beside DrQ-v2's published curve (docs/data/drqv2_published.csv: Yarats et al. 2021, 84x84 images,
-their release's settings) at the same frames. Means and standard deviations are over seeds, with
+docs/results.md; NAME is a task (`dmc/walker_walk`), `summary` or `frontier`. Each DMC task's table
+sets our runs beside DrQ-v2's published curve (docs/data/drqv2_published.csv: Yarats et al. 2021,
+84x84 images, their release's settings) at the same frames; a Meta-World task's table shows the
+eval success rate, beside the runs from states of docs/data/metaworld_states.csv. Means and standard deviations are over seeds, with
 the population std (ddof 0), as in the published summary.
 """
 from __future__ import annotations
@@ -333,7 +334,8 @@ def draw(rows: list[dict[str, str]], task: str, path: Path) -> None:
         ax.fill_between(f, [a - b for a, b in zip(m, s)], [a + b for a, b in zip(m, s)],
                         color="0.8", label="DrQ-v2 published, mean ± std (84x84)")
         ax.plot(f, m, color="0.45", lw=1.2)
-    for s, seeds in by_setting(task_rows(rows, task), task, metric(task)).items():
+    settings = by_setting(task_rows(rows, task), task, metric(task))
+    for s, seeds in settings.items():
         frames = sorted({f for v in seeds.values() for f in v if f <= TABLE_FRAMES[-1]})
         vals = [[v[f] for v in seeds.values() if f in v] for f in frames]
         label = (f"{ALGO_NAMES.get(s.algo, s.algo)}, seeds {', '.join(map(str, sorted(seeds)))}, "
@@ -348,8 +350,7 @@ def draw(rows: list[dict[str, str]], task: str, path: Path) -> None:
                         color=line.get_color(), alpha=0.15)
     ax.set_xlabel("environment frames")
     ax.set_ylabel("eval success rate" if metric(task) == "eval_success" else "eval episode return")
-    ax.set_title(f"{task} from pixels" + (" (and from states)" if any(r["task"] == task and r["image_size"] == "0"
-                                                                         for r in task_rows(rows, task)) else ""))
+    ax.set_title(f"{task} from pixels" + (" (and from states)" if any(not s.image_size for s in settings) else ""))
     ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper left")
