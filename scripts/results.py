@@ -14,8 +14,8 @@ Generated tables sit between `<!-- BEGIN data:NAME -->` and `<!-- END data:NAME 
 docs/results.md; NAME is a task (`dmc/walker_walk`), `summary` or `frontier`. Each DMC task's table
 sets our runs beside DrQ-v2's published curve (docs/data/drqv2_published.csv: Yarats et al. 2021,
 84x84 images, their release's settings) at the same frames; a Meta-World task's table shows the
-eval success rate, beside the runs from states of docs/data/metaworld_states.csv. Means and standard deviations are over seeds, with
-the population std (ddof 0), as in the published summary.
+eval success rate, beside the runs from states of docs/data/metaworld_states.csv. Means and
+standard deviations are over seeds, with the population std (ddof 0), as in the published summary.
 """
 from __future__ import annotations
 

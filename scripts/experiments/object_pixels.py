@@ -23,18 +23,20 @@ KINDS = {"site": mujoco.mjtObj.mjOBJ_SITE, "geom": mujoco.mjtObj.mjOBJ_GEOM, "bo
 
 
 def make_env(task: str):
-    """The server's adapter for `task` and its MjModel."""
-    from cp3er_env_server.tasks import DmcEnv, MetaWorldEnv
+    """The server's adapter for `task` (from its task registry, as a session makes it) and the
+    adapter's MjModel."""
+    from cp3er_env_server.tasks import Registry, TaskError
 
-    suite, name = task.split("/", 1)
-    if suite == "metaworld":
-        env = MetaWorldEnv(name)
-        return env, env._env.model
-    if suite == "dmc":
-        domain, sub = name.split("_", 1) if not name.startswith("ball_in_cup") else ("ball_in_cup", name[12:])
-        env = DmcEnv(domain, sub)
-        return env, env._env.physics.model.ptr
-    raise SystemExit(f"task: {task!r} is neither dmc/<domain>_<task> nor metaworld/<name>-v3")
+    try:
+        env = Registry().entry(task).factory(None, "")
+    except TaskError as e:
+        raise SystemExit(str(e)) from None
+    inner = getattr(env, "_env", None)
+    if hasattr(inner, "physics"):
+        return env, inner.physics.model.ptr  # dm_control
+    if hasattr(inner, "model"):
+        return env, inner.model  # Meta-World
+    raise SystemExit(f"task: {task!r} is not a MuJoCo task of the server (dmc/ or metaworld/)")
 
 
 def hide(model, kind: str, name: str):
@@ -85,9 +87,11 @@ def main() -> None:
 
     print(configure_backend("auto")[1])
     gl = ThreadGLContext()
-    for spec in a.objects:
-        object_pixels(spec, a.sizes, a.resets, a.quality == "fast", gl)
-    gl.free()
+    try:
+        for spec in a.objects:
+            object_pixels(spec, a.sizes, a.resets, a.quality == "fast", gl)
+    finally:
+        gl.free()
 
 
 if __name__ == "__main__":

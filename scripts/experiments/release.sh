@@ -70,15 +70,17 @@ fi
 # .hydra/config.yaml (the `+cp3er_*` keys, which the release does not read), from where
 # `results.py import-release` labels the rows.
 IMAGE_SIZE=32
+RENDER_QUALITY=fast
+FAST_RENDER=$([ "$RENDER_QUALITY" = fast ] && echo 1 || echo 0)
 run_release() { # task algo seed (algo unused: one release per call)
   local dir
   dir=$(realpath -m "$OUT/$1/$RELEASE-s$3")
   run_in "$dir" "$dir.log" env -C "$WORK" OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MUJOCO_GL=egl \
-    REL_IMAGE_SIZE=$IMAGE_SIZE REL_ENCODER_CHANNELS=16 REL_FAST_RENDER=1 REL_INIT_SCALE=0.1 \
+    REL_IMAGE_SIZE=$IMAGE_SIZE REL_ENCODER_CHANNELS=16 REL_FAST_RENDER=$FAST_RENDER REL_INIT_SCALE=0.1 \
     "$(cd "$VENV" && pwd)/bin/python" train.py "${TASK_ARGS[@]}" "seed=$3" device=cpu lr=3e-4 \
     batch_size=128 agent.hidden_dim=128 num_seed_frames=1000 agent.num_expl_steps=1000 \
     "num_train_frames=$((FRAMES + 10))" save_video=false use_tb=false replay_buffer_num_workers=1 \
-    "+cp3er_image_size=$IMAGE_SIZE" +cp3er_preset=dmc-cpu +cp3er_render_quality=fast \
+    "+cp3er_image_size=$IMAGE_SIZE" +cp3er_preset=dmc-cpu "+cp3er_render_quality=$RENDER_QUALITY" \
     "hydra.run.dir=$dir"
   if [ "$EXPORT" = 1 ] && [ -f "$dir/.done" ]; then
     python scripts/results.py import-release "$dir" --release "$RELEASE" --task "dmc/$1"
