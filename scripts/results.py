@@ -5,13 +5,16 @@
         append (or replace) the eval rows of finished or running runs in docs/data/
     scripts/results.py import-release RUN_DIR --release drqv2|cp3er --task dmc/TASK
         append (or replace) the eval rows of a run of the authors' release (scripts/experiments/release.sh)
+    scripts/results.py export-windows RUN_DIR [RUN_DIR ...] [--note TEXT]
+        append (or replace) the early-window figures of runs (action spread) in docs/data/action_spread.csv
     scripts/results.py build
         rewrite every generated table of docs/results.md and draw the figures docs/figures/data_*.png
     scripts/results.py check
         exit 1, naming the table, when a generated table of docs/results.md differs from the data
 
 Generated tables sit between `<!-- BEGIN data:NAME -->` and `<!-- END data:NAME -->` in
-docs/results.md; NAME is a task (`dmc/walker_walk`), `summary` or `frontier`. Each DMC task's table
+docs/results.md; NAME is a task (`dmc/walker_walk`), `summary`, `frontier` or `spread` (the
+early action spread of docs/data/action_spread.csv). Each DMC task's table
 sets our runs beside DrQ-v2's published curve (docs/data/drqv2_published.csv: Yarats et al. 2021,
 84x84 images, their release's settings) at the same frames; a Meta-World task's table shows the
 eval success rate, beside the runs from states of docs/data/metaworld_states.csv. Means and
@@ -40,6 +43,16 @@ PUBLISHED = DATA / "drqv2_published.csv"
 MW_STATES = DATA / "metaworld_states.csv"
 COLUMNS = ["task", "algo", "seed", "frame", "eval_return", "image_size", "preset",
            "render_quality", "deviations", "date", "source", "wall_s"]
+#: Early-window figures of runs' train rows (`export-windows`, scripts/experiments/window_stats.py).
+SPREAD = DATA / "action_spread.csv"
+#: train-row field -> the frame windows (lo, hi] whose median `export-windows` records.
+WINDOWS = {
+    "action_std": [(2000, 4000), (4000, 8000)],
+    "action_at_bound": [(2000, 4000), (4000, 8000)],
+    "critic_loss": [(1000, 2000), (7000, 8000)],
+}
+#: Frames of the training-episode windows (mean return per window).
+EPISODE_WINDOW = 4000
 #: Frames of the published-record tables (the published curves are every 20k frames).
 TABLE_FRAMES = [20_000, 40_000, 60_000, 80_000, 100_000]
 ALGO_NAMES = {"cp3er": "CP3ER (ours)", "drqv2": "DrQ-v2 (ours)",
@@ -304,6 +317,8 @@ def generated(name: str, rows: list[dict[str, str]]) -> str:
     """The text a marker named `name` holds."""
     if name == "frontier":
         return frontier_table(rows)
+    if name == "spread":
+        return spread_table(read_rows(SPREAD))
     return summary_table(rows) if name == "summary" else task_table(rows, name)
 
 
@@ -373,30 +388,114 @@ def deviations_of(run: Path, task: str, preset: str, algo: str, cp3er: Path) -> 
     return "; ".join(d.replace(" ", "") for d in diff)
 
 
+def run_columns(run: Path, deviations: str, cp3er: Path, note: str) -> dict[str, str]:
+    """The columns every data row of a run folder shares: what ran (task, algo, seed, sizes,
+    preset), where it differs from its preset (`deviations`: 'auto' asks `cp3er config`), and
+    the date of its last metrics row."""
+    info = json.loads((run / "run.json").read_text())
+    cfg = tomllib.loads((run / "config.toml").read_text())
+    task, algo = info["task"], cfg.get("algo", "cp3er")
+    dev = deviations if deviations != "auto" else deviations_of(run, task, cfg["name"], algo, cp3er)
+    when = dt.datetime.fromtimestamp((run / "metrics.jsonl").stat().st_mtime, dt.timezone.utc)
+    return {"task": task, "algo": algo, "seed": str(int(info["seed"])),
+            "image_size": str(info["image_size"]), "preset": cfg["name"],
+            "render_quality": str(info.get("render_quality", "suite")),
+            "deviations": "; ".join(x for x in (dev, note) if x), "date": when.date().isoformat(),
+            "source": "run"}
+
+
+def metrics_rows(run: Path, kind: str) -> list[dict]:
+    """The rows of one kind ("train" or "eval") of a run's metrics.jsonl."""
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()
+            if line.strip() and f'"{kind}"' in line]
+    return [r for r in rows if r.get("kind") == kind]
+
+
 def export(runs: list[Path], deviations: str, cp3er: Path, note: str = "") -> None:
     """Append the eval rows of `runs` to their data files, replacing earlier rows of the same runs."""
     for run in runs:
-        info = json.loads((run / "run.json").read_text())
-        cfg = tomllib.loads((run / "config.toml").read_text())
-        task, algo, seed = info["task"], cfg.get("algo", "cp3er"), int(info["seed"])
-        dev = deviations if deviations != "auto" else deviations_of(run, task, cfg["name"], algo, cp3er)
-        dev = "; ".join(x for x in (dev, note) if x)
-        when = dt.datetime.fromtimestamp((run / "metrics.jsonl").stat().st_mtime, dt.timezone.utc)
-        evals = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()
-                 if line.strip() and '"eval"' in line]
-        evals = [e for e in evals if e.get("kind") == "eval"]
-        new = [{"task": task, "algo": algo, "seed": str(seed), "frame": str(e["frame"]),
-                "eval_return": f"{e['episode_return']:.2f}", "image_size": str(info["image_size"]),
-                "preset": cfg["name"], "render_quality": str(info.get("render_quality", "suite")),
-                "deviations": dev, "date": when.date().isoformat(), "source": "run",
-                "wall_s": f"{e['wall_time']:.0f}"}
-               for e in evals]
+        base = run_columns(run, deviations, cp3er, note)
+        task = base["task"]
+        evals = metrics_rows(run, "eval")
+        new = [{**base, "frame": str(e["frame"]), "eval_return": f"{e['episode_return']:.2f}",
+                "wall_s": f"{e['wall_time']:.0f}"} for e in evals]
         if task.startswith("metaworld/"):
             for r, e in zip(new, evals):
                 r["eval_success"] = "" if e.get("success_rate") is None else f"{e['success_rate']:.2f}"
         path = data_file(task)
         write_rows(path, new, COLUMNS + (["eval_success"] if task.startswith("metaworld/") else []))
-        print(f"{run}: {len(new)} eval rows -> {path.relative_to(ROOT)} (deviations: {dev or 'none'})")
+        print(f"{run}: {len(new)} eval rows -> {path.relative_to(ROOT)} (deviations: {base['deviations'] or 'none'})")
+
+
+def window_medians(train: list[dict]) -> dict[str, float | None]:
+    """`FIELD_LOk_HIk` -> the median of FIELD over the train rows with LO < frame <= HI, for each
+    window of WINDOWS (None where no row of the window has the field)."""
+    out: dict[str, float | None] = {}
+    for key, windows in WINDOWS.items():
+        for lo, hi in windows:
+            xs = [r[key] for r in train if lo < r["frame"] <= hi and key in r]
+            out[f"{key}_{lo // 1000}k_{hi // 1000}k"] = statistics.median(xs) if xs else None
+    return out
+
+
+def episode_means(train: list[dict], width: int = EPISODE_WINDOW) -> list[float]:
+    """The mean training-episode return of each `width`-frame window that holds an episode end."""
+    episodes = [r for r in train if "episode_return" in r]
+    last = max((r["frame"] for r in episodes), default=0)
+    means = []
+    for hi in range(width, last + width, width):
+        xs = [r["episode_return"] for r in episodes if hi - width < r["frame"] <= hi]
+        if xs:
+            means.append(statistics.mean(xs))
+    return means
+
+
+SPREAD_FIGURES = [f"{k}_{lo // 1000}k_{hi // 1000}k" for k, ws in WINDOWS.items() for lo, hi in ws]
+SPREAD_COLUMNS = ["task", "algo", "seed", "image_size", "preset", "render_quality", "deviations",
+                  "date", "source", "frames", *SPREAD_FIGURES, "train_returns"]
+
+
+def export_windows(runs: list[Path], cp3er: Path, note: str = "") -> None:
+    """Append (or replace) one row per run in SPREAD: its early-window medians and its
+    training-episode window means."""
+    for run in runs:
+        train = metrics_rows(run, "train")
+        row = run_columns(run, "auto", cp3er, note)
+        row["frames"] = str(max((r["frame"] for r in train), default=0))
+        for k, v in window_medians(train).items():
+            row[k] = "" if v is None else f"{v:.3f}"
+        row["train_returns"] = " ".join(f"{m:.1f}" for m in episode_means(train))
+        write_rows(SPREAD, [row], SPREAD_COLUMNS)
+        print(f"{run}: early windows -> {SPREAD.relative_to(ROOT)} (deviations: {row['deviations'] or 'none'})")
+
+
+def learned_deviations(deviations: str) -> str:
+    """The deviations that alter what is learned (not a run's length or evaluation schedule)."""
+    keep = [d for d in deviations.split("; ") if d and not d.startswith(
+        ("num_train_frames=", "eval_every_frames=", "eval_episodes="))]
+    return ", ".join(keep) or "no other change"
+
+
+def spread_table(rows: list[dict[str, str]]) -> str:
+    """Per run of SPREAD: the median action std and share of action components at a bound over
+    the policy's first windows, and the first training-episode window means."""
+    def cell(v: str) -> str:
+        return f"{float(v):.2f}" if v else "–"
+    order = {a: i for i, a in enumerate(ALGO_ORDER)}
+    rows = sorted(rows, key=lambda r: (r["task"], int(r["seed"]), order.get(r["algo"], 99),
+                                       learned_deviations(r["deviations"]) != "no other change",
+                                       r["deviations"]))
+    out = ["| task | seed | algo | image | settings (beside the preset's) | frames | action std 2k-4k | "
+           "action std 4k-8k | at bound 2k-4k | at bound 4k-8k | training return per 4k frames, "
+           "first 2 windows |\n", "|---|---:|---|---:|---|---:|---:|---:|---:|---:|---|\n"]
+    for r in rows:
+        first = " ".join(r["train_returns"].split()[:2]) or "–"
+        out.append(f"| {r['task']} | {r['seed']} | {ALGO_NAMES.get(r['algo'], r['algo'])} | "
+                   f"{r['image_size']} | `{r['preset']}`; {learned_deviations(r['deviations'])} | {r['frames']} | "
+                   f"{cell(r['action_std_2k_4k'])} | {cell(r['action_std_4k_8k'])} | "
+                   f"{cell(r['action_at_bound_2k_4k'])} | {cell(r['action_at_bound_4k_8k'])} | "
+                   f"{first} |\n")
+    return "".join(out)
 
 
 #: What a release run is, beside dmc-cpu: the code and the patch (scripts/experiments/release.sh).
@@ -457,6 +556,10 @@ def main() -> int:
                    help="'auto' (diff against `cp3er config`) or the text to record")
     e.add_argument("--cp3er", type=Path, default=ROOT / "target" / "release" / "cp3er")
     e.add_argument("--note", default="", help="appended to the deviations (e.g. 'stopped at 26564 frames')")
+    w = sub.add_parser("export-windows", help="append runs' early-window figures to docs/data/action_spread.csv")
+    w.add_argument("runs", nargs="+", type=Path)
+    w.add_argument("--cp3er", type=Path, default=ROOT / "target" / "release" / "cp3er")
+    w.add_argument("--note", default="", help="appended to the deviations")
     r = sub.add_parser("import-release", help="append a release run's eval rows to docs/data/")
     r.add_argument("run", type=Path)
     r.add_argument("--release", choices=sorted(RELEASES), required=True)
@@ -468,6 +571,8 @@ def main() -> int:
     doc = DOC.read_text()
     if a.cmd == "export":
         export(a.runs, a.deviations, a.cp3er, a.note)
+    elif a.cmd == "export-windows":
+        export_windows(a.runs, a.cp3er, a.note)
     elif a.cmd == "import-release":
         import_release(a.run, a.release, a.task)
     elif a.cmd == "build":
@@ -476,7 +581,7 @@ def main() -> int:
             if m["name"] == "frontier":
                 draw_frontier(rows, FIGURES / "data_frontier.png")
                 print(f"wrote {(FIGURES / 'data_frontier.png').relative_to(ROOT)}")
-            elif m["name"] != "summary":
+            elif m["name"] not in ("summary", "spread"):
                 out = FIGURES / f"data_{m['name'].replace('/', '_')}.png"
                 draw(rows, m["name"], out)
                 print(f"wrote {out.relative_to(ROOT)}")

@@ -130,3 +130,29 @@ def test_a_metaworld_table_shows_success_rates_beside_the_state_runs(tmp_path, m
     assert "| 0.40 | – |" in table[3] and len(table) == 4  # no published DrQ-v2 line
     # the DMC summary and frontier leave Meta-World out
     assert "metaworld" not in results.summary_table(pixels) and results.frontier_points(pixels) == []
+
+
+def test_early_window_figures_are_medians_over_their_frame_windows() -> None:
+    results = _results_module()
+    train = [{"frame": f, "action_std": v} for f, v in
+             [(2000, 9.0), (2500, 0.1), (3000, 0.3), (4000, 0.2), (4500, 0.5), (8000, 0.7), (8500, 9.0)]]
+    m = results.window_medians(train)
+    # (2000, 4000]: 0.1, 0.3, 0.2 -> 0.2; (4000, 8000]: 0.5, 0.7 -> 0.6; rows at 2000 and 8500 are outside.
+    assert m["action_std_2k_4k"] == pytest.approx(0.2)
+    assert m["action_std_4k_8k"] == pytest.approx(0.6)
+    assert m["action_at_bound_2k_4k"] is None
+    episodes = [{"frame": 1000, "episode_return": 2.0}, {"frame": 4000, "episode_return": 4.0},
+                {"frame": 5000, "episode_return": 7.0}, {"frame": 8001, "episode_return": 1.0}]
+    assert results.episode_means(episodes) == [3.0, 7.0, 1.0]
+
+
+def test_the_spread_table_is_what_its_data_gives() -> None:
+    results = _results_module()
+    rows = results.read_rows(results.SPREAD)
+    assert rows, "docs/data/action_spread.csv has rows"
+    table = results.spread_table(rows)
+    # One row per run, after the header's two lines; settings name only what alters learning.
+    assert len(table.splitlines()) == len(rows) + 2
+    r = dict(rows[0], action_std_4k_8k="0.456", deviations="eval_episodes=1; lr=0.0001")
+    line = results.spread_table([r]).splitlines()[2]
+    assert "| 0.46 |" in line and "`dmc-cpu`; lr=0.0001 |" in line and "eval_episodes" not in line

@@ -9,7 +9,7 @@
 # Environment knobs (defaults in brackets):
 #   TASKS ["dmc/cartpole_balance"]  ALGOS ["cp3er drqv2"]  SEEDS ["1 2 3"]  PRESET [dmc-cpu]
 #   FRAMES [100000]  PARALLEL [2] runs at once  NICE [0]  OUT [runs/published]  EXTRA [""]
-#   CP3ER [target/release/cp3er]  EXPORT [1]: export each finished run to docs/data/
+#   CP3ER [target/release/cp3er]  EXPORT [1]: export each finished run to docs/data/, then build
 # A run that finished earlier (OUT/.../.done) is skipped; EXTRA's --set overrides are recorded
 # as the run's deviations by the export.
 set -uo pipefail
@@ -40,4 +40,5 @@ run_one() { # task algo seed
   fi
 }
 for_each_run run_one
-python scripts/results.py build
+# Nothing to redraw when nothing was exported.
+if [ "$EXPORT" = 1 ]; then python scripts/results.py build; fi

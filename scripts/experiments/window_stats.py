@@ -1,6 +1,8 @@
-"""Per-window figures of runs' train rows (docs/results.md, section 7): the median of
-`action_at_bound`, `action_std` and `critic_loss` over the rows in given frame windows, and the
-mean training-episode return per 4000-frame window.
+"""Per-window figures of runs' train rows (docs/results.md, sections 7 and 6's early action
+spread): the median of `action_at_bound`, `action_std` and `critic_loss` over the rows in given
+frame windows, and the mean training-episode return per 4000-frame window. The windows and the
+figures are `scripts/results.py`'s; `scripts/results.py export-windows RUN...` commits the same
+figures to docs/data/action_spread.csv.
 
     .venv/bin/python scripts/experiments/window_stats.py runs/p14/init01/synthetic_point_reach/cp3er-s*/
 """
@@ -8,39 +10,26 @@ mean training-episode return per 4000-frame window.
 from __future__ import annotations
 
 import argparse
-import json
-import statistics
+import sys
 from pathlib import Path
 
-WINDOWS = {
-    "action_at_bound": [(2000, 4000), (4000, 8000)],
-    "action_std": [(2000, 4000), (4000, 8000)],
-    "critic_loss": [(1000, 2000), (7000, 8000)],
-}
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import results  # noqa: E402  (scripts/results.py)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", type=Path)
-    p.add_argument("--episode-window", type=int, default=4000)
+    p.add_argument("--episode-window", type=int, default=results.EPISODE_WINDOW)
     a = p.parse_args()
     for run in a.runs:
-        rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line]
-        train = [r for r in rows if r.get("kind") == "train"]
+        train = results.metrics_rows(run, "train")
         cells = []
-        for key, windows in WINDOWS.items():
-            for lo, hi in windows:
-                xs = [r[key] for r in train if lo < r["frame"] <= hi and key in r]
-                cells.append(f"{key} {lo // 1000}k-{hi // 1000}k "
-                             + (f"{statistics.median(xs):.2f}" if xs else "-"))
-        episodes = [r for r in train if "episode_return" in r]
-        last = max((r["frame"] for r in episodes), default=0)
-        means = []
-        for hi in range(a.episode_window, last + a.episode_window, a.episode_window):
-            xs = [r["episode_return"] for r in episodes if hi - a.episode_window < r["frame"] <= hi]
-            if xs:
-                means.append(f"{statistics.mean(xs):.1f}")
-        print(f"{run}: " + "; ".join(cells) + " | train episodes per window: " + " ".join(means))
+        for name, v in results.window_medians(train).items():
+            key, lo, hi = name.rsplit("_", 2)
+            cells.append(f"{key} {lo}-{hi} " + ("-" if v is None else f"{v:.2f}"))
+        means = " ".join(f"{m:.1f}" for m in results.episode_means(train, a.episode_window))
+        print(f"{run}: " + "; ".join(cells) + " | train episodes per window: " + means)
 
 
 if __name__ == "__main__":
