@@ -289,7 +289,7 @@ def draw_frontier(rows: list[dict[str, str]], path: Path) -> None:
                         label=f"{ALGO_NAMES.get(p.setting.algo, p.setting.algo)}, {p.setting.preset}, "
                               f"{p.setting.image_size}px "
                               f"{p.setting.render_quality}, {p.frame // 1000}k frames"
-                              + "".join(f", {d}" for d in changed_fields(p.setting)))
+                              + "".join(f", {d}" for d in changed_fields(p.setting.deviations)))
             q = pub.get((task.split("/", 1)[1], p.frame))
             if q and p.frame not in drawn:
                 drawn.add(p.frame)
@@ -306,11 +306,11 @@ def draw_frontier(rows: list[dict[str, str]], path: Path) -> None:
     plt.close(fig)
 
 
-def changed_fields(s: Setting) -> list[str]:
-    """The config fields a setting changes that alter what is learned (not its length or its
-    evaluation schedule, nor the free-text notes)."""
+def changed_fields(deviations: str) -> list[str]:
+    """The config fields of a `deviations` text that alter what is learned (not a run's length or
+    evaluation schedule, nor its image, which the tables show apart, nor the free-text notes)."""
     skip = ("num_train_frames=", "eval_every_frames=", "eval_episodes=", "image_size=", "render_quality=")
-    return [d for d in s.deviations.split("; ") if "=" in d and " " not in d and not d.startswith(skip)]
+    return [d for d in deviations.split("; ") if "=" in d and " " not in d and not d.startswith(skip)]
 
 
 def generated(name: str, rows: list[dict[str, str]]) -> str:
@@ -355,7 +355,7 @@ def draw(rows: list[dict[str, str]], task: str, path: Path) -> None:
         vals = [[v[f] for v in seeds.values() if f in v] for f in frames]
         label = (f"{ALGO_NAMES.get(s.algo, s.algo)}, seeds {', '.join(map(str, sorted(seeds)))}, "
                  + (f"{s.image_size}px" if s.image_size else "from states"))
-        dev = s.deviations if s.image_size else "; ".join(d for d in changed_fields(s) if d != "obs=state")
+        dev = s.deviations if s.image_size else "; ".join(d for d in changed_fields(s.deviations) if d != "obs=state")
         if dev:
             label += ", " + dev.replace("stddev_schedule=", "noise ")
         if s.source != "run":
@@ -469,29 +469,23 @@ def export_windows(runs: list[Path], cp3er: Path, note: str = "") -> None:
         print(f"{run}: early windows -> {SPREAD.relative_to(ROOT)} (deviations: {row['deviations'] or 'none'})")
 
 
-def learned_deviations(deviations: str) -> str:
-    """The deviations that alter what is learned (not a run's length or evaluation schedule)."""
-    keep = [d for d in deviations.split("; ") if d and not d.startswith(
-        ("num_train_frames=", "eval_every_frames=", "eval_episodes="))]
-    return ", ".join(keep) or "no other change"
-
-
 def spread_table(rows: list[dict[str, str]]) -> str:
     """Per run of SPREAD: the median action std and share of action components at a bound over
     the policy's first windows, and the first training-episode window means."""
     def cell(v: str) -> str:
         return f"{float(v):.2f}" if v else "–"
     order = {a: i for i, a in enumerate(ALGO_ORDER)}
-    rows = sorted(rows, key=lambda r: (r["task"], int(r["seed"]), order.get(r["algo"], 99),
-                                       learned_deviations(r["deviations"]) != "no other change",
+    rows = sorted(rows, key=lambda r: (r["task"], int(r["seed"]), order.get(r["algo"], 99), int(r["image_size"]),
+                                       bool(changed_fields(r["deviations"])),
                                        r["deviations"]))
     out = ["| task | seed | algo | image | settings (beside the preset's) | frames | action std 2k-4k | "
            "action std 4k-8k | at bound 2k-4k | at bound 4k-8k | training return per 4k frames, "
            "first 2 windows |\n", "|---|---:|---|---:|---|---:|---:|---:|---:|---:|---|\n"]
     for r in rows:
         first = " ".join(r["train_returns"].split()[:2]) or "–"
+        changed = ", ".join(changed_fields(r["deviations"])) or "no other change"
         out.append(f"| {r['task']} | {r['seed']} | {ALGO_NAMES.get(r['algo'], r['algo'])} | "
-                   f"{r['image_size']} | `{r['preset']}`; {learned_deviations(r['deviations'])} | {r['frames']} | "
+                   f"{r['image_size']} | `{r['preset']}`; {changed} | {r['frames']} | "
                    f"{cell(r['action_std_2k_4k'])} | {cell(r['action_std_4k_8k'])} | "
                    f"{cell(r['action_at_bound_2k_4k'])} | {cell(r['action_at_bound_4k_8k'])} | "
                    f"{first} |\n")
