@@ -47,8 +47,8 @@ COLUMNS = ["task", "algo", "seed", "frame", "eval_return", "image_size", "preset
 SPREAD = DATA / "action_spread.csv"
 #: train-row field -> the frame windows (lo, hi] whose median `export-windows` records.
 WINDOWS = {
-    "action_std": [(2000, 4000), (4000, 8000)],
-    "action_at_bound": [(2000, 4000), (4000, 8000)],
+    "action_std": [(2000, 4000), (4000, 8000), (90000, 100000)],
+    "action_at_bound": [(2000, 4000), (4000, 8000), (90000, 100000)],
     "critic_loss": [(1000, 2000), (7000, 8000)],
 }
 #: Frames of the training-episode windows (mean return per window).
@@ -470,25 +470,24 @@ def export_windows(runs: list[Path], cp3er: Path, note: str = "") -> None:
 
 
 def spread_table(rows: list[dict[str, str]]) -> str:
-    """Per run of SPREAD: the median action std and share of action components at a bound over
-    the policy's first windows, and the first training-episode window means."""
-    def cell(v: str) -> str:
-        return f"{float(v):.2f}" if v else "–"
+    """Per run of SPREAD: the medians of `action_std` and `action_at_bound` (the share of action
+    components at a bound) over the windows of WINDOWS, and its first training-episode window
+    means."""
+    figures = [f for f in SPREAD_FIGURES if f.startswith(("action_std", "action_at_bound"))]
+    names = [f.replace("action_at_bound", "at bound").replace("action_std", "action std")
+             .replace("_", " ", 1).replace("k_", "k-") for f in figures]
     order = {a: i for i, a in enumerate(ALGO_ORDER)}
     rows = sorted(rows, key=lambda r: (r["task"], int(r["seed"]), order.get(r["algo"], 99), int(r["image_size"]),
-                                       bool(changed_fields(r["deviations"])),
-                                       r["deviations"]))
-    out = ["| task | seed | algo | image | settings (beside the preset's) | frames | action std 2k-4k | "
-           "action std 4k-8k | at bound 2k-4k | at bound 4k-8k | training return per 4k frames, "
-           "first 2 windows |\n", "|---|---:|---|---:|---|---:|---:|---:|---:|---:|---|\n"]
+                                       bool(changed_fields(r["deviations"])), r["deviations"]))
+    out = ["| task | seed | algo | image | settings (beside the preset's) | frames | " + " | ".join(names)
+           + " | training return per 4k frames, first 2 windows |\n",
+           "|---|---:|---|---:|---|---:|" + "---:|" * len(figures) + "---|\n"]
     for r in rows:
         first = " ".join(r["train_returns"].split()[:2]) or "–"
         changed = ", ".join(changed_fields(r["deviations"])) or "no other change"
+        cells = " | ".join(f"{float(r[f]):.2f}" if r.get(f) else "–" for f in figures)
         out.append(f"| {r['task']} | {r['seed']} | {ALGO_NAMES.get(r['algo'], r['algo'])} | "
-                   f"{r['image_size']} | `{r['preset']}`; {changed} | {r['frames']} | "
-                   f"{cell(r['action_std_2k_4k'])} | {cell(r['action_std_4k_8k'])} | "
-                   f"{cell(r['action_at_bound_2k_4k'])} | {cell(r['action_at_bound_4k_8k'])} | "
-                   f"{first} |\n")
+                   f"{r['image_size']} | `{r['preset']}`; {changed} | {r['frames']} | {cells} | {first} |\n")
     return "".join(out)
 
 

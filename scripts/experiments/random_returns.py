@@ -9,7 +9,10 @@ rate, an episode counting as a success when any step reports `success`, as `cp3e
     .venv/bin/python scripts/experiments/random_returns.py synthetic/point_reach --episodes 1000 --group 10
 
 `--group N` also reports the means of N consecutive episodes, the figure an evaluation of N
-episodes reports.
+episodes reports. `--constant V` acts with V in every action component instead (clipped to the
+box): the return of a policy collapsed onto one action, such as a corner (`--constant 1`).
+
+    .venv/bin/python scripts/experiments/random_returns.py dmc/acrobot_swingup --constant -1 --episodes 20
 """
 
 import argparse
@@ -25,15 +28,18 @@ def main() -> None:
     p.add_argument("--action-repeat", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--group", type=int, default=0, help="also report means of this many episodes")
+    p.add_argument("--constant", type=float, default=None,
+                   help="act with this value in every component instead of uniform actions")
     a = p.parse_args()
     rng = np.random.default_rng(a.seed)
+    kind = "random" if a.constant is None else f"constant-{a.constant:g}"
     for task in a.tasks:
         if task.startswith("synthetic/"):
-            report(task, point_reach_returns(a, rng), a.group)
+            report(task, point_reach_returns(a, rng), a.group, kind)
             continue
         if task.startswith("metaworld/"):
             returns, successes = metaworld_returns(task.removeprefix("metaworld/"), a, rng)
-            report(task, returns, a.group)
+            report(task, returns, a.group, kind)
             print(f"{task}: success rate {np.mean(successes):.3f} over {len(successes)} episodes")
             continue
         # Domains may contain underscores (point_mass, ball_in_cup): match the suite's names.
@@ -46,14 +52,14 @@ def main() -> None:
             ts = env.reset()
             total = 0.0
             while not ts.last():
-                act = rng.uniform(spec.minimum, spec.maximum)
+                act = action(a, rng, spec.minimum, spec.maximum)
                 for _ in range(a.action_repeat):
                     ts = env.step(act)
                     total += ts.reward or 0.0
                     if ts.last():
                         break
             returns.append(total)
-        report(task, returns, a.group)
+        report(task, returns, a.group, kind)
 
 
 def point_reach_returns(a: argparse.Namespace, rng: np.random.Generator) -> list[float]:
@@ -66,7 +72,7 @@ def point_reach_returns(a: argparse.Namespace, rng: np.random.Generator) -> list
         env.reset(a.seed * 1_000_003 + ep)
         total, t = 0.0, 0
         while t < EPISODE_ENV_STEPS:
-            act = rng.uniform(-1.0, 1.0, size=2)
+            act = action(a, rng, -np.ones(2), np.ones(2))
             for _ in range(a.action_repeat):
                 total += env.step(act).reward
                 t += 1
@@ -87,7 +93,7 @@ def metaworld_returns(
         env.reset(a.seed * 1_000_003 + ep)
         total, t, success = 0.0, 0, False
         while t < METAWORLD_EPISODE_ENV_STEPS:
-            act = rng.uniform(low, high)
+            act = action(a, rng, low, high)
             for _ in range(a.action_repeat):
                 r = env.step(act)
                 total += r.reward
@@ -99,11 +105,19 @@ def metaworld_returns(
     return returns, successes
 
 
-def report(task: str, returns: list[float], group: int = 0) -> None:
+def action(a: argparse.Namespace, rng: np.random.Generator, low: np.ndarray,
+           high: np.ndarray) -> np.ndarray:
+    """A uniform action in the box [low, high], or `--constant` in every component, clipped to it."""
+    if a.constant is None:
+        return rng.uniform(low, high)
+    return np.clip(np.full(np.shape(low), a.constant), low, high)
+
+
+def report(task: str, returns: list[float], group: int = 0, kind: str = "random") -> None:
     r = np.array(returns)
     q = np.percentile(r, [50, 90, 99])
     print(
-        f"{task}: {len(r)} random episodes: mean {r.mean():.1f} ± {r.std():.1f}, "
+        f"{task}: {len(r)} {kind} episodes: mean {r.mean():.1f} ± {r.std():.1f}, "
         f"median {q[0]:.1f}, p90 {q[1]:.1f}, p99 {q[2]:.1f}, max {r.max():.1f}"
     )
     if group > 0 and len(r) >= group:
