@@ -427,6 +427,11 @@ def export(runs: list[Path], deviations: str, cp3er: Path, note: str = "") -> No
         print(f"{run}: {len(new)} eval rows -> {path.relative_to(ROOT)} (deviations: {base['deviations'] or 'none'})")
 
 
+def window_name(key: str, lo: int, hi: int) -> str:
+    """The column of a window's median: `action_std_4k_8k` for action_std over (4000, 8000]."""
+    return f"{key}_{lo // 1000}k_{hi // 1000}k"
+
+
 def window_medians(train: list[dict]) -> dict[str, float | None]:
     """`FIELD_LOk_HIk` -> the median of FIELD over the train rows with LO < frame <= HI, for each
     window of WINDOWS (None where no row of the window has the field)."""
@@ -434,7 +439,7 @@ def window_medians(train: list[dict]) -> dict[str, float | None]:
     for key, windows in WINDOWS.items():
         for lo, hi in windows:
             xs = [r[key] for r in train if lo < r["frame"] <= hi and key in r]
-            out[f"{key}_{lo // 1000}k_{hi // 1000}k"] = statistics.median(xs) if xs else None
+            out[window_name(key, lo, hi)] = statistics.median(xs) if xs else None
     return out
 
 
@@ -450,7 +455,7 @@ def episode_means(train: list[dict], width: int = EPISODE_WINDOW) -> list[float]
     return means
 
 
-SPREAD_FIGURES = [f"{k}_{lo // 1000}k_{hi // 1000}k" for k, ws in WINDOWS.items() for lo, hi in ws]
+SPREAD_FIGURES = [window_name(k, lo, hi) for k, ws in WINDOWS.items() for lo, hi in ws]
 SPREAD_COLUMNS = ["task", "algo", "seed", "image_size", "preset", "render_quality", "deviations",
                   "date", "source", "frames", *SPREAD_FIGURES, "train_returns"]
 
@@ -480,7 +485,7 @@ def spread_table(rows: list[dict[str, str]]) -> str:
     rows = sorted(rows, key=lambda r: (r["task"], int(r["seed"]), order.get(r["algo"], 99), int(r["image_size"]),
                                        bool(changed_fields(r["deviations"])), r["deviations"]))
     out = ["| task | seed | algo | image | settings (beside the preset's) | frames | " + " | ".join(names)
-           + " | training return per 4k frames, first 2 windows |\n",
+           + f" | training return per {EPISODE_WINDOW // 1000}k frames, first 2 windows |\n",
            "|---|---:|---|---:|---|---:|" + "---:|" * len(figures) + "---|\n"]
     for r in rows:
         first = " ".join(r["train_returns"].split()[:2]) or "–"

@@ -1,5 +1,5 @@
-"""Per-window figures of runs' train rows (docs/results.md, sections 7 and 6's early action
-spread): the median of `action_at_bound`, `action_std` and `critic_loss` over the rows in given
+"""Per-window figures of runs' train rows (docs/results.md, section 7 and its table of CP3ER's
+early actions): the median of `action_at_bound`, `action_std` and `critic_loss` over the rows in given
 frame windows, and the mean training-episode return per 4000-frame window. The windows and the
 figures are `scripts/results.py`'s; `scripts/results.py export-windows RUN...` commits the same
 figures to docs/data/action_spread.csv.
