@@ -267,6 +267,43 @@ def frontier_table(rows: list[dict[str, str]]) -> str:
     return "".join(out)
 
 
+def within_budget(seeds: dict[int, dict[int, float]], walls: dict[int, dict[int, float]],
+                  seconds: float) -> list[tuple[float, int]]:
+    """Each timed seed's (return, frame) at its last evaluation within `seconds` of wall clock."""
+    out = []
+    for k in sorted(walls):
+        inside = [f for f, w in walls[k].items() if w <= seconds and f in seeds.get(k, {})]
+        if inside:
+            out.append((seeds[k][max(inside)], max(inside)))
+    return out
+
+
+def budget_table(rows: list[dict[str, str]]) -> str:
+    """The frontier at equal cost: each timed setting's return within the wall clock that the
+    same algorithm's 100k-frame runs at the preset took on the same task (their median)."""
+    out = ["| task | runs | image | settings (beside the preset's) | budget: the preset's 100k frames, "
+           "h | return within it (frames) |\n", "|---|---|---:|---|---:|---:|\n"]
+    for task in sorted({r["task"] for r in rows if r.get("wall_s") and r["task"].startswith("dmc/")}):
+        walls = by_setting(rows, task, "wall_s")
+        budget = {s.algo: statistics.median(w[100_000] for w in timed.values() if 100_000 in w)
+                  for s, timed in walls.items() if s.image_size == 32 and s.preset == "dmc-cpu"
+                  and not s.deviations and any(100_000 in w for w in timed.values())}
+        for s, seeds in by_setting(rows, task).items():
+            spent = budget.get(s.algo.removeprefix("release-"))
+            got = within_budget(seeds, walls.get(s, {}), spent or 0)
+            if spent is None or not got:
+                continue
+            frames = sorted({f // 1000 for _, f in got})
+            span = f"{frames[0]}k" if len(frames) == 1 else f"{frames[0]}-{frames[-1]}k"
+            # A run that ended well inside the budget: its last return, and when it stopped.
+            end = max(max(w.values()) for w in walls[s].values())
+            short = f"; ended at {end / 3600:.2f} h" if end < 0.9 * spent else ""
+            out.append(f"| {task} | {ALGO_NAMES.get(s.algo, s.algo)}, {len(got)} "
+                       f"seed{'s' if len(got) > 1 else ''} | {s.image_size} | {settings_text(s)} | "
+                       f"{spent / 3600:.2f} | {mean_std([v for v, _ in got])} ({span}{short}) |\n")
+    return "".join(out)
+
+
 def draw_frontier(rows: list[dict[str, str]], path: Path) -> None:
     """Return against hours per 100k frames, one marker per (task, setting): the seeds' mean
     and min-max on both axes; the published DrQ-v2 mean at the same frames as a dashed line."""
@@ -319,6 +356,8 @@ def generated(name: str, rows: list[dict[str, str]]) -> str:
         return frontier_table(rows)
     if name == "spread":
         return spread_table(read_rows(SPREAD))
+    if name == "budget":
+        return budget_table(rows)
     return summary_table(rows) if name == "summary" else task_table(rows, name)
 
 
@@ -579,7 +618,7 @@ def main() -> int:
             if m["name"] == "frontier":
                 draw_frontier(rows, FIGURES / "data_frontier.png")
                 print(f"wrote {(FIGURES / 'data_frontier.png').relative_to(ROOT)}")
-            elif m["name"] not in ("summary", "spread"):
+            elif m["name"] not in ("summary", "spread", "budget"):  # tables with no figure
                 out = FIGURES / f"data_{m['name'].replace('/', '_')}.png"
                 draw(rows, m["name"], out)
                 print(f"wrote {out.relative_to(ROOT)}")

@@ -90,6 +90,23 @@ def test_frontier_point_is_the_last_frame_every_timed_seed_reached() -> None:
     assert "| 20k | 325.0 ± 25.0 (300.0, 350.0) | 374.7 ± 129.2 | 1.12 (1.00-1.25) |" in line
 
 
+def test_budget_table_gives_each_setting_the_preset_runs_median_wall_clock() -> None:
+    results = _results_module()
+    # The preset's two DrQ-v2 runs reach 100k frames at 1800 s and 2000 s: the budget is 1900 s.
+    # Within it: seed 1's 100k (1800 s) and seed 2's 50k (1000 s), not its 100k.
+    rows = [_row(1, 100_000, 300.0, "1800"), _row(2, 100_000, 340.0, "2000"), _row(2, 50_000, 220.0, "1000")]
+    # A 64x64 check: 20k frames at 1500 s (inside), 30k at 2200 s (outside), and no more.
+    big = [dict(_row(1, f, ret, wall), image_size="64", deviations="image_size=64")
+           for f, ret, wall in ((20_000, 500.0, "1500"), (30_000, 900.0, "2200"))]
+    # A run that stopped at 600 s, well inside the budget: its last return, marked as ended.
+    short = [dict(_row(1, 10_000, 250.0, "600"), deviations="shift_pad=1")]
+    lines = results.budget_table(rows + big + short).splitlines()
+    assert len(lines) == 5
+    assert lines[2].endswith("| 0.53 | 260.0 ± 40.0 (50-100k) |")
+    assert "| 64 |" in lines[3] and lines[3].endswith("| 0.53 | 500.0 (20k) |")
+    assert lines[4].endswith("| 0.53 | 250.0 (10k; ended at 0.17 h) |")
+
+
 def test_a_release_run_is_imported_with_its_seed_and_wall_time(tmp_path, monkeypatch) -> None:
     results = _results_module()
     monkeypatch.setattr(results, "ROOT", tmp_path)
