@@ -43,6 +43,10 @@ PUBLISHED = DATA / "drqv2_published.csv"
 MW_STATES = DATA / "metaworld_states.csv"
 COLUMNS = ["task", "algo", "seed", "frame", "eval_return", "image_size", "preset",
            "render_quality", "deviations", "date", "source", "wall_s"]
+#: Returns of uniformly random and constant actions (scripts/experiments/random_returns.py --csv).
+FLOORS = DATA / "random_returns.csv"
+FLOOR_COLUMNS = ["task", "policy", "episodes", "seed", "action_repeat", "mean", "std", "max", "date"]
+FLOOR_KEY = ("task", "policy", "episodes", "seed", "action_repeat")
 #: Early-window figures of runs' train rows (`export-windows`, scripts/experiments/window_stats.py).
 SPREAD = DATA / "action_spread.csv"
 #: train-row field -> the frame windows (lo, hi] whose median `export-windows` records.
@@ -199,12 +203,23 @@ def reference_setting(rows: list[dict[str, str]], task: str, algo: str) -> dict[
     return None
 
 
-def summary_table(rows: list[dict[str, str]]) -> str:
+def floors(rows: list[dict[str, str]]) -> dict[str, dict[str, float]]:
+    """task -> policy -> mean return per episode (FLOORS), from the most episodes recorded."""
+    out: dict[str, dict[str, tuple[int, float]]] = {}
+    for r in rows:
+        have = out.setdefault(r["task"], {}).get(r["policy"])
+        if have is None or int(r["episodes"]) > have[0]:
+            out[r["task"]][r["policy"]] = (int(r["episodes"]), float(r["mean"]))
+    return {t: {k: v for k, (_, v) in ps.items()} for t, ps in out.items()}
+
+
+def summary_table(rows: list[dict[str, str]], floor_rows: list[dict[str, str]]) -> str:
     """At 100k frames, every task of the data: our runs at their preset (no deviation, from run
-    files) against the published mean; `not run` where none reached 100k frames."""
-    pub = published()
-    out = ["| task | CP3ER (ours) | DrQ-v2 (ours) | DrQ-v2, published (84x84) | CP3ER / published |\n",
-           "|---|---:|---:|---:|---:|\n"]
+    files) against the published mean, and the floors of random and constant actions; `not run`
+    where none reached 100k frames."""
+    pub, low = published(), floors(floor_rows)
+    out = ["| task | CP3ER (ours) | DrQ-v2 (ours) | DrQ-v2, published (84x84) | CP3ER / published | "
+           "random actions | best constant action |\n", "|---|---:|---:|---:|---:|---:|---:|\n"]
     for task in sorted({r["task"] for r in rows if r["task"].startswith("dmc/")}):
         cp, dq = (reference_setting(rows, task, a) for a in ("cp3er", "drqv2"))
         p = pub.get((task.split("/", 1)[1], 100_000))
@@ -216,7 +231,12 @@ def summary_table(rows: list[dict[str, str]]) -> str:
         pub_text = f"{p[1]:.1f} ± {p[2]:.1f}" if p else "–"
         at_100k = [cell(s, 100_000) if s else "–" for s in (cp, dq)]
         mine = [c if c != "–" else "not run" for c in at_100k]
-        out.append(f"| {task} | {mine[0]} | {mine[1]} | {pub_text} | {ratio} |\n")
+        f = low.get(task, {})
+        rand = f"{f['random']:.1f}" if "random" in f else "–"
+        const = max(((v, k.removeprefix("constant ")) for k, v in f.items() if k.startswith("constant ")),
+                    default=None)
+        const_text = f"{const[0]:.1f} ({const[1]})" if const else "–"
+        out.append(f"| {task} | {mine[0]} | {mine[1]} | {pub_text} | {ratio} | {rand} | {const_text} |\n")
     return "".join(out)
 
 
@@ -358,7 +378,7 @@ def generated(name: str, rows: list[dict[str, str]]) -> str:
         return spread_table(read_rows(SPREAD))
     if name == "budget":
         return budget_table(rows)
-    return summary_table(rows) if name == "summary" else task_table(rows, name)
+    return summary_table(rows, read_rows(FLOORS)) if name == "summary" else task_table(rows, name)
 
 
 def rebuild(doc: str, rows: list[dict[str, str]]) -> str:
@@ -542,12 +562,15 @@ RELEASES = {
 }
 
 
-def write_rows(path: Path, new: list[dict[str, str]], columns: list[str]) -> None:
+RUN_KEY = ("task", "algo", "seed", "image_size", "preset", "render_quality", "deviations", "source")
+
+
+def write_rows(path: Path, new: list[dict[str, str]], columns: list[str],
+               key: tuple[str, ...] = RUN_KEY) -> None:
     """Rewrites `path` with its comment header, its rows of other runs, then `new` (rows of one
-    run: an earlier export of the same run is replaced)."""
+    run, the same `key` values: an earlier export of the same run is replaced)."""
     header = [line for line in path.read_text().splitlines(keepends=True)
               if line.startswith("#")] if path.exists() else []
-    key = ("task", "algo", "seed", "image_size", "preset", "render_quality", "deviations", "source")
     old = [r for r in read_rows(path) if tuple(r[k] for k in key) != tuple(new[0][k] for k in key)] \
         if new else read_rows(path)
     with path.open("w", newline="") as f:

@@ -107,6 +107,17 @@ def test_budget_table_gives_each_setting_the_preset_runs_median_wall_clock() -> 
     assert lines[4].endswith("| 0.53 | 250.0 (10k; ended at 0.17 h) |")
 
 
+def test_summary_shows_random_and_the_best_constant_action_beside_the_runs() -> None:
+    results = _results_module()
+    floor = [{"task": "dmc/cartpole_balance", "policy": p, "episodes": n, "mean": m}
+             for p, n, m in (("random", "20", "100.0"), ("random", "100", "322.4"),
+                             ("constant 1", "100", "15.8"), ("constant -1", "100", "16.8"))]
+    line = results.summary_table([_row(1, 100_000, 300.0, "1800")], floor).splitlines()[2]
+    # random from the 100-episode row, not the 20-episode one; the larger constant, named
+    assert line.endswith("| 300.0 | 987.4 ± 12.4 | – | 322.4 | 16.8 (-1) |")
+    assert results.summary_table([_row(1, 100_000, 300.0, "1800")], []).splitlines()[2].endswith("| – | – |")
+
+
 def test_a_release_run_is_imported_with_its_seed_and_wall_time(tmp_path, monkeypatch) -> None:
     results = _results_module()
     monkeypatch.setattr(results, "ROOT", tmp_path)
@@ -146,7 +157,7 @@ def test_a_metaworld_table_shows_success_rates_beside_the_state_runs(tmp_path, m
     assert table[3].startswith("| CP3ER (ours) | 1 | states | `metaworld`; from states; obs=state;")
     assert "| 0.40 | – |" in table[3] and len(table) == 4  # no published DrQ-v2 line
     # the DMC summary and frontier leave Meta-World out
-    assert "metaworld" not in results.summary_table(pixels) and results.frontier_points(pixels) == []
+    assert "metaworld" not in results.summary_table(pixels, []) and results.frontier_points(pixels) == []
 
 
 def test_early_window_figures_are_medians_over_their_frame_windows() -> None:

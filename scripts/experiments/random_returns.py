@@ -13,12 +13,26 @@ episodes reports. `--constant V` acts with V in every action component instead (
 box): the return of a policy collapsed onto one action, such as a corner (`--constant 1`).
 
     .venv/bin/python scripts/experiments/random_returns.py dmc/acrobot_swingup --constant -1 --episodes 20
+
+`--csv` also records each task's figures in docs/data/random_returns.csv (replacing an earlier row
+of the same task, policy, episodes, seed and action repeat), from where `scripts/results.py build`
+puts them beside the pixel runs in docs/results.md's summary:
+
+    .venv/bin/python scripts/experiments/random_returns.py dmc/cartpole_balance --episodes 100 --csv
 """
 
+from __future__ import annotations
+
 import argparse
+import datetime as dt
+import sys
+from pathlib import Path
 
 import numpy as np
 from dm_control import suite
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import results  # noqa: E402  (scripts/results.py)
 
 
 def main() -> None:
@@ -30,16 +44,17 @@ def main() -> None:
     p.add_argument("--group", type=int, default=0, help="also report means of this many episodes")
     p.add_argument("--constant", type=float, default=None,
                    help="act with this value in every component instead of uniform actions")
+    p.add_argument("--csv", action="store_true", help=f"record the figures in {results.FLOORS.name}")
     a = p.parse_args()
-    rng = np.random.default_rng(a.seed)
-    kind = "random" if a.constant is None else f"constant-{a.constant:g}"
+    kind = "random" if a.constant is None else f"constant {a.constant:g}"
     for task in a.tasks:
+        rng = np.random.default_rng(a.seed)  # per task: its figures do not depend on the others
         if task.startswith("synthetic/"):
-            report(task, point_reach_returns(a, rng), a.group, kind)
+            report(task, point_reach_returns(a, rng), a, kind)
             continue
         if task.startswith("metaworld/"):
             returns, successes = metaworld_returns(task.removeprefix("metaworld/"), a, rng)
-            report(task, returns, a.group, kind)
+            report(task, returns, a, kind)
             print(f"{task}: success rate {np.mean(successes):.3f} over {len(successes)} episodes")
             continue
         # Domains may contain underscores (point_mass, ball_in_cup): match the suite's names.
@@ -59,7 +74,7 @@ def main() -> None:
                     if ts.last():
                         break
             returns.append(total)
-        report(task, returns, a.group, kind)
+        report(task, returns, a, kind)
 
 
 def point_reach_returns(a: argparse.Namespace, rng: np.random.Generator) -> list[float]:
@@ -113,19 +128,28 @@ def action(a: argparse.Namespace, rng: np.random.Generator, low: np.ndarray,
     return np.clip(np.full(np.shape(low), a.constant), low, high)
 
 
-def report(task: str, returns: list[float], group: int = 0, kind: str = "random") -> None:
+def report(task: str, returns: list[float], a: argparse.Namespace, kind: str) -> None:
+    """Print the returns' figures (and the means of `--group` episodes); with `--csv`, replace (or
+    add) the task's row for this policy, episode count, seed and action repeat."""
     r = np.array(returns)
     q = np.percentile(r, [50, 90, 99])
     print(
         f"{task}: {len(r)} {kind} episodes: mean {r.mean():.1f} ± {r.std():.1f}, "
         f"median {q[0]:.1f}, p90 {q[1]:.1f}, p99 {q[2]:.1f}, max {r.max():.1f}"
     )
+    group = a.group
     if group > 0 and len(r) >= group:
         g = r[: len(r) // group * group].reshape(-1, group).mean(axis=1)
         print(
             f"{task}: means of {group} episodes ({len(g)} groups): {g.mean():.1f} ± {g.std():.1f}, "
             f"max {g.max():.1f}"
         )
+    if not a.csv:
+        return
+    row = {"task": task, "policy": kind, "episodes": str(len(r)), "seed": str(a.seed),
+           "action_repeat": str(a.action_repeat), "mean": f"{r.mean():.2f}", "std": f"{r.std():.2f}",
+           "max": f"{r.max():.2f}", "date": dt.date.today().isoformat()}
+    results.write_rows(results.FLOORS, [row], results.FLOOR_COLUMNS, results.FLOOR_KEY)
 
 
 if __name__ == "__main__":

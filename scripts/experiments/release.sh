@@ -87,4 +87,4 @@ run_release() { # task algo seed (algo unused: one release per call)
   fi
 }
 TASKS=$TASK ALGOS=$RELEASE for_each_run run_release
-python scripts/results.py build
+if [ "$EXPORT" = 1 ]; then python scripts/results.py build; fi
