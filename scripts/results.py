@@ -43,6 +43,8 @@ PUBLISHED = DATA / "drqv2_published.csv"
 MW_STATES = DATA / "metaworld_states.csv"
 COLUMNS = ["task", "algo", "seed", "frame", "eval_return", "image_size", "preset",
            "render_quality", "deviations", "date", "source", "wall_s"]
+#: The columns that name one run: a new export of a run replaces the rows with the same values.
+RUN_KEY = ("task", "algo", "seed", "image_size", "preset", "render_quality", "deviations", "source")
 #: Returns of uniformly random and constant actions (scripts/experiments/random_returns.py --csv).
 FLOORS = DATA / "random_returns.csv"
 FLOOR_COLUMNS = ["task", "policy", "episodes", "seed", "action_repeat", "mean", "std", "max", "date"]
@@ -194,10 +196,11 @@ def task_table(rows: list[dict[str, str]], task: str) -> str:
     return "".join(lines)
 
 
-def reference_setting(rows: list[dict[str, str]], task: str, algo: str) -> dict[int, dict[int, float]] | None:
-    """The runs of `algo` on `task` exactly at their preset (no deviation, from run files),
-    else None."""
-    for s, seeds in by_setting(rows, task).items():
+def reference_setting(rows: list[dict[str, str]], task: str, algo: str,
+                      column: str = "eval_return") -> dict[int, dict[int, float]] | None:
+    """The runs of `algo` on `task` exactly at their preset (no deviation, from run files), seed
+    -> frame -> `column`, else None."""
+    for s, seeds in by_setting(rows, task, column).items():
         if s.algo == algo and not s.deviations and s.source == "run":
             return seeds
     return None
@@ -252,10 +255,15 @@ class FrontierPoint:
     hours_per_100k: tuple[float, ...]
 
 
+def timed_tasks(rows: list[dict[str, str]]) -> list[str]:
+    """The DMC tasks with runs that carry wall-clock times (`wall_s`)."""
+    return sorted({r["task"] for r in rows if r.get("wall_s") and r["task"].startswith("dmc/")})
+
+
 def frontier_points(rows: list[dict[str, str]]) -> list[FrontierPoint]:
     """Every (task, setting) whose runs carry wall_s, at the last frame all of those runs reached."""
     points = []
-    for task in sorted({r["task"] for r in rows if r.get("wall_s") and r["task"].startswith("dmc/")}):
+    for task in timed_tasks(rows):
         walls = by_setting(rows, task, "wall_s")
         for s, seeds in by_setting(rows, task).items():
             timed = walls.get(s)
@@ -303,11 +311,14 @@ def budget_table(rows: list[dict[str, str]]) -> str:
     same algorithm's 100k-frame runs at the preset took on the same task (their median)."""
     out = ["| task | runs | image | settings (beside the preset's) | budget: the preset's 100k frames, "
            "h | return within it (frames) |\n", "|---|---|---:|---|---:|---:|\n"]
-    for task in sorted({r["task"] for r in rows if r.get("wall_s") and r["task"].startswith("dmc/")}):
+    for task in timed_tasks(rows):
         walls = by_setting(rows, task, "wall_s")
-        budget = {s.algo: statistics.median(w[100_000] for w in timed.values() if 100_000 in w)
-                  for s, timed in walls.items() if s.image_size == 32 and s.preset == "dmc-cpu"
-                  and not s.deviations and any(100_000 in w for w in timed.values())}
+        budget = {}
+        for algo in ("cp3er", "drqv2"):
+            finals = [w[100_000] for w in (reference_setting(rows, task, algo, "wall_s") or {}).values()
+                      if 100_000 in w]
+            if finals:
+                budget[algo] = statistics.median(finals)
         for s, seeds in by_setting(rows, task).items():
             spent = budget.get(s.algo.removeprefix("release-"))
             got = within_budget(seeds, walls.get(s, {}), spent or 0)
@@ -560,9 +571,6 @@ RELEASES = {
     "drqv2": "facebookresearch/drqv2@c0c650b with scripts/experiments/release/drqv2.patch",
     "cp3er": "jzndd/CP3ER@1c63a42 with scripts/experiments/release/cp3er.patch",
 }
-
-
-RUN_KEY = ("task", "algo", "seed", "image_size", "preset", "render_quality", "deviations", "source")
 
 
 def write_rows(path: Path, new: list[dict[str, str]], columns: list[str],
