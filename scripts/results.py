@@ -321,8 +321,8 @@ def budget_table(rows: list[dict[str, str]]) -> str:
                 budget[algo] = statistics.median(finals)
         for s, seeds in by_setting(rows, task).items():
             spent = budget.get(s.algo.removeprefix("release-"))
-            got = within_budget(seeds, walls.get(s, {}), spent or 0)
-            if spent is None or not got:
+            got = within_budget(seeds, walls[s], spent) if spent is not None and s in walls else []
+            if not got:
                 continue
             frames = sorted({f // 1000 for _, f in got})
             span = f"{frames[0]}k" if len(frames) == 1 else f"{frames[0]}-{frames[-1]}k"
@@ -381,15 +381,18 @@ def changed_fields(deviations: str) -> list[str]:
     return [d for d in deviations.split("; ") if "=" in d and " " not in d and not d.startswith(skip)]
 
 
+#: The markers that are not a task's name -> their table; a task's marker gets `task_table`.
+OVERVIEWS = {
+    "frontier": frontier_table,
+    "budget": budget_table,
+    "spread": lambda rows: spread_table(read_rows(SPREAD)),
+    "summary": lambda rows: summary_table(rows, read_rows(FLOORS)),
+}
+
+
 def generated(name: str, rows: list[dict[str, str]]) -> str:
     """The text a marker named `name` holds."""
-    if name == "frontier":
-        return frontier_table(rows)
-    if name == "spread":
-        return spread_table(read_rows(SPREAD))
-    if name == "budget":
-        return budget_table(rows)
-    return summary_table(rows, read_rows(FLOORS)) if name == "summary" else task_table(rows, name)
+    return OVERVIEWS[name](rows) if name in OVERVIEWS else task_table(rows, name)
 
 
 def rebuild(doc: str, rows: list[dict[str, str]]) -> str:
@@ -649,7 +652,7 @@ def main() -> int:
             if m["name"] == "frontier":
                 draw_frontier(rows, FIGURES / "data_frontier.png")
                 print(f"wrote {(FIGURES / 'data_frontier.png').relative_to(ROOT)}")
-            elif m["name"] not in ("summary", "spread", "budget"):  # tables with no figure
+            elif m["name"] not in OVERVIEWS:  # a task's table: its curves
                 out = FIGURES / f"data_{m['name'].replace('/', '_')}.png"
                 draw(rows, m["name"], out)
                 print(f"wrote {out.relative_to(ROOT)}")

@@ -137,11 +137,10 @@ def report(task: str, returns: list[float], a: argparse.Namespace, kind: str) ->
         f"{task}: {len(r)} {kind} episodes: mean {r.mean():.1f} ± {r.std():.1f}, "
         f"median {q[0]:.1f}, p90 {q[1]:.1f}, p99 {q[2]:.1f}, max {r.max():.1f}"
     )
-    group = a.group
-    if group > 0 and len(r) >= group:
-        g = r[: len(r) // group * group].reshape(-1, group).mean(axis=1)
+    if a.group > 0 and len(r) >= a.group:
+        g = r[: len(r) // a.group * a.group].reshape(-1, a.group).mean(axis=1)
         print(
-            f"{task}: means of {group} episodes ({len(g)} groups): {g.mean():.1f} ± {g.std():.1f}, "
+            f"{task}: means of {a.group} episodes ({len(g)} groups): {g.mean():.1f} ± {g.std():.1f}, "
             f"max {g.max():.1f}"
         )
     if not a.csv:
