@@ -367,6 +367,14 @@ class Budget:
         with self._lock:
             self._held.pop(key, None)
 
+    def rebase(self) -> None:
+        """Raises the resident memory at start to what the process holds now beyond the
+        reservations, when that is more: called once the env worker processes have imported
+        their simulators, so that what they hold counts as the server's own, not a session's."""
+        with self._lock:
+            held = sum(r.bytes for r in self._held.values())
+            self.base_rss = max(self.base_rss, rss_bytes() - held)
+
 
 def default_budget(fraction: float = DEFAULT_MEMORY_FRACTION) -> tuple[int, str, int]:
     """(budget bytes, where it came from, the limit it is a fraction of)."""

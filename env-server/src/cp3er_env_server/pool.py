@@ -46,7 +46,7 @@ import time
 from collections.abc import Callable
 from multiprocessing.connection import Connection
 
-from .budget import COST_MARGIN, FLOOR_ENV_BYTES, Placement, rss_bytes
+from .budget import Placement
 
 log = logging.getLogger("cp3er_env_server.pool")
 
@@ -697,121 +697,6 @@ def _open_shard(w: WorkerProcess, sid: str, task: str, shard_opts,
             raise failure[0]
         raise SessionError(call.error[0], call.error[1])
     return gen, call.payload
-
-
-class BuildWatch:
-    """Called after each env of a build (its session-wide index k): measures the task's cost
-    per env from the RSS (over envs 1 and 2 of shard 0, then over the whole build), reports it
-    back (the registry records it, the budget re-checks the reservation with it, the pool keeps
-    a fresh worker's first growth), and abandons the build when the caller gave up or the next
-    env would take the RSS over the budget. `server`: the Servicer (its budget, registry, pool
-    and build counts)."""
-
-    def __init__(self, server, sid: str, opts, plan, placement: Placement,
-                 gave_up: Callable[[], bool]) -> None:
-        self.s, self.sid, self.opts, self.plan, self.placement = (server, sid, opts, plan,
-                                                                  placement)
-        self.gave_up = gave_up
-        self.per_env = plan.per_env  # the estimate the reservation holds
-        self.before = rss_bytes()
-        self.first = 0
-        self.gen = 0
-        self.rss_after: list[int] = []
-
-    def __call__(self, k: int) -> None:
-        from .session import SessionError
-
-        rss = rss_bytes()
-        self.rss_after.append(rss)
-        n = self.plan.envs
-        if k == 0:
-            self._first_env(rss)
-        if self.plan.measuring is not None:
-            self._measure(k, rss)
-        if k == n - 1:
-            self._whole_build()
-        if self.gave_up():
-            raise SessionError(
-                "DEADLINE_EXCEEDED",
-                "the caller gave up (deadline or cancel) while the session was built; "
-                "the build was abandoned",
-            )
-        if k < n - 1:
-            self.s.budget.check_build(self.sid, k + 1, n, self.per_env + self.plan.frames)
-
-    def _first_env(self, rss: int) -> None:
-        s, key = self.s, self.plan.cost_key
-        self.first = rss
-        if self.placement.first_fresh:  # what a worker's first env of the task takes
-            growth = s.pool.first_growth
-            growth[key] = max(growth.get(key, 0), rss - self.before)
-        with s.lock:
-            self.gen = s._build_gen
-
-    def _measure(self, k: int, rss: int) -> None:
-        """Envs after the first of shard 0 (the first carries one-time costs; the first env of
-        another shard carries its worker's). Releases the plan's `measuring` once measured."""
-        m = min(self.placement.sizes[0] - 1, 2)
-        if m == 0:  # one env in shard 0: its cost includes one-time costs; provisional
-            cost, over = max(FLOOR_ENV_BYTES, rss - self.before), 0
-        elif k == m:
-            cost, over = max(FLOOR_ENV_BYTES, (rss - self.first) // m), m
-        else:
-            return
-        self.s.registry.record_cost(self.plan.task, self.opts.pixels, cost, over,
-                                    self.opts.fast_render)
-        self.plan.measuring.release()
-        self.plan.measuring = None
-        self.per_env = int(cost * COST_MARGIN)
-        self.s.budget.resize(self.sid, self.plan.need(self.per_env),
-                             self.plan.what(self.per_env))
-
-    def _whole_build(self) -> None:
-        """A better estimate from the whole build, unless another build ran meanwhile (its
-        growth would count as this one's)."""
-        sizes = self.placement.sizes
-        over = self.plan.envs - len(sizes)  # envs that are not the first of their shard
-        if over < 2:
-            return
-        with self.s.lock:
-            alone = self.s._building == 1 and self.s._build_gen == self.gen
-        if alone:
-            starts = [sum(sizes[:j]) for j in range(len(sizes))]
-            growth = sum(self.rss_after[a + c - 1] - self.rss_after[a]
-                         for a, c in zip(starts, sizes, strict=True))
-            cost = max(FLOOR_ENV_BYTES, growth // over)
-            self.s.registry.record_cost(self.plan.task, self.opts.pixels, cost, over,
-                                        self.opts.fast_render)
-
-
-def open_session(server, sid: str, plan, opts, placement: Placement,
-                 gave_up: Callable[[], bool]):
-    """Builds an admitted session (`server`: the Servicer, for its pool, budget, registry, pb2
-    and build slots): its shards on the env worker processes (build_shards), or one Session on
-    a thread of its own (session.open_local), measuring its memory on the way (BuildWatch);
-    returns its SessionHandle. Raises on any failure (DEADLINE_EXCEEDED when the caller gave
-    up), leaving the reservation to the caller."""
-    from .budget import release_free_memory
-    from .session import GAVE_UP_CLOSED, SessionError, SessionHandle, open_local
-
-    if gave_up():
-        raise SessionError("DEADLINE_EXCEEDED", "the caller gave up before the build")
-    watch = BuildWatch(server, sid, opts, plan, placement, gave_up)
-    try:
-        if server.pool is not None:
-            with server._build_slot():
-                remote = build_shards(server.pool, sid, plan.task, plan.cost_key, opts,
-                                      placement, watch, server.pb2)
-            if gave_up():  # nobody will read the response: close at once, never an orphan
-                remote.close()
-                raise SessionError("DEADLINE_EXCEEDED", GAVE_UP_CLOSED)
-            handle = SessionHandle(sid, opts, None)
-            handle.hold(remote, remote)
-            return handle
-        return open_local(sid, plan.entry, opts, server.pb2, watch, server._build_slot, gave_up)
-    except BaseException:
-        release_free_memory()
-        raise
 
 
 if __name__ == "__main__":

@@ -32,7 +32,6 @@ import numpy as np
 
 from .batch import Batch
 from .budget import BudgetError, place
-from .pool import open_session
 
 log = logging.getLogger("cp3er_env_server")
 
@@ -132,6 +131,7 @@ class Servicer:
     ) -> None:
         import grpc
 
+        from .admission import BuildSlots
         from .budget import Budget, BudgetError, default_budget
         from .session import SessionError
         from .tasks import TaskError
@@ -174,8 +174,7 @@ class Servicer:
         # Set on SIGTERM/SIGINT: each StepStream answers what it has taken and ends UNAVAILABLE,
         # so a drain lasts one step, not the whole --drain-seconds a long-lived stream would hold.
         self.draining = threading.Event()
-        self._building = 0  # builds running now
-        self._build_gen = 0  # builds started so far
+        self.builds = BuildSlots()
         # Sessions to close, handed over by grpcio callbacks (which must never block).
         self._to_close: queue.SimpleQueue = queue.SimpleQueue()
         threading.Thread(target=self._closer, name="session-closer", daemon=True).start()
@@ -185,16 +184,11 @@ class Servicer:
             threading.Thread(target=self._reaper, name="idle-reaper", daemon=True).start()
 
     def _count_workers_at_start(self) -> None:
-        from .budget import rss_bytes
-
         if not self.pool.wait_ready(300):
             log.warning("env worker processes not ready after 300 s")
             return
         log.info("%d env worker processes ready", len(self.pool))
-        b = self.budget
-        with b._lock:
-            held = sum(r.bytes for r in b._held.values())
-            b.base_rss = max(b.base_rss, rss_bytes() - held)
+        self.budget.rebase()
 
     # -- helpers ---------------------------------------------------------------------------
 
@@ -361,20 +355,23 @@ class Servicer:
         (budget.py) -> built (pool.open_session, then session.py), measuring and recording
         the task's cost on the way -> held in the session table and answered. A failure
         releases what the open holds here: its reservation, the task's measuring."""
+        from .admission import open_session
         from .session import open_response
 
         self._wait_for_workers(context)
         opts, kind = self._options(request)
         frame_bytes, bound = _frame_bytes(opts), self._step_bound(opts)
         plan = self.registry.plan(request.task, opts, frame_bytes, bound, _wait_s(context),
-                                  self._build_slot)
+                                  self.builds.slot)
         placement = place(self.pool, plan, opts.pixels)
         sid, admitted = secrets.token_hex(12), False
         try:
             with self._session_slot():
                 self.budget.admit(sid, plan)
             admitted = True
-            handle = open_session(self, sid, plan, opts, placement, _gave_up(context))
+            handle = open_session(sid, plan, opts, placement, _gave_up(context), pool=self.pool,
+                                  budget=self.budget, registry=self.registry, slots=self.builds,
+                                  pb2=self.pb2)
         except BaseException as e:
             if admitted:
                 self._unreserve(sid)
@@ -482,19 +479,6 @@ class Servicer:
             yield
             self.reserved += 1
         self._update_health()
-
-    @contextlib.contextmanager
-    def _build_slot(self):
-        """Counts a build (or a bare env's, tasks.Registry.env_floor) while it runs: the RSS
-        growth of a build that ran beside another is not taken as its cost."""
-        with self.lock:
-            self._building += 1
-            self._build_gen += 1
-        try:
-            yield
-        finally:
-            with self.lock:
-                self._building -= 1
 
     def _unreserve(self, sid: str) -> None:
         """Releases the reservation of an open that failed after its admission."""

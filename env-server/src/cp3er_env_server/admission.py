@@ -1,0 +1,169 @@
+"""Building an admitted session and measuring what it costs.
+
+`open_session` builds a session that the budget admitted (budget.py): its shards on the env
+worker processes (pool.py) or one Session on a thread of its own (session.py). `BuildWatch`
+runs after each env of the build: it measures the task's memory per env and abandons the build
+when the caller gave up or the next env would not fit. `BuildSlots` counts the builds running
+at once, so that a build that ran beside another is not taken as the measure of its task.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING
+
+from .budget import COST_MARGIN, FLOOR_ENV_BYTES, Budget, Placement, Plan, rss_bytes
+
+if TYPE_CHECKING:
+    from .pool import Pool
+    from .session import Options, SessionHandle
+    from .tasks import Registry
+
+
+class BuildSlots:
+    """The builds running now and the builds started so far: a session's, or a bare env's
+    (`tasks.Registry.env_floor`). Thread-safe."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._running = 0
+        self._started = 0
+
+    @contextlib.contextmanager
+    def slot(self) -> Iterator[None]:
+        """Counts a build while it runs."""
+        with self._lock:
+            self._running += 1
+            self._started += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._running -= 1
+
+    def started(self) -> int:
+        """The builds started so far (for `alone_since`)."""
+        with self._lock:
+            return self._started
+
+    def alone_since(self, started: int) -> bool:
+        """Whether the one build running now is the only one since `started()` was `started`:
+        no other build ran beside it since then."""
+        with self._lock:
+            return self._running == 1 and self._started == started
+
+
+class BuildWatch:
+    """Called after each env of a build (its session-wide index k): measures the task's cost
+    per env from the RSS (over envs 1 and 2 of shard 0, then over the whole build), reports it
+    back (the registry records it, the budget re-checks the reservation with it, the pool keeps
+    a fresh worker's first growth), and abandons the build when the caller gave up or the next
+    env would take the RSS over the budget."""
+
+    def __init__(self, sid: str, opts: Options, plan: Plan, placement: Placement,
+                 gave_up: Callable[[], bool], *, budget: Budget, registry: Registry,
+                 pool: Pool | None, slots: BuildSlots) -> None:
+        self.sid, self.opts, self.plan, self.placement = sid, opts, plan, placement
+        self.gave_up = gave_up
+        self.budget, self.registry, self.pool, self.slots = budget, registry, pool, slots
+        self.per_env = plan.per_env  # the estimate the reservation holds
+        self.before = rss_bytes()
+        self.first = 0
+        self.gen = 0
+        self.rss_after: list[int] = []
+
+    def __call__(self, k: int) -> None:
+        from .session import SessionError
+
+        rss = rss_bytes()
+        self.rss_after.append(rss)
+        n = self.plan.envs
+        if k == 0:
+            self._first_env(rss)
+        if self.plan.measuring is not None:
+            self._measure(k, rss)
+        if k == n - 1:
+            self._whole_build()
+        if self.gave_up():
+            raise SessionError(
+                "DEADLINE_EXCEEDED",
+                "the caller gave up (deadline or cancel) while the session was built; "
+                "the build was abandoned",
+            )
+        if k < n - 1:
+            self.budget.check_build(self.sid, k + 1, n, self.per_env + self.plan.frames)
+
+    def _first_env(self, rss: int) -> None:
+        key = self.plan.cost_key
+        self.first = rss
+        if self.placement.first_fresh:  # what a worker's first env of the task takes
+            growth = self.pool.first_growth
+            growth[key] = max(growth.get(key, 0), rss - self.before)
+        self.gen = self.slots.started()
+
+    def _measure(self, k: int, rss: int) -> None:
+        """Envs after the first of shard 0 (the first carries one-time costs; the first env of
+        another shard carries its worker's). Releases the plan's `measuring` once measured."""
+        m = min(self.placement.sizes[0] - 1, 2)
+        if m == 0:  # one env in shard 0: its cost includes one-time costs; provisional
+            cost, over = max(FLOOR_ENV_BYTES, rss - self.before), 0
+        elif k == m:
+            cost, over = max(FLOOR_ENV_BYTES, (rss - self.first) // m), m
+        else:
+            return
+        self.registry.record_cost(self.plan.task, self.opts.pixels, cost, over,
+                                  self.opts.fast_render)
+        self.plan.measuring.release()
+        self.plan.measuring = None
+        self.per_env = int(cost * COST_MARGIN)
+        self.budget.resize(self.sid, self.plan.need(self.per_env), self.plan.what(self.per_env))
+
+    def _whole_build(self) -> None:
+        """A better estimate from the whole build, unless another build ran meanwhile (its
+        growth would count as this one's)."""
+        sizes = self.placement.sizes
+        over = self.plan.envs - len(sizes)  # envs that are not the first of their shard
+        if over < 2:
+            return
+        if self.slots.alone_since(self.gen):
+            starts = [sum(sizes[:j]) for j in range(len(sizes))]
+            growth = sum(self.rss_after[a + c - 1] - self.rss_after[a]
+                         for a, c in zip(starts, sizes, strict=True))
+            cost = max(FLOOR_ENV_BYTES, growth // over)
+            self.registry.record_cost(self.plan.task, self.opts.pixels, cost, over,
+                                      self.opts.fast_render)
+
+
+def open_session(sid: str, plan: Plan, opts: Options, placement: Placement,
+                 gave_up: Callable[[], bool], *, pool: Pool | None, budget: Budget,
+                 registry: Registry, slots: BuildSlots, pb2) -> SessionHandle:
+    """Builds an admitted session: its shards on the env worker processes of `pool`
+    (pool.build_shards), or without a pool one Session on a thread of its own
+    (session.open_local), inside a build slot, measuring its memory on the way (BuildWatch);
+    returns its SessionHandle. Raises on any failure (DEADLINE_EXCEEDED when the caller gave
+    up), leaving the budget's reservation to the caller."""
+    from .budget import release_free_memory
+    from .pool import build_shards
+    from .session import GAVE_UP_CLOSED, SessionError, SessionHandle, open_local
+
+    if gave_up():
+        raise SessionError("DEADLINE_EXCEEDED", "the caller gave up before the build")
+    watch = BuildWatch(sid, opts, plan, placement, gave_up, budget=budget, registry=registry,
+                       pool=pool, slots=slots)
+    try:
+        if pool is not None:
+            with slots.slot():
+                remote = build_shards(pool, sid, plan.task, plan.cost_key, opts, placement,
+                                      watch, pb2)
+            if gave_up():  # nobody will read the response: close at once, never an orphan
+                remote.close()
+                raise SessionError("DEADLINE_EXCEEDED", GAVE_UP_CLOSED)
+            handle = SessionHandle(sid, opts, None)
+            handle.hold(remote, remote)
+            return handle
+        return open_local(sid, plan.entry, opts, pb2, watch, slots.slot, gave_up)
+    except BaseException:
+        release_free_memory()
+        raise
