@@ -18,7 +18,7 @@ from .budget import COST_MARGIN, FLOOR_ENV_BYTES, Budget, Placement, Plan, rss_b
 
 if TYPE_CHECKING:
     from .pool import Pool
-    from .session import Options, SessionHandle
+    from .session import Handle, Options
     from .tasks import Registry
 
 
@@ -138,15 +138,15 @@ class BuildWatch:
 
 def open_session(sid: str, plan: Plan, opts: Options, placement: Placement,
                  gave_up: Callable[[], bool], *, pool: Pool | None, budget: Budget,
-                 registry: Registry, slots: BuildSlots, pb2) -> SessionHandle:
+                 registry: Registry, slots: BuildSlots, pb2) -> Handle:
     """Builds an admitted session: its shards on the env worker processes of `pool`
     (pool.build_shards), or without a pool one Session on a thread of its own
     (session.open_local), inside a build slot, measuring its memory on the way (BuildWatch);
-    returns its SessionHandle. Raises on any failure (DEADLINE_EXCEEDED when the caller gave
-    up), leaving the budget's reservation to the caller."""
+    returns its handle (session.Handle). Raises on any failure (DEADLINE_EXCEEDED when the
+    caller gave up), leaving the budget's reservation to the caller."""
     from .budget import release_free_memory
     from .pool import build_shards
-    from .session import GAVE_UP_CLOSED, SessionError, SessionHandle, open_local
+    from .session import RemoteHandle, SessionError, keep_unless_gone, open_local
 
     if gave_up():
         raise SessionError("DEADLINE_EXCEEDED", "the caller gave up before the build")
@@ -157,12 +157,9 @@ def open_session(sid: str, plan: Plan, opts: Options, placement: Placement,
             with slots.slot():
                 remote = build_shards(pool, sid, plan.task, plan.cost_key, opts, placement,
                                       watch, pb2)
-            if gave_up():  # nobody will read the response: close at once, never an orphan
-                remote.close()
-                raise SessionError("DEADLINE_EXCEEDED", GAVE_UP_CLOSED)
-            handle = SessionHandle(sid, opts, None)
-            handle.hold(remote, remote)
-            return handle
+            handle = RemoteHandle(sid, opts, remote)
+            handle.hold(remote)
+            return keep_unless_gone(handle, gave_up)
         return open_local(sid, plan.entry, opts, pb2, watch, slots.slot, gave_up)
     except BaseException:
         release_free_memory()

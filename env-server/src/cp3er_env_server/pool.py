@@ -531,6 +531,16 @@ class RemoteSession:
         return any(sh.worker is worker and sh.generation == worker.generation
                    for sh in self.shards)
 
+    def where(self) -> str:
+        """The worker processes of the shards and their envs, for the log."""
+        return "worker processes " + ", ".join(
+            f"{sh.worker.index} (envs {sh.offset}..{sh.offset + sh.count - 1})"
+            for sh in self.shards)
+
+    def error(self, code: str, message: str) -> Exception:
+        """The SessionError that a shard's failure (`code`, `message`) is raised as."""
+        return self._SessionError(code, message)
+
     def check_started(self, env_ids: list[int]) -> None:
         started, broken = self.started, self.broken
         for i in env_ids:
@@ -626,7 +636,7 @@ class RemoteResult:
         if error is not None:
             if self._on_error is not None:
                 self._on_error()
-            raise s._SessionError(error[0], error[1])
+            raise s.error(error[0], error[1])
         if parts and type(parts[0]) is not bytes:  # packed: the shards' Batch objects
             from .batch import Batch
 

@@ -30,7 +30,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .batch import Batch
 from .budget import BudgetError, place
 
 log = logging.getLogger("cp3er_env_server")
@@ -491,8 +490,7 @@ class Servicer:
         """A worker process died (pool.py calls this before starting it again): its sessions
         are lost; their shards on other workers are closed and their budget released."""
         with self.lock:
-            lost = [(sid, h) for sid, h in self.sessions.items()
-                    if h.remote is not None and h.remote.uses(worker)]
+            lost = [(sid, h) for sid, h in self.sessions.items() if h.uses(worker)]
             for sid, h in lost:
                 del self.sessions[sid]
                 h.closed = True
@@ -500,8 +498,7 @@ class Servicer:
             while len(self._lost) > 4096:  # a bounded memory of them
                 self._lost.pop(next(iter(self._lost)))
         for sid, h in lost:
-            h.remote.close(wait=False)
-            h.session = None
+            h.close(wait=False)
             self.budget.release(sid)
             log.error("session %s lost: %s", sid, why)
         self._update_health()
@@ -512,22 +509,10 @@ class Servicer:
         if h is None:
             return False
         h.closed = True
-        if h.remote is not None:
-            h.remote.close(timeout=30)
-            h.session = None
-        else:
-
-            def close():
-                if h.session is not None:
-                    h.session.close()
-                    h.session = None
-
-            fut = h.worker.submit(close)
-            h.worker.stop()
-            try:
-                fut.result(timeout=30)
-            except Exception as e:
-                log.warning("closing session %s: %s", sid, e)
+        try:
+            h.close(timeout=30)
+        except Exception as e:
+            log.warning("closing session %s: %s", sid, e)
         from .budget import release_free_memory
 
         release_free_memory()
@@ -568,19 +553,7 @@ class Servicer:
                     f"seeds: got {len(seeds)} seeds for {len(ids)} envs; "
                     "give none or one per env reset",
                 )
-            if h.remote is not None:
-                h.touch()
-                try:
-                    return h.remote.submit("reset", ids, seeds).result()
-                finally:
-                    h.touch()
-            resp = self.pb2.ResetResponse()
-            if h.opts.packed:
-                batch = h.run(lambda s: s.reset(ids, seeds, Batch()), inline=True).result()
-                batch.fill(resp.batch)
-                return resp
-            h.run(lambda s: s.reset(ids, seeds, resp.timesteps), inline=True).result()
-            return resp
+            return h.reset(ids, seeds)
 
         return self._call(context, run)
 
@@ -589,31 +562,7 @@ class Servicer:
         h = self._handle(request.session_id)
         ids = self._env_ids(request.env_ids, h.opts.num_envs)
         actions = self._check_actions(h, ids, request)
-        if h.remote is not None:  # sent to the worker processes now; merged by .result()
-            if stream_failed is not None and stream_failed.is_set():
-                raise self._SessionError("ABORTED", "an earlier request of this stream failed")
-            h.remote.check_started(ids)
-            h.touch()
-            on_error = stream_failed.set if stream_failed is not None else None
-            return h, h.remote.submit("step", ids, actions, on_error)
-        packed = h.opts.packed
-
-        def job(s):
-            if stream_failed is not None and stream_failed.is_set():
-                raise self._SessionError("ABORTED", "an earlier request of this stream failed")
-            try:
-                resp = self.pb2.StepResponse()
-                if packed:
-                    s.step(ids, actions, Batch()).fill(resp.batch)
-                else:
-                    s.step(ids, actions, resp.timesteps)
-                return resp
-            except BaseException:
-                if stream_failed is not None:
-                    stream_failed.set()
-                raise
-
-        return h, h.run(job, inline=inline)
+        return h, h.step(ids, actions, stream_failed, inline)
 
     def Step(self, request, context):
         return self._call(context, lambda: self._submit_step(request, inline=True)[1].result())

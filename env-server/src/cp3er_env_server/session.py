@@ -29,6 +29,7 @@ from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -36,6 +37,9 @@ from .adapter import EnvAdapter, TaskError, TaskSpec
 from .batch import TERMINATED, TRUNCATED, WHOLE_STACK, Batch, finite_info
 from .render import CameraError, ThreadGLContext
 from .tasks import TaskEntry
+
+if TYPE_CHECKING:
+    from .pool import RemoteResult, RemoteSession
 
 log = logging.getLogger(__name__)
 
@@ -526,33 +530,44 @@ def build_on_thread(sid: str, entry: TaskEntry, opts: Options, pb2,
 # Why an open fails when its caller is gone once the session is built.
 GAVE_UP_CLOSED = ("the caller gave up (deadline or cancel) while the session was built; "
                   "it was closed")
+# Why a StepStream request fails once an earlier request of the stream failed.
+STREAM_FAILED = "an earlier request of this stream failed"
 
 
-def open_local(sid: str, entry: TaskEntry, opts: Options, pb2,
-               after_env: Callable[[int], None] | None = None,
-               slot: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext,
-               gave_up: Callable[[], bool] = lambda: False) -> SessionHandle:
-    """An in-process session, built on its own thread (`build_on_thread`); returns its handle.
-    Closes it at once (DEADLINE_EXCEEDED) when the caller gave up meanwhile."""
-    session, worker = build_on_thread(sid, entry, opts, pb2, after_env, slot)
-    handle = SessionHandle(sid, opts, worker)
-    handle.hold(session)
-    if gave_up():  # nobody will read the response: close at once, never leave an orphan
+def keep_unless_gone(handle: Handle, gave_up: Callable[[], bool]) -> Handle:
+    """The handle of a session just built; when its caller gave up meanwhile nobody will read
+    the response, so the session is discarded at once (never an orphan) and the open fails
+    with DEADLINE_EXCEEDED."""
+    if gave_up():
         handle.discard()
         raise SessionError("DEADLINE_EXCEEDED", GAVE_UP_CLOSED)
     return handle
 
 
-class SessionHandle:
-    """What handler threads hold: immutable facts plus the worker to send jobs to."""
+def open_local(sid: str, entry: TaskEntry, opts: Options, pb2,
+               after_env: Callable[[int], None] | None = None,
+               slot: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext,
+               gave_up: Callable[[], bool] = lambda: False) -> Handle:
+    """An in-process session, built on its own thread (`build_on_thread`); returns its handle
+    (`keep_unless_gone`)."""
+    session, worker = build_on_thread(sid, entry, opts, pb2, after_env, slot)
+    handle = SessionHandle(sid, opts, worker, pb2)
+    handle.hold(session)
+    return keep_unless_gone(handle, gave_up)
 
-    def __init__(self, sid: str, opts: Options, worker: Worker | None) -> None:
+
+class Handle:
+    """What the service holds of an open session, wherever its envs run: the facts requests are
+    checked against (options, spec, action bounds), when it was last used, and the calls that
+    reach its envs. Both kinds answer the same calls, so the service never asks which it holds:
+    `SessionHandle`, a Session on a thread of this process, and `RemoteHandle`, its shards in
+    env worker processes (pool.py)."""
+
+    def __init__(self, sid: str, opts: Options) -> None:
         self.id = sid
         self.opts = opts
-        self.worker = worker
-        self.session: Session | None = None
-        # With env worker processes (pool.py): the session's shards there (worker is None).
-        self.remote = None
+        # The built session (a Session, or a pool.RemoteSession); None once it is freed.
+        self.session: Any = None
         self.spec: TaskSpec | None = None
         self.action_low: np.ndarray | None = None
         self.action_high: np.ndarray | None = None
@@ -561,14 +576,11 @@ class SessionHandle:
         self.action_high_int: np.ndarray | None = None
         self.finite_bounds = False  # both bounds finite: the fast path of the action check
         self.closed = False
-        self.busy = 0
         self.last_used = time.monotonic()
-        self.lock = threading.Lock()
 
-    def hold(self, session, remote=None) -> None:
-        """Holds the built session (a Session, or with env worker processes its `remote`
-        RemoteSession, pool.py) and its spec's action bounds, for the checks of Step."""
-        self.session, self.remote = session, remote
+    def hold(self, session: Any) -> None:
+        """Holds the built session and its spec's action bounds, for the checks of Step."""
+        self.session = session
         spec = self.spec = session.spec
         self.action_low = np.asarray(spec.action_low, dtype=np.float64)
         self.action_high = np.asarray(spec.action_high, dtype=np.float64)
@@ -578,30 +590,56 @@ class SessionHandle:
         self.finite_bounds = bool(
             np.isfinite(self.action_low).all() and np.isfinite(self.action_high).all())
 
+    def touch(self) -> None:
+        self.last_used = time.monotonic()
+
+    def reset(self, env_ids: list[int], seeds: list[int]) -> object:
+        """Resets the envs `env_ids` (with `seeds`: none, or one per env); returns the
+        ResetResponse or its serialized bytes."""
+        raise NotImplementedError
+
+    def step(self, env_ids: list[int], actions: np.ndarray,
+             failed: threading.Event | None = None, inline: bool = False) -> Any:
+        """Submits a Step of the envs `env_ids` with their checked `actions`; `.result()` of
+        what it returns is the StepResponse or its serialized bytes. `failed`: the event of a
+        StepStream, set when this step fails; once it is set, the stream's later steps fail
+        with ABORTED. `inline`: a state-only session may step on the calling thread (see the
+        module doc)."""
+        raise NotImplementedError
+
+    def close(self, timeout: float = 30.0, wait: bool = True) -> None:
+        """Closes the session and frees its envs; waits up to `timeout` seconds for that (and
+        raises what the close raised) unless `wait` is False."""
+        raise NotImplementedError
+
     def discard(self) -> None:
         """Closes a session built for a caller who is gone (it was never registered)."""
-        if self.remote is not None:
-            self.remote.close()
-            return
-        try:
-            self.worker.submit(self.session.close).result(timeout=30)
-        finally:
-            self.worker.stop()
-            self.worker.join(30)
+        raise NotImplementedError
+
+    def uses(self, worker: object) -> bool:
+        """Whether some of the session's envs run in env worker process `worker`."""
+        return False
+
+    def where(self) -> str:
+        """Where the session's envs run, for the log."""
+        raise NotImplementedError
 
     def describe(self) -> str:
         """The session's task, options and where its envs run, for the log."""
         spec, opts = self.spec, self.opts
-        if self.remote is not None:
-            where = "worker processes " + ", ".join(
-                f"{sh.worker.index} (envs {sh.offset}..{sh.offset + sh.count - 1})"
-                for sh in self.remote.shards)
-        else:
-            where = f"thread {self.worker.ident}"
         return (f"{spec.name} x{opts.num_envs} (seed {opts.seed}, stack {opts.frame_stack}, "
                 f"repeat {opts.action_repeat}, size {opts.image_size}, camera "
                 f"{opts.camera or spec.default_camera!r}, pixels {opts.pixels}, state "
-                f"{opts.state}) on {where}")
+                f"{opts.state}) on {self.where()}")
+
+
+class SessionHandle(Handle):
+    """An in-process session: a Session on its own worker thread, which runs its jobs."""
+
+    def __init__(self, sid: str, opts: Options, worker: Worker, pb2=None) -> None:
+        super().__init__(sid, opts)
+        self.worker = worker
+        self.pb2 = pb2
 
     def run(self, fn: Callable[[Session], object], inline: bool = False) -> Future | Done:
         """Submits fn(session) to the session's thread; NOT_FOUND once the session is closed.
@@ -621,8 +659,96 @@ class SessionHandle:
             return self.worker.run_inline(job)
         return self.worker.submit(job)
 
-    def touch(self) -> None:
-        self.last_used = time.monotonic()
+    def reset(self, env_ids: list[int], seeds: list[int]) -> object:
+        resp = self.pb2.ResetResponse()
+        if self.opts.packed:
+            batch = self.run(lambda s: s.reset(env_ids, seeds, Batch()), inline=True).result()
+            batch.fill(resp.batch)
+            return resp
+        self.run(lambda s: s.reset(env_ids, seeds, resp.timesteps), inline=True).result()
+        return resp
+
+    def step(self, env_ids: list[int], actions: np.ndarray,
+             failed: threading.Event | None = None, inline: bool = False) -> Future | Done:
+        packed, pb2 = self.opts.packed, self.pb2
+
+        def job(s: Session):
+            if failed is not None and failed.is_set():
+                raise SessionError("ABORTED", STREAM_FAILED)
+            try:
+                resp = pb2.StepResponse()
+                if packed:
+                    s.step(env_ids, actions, Batch()).fill(resp.batch)
+                else:
+                    s.step(env_ids, actions, resp.timesteps)
+                return resp
+            except BaseException:
+                if failed is not None:
+                    failed.set()
+                raise
+
+        return self.run(job, inline=inline)
+
+    def close(self, timeout: float = 30.0, wait: bool = True) -> None:
+        def close():
+            if self.session is not None:
+                self.session.close()
+                self.session = None
+
+        fut = self.worker.submit(close)
+        self.worker.stop()
+        if wait:
+            fut.result(timeout=timeout)
+
+    def discard(self) -> None:
+        try:
+            self.worker.submit(self.session.close).result(timeout=30)
+        finally:
+            self.worker.stop()
+            self.worker.join(30)
+
+    def where(self) -> str:
+        return f"thread {self.worker.ident}"
+
+
+class RemoteHandle(Handle):
+    """A session whose envs run in env worker processes: its shards (`remote`, a
+    pool.RemoteSession), which merge the shards' replies into one."""
+
+    def __init__(self, sid: str, opts: Options, remote: RemoteSession) -> None:
+        super().__init__(sid, opts)
+        # Kept once closed: a call that raced the close goes to the shards, which refuse it.
+        self.remote = remote
+
+    def reset(self, env_ids: list[int], seeds: list[int]) -> object:
+        self.touch()
+        try:
+            return self.remote.submit("reset", env_ids, seeds).result()
+        finally:
+            self.touch()
+
+    def step(self, env_ids: list[int], actions: np.ndarray,
+             failed: threading.Event | None = None, inline: bool = False) -> RemoteResult:
+        # Sent to the worker processes now; RemoteResult.result() merges their replies.
+        if failed is not None and failed.is_set():
+            raise SessionError("ABORTED", STREAM_FAILED)
+        self.remote.check_started(env_ids)
+        self.touch()
+        return self.remote.submit("step", env_ids, actions,
+                                  failed.set if failed is not None else None)
+
+    def close(self, timeout: float = 30.0, wait: bool = True) -> None:
+        self.remote.close(timeout=timeout, wait=wait)
+        self.session = None
+
+    def discard(self) -> None:
+        self.remote.close()
+
+    def uses(self, worker: object) -> bool:
+        return self.remote.uses(worker)
+
+    def where(self) -> str:
+        return self.remote.where()
 
 
 def task_info(pb2, spec: TaskSpec):
@@ -644,7 +770,7 @@ def task_info(pb2, spec: TaskSpec):
     )
 
 
-def open_response(pb2, handle: SessionHandle, kind: int):
+def open_response(pb2, handle: Handle, kind: int):
     """The OpenSessionResponse of a built session (`kind`: its ObservationKind)."""
     spec, opts = handle.spec, handle.opts
     obs_specs = []
