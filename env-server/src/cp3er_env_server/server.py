@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from .budget import BudgetError, place
+from .grpcio_internals import call_state
 
 log = logging.getLogger("cp3er_env_server")
 
@@ -139,7 +140,6 @@ class Servicer:
         self._SessionError = SessionError
         # What _call maps to a status (looked up once, not on every call).
         self._mapped = (SessionError, TaskError, BudgetError)
-        self._abort_error_types = (grpc.RpcError,)
         self.args = args
         self.pb2 = pb2
         self.registry = registry
@@ -201,7 +201,7 @@ class Servicer:
         except self._mapped as e:
             self._abort(context, e.code, e.message)
         except Exception as e:
-            if isinstance(e, self._abort_error_types) or type(e).__name__ == "_AbortError":
+            if isinstance(e, self._grpc.RpcError) or call_state(context).aborted:
                 raise
             log.exception("internal error")
             self._abort(context, "INTERNAL", f"internal error: {type(e).__name__}: {e}")
@@ -613,11 +613,10 @@ class Servicer:
 
         def on_done():
             finished.set()
-            # grpcio records a cancel (client cancel, dropped connection, killed client) on the
-            # call's state before it runs these callbacks; the public API cannot tell a drop
-            # that looks like a half-close from a real one, so read it, with a fallback.
-            client = getattr(getattr(context, "_state", None), "client", None)
-            cancelled = client == "cancelled" if isinstance(client, str) else not done["clean"]
+            # A cancel, as grpcio recorded it (grpcio_internals); without that record, a call
+            # that did not end cleanly (an error status, the end of its requests) was cancelled.
+            client = call_state(context).client
+            cancelled = client == "cancelled" if client is not None else not done["clean"]
             if not cancelled or self.args.keep_sessions_on_cancel or self._stop.is_set():
                 return
             # This runs on grpcio's polling thread: hand the closing (which waits for a
