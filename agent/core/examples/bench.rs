@@ -20,7 +20,6 @@ use cp3er_agent::{ActorInput, Agent, Batch, Config, ConsistencyTarget, ObsRef, O
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::io::BufRead;
-use std::path::PathBuf;
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
 
@@ -77,22 +76,6 @@ fn machine(device: Device) -> String {
         m = format!("{gpu} (CUDA); host {m}");
     }
     m
-}
-
-fn write_section(text: &str) -> std::io::Result<PathBuf> {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../docs/benchmarks.md");
-    let (begin, end) = ("<!-- BEGIN agent -->", "<!-- END agent -->");
-    let old = std::fs::read_to_string(&path).unwrap_or_else(|_| "# Benchmarks\n\n".into());
-    let block = format!("{begin}\n{text}{end}");
-    let new = match (old.find(begin), old.find(end)) {
-        (Some(b), Some(e)) if e > b => format!("{}{block}{}", &old[..b], &old[e + end.len()..]),
-        _ => format!("{}\n\n{block}\n", old.trim_end()),
-    };
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir)?;
-    }
-    std::fs::write(&path, new)?;
-    Ok(path)
 }
 
 /// A timed update case of `--serve`.
@@ -371,7 +354,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     );
     print!("{text}");
     if !no_write {
-        let p = write_section(&text)?;
+        let p = cp3er_agent::bench_doc::write_section("agent", &text)?;
         println!("wrote {}", p.display());
     }
     Ok(())

@@ -414,10 +414,9 @@ impl Agent {
 
     /// The encoder output h of pixels or a state already on the device (no shift).
     fn features(&self, obs: &Tensor) -> Tensor {
-        let x = self.upload(obs, self.kind);
         match &self.encoder {
-            Some(e) => e.forward(&x),
-            None => x,
+            Some(e) => e.forward(&self.upload(obs, obs.kind())),
+            None => self.upload(obs, self.kind),
         }
     }
 
@@ -480,7 +479,7 @@ impl Agent {
     /// noise levels of L_c looked up on the host.
     fn inputs(&self, batch: &Batch, noise: &UpdateNoise) -> Inputs {
         let pixels = self.encoder.is_some();
-        // Pixels stay uint8 through the shift and become floats in `encode`.
+        // Pixels stay uint8 through the shift and become floats in the encoder.
         let obs_up = |t: &Tensor| {
             if pixels {
                 self.upload(t, Kind::Uint8)
@@ -533,12 +532,17 @@ impl Agent {
 
     /// h (with gradient) and next_h (without) of the augmented observations.
     fn encode(&self, obs: &Tensor, next_obs: &Tensor) -> (Tensor, Tensor) {
+        (
+            self.encode_one(obs),
+            tch::no_grad(|| self.encode_one(next_obs)),
+        )
+    }
+
+    /// The encoder output of augmented observations (the input itself for states).
+    fn encode_one(&self, obs: &Tensor) -> Tensor {
         match &self.encoder {
-            Some(e) => (
-                e.forward(&obs.to_kind(self.kind)),
-                tch::no_grad(|| e.forward(&next_obs.to_kind(self.kind))),
-            ),
-            None => (obs.shallow_clone(), next_obs.shallow_clone()),
+            Some(e) => e.forward(obs),
+            None => obs.shallow_clone(),
         }
     }
 
@@ -615,8 +619,10 @@ impl Agent {
         clock.mark("upload");
         let (obs, next_obs) = self.augment(&inp);
         clock.mark("augment");
-        let (h, next_h) = self.encode(&obs, &next_obs);
+        let h = self.encode_one(&obs);
         clock.mark("encoder");
+        let next_h = tch::no_grad(|| self.encode_one(&next_obs));
+        clock.mark("encoder_next");
         let critic = self.critic_step(&inp, &h, &next_h, &mut clock);
         // The actor sees h from before the critic step, detached.
         let actor = self.actor_step(&inp, &h.detach(), &mut clock);

@@ -63,6 +63,41 @@ pub enum RenderQuality {
     Fast,
 }
 
+/// The number format of the networks' forward and backward passes on the device.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// float32 throughout (the paper's, the release's).
+    #[default]
+    Fp32,
+    /// bfloat16 for the encoder's convolutions (forward and backward), as autocast would run
+    /// them; weights, gradients, Adam states, the MLPs and every loss stay float32. Only where
+    /// the device computes bf16 natively: a CUDA GPU, or a CPU with AVX512_BF16 or AMX. Elsewhere
+    /// the agent says so and runs fp32.
+    Bf16,
+}
+
+impl Precision {
+    /// The name used in config.toml and on the command line.
+    pub fn key(self) -> &'static str {
+        match self {
+            Precision::Fp32 => "fp32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Precision, String> {
+        match s {
+            "fp32" => Ok(Precision::Fp32),
+            "bf16" => Ok(Precision::Bf16),
+            other => Err(format!("precision {other:?}: expected fp32 or bf16")),
+        }
+    }
+}
+
 /// Which learning algorithm `cp3er train` runs on the shared loop, encoder, replay and fleet.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -192,6 +227,10 @@ pub struct Config {
     /// PPE sharpness alpha (eq. 8).
     pub ppe_alpha: f64,
 
+    /// Number format of the encoder's passes: `fp32` (default) or `bf16` (where the device has
+    /// it; fp32 master weights, Adam states and losses).
+    pub precision: Precision,
+
     // ---- Augmentation ----
     /// Replicate padding of the random shift, in pixels (shifts are in [-pad, pad]).
     pub shift_pad: i64,
@@ -268,6 +307,7 @@ impl Default for Config {
             gamma: 0.99,
             ppe_alpha: 2.0,
             shift_pad: 4,
+            precision: Precision::Fp32,
             image_size: 84,
             render_quality: RenderQuality::Suite,
             dormant_tau: 0.025,

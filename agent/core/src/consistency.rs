@@ -3,6 +3,7 @@
 use tch::{nn, Tensor};
 
 use crate::config::{ActorInput, Config, DenoiserClamp};
+use crate::encoder::trunk_linear;
 
 /// Karras noise levels s_k = (smax^(1/rho) + k/(N-1) (smin^(1/rho) - smax^(1/rho)))^rho,
 /// k = 0..N-1: s_0 = sigma_max down to s_{N-1} = sigma_min.
@@ -152,8 +153,8 @@ impl ConsistencyPolicy {
     /// The state h the policy is conditioned on: trunk(h) = tanh(LN(W h)) or h itself.
     pub fn condition(&self, h: &Tensor) -> Tensor {
         match &self.trunk {
-            Some((lin, ln)) => h.apply(lin).apply(ln).tanh(),
-            None => h.shallow_clone(),
+            Some((lin, ln)) => trunk_linear(h, lin).apply(ln).tanh(),
+            None => h.to_kind(self.out.ws.kind()),
         }
     }
 

@@ -3,6 +3,7 @@ use tch::{nn, Kind, Tensor};
 
 use crate::config::Config;
 use crate::consistency::ortho_linear;
+use crate::encoder::trunk_linear;
 
 /// A batch of K-component Gaussian mixtures over the value: each of shape [B, K].
 #[derive(Debug)]
@@ -84,7 +85,7 @@ impl MogCritic {
 
     /// Z_phi(h, a): sigma_k = init_scale * softplus(s_k) / softplus(0) + 1e-4.
     pub fn forward(&self, h: &Tensor, a: &Tensor) -> Mog {
-        let f = h.apply(&self.trunk).apply(&self.trunk_ln);
+        let f = trunk_linear(h, &self.trunk).apply(&self.trunk_ln);
         let x = Tensor::cat(&[f, a.shallow_clone()], 1);
         let x = x.apply(&self.l1).apply(&self.ln1).relu();
         let x = x.apply(&self.l2).apply(&self.ln2).relu();

@@ -12,6 +12,7 @@ use crate::augment::random_shift;
 use crate::checkpoint::{Common, StateReader, StateWriter};
 use crate::config::{parse_schedule, Config};
 use crate::consistency::ortho_linear;
+use crate::encoder::trunk_linear;
 use crate::encoder::Encoder;
 use crate::noise::{self, AgentRng};
 use crate::replay::Batch;
@@ -36,7 +37,7 @@ impl Trunk {
         )
     }
     fn forward(&self, h: &Tensor) -> Tensor {
-        h.apply(&self.0).apply(&self.1).tanh()
+        trunk_linear(h, &self.0).apply(&self.1).tanh()
     }
 }
 

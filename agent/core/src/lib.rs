@@ -34,6 +34,8 @@ pub mod adam;
 pub mod agent;
 pub mod algo;
 pub mod augment;
+#[cfg(feature = "introspection")]
+pub mod bench_doc;
 pub mod checkpoint;
 pub mod config;
 pub mod consistency;
@@ -51,7 +53,7 @@ pub mod task_settings;
 pub use agent::{Agent, UpdateMetrics};
 pub use algo::{load_algorithm, new_algorithm, Algorithm};
 pub use config::{
-    ActorInput, Algo, Config, ConsistencyTarget, DenoiserClamp, Proxy, RenderQuality,
+    ActorInput, Algo, Config, ConsistencyTarget, DenoiserClamp, Precision, Proxy, RenderQuality,
 };
 pub use drqv2::DrqV2;
 pub use replay::{Batch, ObsRef, Replay, Sampler};

@@ -5,8 +5,8 @@ use std::sync::MutexGuard;
 use tch::{nn, Device};
 
 use crate::adam::Adam;
-use crate::config::Config;
-use crate::encoder::Encoder;
+use crate::config::{Config, Precision};
+use crate::encoder::{effective_precision, Encoder};
 use crate::{Error, ObsSpec, Result};
 
 /// An agent under construction: torch's generator seeded and held, the encoder built.
@@ -39,8 +39,11 @@ impl Setup {
         let init = crate::init_lock();
         tch::manual_seed(seed as i64);
         let enc_vs = nn::VarStore::new(device);
-        let (encoder, repr_dim) =
+        let (mut encoder, repr_dim) =
             Encoder::for_spec(&enc_vs.root(), spec, cfg.encoder_channels, device)?;
+        if let Some(e) = encoder.as_mut() {
+            e.bf16 = effective_precision(cfg.precision, device) == Precision::Bf16;
+        }
         Ok(Setup {
             _init: init,
             device,

@@ -1,6 +1,6 @@
 //! `heap::keep_freed_memory`: an update at the pixel test's sizes reuses the pages of the last
-//! update's tensors, where glibc's defaults give them back to the kernel after each update and
-//! fault them in again. Its own test binary: the settings are process-wide.
+//! update's tensors (where glibc's defaults may give them back to the kernel after each update
+//! and fault them in again). Its own test binary: the settings are process-wide.
 #![cfg(all(target_os = "linux", target_env = "gnu"))]
 
 use cp3er_agent::heap::{keep_freed_memory, HeapTuning};
@@ -41,8 +41,8 @@ fn batch(b: i64) -> Batch {
 
 /// The fewest minor page faults of 5 updates, after 2 that warm the heap up. The fewest, not
 /// the median: on a loaded machine the kernel's proactive reclaim can page out the kept pages
-/// between two updates (the test command of 2026-12-20 saw a median of 1135 against 6881), while
-/// with glibc's defaults every update faults its pages in again.
+/// between two updates (the test command of 2026-12-20 saw a median of 1135 with the thresholds
+/// set, where the fewest was far below).
 fn faults_per_update(agent: &mut Agent, b: &Batch) -> i64 {
     for _ in 0..2 {
         agent.update(b);
@@ -78,13 +78,17 @@ fn an_update_reuses_the_pages_of_the_last_ones_tensors() {
     eprintln!(
         "minor faults per update: {default} with glibc's defaults, {kept} with the thresholds set"
     );
-    // 1000 faults are 4 MB of pages: a tenth of the tensors of one such update.
+    // What `keep_freed_memory` guarantees: once the heap holds an update's tensors, the next
+    // update takes its pages from it. 1000 faults are 4 MB of pages, a tenth of the tensors of one
+    // such update. glibc's defaults are not asserted on: some kernels and glibc builds keep the
+    // pages without the thresholds (0 faults with the defaults on kernel 7.3), others fault
+    // thousands in again each update (6881 on the machine of 2026-12-20).
     assert!(
-        default > 1000,
-        "glibc's defaults fault an update's pages in again: {default}"
-    );
-    assert!(
-        kept * 20 < default,
-        "with the thresholds set the pages are reused: {kept} against {default}"
+        kept < KEPT_HEAP_FAULTS,
+        "with the thresholds set an update faults {kept} pages in (at most {KEPT_HEAP_FAULTS} \
+         expected); glibc's defaults gave {default}"
     );
 }
+
+/// The most minor faults an update may take once the heap keeps its freed tensors.
+const KEPT_HEAP_FAULTS: i64 = 1000;

@@ -58,7 +58,7 @@ impl Agent {
     }
 
     /// Seconds per phase of the last update when profiling was on: `upload`, `augment`,
-    /// `encoder`, `critic_target`, `critic_forward`, `critic_backward`, `critic_step`,
+    /// `encoder`, `encoder_next`, `critic_target`, `critic_forward`, `critic_backward`, `critic_step`,
     /// `actor_forward`, `actor_backward`, `actor_step`, `target_update`, `readback`.
     pub fn phase_times(&self) -> &[(&'static str, f64)] {
         &self.hooks.phases

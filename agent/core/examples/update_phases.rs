@@ -1,0 +1,323 @@
+//! Where an update's time goes: each phase of `Agent::update` timed (median of `--rounds`), its
+//! FLOPs counted from the shapes, and the same kernels (the encoder's convolutions, the trunk's
+//! matrix product) timed alone on the same core in the same run.
+//!
+//! cargo run --release -p cp3er-agent --example update_phases -- [--only SIDE,CHANNELS,HIDDEN,BATCH]
+//!     [--rounds 15] [--precision fp32|bf16] [--write]
+//!
+//! The default case is `dmc-cpu` at 64x64 (16 channels, hidden 128, batch 128, action dim 6).
+//! One torch thread unless OMP_NUM_THREADS says. `--write` rewrites the `update-phases` section
+//! of docs/benchmarks.md.
+use cp3er_agent::{Agent, Batch, Config, ObsSpec, Precision};
+use std::collections::BTreeMap;
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+const ACTION_DIM: i64 = 6;
+
+fn median(mut v: Vec<f64>) -> (f64, f64, f64) {
+    v.sort_by(f64::total_cmp);
+    (v[v.len() / 2], v[0], v[v.len() - 1])
+}
+
+/// Median seconds of `f` over `rounds` calls after two warm-ups.
+fn time(rounds: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    f();
+    median(
+        (0..rounds)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64()
+            })
+            .collect(),
+    )
+    .0
+}
+
+/// Forward FLOPs (2 per multiply-add) of the encoder's four 3x3 convs on one image, per conv.
+fn conv_flops(side: i64, ch: i64) -> Vec<(i64, i64, i64, i64, f64)> {
+    // (in channels, out channels, input side, stride, FLOPs)
+    let mut out = Vec::new();
+    let (mut s, mut c_in) = (side, 9);
+    for (i, stride) in [2, 1, 1, 1].into_iter().enumerate() {
+        let o = (s - 3) / stride + 1;
+        out.push((c_in, ch, s, stride, 2.0 * (o * o * ch * c_in * 9) as f64));
+        let _ = i;
+        s = o;
+        c_in = ch;
+    }
+    out
+}
+
+/// FLOPs of a Linear layer's forward on `b` rows.
+fn lin(b: i64, i: i64, o: i64) -> f64 {
+    2.0 * (b * i * o) as f64
+}
+
+/// FLOPs per phase, from the shapes (forward = 1x, backward = 2x where both the weight and the
+/// input gradient are formed).
+fn phase_flops(cfg: &Config, side: i64) -> BTreeMap<&'static str, f64> {
+    let b = cfg.batch_size as i64;
+    let (f, h, k, m) = (
+        cfg.feature_dim as i64,
+        cfg.hidden_dim as i64,
+        cfg.num_mixtures as i64,
+        cfg.num_target_samples as i64,
+    );
+    let ch = cfg.encoder_channels as i64;
+    let convs = conv_flops(side, ch);
+    let enc: f64 = convs.iter().map(|c| c.4).sum::<f64>() * b as f64;
+    // The backward forms every weight gradient and the input gradients of convs 1-3 (the
+    // pixels need none).
+    let enc_back = enc + convs[1..].iter().map(|c| c.4).sum::<f64>() * b as f64;
+    let o = (side - 3) / 2 + 1 - 6;
+    let repr = ch * o * o;
+    let td = cfg.time_embed_dim as i64;
+    let a = ACTION_DIM;
+    let critic = lin(b, repr, f) + lin(b, f + a, h) + lin(b, h, h) + 3.0 * lin(b, h, k);
+    let trunk = lin(b, repr, f);
+    let mlp = lin(b, a + td + f, h) + 2.0 * lin(b, h, h) + lin(b, h, a) + lin(b, td, 2 * td) * 2.0;
+    let mog_samples = (b * m * k * 8) as f64;
+    let mut p = BTreeMap::new();
+    p.insert("encoder", enc);
+    p.insert("encoder_next", enc);
+    p.insert("critic_target", trunk + mlp + critic + mog_samples);
+    p.insert("critic_forward", critic + (b * m * k * 10) as f64);
+    p.insert("critic_backward", 2.0 * critic + enc_back);
+    // Q term (policy sample + critic) and L_c (online + EMA target denoiser).
+    p.insert("actor_forward", trunk + 3.0 * mlp + critic + trunk);
+    p.insert("actor_backward", 2.0 * (trunk + 2.0 * mlp + critic));
+    p
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let value = |name: &str| {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+    };
+    cp3er_agent::heap::keep_freed_memory();
+    if std::env::var_os("OMP_NUM_THREADS").is_none() {
+        tch::set_num_threads(1);
+    }
+    let rounds: usize = value("--rounds").and_then(|v| v.parse().ok()).unwrap_or(15);
+    let shape: Vec<i64> = value("--only")
+        .map(String::as_str)
+        .unwrap_or("64,16,128,128")
+        .split(',')
+        .map(|x| {
+            x.parse()
+                .expect("--only SIDE,CHANNELS,HIDDEN,BATCH: integers")
+        })
+        .collect();
+    let [side, ch, hid, b] = shape[..] else {
+        panic!("--only takes four integers: SIDE,CHANNELS,HIDDEN,BATCH")
+    };
+    let precision: Precision = value("--precision")
+        .map(|p| p.parse().expect("--precision fp32|bf16"))
+        .unwrap_or_default();
+    let cfg = Config {
+        encoder_channels: ch as usize,
+        hidden_dim: hid as usize,
+        batch_size: b as usize,
+        image_size: side as u32,
+        precision,
+        ..Config::preset("dmc-cpu").expect("preset")
+    };
+    let spec = ObsSpec::pixels(9, side as usize, side as usize);
+    let mut agent = Agent::new(&cfg, spec, ACTION_DIM as usize, Device::Cpu, 0).expect("agent");
+    let px = [b, 9, side, side];
+    let batch = Batch {
+        obs: Tensor::randint(256, px, (Kind::Uint8, Device::Cpu)),
+        next_obs: Tensor::randint(256, px, (Kind::Uint8, Device::Cpu)),
+        action: Tensor::rand([b, ACTION_DIM], (Kind::Float, Device::Cpu)) * 2.0 - 1.0,
+        reward: Tensor::rand([b, 1], (Kind::Float, Device::Cpu)),
+        discount: Tensor::full([b, 1], 0.99, (Kind::Float, Device::Cpu)),
+    };
+    agent.set_profiling(true);
+    for _ in 0..2 {
+        agent.update(&batch);
+    }
+    let mut totals = Vec::new();
+    let mut phases: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
+    let mut order: Vec<&'static str> = Vec::new();
+    for _ in 0..rounds {
+        let t = Instant::now();
+        agent.update(&batch);
+        totals.push(t.elapsed().as_secs_f64());
+        for &(name, s) in agent.phase_times() {
+            if !order.contains(&name) {
+                order.push(name);
+            }
+            phases.entry(name).or_default().push(s);
+        }
+    }
+    let flops = phase_flops(&cfg, side);
+    let (tot, tmin, tmax) = median(totals);
+    let mut out = String::new();
+    let w = |out: &mut String, s: String| {
+        println!("{s}");
+        out.push_str(&s);
+        out.push('\n');
+    };
+    w(
+        &mut out,
+        format!(
+            "Case: {side}x{side} pixels (9 channels), {ch} conv channels, hidden {hid}, batch {b}, \
+             action dim {ACTION_DIM}, `dmc-cpu` otherwise, precision {}; {rounds} timed updates \
+             after 2 warm-ups, one torch thread.\n",
+            precision.key()
+        ),
+    );
+    w(
+        &mut out,
+        "| phase | ms (median) | share | GFLOP | GFLOP/s |".into(),
+    );
+    w(&mut out, "|---|---:|---:|---:|---:|".into());
+    let mut flop_total = 0.0;
+    for name in &order {
+        let (med, _, _) = median(phases[name].clone());
+        let fl = flops.get(name).copied().unwrap_or(0.0);
+        flop_total += fl;
+        let rate = if fl > 0.0 {
+            format!("{:.0}", fl / med / 1e9)
+        } else {
+            "-".into()
+        };
+        w(
+            &mut out,
+            format!(
+                "| {name} | {:.1} | {:.0}% | {:.2} | {rate} |",
+                med * 1e3,
+                100.0 * med / tot,
+                fl / 1e9
+            ),
+        );
+    }
+    w(
+        &mut out,
+        format!(
+            "| **update** | **{:.1}** [{:.1}, {:.1}] | 100% | {:.2} | {:.0} |\n",
+            tot * 1e3,
+            tmin * 1e3,
+            tmax * 1e3,
+            flop_total / 1e9,
+            flop_total / tot / 1e9
+        ),
+    );
+    kernels_alone(&mut out, &w, side, ch, b, rounds);
+    if args.iter().any(|a| a == "--write") {
+        match cp3er_agent::bench_doc::write_section("update-phases", &out) {
+            Ok(p) => println!("wrote {}", p.display()),
+            Err(e) => eprintln!("could not write docs/benchmarks.md: {e}"),
+        }
+    }
+}
+
+/// The encoder's convolutions and the trunk's product alone, at the update's shapes, in fp32
+/// and bf16, channels-last.
+fn kernels_alone(
+    out: &mut String,
+    w: &dyn Fn(&mut String, String),
+    side: i64,
+    ch: i64,
+    b: i64,
+    rounds: usize,
+) {
+    w(
+        out,
+        format!(
+            "The same kernels alone (batch {b}, channels-last, one thread; forward, and backward \
+             forming the weight and input gradients):\n"
+        ),
+    );
+    w(
+        out,
+        "| kernel | GFLOP | fp32 ms | fp32 GFLOP/s | bf16 ms | bf16 GFLOP/s |".into(),
+    );
+    w(out, "|---|---:|---:|---:|---:|---:|".into());
+    tch::manual_seed(0);
+    for (i, (c_in, c_out, s, stride, fl)) in conv_flops(side, ch).into_iter().enumerate() {
+        let fl = fl * b as f64;
+        let mut row = |what: &str, backward: bool| {
+            let mut cells = Vec::new();
+            for kind in [Kind::Float, Kind::BFloat16] {
+                let x = cp3er_agent::adam::channels_last(&Tensor::randn(
+                    [b, c_in, s, s],
+                    (kind, Device::Cpu),
+                ))
+                .set_requires_grad(backward && i > 0);
+                let wt = cp3er_agent::adam::channels_last(&Tensor::randn(
+                    [c_out, c_in, 3, 3],
+                    (kind, Device::Cpu),
+                ))
+                .set_requires_grad(backward);
+                let bias = Tensor::zeros([c_out], (kind, Device::Cpu)).set_requires_grad(backward);
+                let sec = if backward {
+                    let y = x.conv2d(&wt, Some(&bias), [stride, stride], [0, 0], [1, 1], 1);
+                    let g = y.ones_like();
+                    time(rounds, || {
+                        let mut inputs = vec![&wt, &bias];
+                        if i > 0 {
+                            inputs.push(&x);
+                        }
+                        let _ = Tensor::run_backward(&[&y], &inputs, true, false);
+                        let _ = &g;
+                    })
+                } else {
+                    tch::no_grad(|| {
+                        time(rounds, || {
+                            let _ = x.conv2d(&wt, Some(&bias), [stride, stride], [0, 0], [1, 1], 1);
+                        })
+                    })
+                };
+                cells.push(sec);
+            }
+            let f = if backward {
+                fl * if i > 0 { 2.0 } else { 1.0 }
+            } else {
+                fl
+            };
+            w(
+                out,
+                format!(
+                    "| conv{i} {c_in}->{c_out} {s}x{s} stride {stride} {what} | {:.2} | {:.2} | {:.0} | {:.2} | {:.0} |",
+                    f / 1e9,
+                    cells[0] * 1e3,
+                    f / cells[0] / 1e9,
+                    cells[1] * 1e3,
+                    f / cells[1] / 1e9
+                ),
+            );
+        };
+        row("forward", false);
+        row("backward", true);
+    }
+    let o = (side - 3) / 2 + 1 - 6;
+    let repr = ch * o * o;
+    let mut cells = Vec::new();
+    for kind in [Kind::Float, Kind::BFloat16] {
+        let x = Tensor::randn([b, repr], (kind, Device::Cpu));
+        let wt = Tensor::randn([50, repr], (kind, Device::Cpu));
+        cells.push(tch::no_grad(|| {
+            time(rounds, || {
+                let _ = x.matmul(&wt.tr());
+            })
+        }));
+    }
+    let fl = lin(b, repr, 50);
+    w(
+        out,
+        format!(
+            "| trunk {repr}->50 forward | {:.2} | {:.2} | {:.0} | {:.2} | {:.0} |\n",
+            fl / 1e9,
+            cells[0] * 1e3,
+            fl / cells[0] / 1e9,
+            cells[1] * 1e3,
+            fl / cells[1] / 1e9
+        ),
+    );
+}
