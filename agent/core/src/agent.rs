@@ -531,6 +531,7 @@ impl Agent {
     }
 
     /// h (with gradient) and next_h (without) of the augmented observations.
+    #[cfg(feature = "introspection")]
     fn encode(&self, obs: &Tensor, next_obs: &Tensor) -> (Tensor, Tensor) {
         (
             self.encode_one(obs),
