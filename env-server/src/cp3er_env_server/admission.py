@@ -1,25 +1,143 @@
-"""Building an admitted session and measuring what it costs.
+"""OpenSession's admission: the request checked, its session planned, placed, admitted, built
+and measured.
 
-`open_session` builds a session that the budget admitted (budget.py): its shards on the env
-worker processes (pool.py) or one Session on a thread of its own (session.py). `BuildWatch`
-runs after each env of the build: it measures the task's memory per env and abandons the build
-when the caller gave up or the next env would not fit. `BuildSlots` counts the builds running
-at once, so that a build that ran beside another is not taken as the measure of its task.
+The service (service.py, `Servicer._open`) runs the steps in order, and the request's data goes
+one way through them: `session_options` and `step_bound` check the request here;
+`tasks.Registry.plan` plans it (the task, the Step-size check, the cost per env); `budget.place`
+and `Budget.admit` place and admit the plan; `open_session` builds the admitted session (its
+shards on the env worker processes, pool.py, or one Session on a thread of its own,
+session.py), with `BuildWatch` after each env measuring the task's memory per env and
+abandoning the build when the caller gave up or the next env would not fit. `BuildSlots`
+counts the builds running at once, so that a build that ran beside another is not taken as the
+measure of its task.
 """
 
 from __future__ import annotations
 
 import contextlib
+import secrets
 import threading
 from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING
 
-from .budget import COST_MARGIN, FLOOR_ENV_BYTES, Budget, Placement, Plan, rss_bytes
+from .budget import (
+    COST_MARGIN,
+    FLOOR_ENV_BYTES,
+    Budget,
+    Placement,
+    Plan,
+    release_free_memory,
+    rss_bytes,
+)
+from .pool import build_shards
+from .session import (
+    Handle,
+    Options,
+    RemoteHandle,
+    SessionError,
+    keep_unless_gone,
+    open_local,
+)
+from .tasks import StepBound
 
 if TYPE_CHECKING:
     from .pool import Pool
-    from .session import Handle, Options
     from .tasks import Registry
+
+LIMITS = {
+    "num_envs": (1, 256),
+    "frame_stack": (1, 16),
+    "action_repeat": (1, 16),
+    "image_size": (16, 512),
+}
+DEFAULTS = {"num_envs": 1, "frame_stack": 3, "action_repeat": 2, "image_size": 84}
+# Bytes of protobuf framing per Timestep beyond its payloads (generous upper bound).
+TIMESTEP_OVERHEAD = 512
+
+
+def wait_s(context) -> float:
+    """How long an open may wait (for the worker processes, for another open's measurement):
+    the caller's deadline, at most 300 s."""
+    remaining = context.time_remaining() if context is not None else None
+    return 300.0 if remaining is None else max(0.0, min(300.0, remaining))
+
+
+def caller_gone(context) -> Callable[[], bool]:
+    """Whether the caller of `context` is gone (deadline or cancel), as a function."""
+    return lambda: context is not None and not context.is_active()
+
+
+def session_options(request, pb2, render_ok: bool, server_quality: str) -> tuple[Options, int]:
+    """(session Options, observation kind) of a valid OpenSessionRequest, or raises the error
+    naming the first field that is not (the task is the registry's: `Registry.plan`).
+    `render_ok`: the server has a working render backend; `server_quality`: its
+    --render-quality, for a request that leaves render_quality UNSPECIFIED."""
+    vals = {}
+    for f, (lo, hi) in LIMITS.items():
+        v = getattr(request, f) or DEFAULTS[f]
+        if not lo <= v <= hi:
+            raise SessionError(
+                "INVALID_ARGUMENT",
+                f"{f}: {v} is out of range; allowed {lo}..{hi} (0 means {DEFAULTS[f]})",
+            )
+        vals[f] = v
+    kind = request.observations or pb2.OBSERVATION_KIND_PIXELS
+    if kind not in (pb2.OBSERVATION_KIND_PIXELS, pb2.OBSERVATION_KIND_STATE,
+                    pb2.OBSERVATION_KIND_PIXELS_AND_STATE):
+        raise SessionError(
+            "INVALID_ARGUMENT",
+            f"observations: unknown value {kind}; allowed PIXELS (1), STATE (2), "
+            "PIXELS_AND_STATE (3)",
+        )
+    pixels = kind != pb2.OBSERVATION_KIND_STATE
+    if pixels and not render_ok:
+        raise SessionError(
+            "FAILED_PRECONDITION",
+            "observations: this server has no working render backend (egl, osmesa); "
+            "open the session with observations=STATE",
+        )
+    # Checked without pixels too: an unknown render_quality is refused either way.
+    fast = _fast_render(request, pb2, server_quality) and pixels
+    seed = request.seed if request.HasField("seed") else secrets.randbits(63)
+    opts = Options(
+        num_envs=vals["num_envs"], seed=seed, frame_stack=vals["frame_stack"],
+        action_repeat=vals["action_repeat"], image_size=vals["image_size"],
+        camera=request.camera, pixels=pixels, state=kind != pb2.OBSERVATION_KIND_PIXELS,
+        newest_frame_only=pixels and request.newest_frame_only,
+        packed=request.packed_timesteps, fast_render=fast,
+    )
+    return opts, kind
+
+
+def _fast_render(request, pb2, server_quality: str) -> bool:
+    """Whether the session draws FAST frames (its render_quality, or the server's)."""
+    quality = request.render_quality or (
+        pb2.RENDER_QUALITY_FAST if server_quality == "fast" else pb2.RENDER_QUALITY_SUITE)
+    if quality not in (pb2.RENDER_QUALITY_SUITE, pb2.RENDER_QUALITY_FAST):
+        raise SessionError(
+            "INVALID_ARGUMENT",
+            f"render_quality: unknown value {request.render_quality}; allowed UNSPECIFIED "
+            "(0, the server's default), SUITE (1), FAST (2)",
+        )
+    return quality == pb2.RENDER_QUALITY_FAST
+
+
+def step_bound(opts: Options, max_message_bytes: int) -> StepBound:
+    """The largest possible Step response of the session (every env ends an episode: two
+    observations) against --max-message-bytes; the registry checks it with the task's state
+    size (`tasks.StepBound`)."""
+    size, n = opts.image_size, opts.num_envs
+    pix_bytes = 3 * opts.frame_stack * size * size if opts.pixels else 0
+    per_state = 2 * 5 * n if opts.state else 0  # 5 bytes per float of two observations
+    return StepBound(n, n * (2 * pix_bytes + TIMESTEP_OVERHEAD), per_state,
+                     max_message_bytes)
+
+
+def frame_bytes(opts: Options) -> int:
+    """Bytes per env beyond what the measured cost covers: the stack, the observation and the
+    response copies of every env's frames, and its share of the offscreen buffers."""
+    size = opts.image_size
+    return size * size * (9 * opts.frame_stack + 16) if opts.pixels else 0
 
 
 class BuildSlots:
@@ -75,8 +193,6 @@ class BuildWatch:
         self.rss_after: list[int] = []
 
     def __call__(self, k: int) -> None:
-        from .session import SessionError
-
         rss = rss_bytes()
         self.rss_after.append(rss)
         n = self.plan.envs
@@ -144,10 +260,6 @@ def open_session(sid: str, plan: Plan, opts: Options, placement: Placement,
     (session.open_local), inside a build slot, measuring its memory on the way (BuildWatch);
     returns its handle (session.Handle). Raises on any failure (DEADLINE_EXCEEDED when the
     caller gave up), leaving the budget's reservation to the caller."""
-    from .budget import release_free_memory
-    from .pool import build_shards
-    from .session import RemoteHandle, SessionError, keep_unless_gone, open_local
-
     if gave_up():
         raise SessionError("DEADLINE_EXCEEDED", "the caller gave up before the build")
     watch = BuildWatch(sid, opts, plan, placement, gave_up, budget=budget, registry=registry,
