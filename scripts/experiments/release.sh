@@ -18,12 +18,14 @@
 #     which the release's replay asserts against), an int seed for Python 3.11's random.seed,
 #     and the imports of torchvision, cv2 and wandb, which the runs do not use.
 # Everything else is a Hydra override on the command line below: dmc-cpu's lr 3e-4, batch 128,
-# hidden 1024 -> 128, 1000 seed frames, 2000 frames (1000 agent steps) of uniform exploration,
-# one replay worker, CPU, one torch thread.
+# hidden 1024 -> 128, 1000 seed frames, 2000 frames (1000 agent steps) of uniform exploration
+# (`agent.num_expl_steps=2000`: the release's train.py compares it with `global_frame`, so it
+# counts frames, not agent steps), one replay worker, CPU, one torch thread.
 #
 # Environment knobs (defaults in brackets): RELEASE [drqv2]  SRC (required)  TASK [cartpole_balance]
 #   SEEDS ["1 2"]  FRAMES [100000]  PARALLEL [2]  OUT [runs/release]  EXPORT [1]: import each
-#   finished run's eval rows into docs/data/ as algo release-$RELEASE.
+#   finished run's eval rows into docs/data/ as algo release-$RELEASE.  IMAGE_SIZE [64, dmc-cpu
+#   v2's; 32 for v1's runs].
 set -uo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 cd "$ROOT"
@@ -69,7 +71,7 @@ fi
 # dmc-cpu's image size and frames, passed to the patch and recorded in the run's
 # .hydra/config.yaml (the `+cp3er_*` keys, which the release does not read), from where
 # `results.py import-release` labels the rows.
-IMAGE_SIZE=32
+IMAGE_SIZE=${IMAGE_SIZE:-64}
 RENDER_QUALITY=fast
 FAST_RENDER=$([ "$RENDER_QUALITY" = fast ] && echo 1 || echo 0)
 run_release() { # task algo seed (algo unused: one release per call)
@@ -78,7 +80,7 @@ run_release() { # task algo seed (algo unused: one release per call)
   run_in "$dir" "$dir.log" env -C "$WORK" OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MUJOCO_GL=egl \
     REL_IMAGE_SIZE=$IMAGE_SIZE REL_ENCODER_CHANNELS=16 REL_FAST_RENDER=$FAST_RENDER REL_INIT_SCALE=0.1 \
     "$(cd "$VENV" && pwd)/bin/python" train.py "${TASK_ARGS[@]}" "seed=$3" device=cpu lr=3e-4 \
-    batch_size=128 agent.hidden_dim=128 num_seed_frames=1000 agent.num_expl_steps=1000 \
+    batch_size=128 agent.hidden_dim=128 num_seed_frames=1000 agent.num_expl_steps=2000 \
     "num_train_frames=$((FRAMES + 10))" save_video=false use_tb=false replay_buffer_num_workers=1 \
     "+cp3er_image_size=$IMAGE_SIZE" +cp3er_preset=dmc-cpu "+cp3er_render_quality=$RENDER_QUALITY" \
     "hydra.run.dir=$dir"

@@ -3,11 +3,11 @@
 //! `--rounds` timed updates after one warm-up, one torch thread unless OMP_NUM_THREADS says.
 //!
 //! cargo run --release -p cp3er-agent --example update_time -- [--rounds 5] [--heap kept|default]
-//!     [--only SIDE,CHANNELS,HIDDEN,BATCH]
+//!     [--only SIDE,CHANNELS,HIDDEN,BATCH] [--precision fp32|bf16]
 //!
 //! `--heap default` leaves glibc's malloc thresholds as they are (`scripts/bench_heap.py` runs
 //! both); `--only` times one candidate, e.g. the pixel test's `32,16,128,128`.
-use cp3er_agent::{new_algorithm, Algo, Batch, Config, ObsSpec};
+use cp3er_agent::{new_algorithm, Algo, Batch, Config, ObsSpec, Precision};
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
 
@@ -34,6 +34,9 @@ fn main() {
             })
             .collect()
     });
+    let precision: Precision = value("--precision")
+        .map(|p| p.parse().unwrap_or_else(|e: String| panic!("--precision: {e}")))
+        .unwrap_or_default();
     if std::env::var_os("OMP_NUM_THREADS").is_none() {
         tch::set_num_threads(1);
     }
@@ -63,6 +66,7 @@ fn main() {
                 encoder_channels: ch,
                 hidden_dim: hid,
                 batch_size: b,
+                precision,
                 ..Config::default()
             };
             let spec = ObsSpec::pixels(9, side, side);
