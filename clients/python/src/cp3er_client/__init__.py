@@ -6,7 +6,7 @@ import cp3er_client  # registers the cp3er/... ids
 env = gym.make("cp3er/dmc-cheetah_run-v0", address="127.0.0.1:50051")
 """
 
-from .client import EnvClient, Session, Timestep
+from .client import EnvClient, Session, SessionOptions, Timestep
 from .env import RemoteEnv
 from .errors import (
     DeadlineExceededError,
@@ -52,6 +52,7 @@ __all__ = [
     "RemoteVectorEnv",
     "ResourceExhaustedError",
     "Session",
+    "SessionOptions",
     "Timestep",
     "UnavailableError",
     "env_id",

@@ -7,8 +7,9 @@ Gymnasium's API.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -74,6 +75,98 @@ def resolve_address(address: str | None) -> str:
     if env:
         return env
     raise ValueError(f"no server address: pass address='host:port' or set ${ADDRESS_ENV_VAR}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SessionOptions:
+    """How a session is opened and its calls made: the one place its options are documented.
+
+    ``RemoteEnv``, ``RemoteVectorEnv`` and ``RemoteDmEnv`` take it as ``options=`` and each of
+    its fields as a keyword argument too (a keyword wins over ``options``);
+    :meth:`EnvClient.open_session` takes it the same way, with the session's fields only (the
+    connection's are the client's). 0 or ``""`` means the server's default.
+
+    Attributes:
+        observations: ``"pixels"`` (uint8 ``[3*frame_stack, H, W]``), ``"state"`` (float32), or
+            ``"pixels_and_state"`` (both: a Dict space in Gymnasium, a dict of specs in
+            dm_env); or the ``ObservationKind`` value.
+        frame_stack, action_repeat, image_size, camera: the frames stacked per observation,
+            the env steps per agent step, the frame's height and width, the MuJoCo camera
+            (server defaults 3, 2, 84 and the task's default camera).
+        seed: the session seed, used by resets without a seed before the first seeded one
+            (default: the server draws one). Env ``i`` of the session is seeded with a hash of
+            (``seed``, ``i``) (``env_seed`` in env.proto), so nearby seeds share no env seed.
+        newest_frame_only: receive one frame per observation and rebuild the stacks here (the
+            default): the observations are the same, with a third of the bytes on the wire at
+            frame_stack 3 (a server without the option sends whole stacks).
+        packed_timesteps: receive each call's timesteps as one packed ``TimestepBatch`` (the
+            default: one pixel buffer, packed arrays), decoded with numpy into the same
+            :class:`Timestep` values (a server without the option sends ``Timestep``
+            messages).
+        render_quality: ``""`` (the server's default), ``"suite"`` or ``"fast"``: MuJoCo frames
+            without shadows and multisampling, 8-18x cheaper on a machine without a GPU
+            (``Session.render_quality`` says which the session got).
+        timeout: seconds each call may take (:data:`DEFAULT_TIMEOUT_S`).
+        token, tls, root_certificates: for a server with a token and TLS (see
+            :class:`EnvClient`).
+    """
+
+    observations: str | int = "pixels"
+    frame_stack: int = 0
+    action_repeat: int = 0
+    image_size: int = 0
+    camera: str = ""
+    seed: int | None = None
+    newest_frame_only: bool = True
+    packed_timesteps: bool = True
+    render_quality: str | int = ""
+    timeout: float = DEFAULT_TIMEOUT_S
+    token: str | None = None
+    tls: bool = False
+    root_certificates: bytes | str | os.PathLike[str] | None = None
+
+    @classmethod
+    def merged(cls, options: SessionOptions | None, fields: Mapping[str, Any], caller: str,
+               allowed: frozenset[str] | None = None) -> SessionOptions:
+        """``options`` (the defaults when None) with ``fields``, the keyword arguments of
+        ``caller``, on top; a TypeError names a keyword that is not a field (of ``allowed``)."""
+        if options is not None and not isinstance(options, SessionOptions):
+            raise TypeError(f"{caller}(): options must be a SessionOptions, "
+                            f"got {type(options).__name__}")
+        for name in fields:
+            if name not in (ALL_FIELDS if allowed is None else allowed):
+                raise TypeError(f"{caller}() got an unexpected keyword argument {name!r}")
+        base = options if options is not None else cls()
+        return dataclasses.replace(base, **fields) if fields else base
+
+    def request(self, task: str, num_envs: int) -> Any:
+        """The OpenSessionRequest of ``num_envs`` envs of ``task`` with these options."""
+        request = pb.OpenSessionRequest(
+            task=task,
+            num_envs=num_envs,
+            frame_stack=self.frame_stack,
+            action_repeat=self.action_repeat,
+            image_size=self.image_size,
+            camera=self.camera,
+            observations=observation_kind(self.observations),
+            newest_frame_only=self.newest_frame_only,
+            packed_timesteps=self.packed_timesteps,
+            render_quality=render_quality_value(self.render_quality),
+        )
+        if self.seed is not None:
+            request.seed = _seed(self.seed)
+        return request
+
+    def client(self, address: str | None) -> EnvClient:
+        """A client of the server at ``address`` with these connection options."""
+        return EnvClient(address, timeout=self.timeout, token=self.token, tls=self.tls,
+                         root_certificates=self.root_certificates)
+
+
+#: The fields of :class:`SessionOptions`.
+ALL_FIELDS = frozenset(f.name for f in dataclasses.fields(SessionOptions))
+#: Those that go into the OpenSessionRequest (the rest are the client's connection).
+SESSION_FIELDS = ALL_FIELDS - {"timeout", "token", "tls", "root_certificates"}
 
 
 @dataclass(frozen=True)
@@ -162,45 +255,16 @@ class EnvClient:
     def open_session(
         self,
         task: str,
+        options: SessionOptions | None = None,
         *,
         num_envs: int = 1,
-        seed: int | None = None,
-        frame_stack: int = 0,
-        action_repeat: int = 0,
-        image_size: int = 0,
-        camera: str = "",
-        observations: str | int = "pixels",
-        newest_frame_only: bool = True,
-        packed_timesteps: bool = True,
-        render_quality: str | int = "",
+        **fields: Any,
     ) -> Session:
-        """Opens a session; 0 or "" for an option means the server's default.
-
-        ``newest_frame_only`` (the default) asks the server for one frame per observation and
-        rebuilds the stacks here, so observations are the same either way with a third of the
-        bytes on the wire at frame_stack 3 (a server without the option sends whole stacks).
-
-        ``packed_timesteps`` (the default) asks for each call's timesteps as one packed
-        ``TimestepBatch`` (one pixel buffer, packed arrays), decoded here into the same
-        :class:`Timestep` values (a server without the option sends ``Timestep`` messages).
-
-        ``render_quality``: ``""`` (the server's default), ``"suite"`` or ``"fast"`` (no shadows
-        and no multisampling; ``Session.render_quality`` says which the session got)."""
-        request = pb.OpenSessionRequest(
-            task=task,
-            num_envs=num_envs,
-            frame_stack=frame_stack,
-            action_repeat=action_repeat,
-            image_size=image_size,
-            camera=camera,
-            observations=observation_kind(observations),
-            newest_frame_only=newest_frame_only,
-            packed_timesteps=packed_timesteps,
-            render_quality=render_quality_value(render_quality),
-        )
-        if seed is not None:
-            request.seed = _seed(seed)
-        return Session(self, self.call("OpenSession", request))
+        """Opens a session of ``num_envs`` envs of ``task``: the session's fields of
+        ``options`` (:class:`SessionOptions`; its connection fields are this client's), each
+        of which may be given as a keyword argument instead (``seed=3``, ...)."""
+        opts = SessionOptions.merged(options, fields, "open_session", SESSION_FIELDS)
+        return Session(self, self.call("OpenSession", opts.request(task, num_envs)))
 
     def close(self) -> None:
         """Closes the channel (sessions left open are closed by the server's own cleanup only)."""
@@ -218,20 +282,18 @@ class EnvClient:
 def connect_session(
     address: str | None,
     task: str,
+    options: SessionOptions | None = None,
     *,
-    timeout: float = DEFAULT_TIMEOUT_S,
-    token: str | None = None,
-    tls: bool = False,
-    root_certificates: bytes | str | os.PathLike[str] | None = None,
-    **session_options: Any,
+    num_envs: int = 1,
+    **fields: Any,
 ) -> tuple[EnvClient, Session]:
-    """A new client and one session opened on it (options as :meth:`EnvClient.open_session`);
-    the client is closed again when the open fails, so no channel is left behind."""
-    client = EnvClient(
-        address, timeout=timeout, token=token, tls=tls, root_certificates=root_certificates
-    )
+    """A new client and one session of ``num_envs`` envs opened on it, both with ``options``
+    (:class:`SessionOptions`, its fields also as keyword arguments); the client is closed
+    again when the open fails, so no channel is left behind."""
+    opts = SessionOptions.merged(options, fields, "connect_session")
+    client = opts.client(address)
     try:
-        return client, client.open_session(task, **session_options)
+        return client, client.open_session(task, opts, num_envs=num_envs)
     except BaseException:
         client.close()
         raise

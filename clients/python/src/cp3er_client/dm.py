@@ -13,7 +13,7 @@ from dm_env import specs
 from gymnasium import spaces as gym_spaces
 
 from . import spaces as _spaces
-from .client import DEFAULT_TIMEOUT_S, Observation, Timestep, connect_session, pb
+from .client import Observation, SessionOptions, Timestep, connect_session, pb
 from .env import observation_names, to_obs
 
 
@@ -44,10 +44,8 @@ class RemoteDmEnv(dm_env.Environment):
     """One environment served by a cp3er env server, with DeepMind's ``dm_env`` API.
 
     Arguments are those of :class:`~cp3er_client.RemoteEnv` (``address``, ``task``,
-    ``observations``, ``frame_stack``, ``action_repeat``, ``image_size``, ``camera``, ``seed``,
-    ``timeout``, ``token``, ``tls``, ``root_certificates``, ``newest_frame_only``,
-    ``packed_timesteps``, ``render_quality``); there is no
-    ``render_mode``.
+    ``options``, a :class:`~cp3er_client.SessionOptions`, or its fields as keyword arguments);
+    there is no ``render_mode``.
 
     * ``observation_spec()`` / ``action_spec()`` are the server's TensorSpecs (uint8 pixels
       ``[3 * frame_stack, H, W]`` in [0, 255], float32 state, the action's bounds; integer
@@ -67,41 +65,15 @@ class RemoteDmEnv(dm_env.Environment):
         address: str | None = None,
         task: str = "",
         *,
-        observations: str = "pixels",
-        frame_stack: int = 0,
-        action_repeat: int = 0,
-        image_size: int = 0,
-        camera: str = "",
-        seed: int | None = None,
-        timeout: float = DEFAULT_TIMEOUT_S,
-        token: str | None = None,
-        tls: bool = False,
-        root_certificates: bytes | str | None = None,
-        newest_frame_only: bool = True,
-        packed_timesteps: bool = True,
-        render_quality: str | int = "",
+        options: SessionOptions | None = None,
+        **fields: Any,
     ) -> None:
+        opts = SessionOptions.merged(options, fields, "RemoteDmEnv.__init__")
         if not task:
             raise ValueError("RemoteDmEnv needs a task, e.g. task='dmc/cheetah_run'")
-        self._names = observation_names(observations)
-        self._client, self.session = connect_session(
-            address,
-            task,
-            timeout=timeout,
-            token=token,
-            tls=tls,
-            root_certificates=root_certificates,
-            num_envs=1,
-            seed=seed,
-            frame_stack=frame_stack,
-            action_repeat=action_repeat,
-            image_size=image_size,
-            camera=camera,
-            newest_frame_only=newest_frame_only,
-            packed_timesteps=packed_timesteps,
-            render_quality=render_quality,
-            observations=observations
-        )
+        self.options = opts
+        self._names = observation_names(opts.observations)
+        self._client, self.session = connect_session(address, task, opts, num_envs=1)
         self.task: str = self.session.task.name
         self.task_info = self.session.task
         self.max_episode_steps: int = self.session.max_episode_steps

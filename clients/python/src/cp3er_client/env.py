@@ -9,8 +9,8 @@ import numpy as np
 
 from . import spaces as _spaces
 from .client import (
-    DEFAULT_TIMEOUT_S,
     Observation,
+    SessionOptions,
     Timestep,
     connect_session,
     observation_kind,
@@ -66,22 +66,11 @@ class RemoteEnv(gym.Env[Any, np.ndarray]):
         address: ``host:port`` of the server (default: ``$CP3ER_ENV_ADDRESS``).
         task: a server task, e.g. ``"dmc/cheetah_run"``, ``"metaworld/hammer-v3"``,
             ``"gym/Hopper-v5"``.
+        options: the session's :class:`~cp3er_client.SessionOptions` (observations, frame
+            stack, action repeat, image size, camera, seed, timeout, credentials, ...); each of
+            its fields may be given as a keyword argument instead, e.g. ``observations="state"``.
         render_mode: ``None`` or ``"rgb_array"`` (the newest frame of the last observation).
-        observations: ``"pixels"`` (uint8 [3*frame_stack, H, W]), ``"state"`` (float32), or
-            ``"pixels_and_state"`` (a Dict space with both).
-        frame_stack, action_repeat, image_size, camera: session options; 0 or "" means the
-            server's default (3, 2, 84, the task's default camera).
-        seed: the session seed, used by resets without a seed before the first seeded one
-            (default: the server draws one).
-        timeout: seconds each call may take.
         render_fps: ``metadata["render_fps"]``.
-        token, tls, root_certificates: for a server with a token and TLS (see ``EnvClient``).
-        newest_frame_only: receive one frame per step and rebuild the stack here (the
-            default; the observations are the same, the wire carries a third at frame_stack 3).
-        packed_timesteps: receive each step as one packed ``TimestepBatch`` (the default; the
-            timesteps are the same, decoded with numpy, with no message per env).
-        render_quality: ``""`` (the server's default), ``"suite"`` or ``"fast"``: MuJoCo frames
-            without shadows and multisampling, 8-18x cheaper on a machine without a GPU.
 
     Episodes end by the server's rules (its time limit is ``max_episode_steps`` agent steps). The
     server resets an env as its episode ends; a following ``reset()`` without a seed returns that
@@ -97,47 +86,23 @@ class RemoteEnv(gym.Env[Any, np.ndarray]):
         address: str | None = None,
         task: str = "",
         *,
+        options: SessionOptions | None = None,
         render_mode: str | None = None,
-        observations: str = "pixels",
-        frame_stack: int = 0,
-        action_repeat: int = 0,
-        image_size: int = 0,
-        camera: str = "",
-        seed: int | None = None,
-        timeout: float = DEFAULT_TIMEOUT_S,
         render_fps: float | None = None,
-        token: str | None = None,
-        tls: bool = False,
-        root_certificates: bytes | str | None = None,
-        newest_frame_only: bool = True,
-        packed_timesteps: bool = True,
-        render_quality: str | int = "",
+        **fields: Any,
     ) -> None:
+        opts = SessionOptions.merged(options, fields, "RemoteEnv.__init__")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if not task:
             raise ValueError("RemoteEnv needs a task, e.g. task='dmc/cheetah_run'")
         self.render_mode = render_mode
         self.metadata = {**type(self).metadata, "render_fps": render_fps or DEFAULT_RENDER_FPS}
-        self._names = observation_names(observations)
+        self.options = opts
+        self._names = observation_names(opts.observations)
         self._client, self.session = connect_session(
-            address,
-            task,
-            timeout=timeout,
-            token=token,
-            tls=tls,
-            root_certificates=root_certificates,
-            num_envs=1,
-            seed=seed,
-            frame_stack=frame_stack,
-            action_repeat=action_repeat,
-            image_size=image_size,
-            camera=camera,
-            newest_frame_only=newest_frame_only,
-            packed_timesteps=packed_timesteps,
-            render_quality=render_quality,
-            observations=session_kind(self._names, render_mode)
-        )
+            address, task, opts, num_envs=1,
+            observations=session_kind(self._names, render_mode))
         self.task: str = self.session.task.name
         self.task_info = self.session.task
         self.max_episode_steps: int = self.session.max_episode_steps

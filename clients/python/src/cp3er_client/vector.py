@@ -11,7 +11,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from . import spaces as _spaces
-from .client import DEFAULT_TIMEOUT_S, Observation, Timestep, connect_session
+from .client import Observation, SessionOptions, Timestep, connect_session
 from .env import DEFAULT_RENDER_FPS, latest_frame, observation_names, session_kind, to_info, to_obs
 
 
@@ -49,10 +49,10 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
     three modes the episodes are those of Gymnasium's ``SyncVectorEnv`` over ``RemoteEnv`` with
     the same seeds and actions.
 
-    Arguments are those of :class:`~cp3er_client.RemoteEnv`, plus ``num_envs`` (1..256) and
-    ``autoreset_mode`` (an ``AutoresetMode`` or its value or name, e.g. ``"SameStep"`` or
-    ``"same_step"``). Env ``i`` of a session opened with ``seed`` is seeded with a hash of
-    (``seed``, ``i``) (``env_seed`` in env.proto), so nearby seeds share no env seed.
+    Arguments are those of :class:`~cp3er_client.RemoteEnv` (``options``, a
+    :class:`~cp3er_client.SessionOptions`, or its fields as keyword arguments), plus
+    ``num_envs`` (1..256) and ``autoreset_mode`` (an ``AutoresetMode`` or its value or name,
+    e.g. ``"SameStep"`` or ``"same_step"``).
     """
 
     metadata: dict[str, Any] = {
@@ -67,23 +67,13 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
         task: str = "",
         num_envs: int = 1,
         *,
+        options: SessionOptions | None = None,
         render_mode: str | None = None,
-        observations: str = "pixels",
-        frame_stack: int = 0,
-        action_repeat: int = 0,
-        image_size: int = 0,
-        camera: str = "",
-        seed: int | None = None,
-        timeout: float = DEFAULT_TIMEOUT_S,
         render_fps: float | None = None,
-        token: str | None = None,
-        tls: bool = False,
-        root_certificates: bytes | str | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
-        newest_frame_only: bool = True,
-        packed_timesteps: bool = True,
-        render_quality: str | int = "",
+        **fields: Any,
     ) -> None:
+        opts = SessionOptions.merged(options, fields, "RemoteVectorEnv.__init__")
         if not task:
             raise ValueError("RemoteVectorEnv needs a task, e.g. task='dmc/cheetah_run'")
         self.autoreset_mode = parse_autoreset_mode(autoreset_mode)
@@ -95,25 +85,11 @@ class RemoteVectorEnv(VectorEnv[Any, np.ndarray, np.ndarray]):
             "render_fps": render_fps or DEFAULT_RENDER_FPS,
             "autoreset_mode": self.autoreset_mode,
         }
-        self._names = observation_names(observations)
+        self.options = opts
+        self._names = observation_names(opts.observations)
         self._client, self.session = connect_session(
-            address,
-            task,
-            timeout=timeout,
-            token=token,
-            tls=tls,
-            root_certificates=root_certificates,
-            num_envs=num_envs,
-            seed=seed,
-            frame_stack=frame_stack,
-            action_repeat=action_repeat,
-            image_size=image_size,
-            camera=camera,
-            newest_frame_only=newest_frame_only,
-            packed_timesteps=packed_timesteps,
-            render_quality=render_quality,
-            observations=session_kind(self._names, render_mode)
-        )
+            address, task, opts, num_envs=num_envs,
+            observations=session_kind(self._names, render_mode))
         self.num_envs = self.session.num_envs
         self.task: str = self.session.task.name
         self.task_info = self.session.task
