@@ -17,7 +17,8 @@ registry's cache file, so a server learns them once per software version. Before
 is measured, a session of it is admitted against a lower bound instead: the MuJoCo model and
 data buffers of one bare env of the task (`tasks.Registry.env_floor`), which every env holds a
 copy of; what cannot fit even at that is refused before any env is built (a cold 256-env
-Meta-World open in about 0.5 s instead of the 3 s that building and measuring two envs took).
+Meta-World open that does not fit is refused in about 0.5 s; building and measuring two envs
+first takes about 3 s).
 What fits the lower bound is built, measured on its envs 1 and 2 (not 1 alone: one DMC env with
 pixels grew up to 27% less than the mean of the next ones) and re-checked (`Budget.resize`).
 """

@@ -286,8 +286,8 @@ def _grpc_server(args: argparse.Namespace, servicer: Servicer, pb2, auth: _Auth)
             ("grpc.so_reuseport", 0),
             # Clients keep idle connections alive with pings (the agent every 20 s, while its
             # stream waits out an evaluation): accept one every 5 s, calls in flight or not.
-            # gRPC's default (5 minutes, then GOAWAY too_many_pings) dropped the agent's
-            # training stream during every evaluation longer than a minute.
+            # With gRPC's default (one every 5 minutes, then GOAWAY too_many_pings) the agent's
+            # training stream would drop during any evaluation longer than a minute.
             ("grpc.keepalive_permit_without_calls", 1),
             ("grpc.http2.min_ping_interval_without_data_ms", MIN_PING_INTERVAL_MS),
         ],

@@ -15,6 +15,9 @@ jobs still go through the worker's queue.
 With env worker processes (`--workers N`, N > 1, pool.py) a session is split into shards, and
 each shard is a `Session` of its envs in one worker process, with its own worker thread there;
 `Options.env_offset` makes it seed and number its envs by their session-wide index.
+
+The service holds either kind through a `Handle`: `SessionHandle` for a Session in this
+process, `RemoteHandle` for a session's shards in the worker processes.
 """
 
 from __future__ import annotations

@@ -454,7 +454,7 @@ class Registry:
         for gid in self._gym_ids:
             self._add(f"gym/{gid}", "gym", self._gym(gid), functools.partial(_gym_floor, gid))
         self._specs: dict[str, TaskSpec] = {}
-        # "<task>|pixels" or "<task>|state" -> (bytes per env, envs it was measured over)
+        # cost key (`cost_key`) -> (bytes per env, envs it was measured over)
         self._costs: dict[str, tuple[int, int]] = {}
         # task -> lower bound of one env's memory (bytes), see env_floor; kept in memory only
         self._floors: dict[str, int] = {}

@@ -1,7 +1,8 @@
-"""A thin typed client for ``cp3er.env.v1.EnvService``: channels, timeouts, errors, decoding.
+"""A thin typed client for ``cp3er.env.v1.EnvService``: channels, timeouts, errors, decoding,
+and ``SessionOptions``, what a session is opened with.
 
-``RemoteEnv`` and ``RemoteVectorEnv`` are built on it; use it directly to drive sessions without
-Gymnasium's API.
+``RemoteEnv``, ``RemoteVectorEnv`` and ``RemoteDmEnv`` are built on it; use it directly to drive
+sessions without Gymnasium's or dm_env's API.
 """
 
 from __future__ import annotations
