@@ -221,8 +221,8 @@ class Servicer:
         """Only right after start: the budget measures a build's memory with the workers' own
         imports done."""
         if self.pool is not None and not self.pool.wait_ready(wait_s(context)):
-            raise SessionError("UNAVAILABLE", "env worker processes are still starting; "
-                                     "try again")
+            raise SessionError("UNAVAILABLE",
+                               "env worker processes are still starting; try again")
 
     @contextlib.contextmanager
     def _session_slot(self):
