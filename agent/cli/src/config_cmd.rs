@@ -18,10 +18,11 @@ pub struct ConfigFlags {
     pub algo: Option<AlgoChoice>,
     /// Hyperparameter preset: dmc-medium, dmc-hard, metaworld, dmc-cpu or tiny. Default:
     /// metaworld for metaworld/ tasks, dmc-hard for the DMC hard group (dog, humanoid), else
-    /// dmc-medium; for pixels without a GPU, dmc-cpu (the paper's method at CPU-sized networks
-    /// and schedules, 32x32 images, fast frames: about half an hour per 100k frames on one
-    /// core). The DMC presets add the task's release settings (walker: nstep 1, batch 512;
-    /// DrQ-v2's noise schedule by task group); `cp3er config` prints the result.
+    /// dmc-medium; for pixels without a GPU, dmc-cpu v2 (the paper's method at CPU-sized
+    /// networks and schedules, 64x64 images, fast frames: about 1.5 hours per 100k frames on one
+    /// core); dmc-cpu@1 is v1, the same at 32x32 (about half an hour). The DMC presets add the
+    /// task's release settings (walker: nstep 1, batch 512; DrQ-v2's noise schedule by task
+    /// group); `cp3er config` prints the result.
     #[arg(long)]
     pub preset: Option<String>,
     /// A TOML config file, taken as given: fields not in it take the dmc-medium defaults, and
@@ -37,8 +38,8 @@ pub struct ConfigFlags {
     /// Observations: pixels (the paper) or state (proprioceptive vector, fast on CPU).
     #[arg(long, value_enum, default_value = "pixels")]
     pub obs: ObsChoice,
-    /// Rendered image side in pixels. Default: the config's `image_size` (84, the paper; 32
-    /// in dmc-cpu).
+    /// Rendered image side in pixels. Default: the config's `image_size` (84, the paper; 64
+    /// in dmc-cpu v2, 32 in v1).
     #[arg(long, value_parser = clap::value_parser!(u32).range(16..=512))]
     pub image_size: Option<u32>,
     /// How the servers draw the frames (a resumed run keeps its own): suite (shadows and
@@ -72,14 +73,21 @@ impl ConfigFlags {
     }
 }
 
-/// The effective config of `a`, with a comment header naming the task and its per-task settings.
+/// The effective config of `a`, with a comment header naming the task, the preset and its
+/// version (where the config's name is a preset's), and the per-task settings.
 pub fn render(a: &ConfigFlags) -> Result<String> {
     let r = a.resolve()?;
+    let c = &r.config;
+    let preset = if cp3er_agent::Config::PRESETS.contains(&c.name.as_str()) {
+        format!("# preset {} v{}\n", c.name, c.preset_version)
+    } else {
+        String::new()
+    };
     Ok(format!(
-        "# cp3er config --task {}: the config `cp3er train` runs with these options\n# {}\n{}",
+        "# cp3er config --task {}: the config `cp3er train` runs with these options\n{preset}# {}\n{}",
         a.task,
         r.task_settings,
-        r.config.to_toml()
+        c.to_toml()
     ))
 }
 
@@ -193,6 +201,9 @@ mod tests {
     #[test]
     fn image_size_and_render_quality_come_from_the_preset_and_the_flags_win() {
         let t = printed(&["--task", "dmc/walker_walk", "--preset", "dmc-cpu"]).unwrap();
+        assert_eq!(get(&t, "image_size").as_integer(), Some(64));
+        assert_eq!(get(&t, "render_quality").as_str(), Some("fast"));
+        let t = printed(&["--task", "dmc/walker_walk", "--preset", "dmc-cpu@1"]).unwrap();
         assert_eq!(get(&t, "image_size").as_integer(), Some(32));
         assert_eq!(get(&t, "render_quality").as_str(), Some("fast"));
         let t = printed(&["--preset", "dmc-medium"]).unwrap();
@@ -209,6 +220,37 @@ mod tests {
         .unwrap();
         assert_eq!(get(&t, "image_size").as_integer(), Some(48));
         assert_eq!(get(&t, "render_quality").as_str(), Some("suite"));
+    }
+
+    #[test]
+    fn dmc_cpu_is_v2_at_64x64_and_says_so() {
+        let args = [
+            "config",
+            "--task",
+            "dmc/cartpole_balance",
+            "--preset",
+            "dmc-cpu",
+        ];
+        let text = render(&Cli::try_parse_from(args).unwrap().a).unwrap();
+        assert!(text.contains("\n# preset dmc-cpu v2\n"), "{text}");
+        let t: toml::Table = toml::from_str(&text).unwrap();
+        assert_eq!(get(&t, "name").as_str(), Some("dmc-cpu"));
+        assert_eq!(get(&t, "preset_version").as_integer(), Some(2));
+        assert_eq!(get(&t, "image_size").as_integer(), Some(64));
+        for (k, v) in [
+            ("encoder_channels", 16),
+            ("hidden_dim", 128),
+            ("batch_size", 128),
+        ] {
+            assert_eq!(get(&t, k).as_integer(), Some(v), "{k}");
+        }
+        // Without a GPU and without --preset, pixels get v2 as well.
+        let t = printed(&["--task", "dmc/cartpole_balance", "--device", "cpu"]).unwrap();
+        assert_eq!(get(&t, "preset_version").as_integer(), Some(2));
+        // v1 on request.
+        let t = printed(&["--task", "dmc/cartpole_balance", "--preset", "dmc-cpu@1"]).unwrap();
+        assert_eq!(get(&t, "preset_version").as_integer(), Some(1));
+        assert_eq!(get(&t, "image_size").as_integer(), Some(32));
     }
 
     #[test]

@@ -26,7 +26,20 @@ pub struct RunInfo {
     /// How the servers draw the frames (runs from before the option: suite).
     #[serde(default)]
     pub render_quality: crate::RenderChoice,
+    /// The preset the config started from (config.toml's `name`; runs from before the field:
+    /// empty, and config.toml names it).
+    #[serde(default)]
+    pub preset: String,
+    /// Its version (config.toml's `preset_version`; runs from before the field: 1, which all of
+    /// them were).
+    #[serde(default = "first_version")]
+    pub preset_version: u32,
     pub version: String,
+}
+
+/// The preset version of a run.json from before the field.
+fn first_version() -> u32 {
+    1
 }
 
 pub struct RunDir {
@@ -444,6 +457,52 @@ mod tests {
         std::fs::write(&p, b"\x05\0\0\0\0\0\0\0{}   ").unwrap();
         assert!(RunDir::checkpoint_frame(&p).is_err());
         assert!(RunDir::checkpoint_frame(&dir.join("missing")).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn run_json_records_the_preset_version_and_an_old_one_reads_as_v1() {
+        let dir = temp_dir("info");
+        std::fs::create_dir_all(&dir).unwrap();
+        let run = RunDir::open(&dir).unwrap();
+        let cfg = cp3er_agent::Config::preset("dmc-cpu").unwrap();
+        let info = RunInfo {
+            task: "dmc/cartpole_balance".into(),
+            seed: 1,
+            obs: crate::ObsChoice::Pixels,
+            image_size: cfg.image_size,
+            envs_per_server: 1,
+            servers: String::new(),
+            save_replay: false,
+            render_quality: cfg.render_quality.into(),
+            preset: cfg.name.clone(),
+            preset_version: cfg.preset_version,
+            version: "test".into(),
+        };
+        run.save_info(&info, &cfg).unwrap();
+        let json: Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("run.json")).unwrap()).unwrap();
+        assert_eq!(json["preset"], "dmc-cpu");
+        assert_eq!(json["preset_version"], 2);
+        let (back, c) = RunDir::load_info(&dir).unwrap();
+        assert_eq!((back.preset_version, back.image_size), (2, 64));
+        assert_eq!(c, cfg);
+        // A run of v1 from before the fields: run.json and config.toml without them.
+        std::fs::write(
+            dir.join("run.json"),
+            r#"{"task":"dmc/cartpole_balance","seed":1,"obs":"pixels","image_size":32,
+                "envs_per_server":1,"servers":"","render_quality":"fast","version":"0.1.0"}"#,
+        )
+        .unwrap();
+        std::fs::write(
+            dir.join("config.toml"),
+            "name = \"dmc-cpu\"\nhidden_dim = 128\n",
+        )
+        .unwrap();
+        let (old, c) = RunDir::load_info(&dir).unwrap();
+        assert_eq!((old.preset.as_str(), old.preset_version), ("", 1));
+        assert_eq!((c.preset_version, c.image_size), (1, 32));
+        drop(run);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

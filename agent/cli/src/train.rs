@@ -504,6 +504,8 @@ fn new_run_info(a: &TrainArgs, cfg: &Config) -> RunInfo {
         servers: a.servers.servers.clone(),
         save_replay: a.save_replay,
         render_quality: cfg.render_quality.into(),
+        preset: cfg.name.clone(),
+        preset_version: cfg.preset_version,
         version: env!("CARGO_PKG_VERSION").into(),
     }
 }
@@ -668,8 +670,8 @@ fn warn_cpu_pixels(
         let updates = cfg.num_train_frames / cfg.action_repeat / cfg.update_every_steps;
         if cfg.name == CPU_PRESET {
             tracing::info!(
-                "no GPU: training with the {CPU_PRESET} preset (image {}x{}, {:?} frames, see `cp3er train --help`) at {t:.3} s per update, about {:.1} h of updates for {} frames",
-                info.image_size, info.image_size, info.render_quality, t * updates as f64 / 3600.0, cfg.num_train_frames
+                "no GPU: training with the {CPU_PRESET} preset v{} (image {}x{}, {:?} frames, see `cp3er train --help`) at {t:.3} s per update, about {:.1} h of updates for {} frames",
+                cfg.preset_version, info.image_size, info.image_size, info.render_quality, t * updates as f64 / 3600.0, cfg.num_train_frames
             );
         } else {
             let fast_hint = if info.render_quality == RenderChoice::Suite {
@@ -1534,6 +1536,8 @@ mod tests {
                 servers: String::new(),
                 save_replay: true,
                 render_quality: crate::RenderChoice::Suite,
+                preset: cfg.name.clone(),
+                preset_version: cfg.preset_version,
                 version: "test".into(),
             };
             // Checkpoint at an episode's end (35 = 5 x 7 steps): a resumed run restarts the

@@ -150,6 +150,11 @@ pub fn parse_schedule(s: &str) -> Result<(f64, f64, f64), String> {
 pub struct Config {
     /// Name of the preset this config started from (informational).
     pub name: String,
+    /// Version of that preset ([`Config::preset`]): `dmc-cpu` has two, v1 (32x32 images, the
+    /// runs of docs/results.md up to 2026-12-22) and v2 (64x64, today's); every other preset
+    /// has one, v1. A file without the field is v1 (it predates v2). Informational like `name`:
+    /// the fields themselves are what a run trains with.
+    pub preset_version: u32,
     /// The algorithm: `cp3er` (default) or `drqv2` (the baseline, same harness).
     pub algo: Algo,
 
@@ -242,7 +247,8 @@ pub struct Config {
     pub dormant_every: u64,
 
     // ---- Observations (read by the cp3er binary) ----
-    /// Rendered image side in pixels (84, the paper; 32 in `dmc-cpu`). `--image-size` wins.
+    /// Rendered image side in pixels (84, the paper; 64 in `dmc-cpu` v2, 32 in v1).
+    /// `--image-size` wins.
     pub image_size: u32,
     /// How the env servers draw frames: `suite` (the paper's) or `fast` (no shadows, no
     /// multisampling; `dmc-cpu`). `--render-quality` wins.
@@ -276,6 +282,7 @@ impl Default for Config {
     fn default() -> Self {
         Config {
             name: "dmc-medium".into(),
+            preset_version: 1,
             algo: Algo::Cp3er,
             lr: 1e-4,
             adam_beta1: 0.9,
@@ -331,9 +338,36 @@ impl Config {
     pub const PRESETS: [&'static str; 5] =
         ["dmc-medium", "dmc-hard", "metaworld", "dmc-cpu", "tiny"];
 
+    /// The version [`Config::preset`] gives for a name without `@VERSION`: 2 for `dmc-cpu`, 1
+    /// for the others.
+    pub fn latest_preset_version(name: &str) -> u32 {
+        if name == "dmc-cpu" {
+            2
+        } else {
+            1
+        }
+    }
+
     /// A named preset: `dmc-medium`, `dmc-hard`, `metaworld` (the paper's table), `dmc-cpu`
-    /// (dmc-medium at CPU sizes), or `tiny` (small nets and buffer, for tests and smoke runs).
+    /// (dmc-medium at CPU sizes), or `tiny` (small nets and buffer, for tests and smoke runs), at
+    /// its latest version; `NAME@VERSION` (`dmc-cpu@1`) gives an earlier version, as the runs
+    /// recorded at it trained.
     pub fn preset(name: &str) -> Result<Config, Error> {
+        let unknown = || Error::UnknownPreset(name.into());
+        let (base_name, version) = match name.split_once('@') {
+            Some((n, v)) => (n, v.parse::<u32>().map_err(|_| unknown())?),
+            None => (name, Config::latest_preset_version(name)),
+        };
+        if !(1..=Config::latest_preset_version(base_name)).contains(&version) {
+            return Err(unknown());
+        }
+        let c = Config::preset_at(base_name, version).ok_or_else(unknown)?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// Version `version` (in range) of the preset `name`, if there is one of that name.
+    fn preset_at(name: &str, version: u32) -> Option<Config> {
         let base = Config::default();
         let c = match name {
             "dmc-medium" => base,
@@ -349,32 +383,7 @@ impl Config {
                 num_train_frames: 2_000_000,
                 ..base
             },
-            // The paper's DMC-medium method at sizes a 2-core CPU trains in about half an hour
-            // per 100k frames: the settings measured to learn DMC tasks from pixels here
-            // (docs/results.md, 7). Each deviation from dmc-medium is a CPU one:
-            // - lr 3e-4 (paper 1e-4), batch_size 128 (paper 256; walker's release 512, which
-            //   it does not take: 4x the CPU cost of an update), hidden_dim 128 (1024),
-            //   encoder_channels 16 (32), critic_init_scale 0.1 (1e-3);
-            // - seed_frames 1000 (4000), exploration_frames 2000 (10000), num_train_frames
-            //   100k (2M), checkpoint_every_frames 10k (100k);
-            // - image_size 32 (84) and render_quality fast (suite).
-            // It takes the task's release settings otherwise (crate::task_settings: DrQ-v2's
-            // noise schedule by group, walker's nstep 1, ...), but not the hard group's lr.
-            "dmc-cpu" => Config {
-                name: name.into(),
-                lr: 3e-4,
-                batch_size: 128,
-                hidden_dim: 128,
-                encoder_channels: 16,
-                critic_init_scale: 0.1,
-                seed_frames: 1000,
-                exploration_frames: 2000,
-                num_train_frames: 100_000,
-                checkpoint_every_frames: 10_000,
-                image_size: 32,
-                render_quality: RenderQuality::Fast,
-                ..base
-            },
+            "dmc-cpu" => dmc_cpu(base, version),
             "tiny" => Config {
                 name: name.into(),
                 batch_size: 8,
@@ -390,10 +399,9 @@ impl Config {
                 num_train_frames: 2000,
                 ..base
             },
-            other => return Err(Error::UnknownPreset(other.into())),
+            _ => return None,
         };
-        c.validate()?;
-        Ok(c)
+        Some(c)
     }
 
     /// Reads a TOML config; missing fields take the `dmc-medium` defaults.
@@ -405,12 +413,13 @@ impl Config {
 
     /// Parses a TOML config; missing fields take the `dmc-medium` defaults, except
     /// `image_size` and `render_quality` in a file from before they were fields, which take the
-    /// values of the preset it names (as the CLI chose them then: 32 and fast for `dmc-cpu`).
+    /// values of the preset it names at the version it names (as the CLI chose them then: 32
+    /// and fast for `dmc-cpu`, whose files from then have no `preset_version`: v1).
     pub fn from_toml(text: &str) -> Result<Config, Error> {
         let table: toml::Table = toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
         let mut c: Config = toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
         if !table.contains_key("image_size") || !table.contains_key("render_quality") {
-            if let Ok(p) = Config::preset(&c.name) {
+            if let Ok(p) = Config::preset(&format!("{}@{}", c.name, c.preset_version)) {
                 if !table.contains_key("image_size") {
                     c.image_size = p.image_size;
                 }
@@ -467,6 +476,7 @@ impl Config {
 
     /// Optimizer, network sizes and the MoG critic (eq. 9).
     fn validate_networks(&self) -> Result<(), Error> {
+        at_least("preset_version", self.preset_version as u64, 1)?;
         positive("lr", self.lr)?;
         unit_open("adam_beta1", self.adam_beta1)?;
         unit_open("adam_beta2", self.adam_beta2)?;
@@ -529,6 +539,59 @@ impl Config {
             return bad("image_size", "in [16, 512] pixels", self.image_size);
         }
         Ok(())
+    }
+}
+
+/// `dmc-cpu` at `version` (1 or 2): the paper's DMC-medium method (`base`) at sizes a 2-core CPU
+/// trains, the settings measured to learn DMC tasks from pixels here (docs/results.md, 7). It
+/// takes the task's release settings otherwise ([`crate::task_settings`]: DrQ-v2's noise schedule
+/// by group, walker's nstep 1, ...), but not the hard group's lr. Each deviation from dmc-medium
+/// is a CPU-only one, chosen for what an update and a frame cost without a GPU:
+/// - image_size 64 (paper 84; v1: 32), v2's one change: on docs/results.md's CPU frontier
+///   (2026-12-22), within the wall clock of v1's 100k-frame runs (the budget), 64x64 returned
+///   more than 32x32 wherever a 64x64 run got far enough to tell (DrQ-v2 on cartpole_balance,
+///   both algorithms on finger_spin and cheetah_run, CP3ER on walker_walk; one seed each, to
+///   20k-40k frames; not shown: DrQ-v2 on walker_walk, CP3ER's finger_spin seeds 2 and 3,
+///   reacher_hard, acrobot_swingup), at about 4.6x v1's update cost (1.34-1.75 h per 100k frames
+///   beside one other run, against medians of 0.44-0.74 h at 32x32);
+/// - encoder_channels 16 (32): the frontier's one wider encoder (32 channels at 32x32, DrQ-v2 on
+///   cartpole_balance) cost 1.6x per frame and returned no more within the budget (282.9 against
+///   317.2 ± 24.2), and at 64x64 each channel costs 4x what it did at 32x32;
+/// - hidden_dim 128 (1024) and batch_size 128 (256; walker's release 512, which it does not take:
+///   4x the CPU cost of an update): the frontier's one point at the paper's sizes (at 32x32,
+///   DrQ-v2 on cartpole_balance) cost 4.9x and returned less within the budget (276.7 against
+///   317.2 ± 24.2), and no point changes either alone, so v2 keeps v1's;
+/// - lr 3e-4 (1e-4) and critic_init_scale 0.1 (1e-3), as measured at v1's sizes (docs/results.md,
+///   7); no frontier point changes them;
+/// - seed_frames 1000 (4000) and exploration_frames 2000 (10000): 10000 uniform frames did not
+///   help at v1 (CP3ER on finger_spin, the exploration check); num_train_frames 100k (2M) and
+///   checkpoint_every_frames 10k (100k);
+/// - render_quality fast (suite): suite frames cost 2.2x per frame and returned no more within
+///   the budget (the render-quality check at 32x32: 311.9 against 317.2 ± 24.2).
+fn dmc_cpu(base: Config, version: u32) -> Config {
+    let v1 = Config {
+        name: "dmc-cpu".into(),
+        preset_version: 1,
+        lr: 3e-4,
+        batch_size: 128,
+        hidden_dim: 128,
+        encoder_channels: 16,
+        critic_init_scale: 0.1,
+        seed_frames: 1000,
+        exploration_frames: 2000,
+        num_train_frames: 100_000,
+        checkpoint_every_frames: 10_000,
+        image_size: 32,
+        render_quality: RenderQuality::Fast,
+        ..base
+    };
+    match version {
+        1 => v1,
+        _ => Config {
+            preset_version: 2,
+            image_size: 64,
+            ..v1
+        },
     }
 }
 
@@ -615,19 +678,20 @@ mod tests {
     fn image_size_and_render_quality_are_preset_fields_old_files_keep_theirs() {
         let cpu = Config::preset("dmc-cpu").unwrap();
         assert_eq!(
-            (cpu.image_size, cpu.render_quality),
-            (32, RenderQuality::Fast)
+            (cpu.image_size, cpu.render_quality, cpu.preset_version),
+            (64, RenderQuality::Fast, 2)
         );
         let paper = Config::preset("dmc-medium").unwrap();
         assert_eq!(
-            (paper.image_size, paper.render_quality),
-            (84, RenderQuality::Suite)
+            (paper.image_size, paper.render_quality, paper.preset_version),
+            (84, RenderQuality::Suite, 1)
         );
-        // A config.toml from before the fields: the preset it names (the CLI's old rule).
+        // A config.toml from before the fields (and before v2): the preset it names at v1 (the
+        // CLI's old rule).
         let old = Config::from_toml("name = \"dmc-cpu\"\nhidden_dim = 128").unwrap();
         assert_eq!(
-            (old.image_size, old.render_quality),
-            (32, RenderQuality::Fast)
+            (old.image_size, old.render_quality, old.preset_version),
+            (32, RenderQuality::Fast, 1)
         );
         let old = Config::from_toml("name = \"dmc-cpu\"\nimage_size = 48").unwrap();
         assert_eq!(
@@ -641,6 +705,7 @@ mod tests {
         );
         // Written and read back unchanged.
         assert_eq!(Config::from_toml(&cpu.to_toml()).unwrap(), cpu);
+        assert!(cpu.to_toml().contains("preset_version = 2\n"));
         refused(
             Config {
                 image_size: 8,
@@ -648,6 +713,66 @@ mod tests {
             },
             "image_size",
             "in [16, 512]",
+        );
+    }
+
+    #[test]
+    fn dmc_cpu_v2_is_v1_at_64x64_and_v1_stays_reachable() {
+        let v2 = Config::preset("dmc-cpu").unwrap();
+        let v1 = Config::preset("dmc-cpu@1").unwrap();
+        assert_eq!(Config::preset("dmc-cpu@2").unwrap(), v2);
+        assert_eq!((v1.name.as_str(), v1.preset_version), ("dmc-cpu", 1));
+        assert_eq!(
+            (
+                v1.image_size,
+                v1.encoder_channels,
+                v1.hidden_dim,
+                v1.batch_size
+            ),
+            (32, 16, 128, 128)
+        );
+        // v2 is v1 with 64x64 images: every other field the same.
+        assert_eq!(
+            Config {
+                preset_version: 2,
+                image_size: 64,
+                ..v1.clone()
+            },
+            v2
+        );
+        // A file of a v1 run reads back as v1, one of a v2 run as v2.
+        assert_eq!(Config::from_toml(&v1.to_toml()).unwrap(), v1);
+        let no_size = |c: &Config| {
+            c.to_toml()
+                .lines()
+                .filter(|l| !l.starts_with("image_size"))
+                .collect::<Vec<_>>()
+                .join("\n")
+        };
+        assert_eq!(Config::from_toml(&no_size(&v2)).unwrap().image_size, 64);
+        assert_eq!(Config::from_toml(&no_size(&v1)).unwrap().image_size, 32);
+        // Other presets have one version; unknown versions and names are refused by name.
+        assert_eq!(
+            Config::preset("dmc-medium@1").unwrap(),
+            Config::preset("dmc-medium").unwrap()
+        );
+        for bad in [
+            "dmc-cpu@3",
+            "dmc-cpu@0",
+            "dmc-cpu@x",
+            "dmc-medium@2",
+            "nope@1",
+        ] {
+            let e = Config::preset(bad).unwrap_err().to_string();
+            assert!(e.contains(bad), "{bad}: {e}");
+        }
+        refused(
+            Config {
+                preset_version: 0,
+                ..Config::default()
+            },
+            "preset_version",
+            ">= 1",
         );
     }
 

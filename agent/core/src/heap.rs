@@ -3,7 +3,7 @@
 //! An update allocates and frees tensors of 0.1 to 60 MB through libtorch's CPU allocator, which
 //! is glibc's `malloc`. glibc's defaults give the freed top of the heap back to the kernel once
 //! more than 128 KiB (raised only with each freed mmapped chunk) is free, so each update's tensors
-//! fault their pages in again: at the pixel test's and dmc-cpu's sizes (32x32, batch 128) and
+//! fault their pages in again: at the pixel test's and dmc-cpu v1's sizes (32x32, batch 128) and
 //! at 64x64 with hidden 256 the kernel had about a quarter of an update's CPU time. With
 //! allocations below 32 MiB kept on the heap and up to 512 MiB of free heap kept, updates took
 //! 0.55-0.82x the time, with the same numbers (docs/benchmarks.md, "The C heap").

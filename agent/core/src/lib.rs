@@ -92,7 +92,9 @@ impl ObsSpec {
 /// Errors of the agent library.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("unknown preset {0:?} (known: dmc-medium, dmc-hard, metaworld, dmc-cpu, tiny)")]
+    #[error(
+        "unknown preset {0:?} (known: dmc-medium, dmc-hard, metaworld, dmc-cpu (v2; dmc-cpu@1 for v1), tiny)"
+    )]
     UnknownPreset(String),
     #[error("invalid config: {0}")]
     Config(String),
