@@ -12,6 +12,11 @@
     scripts/results.py check
         exit 1, naming the table, when a generated table of docs/results.md differs from the data
 
+Every row names the preset its run started from and the preset's version (`preset`,
+`preset_version`: `cp3er config` prints both; config.toml records them, and a config.toml without
+`preset_version` is version 1): `dmc-cpu` v1 is 32x32, v2 64x64, and the tables label its rows
+"`dmc-cpu` v1" or "v2", as a row's deviations are from the preset at that version.
+
 Generated tables sit between `<!-- BEGIN data:NAME -->` and `<!-- END data:NAME -->` in
 docs/results.md; NAME is a task (`dmc/walker_walk`), `summary`, `frontier` or `spread` (the
 early action spread of docs/data/action_spread.csv). Each DMC task's table
@@ -41,10 +46,14 @@ FIGURES = ROOT / "docs" / "figures"
 PUBLISHED = DATA / "drqv2_published.csv"
 #: Meta-World runs from states (docs/results.md section 8), shown beside the pixel runs of their task.
 MW_STATES = DATA / "metaworld_states.csv"
-COLUMNS = ["task", "algo", "seed", "frame", "eval_return", "image_size", "preset",
+COLUMNS = ["task", "algo", "seed", "frame", "eval_return", "image_size", "preset", "preset_version",
            "render_quality", "deviations", "date", "source", "wall_s"]
 #: The columns that name one run: a new export of a run replaces the rows with the same values.
-RUN_KEY = ("task", "algo", "seed", "image_size", "preset", "render_quality", "deviations", "source")
+RUN_KEY = ("task", "algo", "seed", "image_size", "preset", "preset_version", "render_quality", "deviations",
+           "source")
+#: Presets with more than one version (agent/core/src/config.rs, `Config::latest_preset_version`):
+#: the tables name the version of their rows.
+VERSIONED_PRESETS = {"dmc-cpu"}
 #: Returns of uniformly random and constant actions (scripts/experiments/random_returns.py --csv).
 FLOORS = DATA / "random_returns.csv"
 FLOOR_COLUMNS = ["task", "policy", "episodes", "seed", "action_repeat", "mean", "std", "max", "date"]
@@ -66,8 +75,9 @@ ALGO_NAMES = {"cp3er": "CP3ER (ours)", "drqv2": "DrQ-v2 (ours)",
 ALGO_ORDER = list(ALGO_NAMES)
 MARKER = re.compile(r"<!-- BEGIN data:(?P<name>[^ ]+) -->\n(?P<body>.*?)<!-- END data:(?P=name) -->",
                     re.S)
-#: Config fields that never change what is learned (bookkeeping), left out of `deviations`.
-BOOKKEEPING = {"name", "checkpoint_every_frames"}
+#: Config fields that never change what is learned (bookkeeping, or the preset's name and version,
+#: which have their own columns), left out of `deviations`.
+BOOKKEEPING = {"name", "preset_version", "checkpoint_every_frames"}
 #: Fields an algorithm does not read, left out of its runs' `deviations`.
 UNREAD = {"cp3er": {"stddev_schedule", "stddev_clip"}, "drqv2": set()}
 
@@ -79,6 +89,7 @@ class Setting:
     algo: str
     image_size: int
     preset: str
+    preset_version: int
     render_quality: str
     deviations: str
     source: str
@@ -131,12 +142,12 @@ def by_setting(rows: list[dict[str, str]], task: str,
     for r in rows:
         if r["task"] != task or not r.get(column):
             continue
-        s = Setting(r["algo"], int(r["image_size"]), r["preset"], r["render_quality"],
-                    r["deviations"], r["source"])
+        s = Setting(r["algo"], int(r["image_size"]), r["preset"], int(r["preset_version"]),
+                    r["render_quality"], r["deviations"], r["source"])
         out.setdefault(s, {}).setdefault(int(r["seed"]), {})[bucket(int(r["frame"]))] = float(r[column])
     order = {a: i for i, a in enumerate(ALGO_ORDER)}
     return dict(sorted(out.items(), key=lambda kv: (order.get(kv[0].algo, 99), kv[0].source != "run",
-                                                    kv[0].deviations)))
+                                                    kv[0].deviations, kv[0].preset_version)))
 
 
 def mean_std(values: list[float], digits: int = 1) -> str:
@@ -159,9 +170,18 @@ def cell(seeds: dict[int, dict[int, float]], frame: int, digits: int = 1) -> str
     return text
 
 
+def preset_label(preset: str, version: int | str, code: bool = True) -> str:
+    """A preset as the tables name it: "`dmc-cpu` v1" for a preset with versions, else "`metaworld`"
+    (without the backticks when not `code`)."""
+    name = f"`{preset}`" if code else preset
+    return f"{name} v{version}" if preset in VERSIONED_PRESETS else name
+
+
 def settings_text(s: Setting) -> str:
-    """What a row's runs changed from their preset, and where their numbers come from."""
-    parts = [f"`{s.preset}`", f"{s.render_quality} frames" if s.image_size else "from states"]
+    """What a row's runs changed from their preset (at its version), and where their numbers come
+    from."""
+    parts = [preset_label(s.preset, s.preset_version),
+             f"{s.render_quality} frames" if s.image_size else "from states"]
     parts.append(s.deviations.replace("; ", ", ") if s.deviations else "no other change")
     if s.source != "run":
         parts.append("*transcribed: run files not kept*")
@@ -196,14 +216,20 @@ def task_table(rows: list[dict[str, str]], task: str) -> str:
     return "".join(lines)
 
 
+def reference_settings(rows: list[dict[str, str]], task: str, algo: str,
+                       column: str = "eval_return") -> dict[Setting, dict[int, dict[int, float]]]:
+    """The runs of `algo` on `task` exactly at their preset (no deviation, from run files), one
+    setting per preset and version (oldest version first): setting -> seed -> frame -> `column`."""
+    found = {s: seeds for s, seeds in by_setting(rows, task, column).items()
+             if s.algo == algo and not s.deviations and s.source == "run"}
+    return dict(sorted(found.items(), key=lambda kv: kv[0].preset_version))
+
+
 def reference_setting(rows: list[dict[str, str]], task: str, algo: str,
                       column: str = "eval_return") -> dict[int, dict[int, float]] | None:
-    """The runs of `algo` on `task` exactly at their preset (no deviation, from run files), seed
-    -> frame -> `column`, else None."""
-    for s, seeds in by_setting(rows, task, column).items():
-        if s.algo == algo and not s.deviations and s.source == "run":
-            return seeds
-    return None
+    """The reference runs of `algo` on `task` at the oldest preset version that has them (`dmc-cpu`
+    v1 today: the runs whose wall clock is the budget of the table at equal cost), else None."""
+    return next(iter(reference_settings(rows, task, algo, column).values()), None)
 
 
 def floors(rows: list[dict[str, str]]) -> dict[str, dict[str, float]]:
@@ -218,29 +244,41 @@ def floors(rows: list[dict[str, str]]) -> dict[str, dict[str, float]]:
 
 def summary_table(rows: list[dict[str, str]], floor_rows: list[dict[str, str]]) -> str:
     """At 100k frames, every task of the data: our runs at their preset (no deviation, from run
-    files) against the published mean, and the floors of random and constant actions; `not run`
-    where none reached 100k frames."""
+    files), one row per preset version that has them, against the published mean, and the floors
+    of random and constant actions; `not run` where none reached 100k frames."""
     pub, low = published(), floors(floor_rows)
-    out = ["| task | CP3ER (ours) | DrQ-v2 (ours) | DrQ-v2, published (84x84) | CP3ER / published | "
-           "random actions | best constant action |\n", "|---|---:|---:|---:|---:|---:|---:|\n"]
+    out = ["| task | preset | CP3ER (ours) | DrQ-v2 (ours) | DrQ-v2, published (84x84) | CP3ER / published | "
+           "random actions | best constant action |\n", "|---|---|---:|---:|---:|---:|---:|---:|\n"]
     for task in sorted({r["task"] for r in rows if r["task"].startswith("dmc/")}):
-        cp, dq = (reference_setting(rows, task, a) for a in ("cp3er", "drqv2"))
-        p = pub.get((task.split("/", 1)[1], 100_000))
-        ratio = "–"
-        if cp is not None and p is not None:
-            finals = [v[100_000] for v in cp.values() if 100_000 in v]
-            if finals and p[1] > 0:
-                ratio = f"{statistics.fmean(finals) / p[1]:.2f}"
-        pub_text = f"{p[1]:.1f} ± {p[2]:.1f}" if p else "–"
-        at_100k = [cell(s, 100_000) if s else "–" for s in (cp, dq)]
-        mine = [c if c != "–" else "not run" for c in at_100k]
-        f = low.get(task, {})
-        rand = f"{f['random']:.1f}" if "random" in f else "–"
-        const = max(((v, k.removeprefix("constant ")) for k, v in f.items() if k.startswith("constant ")),
-                    default=None)
-        const_text = f"{const[0]:.1f} ({const[1]})" if const else "–"
-        out.append(f"| {task} | {mine[0]} | {mine[1]} | {pub_text} | {ratio} | {rand} | {const_text} |\n")
+        refs = {a: {(s.preset, s.preset_version): seeds for s, seeds in reference_settings(rows, task, a).items()}
+                for a in ("cp3er", "drqv2")}
+        presets = sorted(set(refs["cp3er"]) | set(refs["drqv2"]), key=lambda pv: (pv[1], pv[0])) or [None]
+        for pv in presets:
+            cp, dq = (refs[a].get(pv) if pv else None for a in ("cp3er", "drqv2"))
+            label = preset_label(*pv) if pv else "–"
+            out.append(summary_line(task, label, cp, dq, pub, low))
     return "".join(out)
+
+
+def summary_line(task: str, label: str, cp: dict[int, dict[int, float]] | None,
+                 dq: dict[int, dict[int, float]] | None, pub: dict[tuple[str, int], tuple[int, float, float]],
+                 low: dict[str, dict[str, float]]) -> str:
+    """One row of the summary: a task's reference runs at one preset version (`label`)."""
+    p = pub.get((task.split("/", 1)[1], 100_000))
+    ratio = "–"
+    if cp is not None and p is not None:
+        finals = [v[100_000] for v in cp.values() if 100_000 in v]
+        if finals and p[1] > 0:
+            ratio = f"{statistics.fmean(finals) / p[1]:.2f}"
+    pub_text = f"{p[1]:.1f} ± {p[2]:.1f}" if p else "–"
+    at_100k = [cell(s, 100_000) if s else "–" for s in (cp, dq)]
+    mine = [c if c != "–" else "not run" for c in at_100k]
+    f = low.get(task, {})
+    rand = f"{f['random']:.1f}" if "random" in f else "–"
+    const = max(((v, k.removeprefix("constant ")) for k, v in f.items() if k.startswith("constant ")),
+                default=None)
+    const_text = f"{const[0]:.1f} ({const[1]})" if const else "–"
+    return f"| {task} | {label} | {mine[0]} | {mine[1]} | {pub_text} | {ratio} | {rand} | {const_text} |\n"
 
 
 @dataclass(frozen=True)
@@ -354,7 +392,8 @@ def draw_frontier(rows: list[dict[str, str]], path: Path) -> None:
             x, y = statistics.median(p.hours_per_100k), statistics.fmean(p.returns)
             ax.errorbar([x], [y], xerr=[[x - min(p.hours_per_100k)], [max(p.hours_per_100k) - x]],
                         yerr=[[y - min(p.returns)], [max(p.returns) - y]], fmt="o", capsize=3,
-                        label=f"{ALGO_NAMES.get(p.setting.algo, p.setting.algo)}, {p.setting.preset}, "
+                        label=f"{ALGO_NAMES.get(p.setting.algo, p.setting.algo)}, "
+                              f"{preset_label(p.setting.preset, p.setting.preset_version, code=False)}, "
                               f"{p.setting.image_size}px "
                               f"{p.setting.render_quality}, {p.frame // 1000}k frames"
                               + "".join(f", {d}" for d in changed_fields(p.setting.deviations)))
@@ -428,6 +467,8 @@ def draw(rows: list[dict[str, str]], task: str, path: Path) -> None:
         vals = [[v[f] for v in seeds.values() if f in v] for f in frames]
         label = (f"{ALGO_NAMES.get(s.algo, s.algo)}, seeds {', '.join(map(str, sorted(seeds)))}, "
                  + (f"{s.image_size}px" if s.image_size else "from states"))
+        if s.preset in VERSIONED_PRESETS:
+            label += f", {preset_label(s.preset, s.preset_version, code=False)}"
         dev = s.deviations if s.image_size else "; ".join(d for d in changed_fields(s.deviations) if d != "obs=state")
         if dev:
             label += ", " + dev.replace("stddev_schedule=", "noise ")
@@ -447,11 +488,11 @@ def draw(rows: list[dict[str, str]], task: str, path: Path) -> None:
     plt.close(fig)
 
 
-def deviations_of(run: Path, task: str, preset: str, algo: str, cp3er: Path) -> str:
+def deviations_of(run: Path, task: str, preset: str, version: int, algo: str, cp3er: Path) -> str:
     """Fields where the run's config.toml differs from what `cp3er config` gives its task,
-    preset and algorithm."""
-    out = subprocess.run([str(cp3er), "config", "--task", task, "--preset", preset, "--algo", algo,
-                          "--obs", "pixels"], capture_output=True, text=True, check=False)
+    preset at the run's version (`--preset NAME@VERSION`) and algorithm."""
+    out = subprocess.run([str(cp3er), "config", "--task", task, "--preset", f"{preset}@{version}", "--algo",
+                          algo, "--obs", "pixels"], capture_output=True, text=True, check=False)
     if out.returncode != 0:
         sys.exit(f"`cp3er config` failed ({out.stderr.strip()}): pass --deviations TEXT")
     want = tomllib.loads(out.stdout)
@@ -463,15 +504,16 @@ def deviations_of(run: Path, task: str, preset: str, algo: str, cp3er: Path) -> 
 
 def run_columns(run: Path, deviations: str, cp3er: Path, note: str) -> dict[str, str]:
     """The columns every data row of a run folder shares: what ran (task, algo, seed, sizes,
-    preset), where it differs from its preset (`deviations`: 'auto' asks `cp3er config`), and
+    preset and its version: config.toml's `preset_version`, 1 where the file predates it), where
+    it differs from its preset at that version (`deviations`: 'auto' asks `cp3er config`), and
     the date of its last metrics row."""
     info = json.loads((run / "run.json").read_text())
     cfg = tomllib.loads((run / "config.toml").read_text())
-    task, algo = info["task"], cfg.get("algo", "cp3er")
-    dev = deviations if deviations != "auto" else deviations_of(run, task, cfg["name"], algo, cp3er)
+    task, algo, version = info["task"], cfg.get("algo", "cp3er"), int(cfg.get("preset_version", 1))
+    dev = deviations if deviations != "auto" else deviations_of(run, task, cfg["name"], version, algo, cp3er)
     when = dt.datetime.fromtimestamp((run / "metrics.jsonl").stat().st_mtime, dt.timezone.utc)
     return {"task": task, "algo": algo, "seed": str(int(info["seed"])),
-            "image_size": str(info["image_size"]), "preset": cfg["name"],
+            "image_size": str(info["image_size"]), "preset": cfg["name"], "preset_version": str(version),
             "render_quality": str(info.get("render_quality", "suite")),
             "deviations": "; ".join(x for x in (dev, note) if x), "date": when.date().isoformat(),
             "source": "run"}
@@ -529,8 +571,8 @@ def episode_means(train: list[dict], width: int = EPISODE_WINDOW) -> list[float]
 
 
 SPREAD_FIGURES = [window_name(k, lo, hi) for k, ws in WINDOWS.items() for lo, hi in ws]
-SPREAD_COLUMNS = ["task", "algo", "seed", "image_size", "preset", "render_quality", "deviations",
-                  "date", "source", "frames", *SPREAD_FIGURES, "train_returns"]
+SPREAD_COLUMNS = ["task", "algo", "seed", "image_size", "preset", "preset_version", "render_quality",
+                  "deviations", "date", "source", "frames", *SPREAD_FIGURES, "train_returns"]
 
 
 def export_windows(runs: list[Path], cp3er: Path, note: str = "") -> None:
@@ -565,7 +607,8 @@ def spread_table(rows: list[dict[str, str]]) -> str:
         changed = ", ".join(changed_fields(r["deviations"])) or "no other change"
         cells = " | ".join(f"{float(r[f]):.2f}" if r.get(f) else "–" for f in figures)
         out.append(f"| {r['task']} | {r['seed']} | {ALGO_NAMES.get(r['algo'], r['algo'])} | "
-                   f"{r['image_size']} | `{r['preset']}`; {changed} | {r['frames']} | {cells} | {first} |\n")
+                   f"{r['image_size']} | {preset_label(r['preset'], r['preset_version'])}; {changed} | "
+                   f"{r['frames']} | {cells} | {first} |\n")
     return "".join(out)
 
 
@@ -600,15 +643,18 @@ def import_release(run: Path, release: str, task: str) -> None:
     name = re.search(r"^task_name: (\S+)$", cfg, re.M)
     if seed is None or name is None or f"dmc/{name[1]}" != task:
         sys.exit(f"{run}: .hydra/config.yaml names no seed, or a task other than {task}")
-    # The settings release.sh ran it at, recorded as `+cp3er_*` Hydra keys.
+    # The settings release.sh ran it at, recorded as `+cp3er_*` Hydra keys; the preset's version
+    # as `+cp3er_preset_version`, 1 where the run predates it.
     ours = {k: re.search(rf"^cp3er_{k}: (\S+)$", cfg, re.M) for k in ("image_size", "preset", "render_quality")}
     missing = [f"cp3er_{k}" for k, v in ours.items() if v is None]
     if missing:
         sys.exit(f"{run}: .hydra/config.yaml lacks {', '.join(missing)}: not run by scripts/experiments/release.sh")
+    version = re.search(r"^cp3er_preset_version: (\d+)$", cfg, re.M)
     when = dt.datetime.fromtimestamp((run / "eval.csv").stat().st_mtime, dt.timezone.utc)
     new = [{"task": task, "algo": f"release-{release}", "seed": seed[1], "frame": r["frame"],
             "eval_return": f"{float(r['episode_reward']):.2f}", "image_size": ours["image_size"][1],
-            "preset": ours["preset"][1], "render_quality": ours["render_quality"][1],
+            "preset": ours["preset"][1], "preset_version": version[1] if version else "1",
+            "render_quality": ours["render_quality"][1],
             "deviations": RELEASES[release],
             "date": when.date().isoformat(), "source": "run",
             "wall_s": f"{float(r['total_time']):.0f}"}

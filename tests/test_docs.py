@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import re
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -73,7 +74,7 @@ def test_results_cells_are_mean_and_population_std_over_seeds() -> None:
 
 def _row(seed: int, frame: int, ret: float, wall: str, algo: str = "drqv2") -> dict[str, str]:
     return {"task": "dmc/cartpole_balance", "algo": algo, "seed": str(seed), "frame": str(frame),
-            "eval_return": str(ret), "image_size": "32", "preset": "dmc-cpu",
+            "eval_return": str(ret), "image_size": "32", "preset": "dmc-cpu", "preset_version": "1",
             "render_quality": "fast", "deviations": "", "date": "2026-12-21", "source": "run",
             "wall_s": wall}
 
@@ -138,16 +139,23 @@ def test_a_release_run_is_imported_with_its_seed_and_wall_time(tmp_path, monkeyp
     assert (row["algo"], row["seed"], row["frame"], row["eval_return"], row["wall_s"]) == (
         "release-drqv2", "2", "10000", "412.35", "559")
     assert (row["image_size"], row["preset"], row["render_quality"]) == ("48", "dmc-cpu", "suite")
+    assert row["preset_version"] == "1"  # the run names no version: it predates them
     results.import_release(run, "drqv2", "dmc/cartpole_balance")  # again: replaced, not doubled
     assert len(results.read_rows(tmp_path / "data" / "dmc_pixels.csv")) == 1
+    # A run that records its preset's version: a row of its own, at that version.
+    cfg = (run / ".hydra" / "config.yaml").read_text()
+    (run / ".hydra" / "config.yaml").write_text(cfg + "cp3er_preset_version: 2\n")
+    results.import_release(run, "drqv2", "dmc/cartpole_balance")
+    versions = [r["preset_version"] for r in results.read_rows(tmp_path / "data" / "dmc_pixels.csv")]
+    assert versions == ["1", "2"]
 
 
 def test_a_metaworld_table_shows_success_rates_beside_the_state_runs(tmp_path, monkeypatch) -> None:
     results = _results_module()
     states = tmp_path / "metaworld_states.csv"
-    states.write_text("task,algo,seed,frame,eval_return,image_size,preset,render_quality,deviations,date,"
-                      "source,wall_s,eval_success\n"
-                      "metaworld/reach-v3,cp3er,1,20000,,0,metaworld,-,obs=state,2026-12-14,transcribed,,0.40\n")
+    states.write_text("task,algo,seed,frame,eval_return,image_size,preset,preset_version,render_quality,deviations,"
+                      "date,source,wall_s,eval_success\n"
+                      "metaworld/reach-v3,cp3er,1,20000,,0,metaworld,1,-,obs=state,2026-12-14,transcribed,,0.40\n")
     monkeypatch.setattr(results, "MW_STATES", states)
     pixels = [dict(_row(seed, 20_000, ret, "600", "cp3er"), task="metaworld/reach-v3", eval_success=ok)
               for seed, ret, ok in ((1, 900.0, "0.50"), (2, 1100.0, "1.00"))]
@@ -183,4 +191,54 @@ def test_the_spread_table_is_what_its_data_gives() -> None:
     assert len(table.splitlines()) == len(rows) + 2
     r = dict(rows[0], action_std_4k_8k="0.456", deviations="eval_episodes=1; lr=0.0001")
     line = results.spread_table([r]).splitlines()[2]
-    assert "| 0.46 |" in line and "`dmc-cpu`; lr=0.0001 |" in line and "eval_episodes" not in line
+    assert "| 0.46 |" in line and "`dmc-cpu` v1; lr=0.0001 |" in line and "eval_episodes" not in line
+
+
+def test_every_data_row_names_its_preset_version_and_the_tables_show_it() -> None:
+    results = _results_module()
+    for path in sorted(results.DATA.glob("*.csv")):
+        rows = results.read_rows(path)
+        if rows and "preset" in rows[0]:
+            assert all(r["preset_version"].isdigit() and int(r["preset_version"]) >= 1 for r in rows), path
+    # Every run before dmc-cpu v2 (2026-12-24) ran at v1 (32x32, or a deviation from it).
+    assert {r["preset_version"] for r in results.all_rows() if r["date"] < "2026-12-24"} == {"1"}
+    doc = results.DOC.read_text()
+    assert "`dmc-cpu` v1; fast frames; no other change" in doc
+    assert "| `dmc-cpu`;" not in doc  # no dmc-cpu row without its version
+
+
+def test_v1_and_v2_rows_are_apart_and_labelled() -> None:
+    results = _results_module()
+    v1 = [_row(s, 100_000, 300.0 + s, "1800") for s in (1, 2)]
+    v2 = [dict(_row(s, f, ret + s, wall), image_size="64", preset_version="2")
+          for s in (1, 2) for f, ret, wall in ((100_000, 500.0, "5400"), (50_000, 450.0, "1500" if s == 1 else "2700"))]
+    settings = results.by_setting(v1 + v2, "dmc/cartpole_balance")
+    assert [(s.preset_version, s.image_size) for s in settings] == [(1, 32), (2, 64)]
+    table = results.task_table(v1 + v2, "dmc/cartpole_balance").splitlines()
+    assert "| 32 | `dmc-cpu` v1; fast frames; no other change |" in table[2]
+    assert "| 64 | `dmc-cpu` v2; fast frames; no other change |" in table[3]
+    # The summary: one row per version; the budget is v1's (the oldest version's) wall clock,
+    # 1800 s, within which only v2's seed 1 evaluated (at 50k frames).
+    summary = results.summary_table(v1 + v2, []).splitlines()
+    assert summary[2].startswith("| dmc/cartpole_balance | `dmc-cpu` v1 | not run | 301.5 ± 0.5 (301.0, 302.0) |")
+    assert summary[3].startswith("| dmc/cartpole_balance | `dmc-cpu` v2 | not run | 501.5 ± 0.5 (501.0, 502.0) |")
+    budget = results.budget_table(v1 + v2).splitlines()
+    assert len(budget) == 4 and budget[2].endswith("| `dmc-cpu` v1; fast frames; no other change | 0.50 | "
+                                                   "301.5 ± 0.5 (100k) |")
+    assert budget[3].endswith("| 64 | `dmc-cpu` v2; fast frames; no other change | 0.50 | 451.0 (50k) |")
+    assert results.preset_label("metaworld", 1) == "`metaworld`"
+
+
+def test_an_export_reads_the_preset_version_from_config_toml(tmp_path) -> None:
+    results = _results_module()
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text('{"task": "dmc/cartpole_balance", "seed": 1, "image_size": 32}')
+    (run / "metrics.jsonl").write_text("")
+    (run / "config.toml").write_text('name = "dmc-cpu"\nalgo = "drqv2"\n')  # before the field: v1
+    cols = results.run_columns(run, "", Path("unused"), "")
+    assert (cols["preset"], cols["preset_version"], cols["algo"]) == ("dmc-cpu", "1", "drqv2")
+    (run / "config.toml").write_text('name = "dmc-cpu"\npreset_version = 2\n')
+    assert results.run_columns(run, "", Path("unused"), "")["preset_version"] == "2"
+    assert set(results.RUN_KEY) <= set(results.COLUMNS) and "preset_version" in results.RUN_KEY
+    assert "preset_version" in results.SPREAD_COLUMNS
