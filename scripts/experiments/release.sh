@@ -72,6 +72,8 @@ fi
 # .hydra/config.yaml (the `+cp3er_*` keys, which the release does not read), from where
 # `results.py import-release` labels the rows.
 IMAGE_SIZE=${IMAGE_SIZE:-64}
+# The dmc-cpu version whose sizes these are: v2 at 64x64, v1 at 32x32.
+PRESET_VERSION=$([ "$IMAGE_SIZE" = 32 ] && echo 1 || echo 2)
 RENDER_QUALITY=fast
 FAST_RENDER=$([ "$RENDER_QUALITY" = fast ] && echo 1 || echo 0)
 run_release() { # task algo seed (algo unused: one release per call)
@@ -82,7 +84,7 @@ run_release() { # task algo seed (algo unused: one release per call)
     "$(cd "$VENV" && pwd)/bin/python" train.py "${TASK_ARGS[@]}" "seed=$3" device=cpu lr=3e-4 \
     batch_size=128 agent.hidden_dim=128 num_seed_frames=1000 agent.num_expl_steps=2000 \
     "num_train_frames=$((FRAMES + 10))" save_video=false use_tb=false replay_buffer_num_workers=1 \
-    "+cp3er_image_size=$IMAGE_SIZE" +cp3er_preset=dmc-cpu "+cp3er_render_quality=$RENDER_QUALITY" \
+    "+cp3er_image_size=$IMAGE_SIZE" +cp3er_preset=dmc-cpu "+cp3er_preset_version=$PRESET_VERSION" "+cp3er_render_quality=$RENDER_QUALITY" \
     "hydra.run.dir=$dir"
   if [ "$EXPORT" = 1 ] && [ -f "$dir/.done" ]; then
     python scripts/results.py import-release "$dir" --release "$RELEASE" --task "dmc/$1"

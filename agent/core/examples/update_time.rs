@@ -35,7 +35,10 @@ fn main() {
             .collect()
     });
     let precision: Precision = value("--precision")
-        .map(|p| p.parse().unwrap_or_else(|e: String| panic!("--precision: {e}")))
+        .map(|p| {
+            p.parse()
+                .unwrap_or_else(|e: String| panic!("--precision: {e}"))
+        })
         .unwrap_or_default();
     if std::env::var_os("OMP_NUM_THREADS").is_none() {
         tch::set_num_threads(1);
