@@ -150,7 +150,10 @@ def test_cancelled_slow_stream_does_not_stall_other_sessions():
             latencies.append(time.perf_counter() - t0)
         gate.set()
         worst = max(latencies)
-        assert worst < 0.2, f"another session's Step took {worst:.3f} s after the cancel"
+        # A Step stalled behind the slow one waits out its remaining 1.5 s; 1 s is below that
+        # on any machine, and far above a loaded machine's scheduling delay (a bound of 0.2 s
+        # was a property of an idle machine, not of the server).
+        assert worst < 1.0, f"another session's Step took {worst:.3f} s after the cancel"
         # the cancelled stream's session is closed once its step finished
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline:
