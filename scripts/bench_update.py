@@ -128,7 +128,12 @@ def main() -> int:
                 for side in ((ours, torch_) if rnd % 2 == 0 else (torch_, ours)):
                     rep = side.ask({"cmd": "run", "updates": a.updates})
                     r["times"][side.name] += rep["times"]
-                    r["phases"][side.name] += rep["phases"]
+                    # Ours times the next observations' encoder pass apart (`encoder_next`);
+                    # PyTorch's `encoder` phase holds both passes.
+                    r["phases"][side.name] += [
+                        {k: v + (p.get("encoder_next", 0.0) if k == "encoder" else 0.0)
+                         for k, v in p.items() if k != "encoder_next"}
+                        for p in rep["phases"]]
                     r["syncs"][side.name] = rep["host_syncs_per_update"]
             med = {k: statistics.median(v) for k, v in r["times"].items()}
             r["ratio"] = med["ours"] / med["pytorch"]
