@@ -17,6 +17,7 @@ import csv
 import json
 import os
 import platform
+import shlex
 import statistics
 import sys
 import time
@@ -66,7 +67,7 @@ def main() -> None:
     fps = {k: statistics.median(r[4] for r in rows if r[0] == k) for k in ("ours", "release")}
     cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                 if ln.startswith("model name")), "unknown CPU")
-    args = " ".join(sys.argv[1:]).replace(" --write", "")
+    args = shlex.join(x for x in sys.argv[1:] if x != "--write")
     lines = [
         "## Whole runs: ours against the authors' release (`scripts/whole_run_fps.py`)\n",
         f"Command: `python scripts/whole_run_fps.py {args} --write` "
