@@ -3,7 +3,9 @@
 //! matrix product) timed alone on the same core in the same run.
 //!
 //! cargo run --release -p cp3er-agent --example update_phases -- [--only SIDE,CHANNELS,HIDDEN,BATCH]
-//!     [--rounds 15] [--precision fp32|bf16] [--write]
+//!     [--rounds 15] [--write]
+//!
+//! Both precisions are timed (bf16 only where the CPU has it).
 //!
 //! The default case is `dmc-cpu` at 64x64 (16 channels, hidden 128, batch 128, action dim 6).
 //! One torch thread unless OMP_NUM_THREADS says. `--write` rewrites the `update-phases` section
@@ -92,43 +94,15 @@ fn phase_flops(cfg: &Config, side: i64) -> BTreeMap<&'static str, f64> {
     p
 }
 
-fn main() {
-    let args: Vec<String> = std::env::args().collect();
-    let value = |name: &str| {
-        args.iter()
-            .position(|a| a == name)
-            .and_then(|i| args.get(i + 1))
-    };
-    cp3er_agent::heap::keep_freed_memory();
-    if std::env::var_os("OMP_NUM_THREADS").is_none() {
-        tch::set_num_threads(1);
-    }
-    let rounds: usize = value("--rounds").and_then(|v| v.parse().ok()).unwrap_or(15);
-    let shape: Vec<i64> = value("--only")
-        .map(String::as_str)
-        .unwrap_or("64,16,128,128")
-        .split(',')
-        .map(|x| {
-            x.parse()
-                .expect("--only SIDE,CHANNELS,HIDDEN,BATCH: integers")
-        })
-        .collect();
-    let [side, ch, hid, b] = shape[..] else {
-        panic!("--only takes four integers: SIDE,CHANNELS,HIDDEN,BATCH")
-    };
-    let precision: Precision = value("--precision")
-        .map(|p| p.parse().expect("--precision fp32|bf16"))
-        .unwrap_or_default();
-    let cfg = Config {
-        encoder_channels: ch as usize,
-        hidden_dim: hid as usize,
-        batch_size: b as usize,
-        image_size: side as u32,
-        precision,
-        ..Config::preset("dmc-cpu").expect("preset")
-    };
+/// (phase, median seconds) in the update's order.
+type Phases = Vec<(&'static str, f64)>;
+
+/// Per-phase median seconds (in the update's order) and the updates' median, min and max, of
+/// `rounds` updates of an agent at `cfg` after two warm-ups.
+fn profile(cfg: &Config, side: i64, rounds: usize) -> (Phases, (f64, f64, f64)) {
+    let b = cfg.batch_size as i64;
     let spec = ObsSpec::pixels(9, side as usize, side as usize);
-    let mut agent = Agent::new(&cfg, spec, ACTION_DIM as usize, Device::Cpu, 0).expect("agent");
+    let mut agent = Agent::new(cfg, spec, ACTION_DIM as usize, Device::Cpu, 0).expect("agent");
     let px = [b, 9, side, side];
     let batch = Batch {
         obs: Tensor::randint(256, px, (Kind::Uint8, Device::Cpu)),
@@ -155,8 +129,53 @@ fn main() {
             phases.entry(name).or_default().push(s);
         }
     }
-    let flops = phase_flops(&cfg, side);
-    let (tot, tmin, tmax) = median(totals);
+    let per_phase = order
+        .iter()
+        .map(|n| (*n, median(phases[n].clone()).0))
+        .collect();
+    (per_phase, median(totals))
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let value = |name: &str| {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+    };
+    cp3er_agent::heap::keep_freed_memory();
+    if std::env::var_os("OMP_NUM_THREADS").is_none() {
+        tch::set_num_threads(1);
+    }
+    let rounds: usize = value("--rounds").and_then(|v| v.parse().ok()).unwrap_or(15);
+    let shape: Vec<i64> = value("--only")
+        .map(String::as_str)
+        .unwrap_or("64,16,128,128")
+        .split(',')
+        .map(|x| {
+            x.parse()
+                .expect("--only SIDE,CHANNELS,HIDDEN,BATCH: integers")
+        })
+        .collect();
+    let [side, ch, hid, b] = shape[..] else {
+        panic!("--only takes four integers: SIDE,CHANNELS,HIDDEN,BATCH")
+    };
+    let cfg = |precision| Config {
+        encoder_channels: ch as usize,
+        hidden_dim: hid as usize,
+        batch_size: b as usize,
+        image_size: side as u32,
+        precision,
+        ..Config::preset("dmc-cpu").expect("preset")
+    };
+    let bf16 = cp3er_agent::encoder::native_bf16(Device::Cpu);
+    let (p32, t32) = profile(&cfg(Precision::Fp32), side, rounds);
+    let (p16, t16) = if bf16 {
+        profile(&cfg(Precision::Bf16), side, rounds)
+    } else {
+        (Vec::new(), (f64::NAN, f64::NAN, f64::NAN))
+    };
+    let flops = phase_flops(&cfg(Precision::Fp32), side);
     let mut out = String::new();
     let w = |out: &mut String, s: String| {
         println!("{s}");
@@ -167,45 +186,59 @@ fn main() {
         &mut out,
         format!(
             "Case: {side}x{side} pixels (9 channels), {ch} conv channels, hidden {hid}, batch {b}, \
-             action dim {ACTION_DIM}, `dmc-cpu` otherwise, precision {}; {rounds} timed updates \
-             after 2 warm-ups, one torch thread.\n",
-            precision.key()
+             action dim {ACTION_DIM}, `dmc-cpu` otherwise; {rounds} timed updates per precision \
+             after 2 warm-ups, one torch thread{}. GFLOP counted from the shapes (2 per \
+             multiply-add; a backward that forms weight and input gradients counts twice the \
+             forward).\n",
+            if bf16 { "" } else { " (this CPU has no bf16: fp32 only)" }
         ),
     );
     w(
         &mut out,
-        "| phase | ms (median) | share | GFLOP | GFLOP/s |".into(),
+        "| phase | GFLOP | fp32 ms | fp32 share | fp32 GFLOP/s | bf16 ms | bf16 GFLOP/s |".into(),
     );
-    w(&mut out, "|---|---:|---:|---:|---:|".into());
-    let mut flop_total = 0.0;
-    for name in &order {
-        let (med, _, _) = median(phases[name].clone());
-        let fl = flops.get(name).copied().unwrap_or(0.0);
-        flop_total += fl;
-        let rate = if fl > 0.0 {
-            format!("{:.0}", fl / med / 1e9)
+    w(&mut out, "|---|---:|---:|---:|---:|---:|---:|".into());
+    let rate = |fl: f64, s: f64| {
+        if fl > 0.0 && s.is_finite() {
+            format!("{:.0}", fl / s / 1e9)
         } else {
             "-".into()
-        };
+        }
+    };
+    let mut flop_total = 0.0;
+    for (name, s32) in &p32 {
+        let fl = flops.get(name).copied().unwrap_or(0.0);
+        flop_total += fl;
+        let s16 = p16
+            .iter()
+            .find(|(n, _)| n == name)
+            .map_or(f64::NAN, |p| p.1);
         w(
             &mut out,
             format!(
-                "| {name} | {:.1} | {:.0}% | {:.2} | {rate} |",
-                med * 1e3,
-                100.0 * med / tot,
-                fl / 1e9
+                "| {name} | {:.2} | {:.1} | {:.0}% | {} | {:.1} | {} |",
+                fl / 1e9,
+                s32 * 1e3,
+                100.0 * s32 / t32.0,
+                rate(fl, *s32),
+                s16 * 1e3,
+                rate(fl, s16)
             ),
         );
     }
     w(
         &mut out,
         format!(
-            "| **update** | **{:.1}** [{:.1}, {:.1}] | 100% | {:.2} | {:.0} |\n",
-            tot * 1e3,
-            tmin * 1e3,
-            tmax * 1e3,
+            "| **update** (median [min, max]) | {:.2} | **{:.1}** [{:.1}, {:.1}] | 100% | {} | **{:.1}** [{:.1}, {:.1}] | {} |\n",
             flop_total / 1e9,
-            flop_total / tot / 1e9
+            t32.0 * 1e3,
+            t32.1 * 1e3,
+            t32.2 * 1e3,
+            rate(flop_total, t32.0),
+            t16.0 * 1e3,
+            t16.1 * 1e3,
+            t16.2 * 1e3,
+            rate(flop_total, t16.0)
         ),
     );
     kernels_alone(&mut out, &w, side, ch, b, rounds);

@@ -1,5 +1,6 @@
 //! The DrQ-v2 encoder: x/255 - 0.5, conv 3x3 stride 2, then three conv 3x3 stride 1, ReLU after
-//! each, flattened. Its output size is computed from the observation shape.
+//! each, flattened. Its output size is computed from the observation shape. With `precision =
+//! bf16` the convolutions and the trunks' first Linear ([`trunk_linear`]) run in bfloat16.
 use tch::{nn, Device, Kind, Tensor};
 
 use crate::config::Precision;
@@ -47,7 +48,7 @@ pub struct Encoder {
     /// Run the convolutions on channels-last (NHWC) tensors: the same values, another layout.
     pub channels_last: bool,
     /// Run the convolutions in bfloat16 (weights cast per pass; gradients reach the float32
-    /// weights through the cast), the output cast back to the input's kind.
+    /// weights through the cast) and give the output in bfloat16, for [`trunk_linear`].
     pub bf16: bool,
 }
 
