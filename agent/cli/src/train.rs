@@ -16,7 +16,8 @@ use crate::{ObsChoice, RenderChoice, TrainArgs};
 use anyhow::{anyhow, bail, Context, Result};
 use cp3er_agent::noise::{rng_from_seed, rng_from_state, rng_state, AgentRng};
 use cp3er_agent::{
-    load_algorithm, new_algorithm, Algorithm, Config, ObsRef, ObsSpec, Replay, UpdateMetrics,
+    load_algorithm, new_algorithm, Algorithm, Config, ObsRef, ObsSpec, Replay, Transition,
+    UpdateMetrics,
 };
 use cp3er_fleet::{
     continuous_action_spec, Event, Fleet, FleetOptions, LocalServer, SessionOptions,
@@ -294,12 +295,14 @@ impl Learner {
         let obs = t.observation.unwrap_or_default();
         self.replay.push(
             stream,
-            action,
-            t.reward,
-            t.discount,
-            obs_ref(&obs),
-            t.terminated,
-            t.truncated,
+            Transition {
+                action,
+                reward: t.reward,
+                discount: t.discount,
+                next_obs: obs_ref(&obs),
+                terminated: t.terminated,
+                truncated: t.truncated,
+            },
         )?;
         self.c.step += 1;
         self.c.frame += self.cfg.action_repeat;

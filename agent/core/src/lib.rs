@@ -24,7 +24,7 @@
 //! let mut rng = cp3er_agent::noise::rng_from_seed(2);
 //! let first = vec![0u8; 9 * 84 * 84];
 //! replay.start_episode(0, ObsRef { pixels: Some(&first), state: None })?;
-//! // ... a = agent.act(&obs, false); step the env; replay.push(0, &a, r, d, next, term, trunc)?;
+//! // ... a = agent.act(&obs, false); step the env; replay.push(0, Transition { .. })?;
 //! let batch = replay.sample(cfg.batch_size, &mut rng)?;
 //! let metrics = agent.update(&batch);
 //! agent.save("ckpt.safetensors", &serde_json::json!({"frames": 0}))?;
@@ -56,7 +56,7 @@ pub use config::{
     ActorInput, Algo, Config, ConsistencyTarget, DenoiserClamp, Precision, Proxy, RenderQuality,
 };
 pub use drqv2::DrqV2;
-pub use replay::{Batch, ObsRef, Replay, Sampler};
+pub use replay::{Batch, ObsRef, Replay, Sampler, Transition};
 pub use resolve::{resolve, ConfigRequest, Resolved};
 pub use task_settings::TaskGroup;
 

@@ -11,6 +11,8 @@ use tch::{Device, Kind, Tensor};
 
 use crate::{Error, ObsSpec, Result};
 
+mod file;
+
 /// How transitions are drawn.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Sampler {
@@ -32,6 +34,23 @@ pub fn ppe_weight(dt: u64, capacity: usize, alpha: f64) -> f64 {
 pub struct ObsRef<'a> {
     pub pixels: Option<&'a [u8]>,
     pub state: Option<&'a [f32]>,
+}
+
+/// One env step of a stream, as [`Replay::push`] stores it: the action taken from the stream's
+/// current observation, what the env answered, and whether the episode ended there.
+#[derive(Clone, Copy, Debug)]
+pub struct Transition<'a> {
+    /// The policy-space action (`action_dim` values).
+    pub action: &'a [f32],
+    pub reward: f32,
+    /// The env's discount of this step (0 past a terminal is applied by the replay).
+    pub discount: f32,
+    /// The observation after the step.
+    pub next_obs: ObsRef<'a>,
+    /// The episode ended at a terminal state: no bootstrap from `next_obs`.
+    pub terminated: bool,
+    /// The episode was cut off (a time limit): bootstrap from `next_obs`.
+    pub truncated: bool,
 }
 
 /// A sampled mini-batch, on the CPU.
@@ -87,18 +106,72 @@ pub struct Replay {
     state_chunks: Vec<Vec<f32>>,
     frame_prev: Vec<u64>,
     frames_added: u64,
-    t_obs: Vec<u64>,
-    t_next_frame: Vec<u64>,
-    t_oldest: Vec<u64>,
-    t_next: Vec<u64>,
-    t_action: Vec<f32>,
-    t_reward: Vec<f32>,
-    t_discount: Vec<f32>,
-    t_flags: Vec<u8>,
-    t_ready: Vec<bool>,
+    /// The stored transitions, one slot each (slot = sequence number % capacity).
+    t: Columns,
     added: u64,
     num_ready: usize,
     streams: Vec<Option<Stream>>,
+}
+
+/// The per-transition arrays, one entry (`action_dim` for `action`) per slot, in the file's
+/// order (what [`Replay::save`] writes).
+#[derive(Debug, Default)]
+struct Columns {
+    /// Newest frame of the observation.
+    obs: Vec<u64>,
+    /// Newest frame of the next observation.
+    next_frame: Vec<u64>,
+    /// Oldest frame of the observation's stack (the slot is sampleable while it is held).
+    oldest: Vec<u64>,
+    /// Sequence number of the stream's next transition in the episode (NONE at its end).
+    next: Vec<u64>,
+    action: Vec<f32>,
+    reward: Vec<f32>,
+    /// The env's discount, 0 at a terminal.
+    discount: Vec<f32>,
+    /// TERMINATED, TRUNCATED or 0.
+    flags: Vec<u8>,
+    /// The n-step window is complete.
+    ready: Vec<bool>,
+}
+
+impl Columns {
+    /// Slots in use.
+    fn len(&self) -> usize {
+        self.obs.len()
+    }
+
+    /// Writes transition `t` into `slot` (at most one past the last slot in use: the arrays grow
+    /// together), not ready, with no next transition yet.
+    fn set(&mut self, slot: usize, obs: u64, next_frame: u64, oldest: u64, t: &Transition) {
+        let a = t.action.len();
+        if slot == self.len() {
+            self.obs.push(0);
+            self.next_frame.push(0);
+            self.oldest.push(0);
+            self.next.push(NONE);
+            self.action.extend(std::iter::repeat_n(0.0, a));
+            self.reward.push(0.0);
+            self.discount.push(0.0);
+            self.flags.push(0);
+            self.ready.push(false);
+        }
+        self.obs[slot] = obs;
+        self.next_frame[slot] = next_frame;
+        self.oldest[slot] = oldest;
+        self.next[slot] = NONE;
+        self.action[slot * a..(slot + 1) * a].copy_from_slice(t.action);
+        self.reward[slot] = t.reward;
+        self.discount[slot] = if t.terminated { 0.0 } else { t.discount };
+        self.flags[slot] = if t.terminated {
+            TERMINATED
+        } else if t.truncated {
+            TRUNCATED
+        } else {
+            0
+        };
+        self.ready[slot] = false;
+    }
 }
 
 impl Replay {
@@ -152,15 +225,7 @@ impl Replay {
             state_chunks: Vec::new(),
             frame_prev: Vec::new(),
             frames_added: 0,
-            t_obs: Vec::new(),
-            t_next_frame: Vec::new(),
-            t_oldest: Vec::new(),
-            t_next: Vec::new(),
-            t_action: Vec::new(),
-            t_reward: Vec::new(),
-            t_discount: Vec::new(),
-            t_flags: Vec::new(),
-            t_ready: Vec::new(),
+            t: Columns::default(),
             added: 0,
             num_ready: 0,
             streams: Vec::new(),
@@ -269,23 +334,14 @@ impl Replay {
         Ok(())
     }
 
-    /// Adds the transition (obs, action, reward, discount, next_obs) of `stream`. After
-    /// `terminated` (no bootstrap) or `truncated` (bootstrap from `next_obs`) the episode is over.
-    #[allow(clippy::too_many_arguments)]
-    pub fn push(
-        &mut self,
-        stream: usize,
-        action: &[f32],
-        reward: f32,
-        discount: f32,
-        next_obs: ObsRef,
-        terminated: bool,
-        truncated: bool,
-    ) -> Result<()> {
-        if action.len() != self.action_dim {
+    /// Adds transition `t` of `stream` (from the stream's current observation). After
+    /// `t.terminated` (no bootstrap) or `t.truncated` (bootstrap from `t.next_obs`) the episode
+    /// is over.
+    pub fn push(&mut self, stream: usize, t: Transition) -> Result<()> {
+        if t.action.len() != self.action_dim {
             return Err(Error::Replay(format!(
                 "action of {} values, expected {}",
-                action.len(),
+                t.action.len(),
                 self.action_dim
             )));
         }
@@ -296,38 +352,13 @@ impl Replay {
                 *s.stack.front().unwrap_or(&NONE),
             )
         };
-        let next_frame = self.add_frame(next_obs, Some(obs_frame))?;
+        let next_frame = self.add_frame(t.next_obs, Some(obs_frame))?;
         let seq = self.added;
         let slot = (seq % self.capacity as u64) as usize;
-        if slot == self.t_obs.len() {
-            self.t_obs.push(0);
-            self.t_next_frame.push(0);
-            self.t_oldest.push(0);
-            self.t_next.push(NONE);
-            self.t_action
-                .extend(std::iter::repeat_n(0.0, self.action_dim));
-            self.t_reward.push(0.0);
-            self.t_discount.push(0.0);
-            self.t_flags.push(0);
-            self.t_ready.push(false);
-        } else if self.t_ready[slot] {
+        if slot < self.t.len() && self.t.ready[slot] {
             self.num_ready -= 1;
         }
-        self.t_obs[slot] = obs_frame;
-        self.t_next_frame[slot] = next_frame;
-        self.t_oldest[slot] = oldest;
-        self.t_next[slot] = NONE;
-        self.t_action[slot * self.action_dim..(slot + 1) * self.action_dim].copy_from_slice(action);
-        self.t_reward[slot] = reward;
-        self.t_discount[slot] = if terminated { 0.0 } else { discount };
-        self.t_flags[slot] = if terminated {
-            TERMINATED
-        } else if truncated {
-            TRUNCATED
-        } else {
-            0
-        };
-        self.t_ready[slot] = false;
+        self.t.set(slot, obs_frame, next_frame, oldest, &t);
         self.added += 1;
 
         let nstep = self.nstep;
@@ -339,7 +370,7 @@ impl Replay {
         s.stack.push_back(next_frame);
         s.pending.push_back((seq, s.steps));
         s.steps += 1;
-        let ended = terminated || truncated;
+        let ended = t.terminated || t.truncated;
         let mut now_ready = Vec::new();
         while let Some(&(p, j)) = s.pending.front() {
             if ended || s.steps - j >= nstep as u64 {
@@ -353,11 +384,11 @@ impl Replay {
             self.streams[stream] = None;
         }
         if prev != NONE && prev + cap > seq {
-            self.t_next[(prev % cap) as usize] = seq;
+            self.t.next[(prev % cap) as usize] = seq;
         }
         for p in now_ready {
             if p + cap >= self.added {
-                self.t_ready[(p % cap) as usize] = true;
+                self.t.ready[(p % cap) as usize] = true;
                 self.num_ready += 1;
             }
         }
@@ -379,8 +410,8 @@ impl Replay {
     fn sampleable(&self, seq: u64) -> bool {
         let slot = (seq % self.capacity as u64) as usize;
         self.live(seq)
-            && self.t_ready[slot]
-            && self.t_oldest[slot] + self.frame_cap as u64 >= self.frames_added
+            && self.t.ready[slot]
+            && self.t.oldest[slot] + self.frame_cap as u64 >= self.frames_added
     }
 
     /// Draws one sampleable transition by rejection: uniform over the held ones, accepted with
@@ -480,18 +511,18 @@ impl Replay {
         let mut next_frame = NONE;
         for i in 0..self.nstep {
             let slot = (cur % cap) as usize;
-            ret += disc * self.t_reward[slot];
-            disc *= self.gamma * self.t_discount[slot];
-            next_frame = self.t_next_frame[slot];
-            let flags = self.t_flags[slot];
+            ret += disc * self.t.reward[slot];
+            disc *= self.gamma * self.t.discount[slot];
+            next_frame = self.t.next_frame[slot];
+            let flags = self.t.flags[slot];
             if flags & TERMINATED != 0 {
                 disc = 0.0;
                 break;
             }
-            if flags & TRUNCATED != 0 || i + 1 == self.nstep || self.t_next[slot] == NONE {
+            if flags & TRUNCATED != 0 || i + 1 == self.nstep || self.t.next[slot] == NONE {
                 break;
             }
-            cur = self.t_next[slot];
+            cur = self.t.next[slot];
         }
         (ret, disc, next_frame)
     }
@@ -514,8 +545,8 @@ impl Replay {
             let (r, d, nf) = self.nstep_of(seq);
             rew[i] = r;
             dis[i] = d;
-            act[i * a..(i + 1) * a].copy_from_slice(&self.t_action[slot * a..(slot + 1) * a]);
-            frames.push((self.t_obs[slot], nf));
+            act[i * a..(i + 1) * a].copy_from_slice(&self.t.action[slot * a..(slot + 1) * a]);
+            frames.push((self.t.obs[slot], nf));
         }
         let (shape, kind) = match self.pixel_frame {
             Some((c, h, w)) => (
@@ -546,324 +577,6 @@ impl Replay {
             reward: Tensor::from_slice(&rew).view([b as i64, 1]),
             discount: Tensor::from_slice(&dis).view([b as i64, 1]),
             next_obs,
-        })
-    }
-}
-
-const REPLAY_MAGIC: &[u8; 16] = b"CP3ER-REPLAY-v1\n";
-
-/// Writer that hashes what it writes.
-struct HashWriter<W: std::io::Write> {
-    inner: W,
-    hash: sha2::Sha256,
-}
-
-impl<W: std::io::Write> HashWriter<W> {
-    fn put(&mut self, bytes: &[u8]) -> std::io::Result<()> {
-        use sha2::Digest;
-        self.hash.update(bytes);
-        self.inner.write_all(bytes)
-    }
-}
-
-/// Reader that hashes what it reads.
-struct HashReader<R: std::io::Read> {
-    inner: R,
-    hash: sha2::Sha256,
-}
-
-impl<R: std::io::Read> HashReader<R> {
-    fn take(&mut self, buf: &mut [u8]) -> std::io::Result<()> {
-        use sha2::Digest;
-        self.inner.read_exact(buf)?;
-        self.hash.update(&*buf);
-        Ok(())
-    }
-    fn u64s(&mut self, n: usize) -> std::io::Result<Vec<u64>> {
-        let mut b = vec![0u8; n * 8];
-        self.take(&mut b)?;
-        Ok(b.chunks_exact(8)
-            .map(|c| u64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
-            .collect())
-    }
-    fn f32s(&mut self, n: usize) -> std::io::Result<Vec<f32>> {
-        let mut b = vec![0u8; n * 4];
-        self.take(&mut b)?;
-        Ok(b.chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().unwrap_or([0; 4])))
-            .collect())
-    }
-}
-
-/// The per-transition arrays of a replay file, in file order.
-struct StoredTransitions {
-    frame_prev: Vec<u64>,
-    obs: Vec<u64>,
-    next_frame: Vec<u64>,
-    oldest: Vec<u64>,
-    next: Vec<u64>,
-    action: Vec<f32>,
-    reward: Vec<f32>,
-    discount: Vec<f32>,
-    flags: Vec<u8>,
-    ready: Vec<bool>,
-}
-
-/// Frame storage of a replay file: pixel chunks or state chunks.
-type StoredFrames = (Vec<Vec<u8>>, Vec<Vec<f32>>);
-
-impl<R: std::io::Read> HashReader<R> {
-    /// The magic and the JSON header, checked for consistency (errors are messages).
-    fn header(&mut self) -> std::result::Result<ReplayHeader, String> {
-        let io = |e: std::io::Error| format!("truncated or unreadable: {e}");
-        let mut magic = [0u8; 16];
-        self.take(&mut magic).map_err(io)?;
-        if &magic != REPLAY_MAGIC {
-            return Err("not a cp3er replay file".into());
-        }
-        let mut n = [0u8; 8];
-        self.take(&mut n).map_err(io)?;
-        let n = u64::from_le_bytes(n) as usize;
-        if n > 1 << 20 {
-            return Err("header too large (corrupt file)".into());
-        }
-        let mut hb = vec![0u8; n];
-        self.take(&mut hb).map_err(io)?;
-        let h: ReplayHeader =
-            serde_json::from_slice(&hb).map_err(|e| format!("bad header: {e}"))?;
-        let (nt, nf) = (h.transitions_stored, h.frames_stored);
-        if nt > h.capacity || nf > h.frame_cap || h.frame_stack == 0 || h.capacity == 0 {
-            return Err("inconsistent header (corrupt file)".into());
-        }
-        Ok(h)
-    }
-
-    /// The frame links and the transitions' arrays.
-    fn transitions(&mut self, h: &ReplayHeader) -> std::io::Result<StoredTransitions> {
-        let nt = h.transitions_stored;
-        let frame_prev = self.u64s(h.frames_stored)?;
-        let (obs, next_frame) = (self.u64s(nt)?, self.u64s(nt)?);
-        let (oldest, next) = (self.u64s(nt)?, self.u64s(nt)?);
-        let action = self.f32s(nt * h.action_dim)?;
-        let (reward, discount) = (self.f32s(nt)?, self.f32s(nt)?);
-        let mut flags = vec![0u8; nt];
-        self.take(&mut flags)?;
-        let mut ready = vec![0u8; nt];
-        self.take(&mut ready)?;
-        Ok(StoredTransitions {
-            frame_prev,
-            obs,
-            next_frame,
-            oldest,
-            next,
-            action,
-            reward,
-            discount,
-            flags,
-            ready: ready.iter().map(|&x| x != 0).collect(),
-        })
-    }
-
-    /// The stored frames, into chunks of [`CHUNK`] frames.
-    fn frames(&mut self, h: &ReplayHeader) -> std::io::Result<StoredFrames> {
-        let fl = h.frame_len;
-        let (mut pix_chunks, mut state_chunks) = (Vec::new(), Vec::new());
-        for f in 0..h.frames_stored {
-            let (c, o) = (f / CHUNK, f % CHUNK);
-            if h.pixel_frame.is_some() {
-                if pix_chunks.len() <= c {
-                    pix_chunks.push(vec![0u8; CHUNK * fl]);
-                }
-                self.take(&mut pix_chunks[c][o * fl..(o + 1) * fl])?;
-            } else {
-                if state_chunks.len() <= c {
-                    state_chunks.push(vec![0f32; CHUNK * fl]);
-                }
-                let v = self.f32s(fl)?;
-                state_chunks[c][o * fl..(o + 1) * fl].copy_from_slice(&v);
-            }
-        }
-        Ok((pix_chunks, state_chunks))
-    }
-
-    /// The SHA-256 trailer over everything read, then the end of the file.
-    fn trailer(&mut self) -> std::result::Result<(), String> {
-        use sha2::Digest;
-        let io = |e: std::io::Error| format!("truncated or unreadable: {e}");
-        let want = self.hash.clone().finalize();
-        let mut got = [0u8; 32];
-        self.inner.read_exact(&mut got).map_err(io)?;
-        if got[..] != want[..] {
-            return Err("checksum mismatch (corrupt file)".into());
-        }
-        let mut rest = [0u8; 1];
-        if self.inner.read(&mut rest).map_err(io)? != 0 {
-            return Err("trailing bytes (corrupt file)".into());
-        }
-        Ok(())
-    }
-}
-
-#[derive(serde::Serialize, serde::Deserialize)]
-struct ReplayHeader {
-    capacity: usize,
-    frame_cap: usize,
-    frame_stack: usize,
-    action_dim: usize,
-    nstep: usize,
-    gamma: f32,
-    ppe_alpha: Option<f64>,
-    pixel_frame: Option<(usize, usize, usize)>,
-    frame_len: usize,
-    frames_added: u64,
-    added: u64,
-    num_ready: usize,
-    frames_stored: usize,
-    transitions_stored: usize,
-}
-
-impl Replay {
-    /// Writes the buffer to `path` atomically (temp file, fsync, rename), with a SHA-256
-    /// trailer. Running episodes are not saved: after a load each stream starts a new episode
-    /// (as after [`Replay::abandon`]).
-    pub fn save(&self, path: impl AsRef<std::path::Path>) -> Result<()> {
-        let path = path.as_ref();
-        let io = |e| Error::io(path, e);
-        let dir = path
-            .parent()
-            .filter(|p| !p.as_os_str().is_empty())
-            .unwrap_or(std::path::Path::new("."));
-        let name = path
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-        let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        let mut w = HashWriter {
-            inner: std::io::BufWriter::with_capacity(1 << 22, file),
-            hash: Default::default(),
-        };
-        let frames_stored = self.frame_prev.len();
-        let header = ReplayHeader {
-            capacity: self.capacity,
-            frame_cap: self.frame_cap,
-            frame_stack: self.frame_stack,
-            action_dim: self.action_dim,
-            nstep: self.nstep,
-            gamma: self.gamma,
-            ppe_alpha: match self.sampler {
-                Sampler::Ppe { alpha } => Some(alpha),
-                Sampler::Uniform => None,
-            },
-            pixel_frame: self.pixel_frame,
-            frame_len: self.frame_len,
-            frames_added: self.frames_added,
-            added: self.added,
-            num_ready: self.num_ready,
-            frames_stored,
-            transitions_stored: self.t_obs.len(),
-        };
-        let h = serde_json::to_vec(&header).map_err(|e| Error::Replay(e.to_string()))?;
-        w.put(REPLAY_MAGIC).map_err(io)?;
-        w.put(&(h.len() as u64).to_le_bytes()).map_err(io)?;
-        w.put(&h).map_err(io)?;
-        let u64s = |w: &mut HashWriter<_>, v: &[u64]| -> std::io::Result<()> {
-            let b: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
-            w.put(&b)
-        };
-        let f32s = |w: &mut HashWriter<_>, v: &[f32]| -> std::io::Result<()> {
-            let b: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
-            w.put(&b)
-        };
-        u64s(&mut w, &self.frame_prev).map_err(io)?;
-        for v in [
-            &self.t_obs,
-            &self.t_next_frame,
-            &self.t_oldest,
-            &self.t_next,
-        ] {
-            u64s(&mut w, v).map_err(io)?;
-        }
-        for v in [&self.t_action, &self.t_reward, &self.t_discount] {
-            f32s(&mut w, v).map_err(io)?;
-        }
-        w.put(&self.t_flags).map_err(io)?;
-        let ready: Vec<u8> = self.t_ready.iter().map(|&r| r as u8).collect();
-        w.put(&ready).map_err(io)?;
-        let fl = self.frame_len;
-        for f in 0..frames_stored {
-            let (c, o) = (f / CHUNK, f % CHUNK);
-            if self.pixel_frame.is_some() {
-                w.put(&self.pix_chunks[c][o * fl..(o + 1) * fl])
-                    .map_err(io)?;
-            } else {
-                f32s(&mut w, &self.state_chunks[c][o * fl..(o + 1) * fl]).map_err(io)?;
-            }
-        }
-        use sha2::Digest;
-        use std::io::Write;
-        let digest = w.hash.clone().finalize();
-        w.inner.write_all(&digest).map_err(io)?;
-        let file = w
-            .inner
-            .into_inner()
-            .map_err(|e| Error::io(&tmp, e.into_error()))?;
-        file.sync_all().map_err(|e| Error::io(&tmp, e))?;
-        std::fs::rename(&tmp, path).map_err(io)?;
-        if let Ok(d) = std::fs::File::open(dir) {
-            let _ = d.sync_all();
-        }
-        Ok(())
-    }
-
-    /// Reads a buffer written by [`Replay::save`], refusing a truncated or corrupt file.
-    pub fn load(path: impl AsRef<std::path::Path>) -> Result<Replay> {
-        let path = path.as_ref();
-        let bad = |m: String| Error::Replay(format!("{}: {m}", path.display()));
-        let io = |e: std::io::Error| bad(format!("truncated or unreadable: {e}"));
-        let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-        let mut r = HashReader {
-            inner: std::io::BufReader::with_capacity(1 << 22, file),
-            hash: Default::default(),
-        };
-        let h = r.header().map_err(bad)?;
-        let t = r.transitions(&h).map_err(io)?;
-        let (pix_chunks, state_chunks) = r.frames(&h).map_err(io)?;
-        r.trailer().map_err(bad)?;
-        // Every stored slot holds a live transition, so the ready ones are the sampleable ones.
-        let num_ready = t.ready.iter().filter(|&&x| x).count();
-        if num_ready != h.num_ready {
-            return Err(bad("inconsistent ready count (corrupt file)".into()));
-        }
-        Ok(Replay {
-            capacity: h.capacity,
-            frame_cap: h.frame_cap,
-            frame_stack: h.frame_stack,
-            action_dim: h.action_dim,
-            nstep: h.nstep,
-            gamma: h.gamma,
-            sampler: match h.ppe_alpha {
-                Some(alpha) => Sampler::Ppe { alpha },
-                None => Sampler::Uniform,
-            },
-            pixel_frame: h.pixel_frame,
-            frame_len: h.frame_len,
-            pix_chunks,
-            state_chunks,
-            frame_prev: t.frame_prev,
-            frames_added: h.frames_added,
-            t_obs: t.obs,
-            t_next_frame: t.next_frame,
-            t_oldest: t.oldest,
-            t_next: t.next,
-            t_action: t.action,
-            t_reward: t.reward,
-            t_discount: t.discount,
-            t_flags: t.flags,
-            t_ready: t.ready,
-            added: h.added,
-            num_ready,
-            streams: Vec::new(),
         })
     }
 }

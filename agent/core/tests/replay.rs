@@ -1,13 +1,32 @@
 //! Replay: n-step returns at terminals and truncations (hand-worked), stacks rebuilt from single
 //! frames across interleaved streams, abandoned streams, and PPE / uniform draw frequencies.
 use cp3er_agent::replay::ppe_weight;
-use cp3er_agent::{ObsRef, ObsSpec, Replay, Sampler};
+use cp3er_agent::{ObsRef, ObsSpec, Replay, Sampler, Transition};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::{BTreeMap, HashMap};
 
 fn st(v: f32) -> [f32; 1] {
     [v]
+}
+
+/// A transition of `action` to `next_obs`.
+fn tr<'a>(
+    action: &'a [f32],
+    reward: f32,
+    discount: f32,
+    next_obs: ObsRef<'a>,
+    terminated: bool,
+    truncated: bool,
+) -> Transition<'a> {
+    Transition {
+        action,
+        reward,
+        discount,
+        next_obs,
+        terminated,
+        truncated,
+    }
 }
 
 fn obs(v: &[f32]) -> ObsRef<'_> {
@@ -51,28 +70,28 @@ fn nstep_returns_at_terminal_truncation_and_env_discount() {
     for (i, &cd) in c_disc.iter().enumerate() {
         r.push(
             0,
-            &[0.0],
-            (i + 1) as f32,
-            1.0,
-            obs(&st(101.0 + i as f32)),
-            i == 3,
-            false,
+            tr(
+                &[0.0],
+                (i + 1) as f32,
+                1.0,
+                obs(&st(101.0 + i as f32)),
+                i == 3,
+                false,
+            ),
         )
         .unwrap();
         if i < 2 {
             r.push(
                 1,
-                &[0.0],
-                1.0,
-                1.0,
-                obs(&st(201.0 + i as f32)),
-                false,
-                i == 1,
+                tr(&[0.0], 1.0, 1.0, obs(&st(201.0 + i as f32)), false, i == 1),
             )
             .unwrap();
         }
-        r.push(2, &[0.0], 1.0, cd, obs(&st(301.0 + i as f32)), false, false)
-            .unwrap();
+        r.push(
+            2,
+            tr(&[0.0], 1.0, cd, obs(&st(301.0 + i as f32)), false, false),
+        )
+        .unwrap();
     }
     assert_eq!(r.len(), 10);
     // A: 4 ready; B: 2 ready; C: the first 2 (the last 2 windows are incomplete).
@@ -104,19 +123,22 @@ fn abandoned_stream_never_yields_incomplete_windows() {
     let mut r = Replay::new(100, ObsSpec::state(1), 1, 1, 3, 0.99, Sampler::Uniform).unwrap();
     r.start_episode(0, obs(&st(0.0))).unwrap();
     for i in 0..4 {
-        r.push(0, &[0.0], 1.0, 1.0, obs(&st(1.0 + i as f32)), false, false)
-            .unwrap();
+        r.push(
+            0,
+            tr(&[0.0], 1.0, 1.0, obs(&st(1.0 + i as f32)), false, false),
+        )
+        .unwrap();
     }
     r.abandon(0);
     assert_eq!(r.num_sampleable(), 2);
     assert!(r
-        .push(0, &[0.0], 1.0, 1.0, obs(&st(9.0)), false, false)
+        .push(0, tr(&[0.0], 1.0, 1.0, obs(&st(9.0)), false, false))
         .is_err());
     let t = table(&r, 50);
     assert_eq!(t.keys().copied().collect::<Vec<_>>(), vec![0, 1]);
     // A new episode on the same stream works as usual.
     r.start_episode(0, obs(&st(50.0))).unwrap();
-    r.push(0, &[0.0], 1.0, 1.0, obs(&st(51.0)), true, false)
+    r.push(0, tr(&[0.0], 1.0, 1.0, obs(&st(51.0)), true, false))
         .unwrap();
     assert_eq!(r.num_sampleable(), 3);
 }
@@ -188,15 +210,17 @@ fn stacks_case(side: usize, batch: usize) {
             let done = step % (7 + s) == 6 + s;
             r.push(
                 s,
-                &a,
-                0.0,
-                1.0,
-                ObsRef {
-                    pixels: Some(&next),
-                    state: None,
-                },
-                done,
-                false,
+                tr(
+                    &a,
+                    0.0,
+                    1.0,
+                    ObsRef {
+                        pixels: Some(&next),
+                        state: None,
+                    },
+                    done,
+                    false,
+                ),
             )
             .unwrap();
             expected.insert(prev_stack[s].clone(), (next.clone(), a));
@@ -231,12 +255,7 @@ fn evicted_frames_are_never_served() {
         r.start_episode(i % 4, obs(&st(i as f32))).unwrap();
         r.push(
             i % 4,
-            &[i as f32],
-            1.0,
-            1.0,
-            obs(&st(i as f32 + 0.5)),
-            true,
-            false,
+            tr(&[i as f32], 1.0, 1.0, obs(&st(i as f32 + 0.5)), true, false),
         )
         .unwrap();
     }
@@ -263,12 +282,7 @@ fn draw_counts(sampler: Sampler, cap: usize, n: usize) -> Vec<f64> {
         let end = i % 10 == 9;
         r.push(
             0,
-            &[i as f32],
-            0.0,
-            1.0,
-            obs(&st(i as f32 + 1.0)),
-            end,
-            false,
+            tr(&[i as f32], 0.0, 1.0, obs(&st(i as f32 + 1.0)), end, false),
         )
         .unwrap();
         if end {
@@ -351,7 +365,10 @@ fn bad_inputs_are_errors_not_panics() {
         )
         .is_err());
     assert!(r
-        .push(3, &[0.0, 0.0], 0.0, 1.0, ObsRef::default(), false, false)
+        .push(
+            3,
+            tr(&[0.0, 0.0], 0.0, 1.0, ObsRef::default(), false, false)
+        )
         .is_err());
     let px = [0u8; 9 * 16];
     r.start_episode(
@@ -365,15 +382,17 @@ fn bad_inputs_are_errors_not_panics() {
     assert!(r
         .push(
             0,
-            &[0.0],
-            0.0,
-            1.0,
-            ObsRef {
-                pixels: Some(&px),
-                state: None
-            },
-            false,
-            false
+            tr(
+                &[0.0],
+                0.0,
+                1.0,
+                ObsRef {
+                    pixels: Some(&px),
+                    state: None
+                },
+                false,
+                false
+            )
         )
         .is_err());
     assert!(Replay::new(
@@ -420,15 +439,17 @@ fn save_and_load_give_the_same_samples() {
         let st = server_stack(&hist, stack, fl);
         r.push(
             0,
-            &[i as f32],
-            i as f32,
-            1.0,
-            ObsRef {
-                pixels: Some(&st),
-                state: None,
-            },
-            i % 9 == 8,
-            false,
+            tr(
+                &[i as f32],
+                i as f32,
+                1.0,
+                ObsRef {
+                    pixels: Some(&st),
+                    state: None,
+                },
+                i % 9 == 8,
+                false,
+            ),
         )
         .unwrap();
     }
