@@ -1,6 +1,6 @@
 """One token variable: CP3ER_ENV_TOKEN is what the server checks and what the CLI, the probe, the
 Python client and the Node client send, so a user who sets it once is seen by every side. The
-CLI still reads the old CP3ER_TOKEN, with a warning that names the new one.
+CLI's old name, CP3ER_TOKEN, is no longer read.
 
 Each client calls a recording gRPC server (it answers UNIMPLEMENTED to everything and keeps the
 `authorization` metadata of each call); the server is checked against calls with and without
@@ -87,7 +87,7 @@ def test_the_node_client_sends_the_env_token(recorder: tuple[Recorder, str]) -> 
 
 
 @pytest.mark.parametrize("var", [TOKEN_VAR, "CP3ER_TOKEN"])
-def test_the_cli_sends_the_env_token_and_warns_on_the_old_name(
+def test_the_cli_sends_the_env_token_and_not_the_old_name(
         cp3er: Path, recorder: tuple[Recorder, str], tmp_path: Path, var: str) -> None:
     rec, addr = recorder
     p = subprocess.run([str(cp3er), "train", "--servers", addr, "--task", "dmc/cartpole_swingup",
@@ -96,11 +96,7 @@ def test_the_cli_sends_the_env_token_and_warns_on_the_old_name(
                        env=env_with(**{var: "tok-cli"}), capture_output=True, text=True,
                        timeout=120)
     assert p.returncode != 0  # the recorder serves nothing
-    assert sent(rec) == {"Bearer tok-cli"}
-    deprecated = "CP3ER_TOKEN is deprecated" in p.stderr
-    assert deprecated == (var == "CP3ER_TOKEN"), p.stderr
-    if deprecated:
-        assert TOKEN_VAR in p.stderr
+    assert sent(rec) == ({"Bearer tok-cli"} if var == TOKEN_VAR else {None}), p.stderr
 
 
 def test_the_server_checks_the_env_token(tmp_path: Path) -> None:

@@ -163,8 +163,7 @@ pub struct ServerArgs {
     #[arg(long, default_value = "")]
     pub servers: String,
     /// Shared token for servers that require one (sent as `authorization: Bearer`); also read
-    /// from $CP3ER_ENV_TOKEN, the variable the env server, its probe and both clients read (the
-    /// old $CP3ER_TOKEN still works, with a warning).
+    /// from $CP3ER_ENV_TOKEN, the variable the env server, its probe and both clients read.
     #[arg(long, env = TOKEN_ENV, hide_env_values = true)]
     pub token: Option<String>,
     /// PEM file of the CA that signed the servers' TLS certificates; connects with TLS.
@@ -262,7 +261,7 @@ impl ServerArgs {
         Ok(cp3er_fleet::ClientOptions {
             call_timeout: std::time::Duration::from_secs_f64(self.call_timeout),
             step_rpc: self.step_rpc.into(),
-            token: self.token.clone().or_else(old_token_env),
+            token: self.token.clone(),
             tls_ca,
             tls_domain: self.tls_domain.clone(),
             ..cp3er_fleet::ClientOptions::default()
@@ -272,20 +271,6 @@ impl ServerArgs {
 
 /// The token variable of every side: the env server, its probe, both clients and this CLI.
 pub const TOKEN_ENV: &str = "CP3ER_ENV_TOKEN";
-/// The CLI's name for it until 2026-12: still read, with a warning.
-const OLD_TOKEN_ENV: &str = "CP3ER_TOKEN";
-
-/// The token from the old variable, if set (with a warning naming the new one).
-fn old_token_env() -> Option<String> {
-    let token = std::env::var(OLD_TOKEN_ENV)
-        .ok()
-        .filter(|t| !t.is_empty())?;
-    tracing::warn!(
-        "{OLD_TOKEN_ENV} is deprecated: set {TOKEN_ENV}, the variable the env server and the \
-         clients read (using {OLD_TOKEN_ENV} for now)"
-    );
-    Some(token)
-}
 
 /// The tch device for a choice, with a clear error when CUDA is asked for but absent.
 pub fn device(choice: DeviceChoice) -> Result<tch::Device> {
