@@ -12,16 +12,6 @@ mod tensorboard;
 mod train;
 mod video;
 
-// The fleet crate's test proxies and test servers, for the training loop's tests.
-#[cfg(test)]
-#[allow(dead_code)]
-#[path = "../../fleet/tests/support/proxy.rs"]
-mod test_proxy;
-#[cfg(test)]
-#[allow(dead_code)]
-#[path = "../../fleet/tests/support/server.rs"]
-mod test_server;
-
 #[derive(Parser, Debug)]
 #[command(
     name = "cp3er",

@@ -1,13 +1,11 @@
 //! `Connection` against a real server: sessions are drawn with the render quality they ask for,
 //! and newest-frame and packed sessions give the learner the timesteps of plain sessions.
-mod support;
-
 use cp3er_fleet::proto::env_service_client::EnvServiceClient;
 use cp3er_fleet::proto::{ObservationKind, RenderQuality, StepRequest, Timestep};
 use cp3er_fleet::{Connection, SessionOptions};
+use cp3er_fleet_testing::server::start_server;
+use cp3er_fleet_testing::{client_options, test_runtime};
 use std::time::Duration;
-use support::server::start_server;
-use support::{client_options, test_runtime};
 
 /// `--render-quality` reaches the server: each session echoes the quality it asked for,
 /// and the fast frames of the same seed differ from the suite's.

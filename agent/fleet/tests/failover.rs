@@ -1,16 +1,14 @@
 //! Failover: stalled, draining, ended and refused streams, reconnections that close what the
 //! lost connection left, and server names whose addresses change.
-mod support;
-
 use cp3er_fleet::{Event, Fleet, FleetOptions, Resolver};
-use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
-use support::proxy::FreezeProxy;
-use support::relay::start_relay;
-use support::server::start_server;
-use support::{
+use cp3er_fleet_testing::proxy::FreezeProxy;
+use cp3er_fleet_testing::relay::start_relay;
+use cp3er_fleet_testing::server::start_server;
+use cp3er_fleet_testing::{
     client_options, open_direct, ready, session_options, stepped, test_runtime, wait_for,
 };
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 #[test]
 fn a_name_whose_addresses_change_moves_the_fleet_to_the_new_servers() {
@@ -147,9 +145,9 @@ fn a_stalled_stream_is_a_down_server_within_the_call_timeout() {
 #[test]
 fn a_draining_server_is_down_at_once_with_no_step_in_flight() {
     // The stream stays open while the learner does not step (evaluation, checkpoints): a
-    // server draining on SIGTERM ends it, and that alone is a down server (the bug of a
-    // first version: an idle stream's end was accepted, the next step went out on a new
-    // stream to the dead address, and only the stall timer, 60 s by default, saw it).
+    // server draining on SIGTERM ends it, and that alone is a down server (were an idle
+    // stream's end accepted, the next step would go out on a new stream to the dead address,
+    // and only the stall timer, 60 s by default, would see it).
     let server = start_server(false, &["--drain-seconds", "1"]);
     let call_timeout = Duration::from_secs(60);
     let mut fleet = Fleet::start(
@@ -198,9 +196,9 @@ fn a_draining_server_is_down_at_once_with_no_step_in_flight() {
 
 #[test]
 fn a_stream_the_server_ends_while_idle_is_a_down_server() {
-    // A stream ended with status OK and no step in flight (what the first version accepted
-    // silently, then stepped the dead server on a new stream with only the stall timer,
-    // 60 s by default, to catch it): Down at once, and the session is reopened.
+    // A stream ended with status OK and no step in flight: Down at once, and the session is
+    // reopened (accepting the end would step the dead server on a new stream, with only the
+    // stall timer, 60 s by default, to catch it).
     use std::sync::atomic::Ordering;
     let server = start_server(false, &[]);
     let rt = test_runtime();

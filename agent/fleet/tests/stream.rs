@@ -1,13 +1,13 @@
 //! Stepping over `StepStream`: the stream path rebuilds whole stacks, and queued steps are
 //! pipelined through a slow link.
-mod support;
-
 use cp3er_fleet::proto::{ObservationKind, RenderQuality, Timestep};
 use cp3er_fleet::{ClientOptions, Event, Fleet, FleetOptions, SessionOptions, StepRpc};
+use cp3er_fleet_testing::proxy::DelayProxy;
+use cp3er_fleet_testing::server::start_server;
+use cp3er_fleet_testing::{
+    client_options, ready, session_options, stepped, test_runtime, wait_for,
+};
 use std::time::{Duration, Instant};
-use support::proxy::DelayProxy;
-use support::server::start_server;
-use support::{client_options, ready, session_options, stepped, test_runtime, wait_for};
 
 /// The fleet's stream path rebuilds the stacks too: a newest-frame pixel session (packed)
 /// stepped over `StepStream` gives the learner, byte for byte, what a whole-stack session stepped

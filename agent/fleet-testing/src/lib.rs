@@ -1,6 +1,6 @@
-//! What the fleet's tests share: real env servers (`server`), proxies (`proxy`), a relay
-//! server (`relay`), and the options and event waits of a two-env state session.
-#![allow(dead_code)] // each test binary uses its part
+//! Test support for the fleet and the `cp3er` binary (a dev-dependency, never in the product):
+//! real env servers (`server`), TCP proxies (`proxy`), a relay server (`relay`), and the
+//! options and event waits of a two-env state session.
 
 pub mod proxy;
 pub mod relay;

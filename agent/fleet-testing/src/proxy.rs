@@ -1,6 +1,5 @@
 //! TCP proxies between a client and a real server: one that delays and counts the server's
 //! bytes (a slow link), one that freezes the connections open at a moment (a lost reply).
-//! Only tokio: the CLI's tests include this file too.
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
