@@ -68,9 +68,8 @@ mod tests {
     #[test]
     fn nearby_run_seeds_share_no_session_or_env_seed() {
         // Consecutive --seed values, 16 servers, 16 reconnections each, 8 envs per session:
-        // every session seed and every env seed is distinct (with the old `seed + server *
-        // 10007 + generation * 1000003` and the hashed per-env seeds, seeds 1 and 2 overlapped
-        // at once).
+        // every session seed and every env seed is distinct (a linear mix such as `seed +
+        // server * 10007 + generation * 1000003` fails this for seeds 1 and 2 already).
         let mut sessions = HashSet::new();
         let mut envs = HashSet::new();
         let mut n = 0;
