@@ -16,7 +16,9 @@
 //! - `{"cmd": "run", "updates": N}`: N updates on that batch; replies `{"times": [s, ...],
 //!   "phases": [{"phase": s, ...}, ...], "host_syncs_per_update": x}`.
 //! - `{"cmd": "quit"}`.
-use cp3er_agent::{ActorInput, Agent, Batch, Config, ConsistencyTarget, ObsRef, ObsSpec, Replay};
+use cp3er_agent::{
+    ActorInput, Agent, Batch, Config, ConsistencyTarget, ObsRef, ObsSpec, Replay, Transition,
+};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::io::BufRead;
@@ -262,15 +264,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let end = (i / streams) % 500 == 499;
         replay.push(
             s,
-            &action,
-            1.0,
-            1.0,
-            ObsRef {
-                pixels: Some(st),
-                state: None,
+            Transition {
+                action: &action,
+                reward: 1.0,
+                discount: 1.0,
+                next_obs: ObsRef {
+                    pixels: Some(st),
+                    state: None,
+                },
+                terminated: false,
+                truncated: end,
             },
-            false,
-            end,
         )?;
         if end {
             replay.start_episode(
