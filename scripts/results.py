@@ -8,9 +8,10 @@
     scripts/results.py export-windows RUN_DIR [RUN_DIR ...] [--note TEXT]
         append (or replace) the early-window figures of runs (action spread) in docs/data/action_spread.csv
     scripts/results.py build
-        rewrite every generated table of docs/results.md and draw the figures docs/figures/data_*.png
+        rewrite every generated table of docs/results.md and of the notebook's dated files
+        (docs/log/*.md), and draw the figures docs/figures/data_*.png
     scripts/results.py check
-        exit 1, naming the table, when a generated table of docs/results.md differs from the data
+        exit 1, naming the file and the table, when a generated table differs from the data
 
 Every row names the preset its run started from and the preset's version (`preset`,
 `preset_version`: `cp3er config` prints both; config.toml records them, and a config.toml without
@@ -18,9 +19,12 @@ Every row names the preset its run started from and the preset's version (`prese
 "`dmc-cpu` v1" or "v2", as a row's deviations are from the preset at that version.
 
 Generated tables sit between `<!-- BEGIN data:NAME -->` and `<!-- END data:NAME -->` in
-docs/results.md; NAME is a task (`dmc/walker_walk`), `summary`, `frontier` or `spread` (the
-early action spread of docs/data/action_spread.csv). Each DMC task's table
-sets our runs beside DrQ-v2's published curve (docs/data/drqv2_published.csv: Yarats et al. 2021,
+docs/results.md and docs/log/*.md; NAME is a task (`dmc/walker_walk`) or one of OVERVIEWS:
+`headline` (per DMC task and preset version: both algorithms at the preset, the published DrQ-v2
+and the releases at equal frames, the floors), `coverage` (the bottom line's sentence of what ran),
+`cost` (the hours of the headline's runs), `metaworld`, `bandit` (docs/figures/bandit_results.json),
+`summary`, `frontier`, `budget` or `spread` (the early action spread of
+docs/data/action_spread.csv). Each DMC task's table sets our runs beside DrQ-v2's published curve (docs/data/drqv2_published.csv: Yarats et al. 2021,
 84x84 images, their release's settings) at the same frames; a Meta-World task's table shows the
 eval success rate, beside the runs from states of docs/data/metaworld_states.csv. Means and
 standard deviations are over seeds, with the population std (ddof 0), as in the published summary.
@@ -42,9 +46,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 DATA = ROOT / "docs" / "data"
 DOC = ROOT / "docs" / "results.md"
+#: The notebook: dated files of diagnostics, superseded runs and the frontier, linked from DOC's end.
+LOG = ROOT / "docs" / "log"
 FIGURES = ROOT / "docs" / "figures"
+#: The full bandit run's per-seed curves (`cp3er-bandit --seeds 5 --out docs/figures`).
+BANDIT = FIGURES / "bandit_results.json"
 PUBLISHED = DATA / "drqv2_published.csv"
-#: Meta-World runs from states (docs/results.md section 8), shown beside the pixel runs of their task.
+#: Meta-World runs from states (docs/log/2026-12-14-metaworld-states.md), shown beside the pixel runs of their task.
 MW_STATES = DATA / "metaworld_states.csv"
 COLUMNS = ["task", "algo", "seed", "frame", "eval_return", "image_size", "preset", "preset_version",
            "render_quality", "deviations", "date", "source", "wall_s"]
@@ -281,6 +289,184 @@ def summary_line(task: str, label: str, cp: dict[int, dict[int, float]] | None,
     return f"| {task} | {label} | {mine[0]} | {mine[1]} | {pub_text} | {ratio} | {rand} | {const_text} |\n"
 
 
+#: What each version of a preset with versions is (the bottom line of docs/results.md names them).
+PRESET_VERSIONS = {("dmc-cpu", 1): "32x32 images", ("dmc-cpu", 2): "64x64 images, the preset since 2026-12-24"}
+#: The algorithms of our runs, as the headline names them.
+OURS = ("cp3er", "drqv2")
+
+
+def dmc_tasks(rows: list[dict[str, str]]) -> list[str]:
+    """The DMC tasks of the data."""
+    return sorted({r["task"] for r in rows if r["task"].startswith("dmc/")})
+
+
+def release_settings(rows: list[dict[str, str]], task: str, release: str,
+                     column: str = "eval_return") -> dict[tuple[str, int], dict[int, dict[int, float]]]:
+    """The runs of an authors' release on `task` as scripts/experiments/release.sh runs it (its
+    patch, nothing else), by the preset and version whose sizes they ran at."""
+    return {(s.preset, s.preset_version): seeds for s, seeds in by_setting(rows, task, column).items()
+            if s.algo == f"release-{release}" and s.deviations == RELEASES[release] and s.source == "run"}
+
+
+def compared_frame(settings: list[dict[int, dict[int, float]]]) -> int | None:
+    """The last frame of TABLE_FRAMES that every setting reached in at least one seed (None when
+    one of them has not reached the first)."""
+    return max((f for f in TABLE_FRAMES if all(any(f in v for v in seeds.values()) for seeds in settings)),
+               default=None)
+
+
+def preset_runs(rows: list[dict[str, str]], task: str,
+                column: str = "eval_return") -> dict[tuple[str, int], dict[str, tuple[Setting, dict]]]:
+    """(preset, version) -> algo -> (setting, seeds) of our reference runs on `task` (at the preset
+    with no change, from run files), oldest version first."""
+    out: dict[tuple[str, int], dict[str, tuple[Setting, dict]]] = {}
+    for algo in OURS:
+        for s, seeds in reference_settings(rows, task, algo, column).items():
+            out.setdefault((s.preset, s.preset_version), {})[algo] = (s, seeds)
+    return dict(sorted(out.items(), key=lambda kv: (kv[0][1], kv[0][0])))
+
+
+def seed_text(sets: list[tuple[str, dict[int, dict[int, float]]]]) -> str:
+    """The seeds of named settings: `1, 2, 3` when they share them, else each one's."""
+    have = [(name, sorted(seeds)) for name, seeds in sets if seeds]
+    if len({tuple(k) for _, k in have}) == 1:
+        return ", ".join(map(str, have[0][1]))
+    return "; ".join(f"{name} {', '.join(map(str, k))}" for name, k in have)
+
+
+def headline_table(rows: list[dict[str, str]], floor_rows: list[dict[str, str]]) -> str:
+    """Per DMC task and preset version: CP3ER and our DrQ-v2 at the preset (no change, from run
+    files), the published DrQ-v2 mean and the authors' releases at the same frames (the last of
+    TABLE_FRAMES that both of ours reached), and the floors of random and constant actions."""
+    pub, low = published(), floors(floor_rows)
+    out = ["| task | preset | frames | seeds | CP3ER (ours) | DrQ-v2 (ours) | DrQ-v2, published (84x84) | "
+           "CP3ER, authors' release | DrQ-v2, release | random actions | best constant action |\n",
+           "|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|\n"]
+    for task in dmc_tasks(rows):
+        releases = {a: release_settings(rows, task, a) for a in OURS}
+        for pv, ours in preset_runs(rows, task).items():
+            mine = [ours[a][1] if a in ours else None for a in OURS]
+            rel = [releases[a].get(pv) for a in OURS]
+            frame = compared_frame([s for s in mine if s])
+            size = next(iter(ours.values()))[0].image_size
+            seeds = seed_text([("CP3ER", mine[0]), ("DrQ-v2", mine[1])])
+            if any(rel):
+                seeds += "; releases " + ", ".join(map(str, sorted({k for r in rel if r for k in r})))
+            p = pub.get((task.split("/", 1)[1], frame)) if frame else None
+            cells = [(cell(s, frame) if frame else "–") if s else "not run" for s in mine]
+            cells.append(f"{p[1]:.1f} ± {p[2]:.1f}" if p else "–")
+            cells += [cell(r, frame) if r and frame else "–" for r in rel]
+            f = low.get(task, {})
+            const = max(((v, k.removeprefix("constant ")) for k, v in f.items() if k.startswith("constant ")),
+                        default=None)
+            cells += [f"{f['random']:.1f}" if "random" in f else "–", f"{const[0]:.1f} ({const[1]})" if const else "–"]
+            frames = f"{frame // 1000}k" if frame else f"< {TABLE_FRAMES[0] // 1000}k"
+            out.append(f"| {task} | {preset_label(*pv)}, {size}x{size} | {frames} | {seeds} | " + " | ".join(cells) + " |\n")
+    return "".join(out)
+
+
+def coverage_line(rows: list[dict[str, str]]) -> str:
+    """The bottom line's sentence of what ran at each version of PRESET_VERSIONS: which of our
+    algorithms, how many seeds on how many DMC tasks, to how many frames (those all seeds reached)."""
+    parts = []
+    for (preset, version), what in PRESET_VERSIONS.items():
+        runs = {(task, algo): seeds for task in dmc_tasks(rows)
+                for pv, ours in preset_runs(rows, task).items() if pv == (preset, version)
+                for algo, (_, seeds) in ours.items()}
+        label = f"{preset_label(preset, version)} ({what})"
+        if not runs:
+            parts.append(f"{label}: no runs in docs/data yet")
+            continue
+        algos = [{"cp3er": "CP3ER", "drqv2": "our DrQ-v2"}[a] for a in OURS if any(k[1] == a for k in runs)]
+        counts = sorted({len(s) for s in runs.values()})
+        ends = sorted({min(max(v) for v in s.values()) // 1000 for s in runs.values()})
+        tasks = len({k[0] for k in runs})
+        seeds = (f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}-{counts[-1]}") + \
+            f" seed{'s' if counts[-1] > 1 else ''}" + (" each" if len(algos) > 1 else "")
+        frames = f"{ends[0]}k" if len(ends) == 1 else f"{ends[0]}k-{ends[-1]}k"
+        parts.append(f"{label}: {' and '.join(algos)} at the preset with no change, {seeds} on {tasks} DMC "
+                     f"task{'s' if tasks > 1 else ''}, to {frames} frames")
+    return "- **Runs:** " + "; ".join(parts) + ".\n"
+
+
+def cost_table(rows: list[dict[str, str]]) -> str:
+    """The wall clock of the runs of the headline and Meta-World tables, per suite and preset
+    version: ours (both algorithms, every task of the suite) and the releases' (from each run's
+    `wall_s` at its last evaluation)."""
+    groups: dict[tuple[str, str, tuple[str, int]], list[tuple[str, int, float]]] = {}
+    tasks = sorted({r["task"] for r in rows if r.get("wall_s")})
+    for task in tasks:
+        suite = {"dmc": "DMC", "metaworld": "Meta-World"}.get(task.split("/", 1)[0], task.split("/", 1)[0])
+        for pv, ours in preset_runs(rows, task, "wall_s").items():
+            for _, walls in ours.values():
+                groups.setdefault((suite, "CP3ER and DrQ-v2 (ours)", pv), []).extend(
+                    (task, max(w), w[max(w)]) for w in walls.values())
+        for a in OURS:
+            for pv, walls in release_settings(rows, task, a, "wall_s").items():
+                groups.setdefault((suite, "the authors' releases", pv), []).extend(
+                    (task, max(w), w[max(w)]) for w in walls.values())
+    out = ["| suite | whose runs | preset | tasks | runs | frames per run | h per run, median (min-max) | h in all | "
+           "h of the 2 cores, two runs at a time |\n", "|---|---|---|---:|---:|---:|---:|---:|---:|\n"]
+    order = {"DMC": 0, "Meta-World": 1}
+    for (suite, name, pv), runs in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 9), kv[0][2][1],
+                                                                         kv[0][1] != "CP3ER and DrQ-v2 (ours)")):
+        hours = [w / 3600 for _, _, w in runs]
+        ends = sorted({f // 1000 for _, f, _ in runs})
+        frames = f"{ends[0]}k" if len(ends) == 1 else f"{ends[0]}k-{ends[-1]}k"
+        out.append(f"| {suite} | {name} | {preset_label(*pv)} | {len({t for t, _, _ in runs})} | {len(runs)} | "
+                   f"{frames} | {statistics.median(hours):.2f} ({min(hours):.2f}-{max(hours):.2f}) | "
+                   f"{sum(hours):.1f} | {sum(hours) / 2:.1f} |\n")
+    return "".join(out)
+
+
+def metaworld_table(rows: list[dict[str, str]]) -> str:
+    """Per Meta-World task: the eval success rate of CP3ER and our DrQ-v2 from pixels at the preset
+    (no change) and of CP3ER from states (MW_STATES), at the last of TABLE_FRAMES that the pixel
+    runs reached."""
+    states = read_rows(MW_STATES)
+    out = ["| task | preset | frames | seeds | CP3ER, pixels (ours) | DrQ-v2, pixels (ours) | "
+           "CP3ER from states (`metaworld` preset, transcribed) |\n", "|---|---|---:|---|---:|---:|---:|\n"]
+    for task in sorted({r["task"] for r in rows if r["task"].startswith("metaworld/")}):
+        from_states = [seeds for s, seeds in by_setting(states, task, "eval_success").items() if not s.image_size]
+        for pv, ours in preset_runs(rows, task, "eval_success").items():
+            mine = [ours[a][1] if a in ours else None for a in OURS]
+            frame = compared_frame([s for s in mine if s])
+            size = next(iter(ours.values()))[0].image_size
+            seeds = seed_text([("CP3ER", mine[0]), ("DrQ-v2", mine[1])])
+            if from_states:
+                seeds += "; from states " + ", ".join(map(str, sorted(from_states[0])))
+            cells = [(cell(s, frame, 2) if frame else "–") if s else "not run" for s in mine]
+            cells.append(cell(from_states[0], frame, 2) if from_states and frame else "–")
+            frames = f"{frame // 1000}k" if frame else f"< {TABLE_FRAMES[0] // 1000}k"
+            out.append(f"| {task} | {preset_label(*pv)}, {size}x{size} | {frames} | {seeds} | " + " | ".join(cells) + " |\n")
+    return "".join(out)
+
+
+#: The bandit's methods (`cp3er-bandit`'s names) as its table names them, in its order.
+BANDIT_METHODS = {"MaxEntGp": "MaxEnt GP (SAC)", "ConsistencyAc": "Consistency-AC", "MaxEntCp": "MaxEnt CP",
+                  "Cp3er": "CP3ER (PPE)"}
+
+
+def bandit_table(results: dict) -> str:
+    """Per method of the bandit run (`cp3er-bandit`'s JSON): at the last snapshot of each seed, the
+    return (mean ± std over seeds), the seeds with more than half of their sampled actions on the
+    narrow or on the broad peak, the mean share on the narrow peak, the mean action std, and the
+    mean training reward."""
+    out = ["| method | final return (mean ± std) | seeds on narrow peak | seeds on broad peak | "
+           "mass on narrow peak | action std | mean training reward |\n", "|---|---|---|---|---|---|---|\n"]
+    for method, name in BANDIT_METHODS.items():
+        runs = [r for r in results["runs"] if r["method"] == method]
+        if not runs:
+            continue
+        last = [max(r["snapshots"], key=lambda x: x["step"]) for r in runs]
+        n = len(runs)
+        out.append(f"| {name} | {mean_std([x['expected_return'] for x in last], 3)} | "
+                   f"{sum(x['frac_narrow'] > 0.5 for x in last)}/{n} | {sum(x['frac_broad'] > 0.5 for x in last)}/{n} | "
+                   f"{statistics.fmean(x['frac_narrow'] for x in last):.2f} | "
+                   f"{statistics.fmean(x['action_std'] for x in last):.3f} | "
+                   f"{statistics.fmean(r['mean_train_reward'] for r in runs):.3f} |\n")
+    return "".join(out)
+
 @dataclass(frozen=True)
 class FrontierPoint:
     """One setting of one task on the cost-return plane: the return at the last evaluation every
@@ -422,6 +608,11 @@ def changed_fields(deviations: str) -> list[str]:
 
 #: The markers that are not a task's name -> their table; a task's marker gets `task_table`.
 OVERVIEWS = {
+    "headline": lambda rows: headline_table(rows, read_rows(FLOORS)),
+    "coverage": coverage_line,
+    "cost": cost_table,
+    "metaworld": metaworld_table,
+    "bandit": lambda rows: bandit_table(json.loads(BANDIT.read_text())),
     "frontier": frontier_table,
     "budget": budget_table,
     "spread": lambda rows: spread_table(read_rows(SPREAD)),
@@ -445,6 +636,59 @@ def stale_tables(doc: str, rows: list[dict[str, str]]) -> list[str]:
     return [m["name"] for m in MARKER.finditer(doc) if m["body"] != generated(m["name"], rows)]
 
 
+def docs() -> list[Path]:
+    """The files with generated tables: docs/results.md, then the notebook's dated files."""
+    return [DOC, *sorted(LOG.glob("*.md"))]
+
+
+def stale_docs(rows: list[dict[str, str]]) -> dict[Path, list[str]]:
+    """file -> the names of its generated tables that differ from what the data gives (files
+    whose tables all match are left out)."""
+    out = {path: stale_tables(path.read_text(), rows) for path in docs()}
+    return {path: names for path, names in out.items() if names}
+
+
+def figure_of(name: str) -> tuple[Path, object] | None:
+    """The figure a marker's table has (its path, and a function of the rows that draws it
+    there), or None: a task's curves, the headline's and Meta-World's panels, the frontier."""
+    if name in ("headline", "metaworld", "frontier"):
+        draw_it = {"headline": draw_headline, "metaworld": draw_metaworld, "frontier": draw_frontier}[name]
+        return FIGURES / f"data_{name}.png", draw_it
+    if name in OVERVIEWS:
+        return None
+    return FIGURES / f"data_{name.replace('/', '_')}.png", lambda rows, path: draw(rows, name, path)
+
+
+def draw_published(ax, task: str) -> None:
+    """DrQ-v2's published curve of a DMC task on `ax`: its mean, and mean ± std as a grey band."""
+    name = task.split("/", 1)[1]
+    pub = sorted((f, m, s) for (t, f), (_, m, s) in published().items() if t == name and f <= TABLE_FRAMES[-1])
+    if pub:
+        f, m, s = zip(*pub)
+        ax.fill_between(f, [a - b for a, b in zip(m, s)], [a + b for a, b in zip(m, s)],
+                        color="0.8", label="DrQ-v2 published, mean ± std (84x84)")
+        ax.plot(f, m, color="0.45", lw=1.2)
+
+
+def draw_setting(ax, seeds: dict[int, dict[int, float]], label: str, **style) -> None:
+    """One setting's curve on `ax`: the mean over seeds at each frame, and a band from the min to
+    the max."""
+    frames = sorted({f for v in seeds.values() for f in v if f <= TABLE_FRAMES[-1]})
+    vals = [[v[f] for v in seeds.values() if f in v] for f in frames]
+    line, = ax.plot(frames, [statistics.fmean(v) for v in vals], lw=1.6, label=label, **style)
+    ax.fill_between(frames, [min(v) for v in vals], [max(v) for v in vals], color=line.get_color(), alpha=0.15)
+
+
+def frames_axis(ax, ylabel: str) -> None:
+    """Frames on x (in thousands), `ylabel` on y, a light grid."""
+    import matplotlib.ticker
+
+    ax.set_xlabel("environment frames")
+    ax.set_ylabel(ylabel)
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
+    ax.grid(alpha=0.3)
+
+
 def draw(rows: list[dict[str, str]], task: str, path: Path) -> None:
     """Eval return (Meta-World: success rate) against frames: each setting's mean over seeds
     (band: min to max), and the published DrQ-v2 mean ± std as a grey band."""
@@ -454,17 +698,9 @@ def draw(rows: list[dict[str, str]], task: str, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=110)
-    name = task.split("/", 1)[1]
-    pub = sorted((f, m, s) for (t, f), (_, m, s) in published().items() if t == name and f <= 100_000)
-    if pub:
-        f, m, s = zip(*pub)
-        ax.fill_between(f, [a - b for a, b in zip(m, s)], [a + b for a, b in zip(m, s)],
-                        color="0.8", label="DrQ-v2 published, mean ± std (84x84)")
-        ax.plot(f, m, color="0.45", lw=1.2)
+    draw_published(ax, task)
     settings = by_setting(task_rows(rows, task), task, metric(task))
     for s, seeds in settings.items():
-        frames = sorted({f for v in seeds.values() for f in v if f <= TABLE_FRAMES[-1]})
-        vals = [[v[f] for v in seeds.values() if f in v] for f in frames]
         label = (f"{ALGO_NAMES.get(s.algo, s.algo)}, seeds {', '.join(map(str, sorted(seeds)))}, "
                  + (f"{s.image_size}px" if s.image_size else "from states"))
         if s.preset in VERSIONED_PRESETS:
@@ -474,15 +710,83 @@ def draw(rows: list[dict[str, str]], task: str, path: Path) -> None:
             label += ", " + dev.replace("stddev_schedule=", "noise ")
         if s.source != "run":
             label += " (transcribed)"
-        line, = ax.plot(frames, [statistics.fmean(v) for v in vals], lw=1.6, label=label)
-        ax.fill_between(frames, [min(v) for v in vals], [max(v) for v in vals],
-                        color=line.get_color(), alpha=0.15)
-    ax.set_xlabel("environment frames")
-    ax.set_ylabel("eval success rate" if metric(task) == "eval_success" else "eval episode return")
+        draw_setting(ax, seeds, label)
+    frames_axis(ax, "eval success rate" if metric(task) == "eval_success" else "eval episode return")
     ax.set_title(f"{task} from pixels" + (" (and from states)" if any(not s.image_size for s in settings) else ""))
-    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
-    ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def panels(n: int):
+    """A figure of `n` panels, three to a row, and its axes (the unused ones hidden)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = min(3, max(1, n))
+    rows = -(-max(1, n) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.9 * rows), dpi=100, squeeze=False)
+    for ax in axes.flat[n:]:
+        ax.set_visible(False)
+    return fig, list(axes.flat)
+
+
+def draw_headline(rows: list[dict[str, str]], path: Path) -> None:
+    """The headline's figure, a panel per DMC task: CP3ER and our DrQ-v2 at the preset (each
+    version; mean over seeds, band min to max), the authors' releases where they ran (dashed), the
+    published DrQ-v2 mean ± std (grey band) and the return of random actions (black dotted)."""
+    import matplotlib.pyplot as plt
+
+    tasks = dmc_tasks(rows)
+    low = floors(read_rows(FLOORS))
+    colours = {"cp3er": "tab:blue", "drqv2": "tab:orange", "release-cp3er": "tab:cyan", "release-drqv2": "tab:red"}
+    fig, axes = panels(len(tasks))
+    for ax, task in zip(axes, tasks):
+        draw_published(ax, task)
+        for (preset, version), ours in preset_runs(rows, task).items():
+            dashes = {} if version == 1 else {"ls": "-."}
+            for algo, (s, seeds) in ours.items():
+                draw_setting(ax, seeds, f"{ALGO_NAMES[algo]}, {preset_label(preset, version, code=False)}, "
+                             f"{s.image_size}px, seeds {', '.join(map(str, sorted(seeds)))}",
+                             color=colours[algo], **dashes)
+        for algo in OURS:
+            for (preset, version), seeds in release_settings(rows, task, algo).items():
+                draw_setting(ax, seeds, f"{ALGO_NAMES['release-' + algo]}, {preset_label(preset, version, code=False)} "
+                             f"sizes, seeds {', '.join(map(str, sorted(seeds)))}", color=colours["release-" + algo], ls="--")
+        if "random" in low.get(task, {}):
+            ax.axhline(low[task]["random"], color="k", ls=":", lw=1.2, label="random actions")
+        frames_axis(ax, "eval episode return")
+        ax.set_title(f"{task} from pixels", fontsize=10)
+        ax.legend(fontsize=6, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def draw_metaworld(rows: list[dict[str, str]], path: Path) -> None:
+    """Meta-World's figure, a panel per task: the eval success rate of CP3ER and our DrQ-v2 from
+    pixels at the preset (mean over seeds, band min to max), and of CP3ER from states (dashed)."""
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({r["task"] for r in rows if r["task"].startswith("metaworld/")})
+    states = read_rows(MW_STATES)
+    fig, axes = panels(len(tasks))
+    for ax, task in zip(axes, tasks):
+        for (preset, version), ours in preset_runs(rows, task, "eval_success").items():
+            for algo, (s, seeds) in ours.items():
+                draw_setting(ax, seeds, f"{ALGO_NAMES[algo]}, pixels ({preset_label(preset, version, code=False)}, "
+                             f"{s.image_size}px), seeds {', '.join(map(str, sorted(seeds)))}")
+        for s, seeds in by_setting(states, task, "eval_success").items():
+            if not s.image_size:
+                draw_setting(ax, seeds, f"{ALGO_NAMES.get(s.algo, s.algo)}, from states ({s.preset}), seeds "
+                             f"{', '.join(map(str, sorted(seeds)))} (transcribed)", ls="--")
+        frames_axis(ax, "eval success rate")
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_title(task, fontsize=10)
+        ax.legend(fontsize=6, loc="upper left")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -685,7 +989,6 @@ def main() -> int:
     sub.add_parser("check", help="exit 1 when a generated table differs from the data")
     a = p.parse_args()
     rows = all_rows()
-    doc = DOC.read_text()
     if a.cmd == "export":
         export(a.runs, a.deviations, a.cp3er, a.note)
     elif a.cmd == "export-windows":
@@ -693,23 +996,26 @@ def main() -> int:
     elif a.cmd == "import-release":
         import_release(a.run, a.release, a.task)
     elif a.cmd == "build":
-        DOC.write_text(rebuild(doc, rows))
-        for m in MARKER.finditer(doc):
-            if m["name"] == "frontier":
-                draw_frontier(rows, FIGURES / "data_frontier.png")
-                print(f"wrote {(FIGURES / 'data_frontier.png').relative_to(ROOT)}")
-            elif m["name"] not in OVERVIEWS:  # a task's table: its curves
-                out = FIGURES / f"data_{m['name'].replace('/', '_')}.png"
-                draw(rows, m["name"], out)
-                print(f"wrote {out.relative_to(ROOT)}")
-        print(f"rebuilt {len(list(MARKER.finditer(doc)))} tables of {DOC.relative_to(ROOT)}")
+        drawn: set[Path] = set()
+        for path in docs():
+            doc = path.read_text()
+            path.write_text(rebuild(doc, rows))
+            for m in MARKER.finditer(doc):
+                figure = figure_of(m["name"])
+                if figure and figure[0] not in drawn:
+                    figure[1](rows, figure[0])
+                    drawn.add(figure[0])
+                    print(f"wrote {figure[0].relative_to(ROOT)}")
+            print(f"rebuilt {len(list(MARKER.finditer(doc)))} tables of {path.relative_to(ROOT)}")
     else:
-        stale = stale_tables(doc, rows)
-        if stale:
-            print(f"{DOC.relative_to(ROOT)}: tables differ from docs/data: {', '.join(stale)}; "
+        stale = stale_docs(rows)
+        for path, names in stale.items():
+            print(f"{path.relative_to(ROOT)}: tables differ from docs/data: {', '.join(names)}; "
                   "run scripts/results.py build", file=sys.stderr)
+        if stale:
             return 1
-        print(f"{len(list(MARKER.finditer(doc)))} generated tables match docs/data")
+        count = sum(len(list(MARKER.finditer(path.read_text()))) for path in docs())
+        print(f"{count} generated tables in {len(docs())} files match docs/data")
     return 0
 
 
