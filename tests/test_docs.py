@@ -44,16 +44,16 @@ def _results_module():
 
 def test_results_tables_are_what_the_committed_data_gives() -> None:
     results = _results_module()
-    doc = results.DOC.read_text()
-    names = [m["name"] for m in results.MARKER.finditer(doc)]
-    assert "summary" in names and "dmc/walker_walk" in names
-    assert results.stale_tables(doc, results.all_rows()) == []
+    names = {path.name: [m["name"] for m in results.MARKER.finditer(path.read_text())] for path in results.docs()}
+    assert {"coverage", "headline", "cost", "metaworld", "bandit"} <= set(names["results.md"])
+    assert "dmc/walker_walk" in names["2026-12-21-dmc-pixels-v1.md"] and "frontier" in names["2026-12-22-frontier.md"]
+    assert results.stale_docs(results.all_rows()) == {}
 
 
 def test_a_results_table_that_differs_from_the_data_is_caught() -> None:
     results = _results_module()
     rows = results.all_rows()
-    doc = results.rebuild(results.DOC.read_text(), rows)
+    doc = results.rebuild((results.LOG / "2026-12-21-dmc-pixels-v1.md").read_text(), rows)
     assert results.stale_tables(doc, rows) == []
     # One eval return changed in the data: the table of its task (and only it) is stale.
     i = next(i for i, r in enumerate(rows) if r["task"] == "dmc/walker_walk" and r["frame"] == "20000")
@@ -113,10 +113,66 @@ def test_summary_shows_random_and_the_best_constant_action_beside_the_runs() -> 
     floor = [{"task": "dmc/cartpole_balance", "policy": p, "episodes": n, "mean": m}
              for p, n, m in (("random", "20", "100.0"), ("random", "100", "322.4"),
                              ("constant 1", "100", "15.8"), ("constant -1", "100", "16.8"))]
-    line = results.summary_table([_row(1, 100_000, 300.0, "1800")], floor).splitlines()[2]
+    line = results.headline_table([_row(1, 100_000, 300.0, "1800")], floor).splitlines()[2]
     # random from the 100-episode row, not the 20-episode one; the larger constant, named
-    assert line.endswith("| 300.0 | 987.4 ± 12.4 | – | 322.4 | 16.8 (-1) |")
-    assert results.summary_table([_row(1, 100_000, 300.0, "1800")], []).splitlines()[2].endswith("| – | – |")
+    assert line.endswith("| not run | 300.0 | 987.4 ± 12.4 | – | – | 322.4 | 16.8 (-1) |")
+    assert results.headline_table([_row(1, 100_000, 300.0, "1800")], []).splitlines()[2].endswith("| – | – |")
+
+
+def _release(seed: int, frame: int, ret: float, wall: str, release: str = "drqv2") -> dict[str, str]:
+    results = _results_module()
+    return dict(_row(seed, frame, ret, wall, f"release-{release}"), deviations=results.RELEASES[release])
+
+
+def test_headline_sets_ours_the_published_and_the_releases_at_equal_frames() -> None:
+    results = _results_module()
+    # CP3ER reached 100k frames, DrQ-v2 only 60k: the row compares at 60k, the last 20k mark both
+    # reached, with the published mean and the release at 60k too.
+    rows = ([_row(s, f, 100.0 * s + f / 1000, "1", "cp3er") for s in (1, 2) for f in (20_000, 60_000, 100_000)]
+            + [_row(1, f, 50.0 + f / 1000, "1") for f in (20_000, 60_000)]
+            + [_release(s, f, 300.0 + s, "1") for s in (1, 2) for f in (60_000, 100_000)]
+            + [_release(1, 60_000, 999.0, "1", "cp3er") | {"deviations": "a patch of our own"}])
+    (line,) = results.headline_table(rows, []).splitlines()[2:]
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    assert cells[:4] == ["dmc/cartpole_balance", "`dmc-cpu` v1, 32x32", "60k", "CP3ER 1, 2; DrQ-v2 1; releases 1, 2"]
+    assert cells[4:9] == ["210.0 ± 50.0 (160.0, 260.0)", "110.0", "984.6 ± 9.5", "–", "301.5 ± 0.5 (301.0, 302.0)"]
+    # a release run with other deviations than its patch is not the release's column
+    assert "999.0" not in line
+
+
+def test_headline_has_a_row_per_preset_version_and_the_coverage_names_each() -> None:
+    results = _results_module()
+    v1 = [_row(s, 100_000, 300.0 + s, "1800", a) for s in (1, 2, 3) for a in ("cp3er", "drqv2")]
+    v2 = [dict(_row(1, 40_000, 800.0, "900", "drqv2"), image_size="64", preset_version="2")]
+    rows = results.headline_table(v1 + v2, []).splitlines()[2:]
+    assert [r.split(" | ")[1:3] for r in rows] == [["`dmc-cpu` v1, 32x32", "100k"], ["`dmc-cpu` v2, 64x64", "40k"]]
+    assert "| not run | 800.0 | 834.9 ± 192.5 |" in rows[1]
+    assert results.coverage_line(v1) == (
+        "- **Runs:** `dmc-cpu` v1 (32x32 images): CP3ER and our DrQ-v2 at the preset with no change, 3 seeds "
+        "each on 1 DMC task, to 100k frames; `dmc-cpu` v2 (64x64 images, the preset since 2026-12-24): no runs "
+        "in docs/data yet.\n")
+    assert "`dmc-cpu` v2 (64x64 images, the preset since 2026-12-24): our DrQ-v2 at the preset with no change, " \
+           "1 seed on 1 DMC task, to 40k frames." in results.coverage_line(v1 + v2)
+
+
+def test_cost_table_sums_each_runs_wall_clock_at_its_last_evaluation() -> None:
+    results = _results_module()
+    rows = [_row(1, 50_000, 1.0, "900", "cp3er"), _row(1, 100_000, 1.0, "1800", "cp3er"),
+            _row(2, 100_000, 1.0, "3600", "drqv2"), _release(1, 100_000, 1.0, "7200")]
+    lines = results.cost_table(rows).splitlines()
+    assert lines[2] == "| DMC | CP3ER and DrQ-v2 (ours) | `dmc-cpu` v1 | 1 | 2 | 100k | 0.75 (0.50-1.00) | 1.5 | 0.8 |"
+    assert lines[3] == "| DMC | the authors' releases | `dmc-cpu` v1 | 1 | 1 | 100k | 2.00 (2.00-2.00) | 2.0 | 1.0 |"
+
+
+def test_bandit_table_is_the_last_snapshot_of_each_seed() -> None:
+    results = _results_module()
+    def run(method, seed, ret, narrow, broad, std, train):
+        first = {"step": 0, "expected_return": 0.0, "frac_narrow": 1.0, "frac_broad": 0.0, "action_std": 9.0}
+        last = {"step": 1500, "expected_return": ret, "frac_narrow": narrow, "frac_broad": broad, "action_std": std}
+        return {"method": method, "seed": seed, "mean_train_reward": train, "snapshots": [last, first]}
+    table = results.bandit_table({"runs": [run("Cp3er", 0, 0.9, 0.8, 0.1, 0.002, 0.5),
+                                           run("Cp3er", 1, 0.5, 0.0, 0.9, 0.004, 0.3)]}).splitlines()
+    assert table[2:] == ["| CP3ER (PPE) | 0.700 ± 0.200 | 1/2 | 1/2 | 0.40 | 0.003 | 0.400 |"]
 
 
 def test_a_release_run_is_imported_with_its_seed_and_wall_time(tmp_path, monkeypatch) -> None:
@@ -164,8 +220,11 @@ def test_a_metaworld_table_shows_success_rates_beside_the_state_runs(tmp_path, m
     assert table[2].startswith("| CP3ER (ours) | 1, 2 | 32 |") and "| 0.75 ± 0.25 (0.50, 1.00) | – |" in table[2]
     assert table[3].startswith("| CP3ER (ours) | 1 | states | `metaworld`; from states; obs=state;")
     assert "| 0.40 | – |" in table[3] and len(table) == 4  # no published DrQ-v2 line
-    # the DMC summary and frontier leave Meta-World out
-    assert "metaworld" not in results.summary_table(pixels, []) and results.frontier_points(pixels) == []
+    # the DMC headline and frontier leave Meta-World out; Meta-World's own table has it
+    assert "metaworld" not in results.headline_table(pixels, []) and results.frontier_points(pixels) == []
+    (line,) = results.metaworld_table(pixels).splitlines()[2:]
+    assert line == ("| metaworld/reach-v3 | `dmc-cpu` v1, 32x32 | 20k | 1, 2; from states 1 | 0.75 ± 0.25 (0.50, 1.00) | "
+                    "not run | 0.40 |")
 
 
 def test_early_window_figures_are_medians_over_their_frame_windows() -> None:
@@ -202,7 +261,7 @@ def test_every_data_row_names_its_preset_version_and_the_tables_show_it() -> Non
             assert all(r["preset_version"].isdigit() and int(r["preset_version"]) >= 1 for r in rows), path
     # Every run before dmc-cpu v2 (2026-12-24) ran at v1 (32x32, or a deviation from it).
     assert {r["preset_version"] for r in results.all_rows() if r["date"] < "2026-12-24"} == {"1"}
-    doc = results.DOC.read_text()
+    doc = "".join(path.read_text() for path in results.docs())
     assert "`dmc-cpu` v1; fast frames; no other change" in doc
     assert "| `dmc-cpu`;" not in doc  # no dmc-cpu row without its version
 
@@ -217,11 +276,13 @@ def test_v1_and_v2_rows_are_apart_and_labelled() -> None:
     table = results.task_table(v1 + v2, "dmc/cartpole_balance").splitlines()
     assert "| 32 | `dmc-cpu` v1; fast frames; no other change |" in table[2]
     assert "| 64 | `dmc-cpu` v2; fast frames; no other change |" in table[3]
-    # The summary: one row per version; the budget is v1's (the oldest version's) wall clock,
+    # The headline: one row per version; the budget is v1's (the oldest version's) wall clock,
     # 1800 s, within which only v2's seed 1 evaluated (at 50k frames).
-    summary = results.summary_table(v1 + v2, []).splitlines()
-    assert summary[2].startswith("| dmc/cartpole_balance | `dmc-cpu` v1 | not run | 301.5 ± 0.5 (301.0, 302.0) |")
-    assert summary[3].startswith("| dmc/cartpole_balance | `dmc-cpu` v2 | not run | 501.5 ± 0.5 (501.0, 502.0) |")
+    headline = results.headline_table(v1 + v2, []).splitlines()
+    assert headline[2].startswith("| dmc/cartpole_balance | `dmc-cpu` v1, 32x32 | 100k | 1, 2 | not run | "
+                                  "301.5 ± 0.5 (301.0, 302.0) |")
+    assert headline[3].startswith("| dmc/cartpole_balance | `dmc-cpu` v2, 64x64 | 100k | 1, 2 | not run | "
+                                  "501.5 ± 0.5 (501.0, 502.0) |")
     budget = results.budget_table(v1 + v2).splitlines()
     assert len(budget) == 4 and budget[2].endswith("| `dmc-cpu` v1; fast frames; no other change | 0.50 | "
                                                    "301.5 ± 0.5 (100k) |")
@@ -242,3 +303,114 @@ def test_an_export_reads_the_preset_version_from_config_toml(tmp_path) -> None:
     assert results.run_columns(run, "", Path("unused"), "")["preset_version"] == "2"
     assert set(results.RUN_KEY) <= set(results.COLUMNS) and "preset_version" in results.RUN_KEY
     assert "preset_version" in results.SPREAD_COLUMNS
+
+
+def _numbers(text: str) -> list[str]:
+    """The results a text states: `mean ± std` pairs, then the other decimal numbers."""
+    text = " ".join(text.split())
+    pairs = re.findall(r"\d+\.\d+ ± \d+\.\d+", text)
+    return pairs + re.findall(r"\d+\.\d+", re.sub(r"\d+\.\d+ ± \d+\.\d+", " ", text))
+
+
+def _generated_text(results) -> str:
+    rows = results.all_rows()
+    return "".join(m["body"] for path in results.docs() for m in results.MARKER.finditer(results.rebuild(path.read_text(), rows)))
+
+
+def test_results_md_opens_with_the_summary() -> None:
+    results = _results_module()
+    lines = results.DOC.read_text().splitlines()
+    first = "\n".join(lines[:150])
+    # the bottom line: five bullets between the title and the first section, one of them generated
+    body = lines[1:next(i for i, line in enumerate(lines) if line.startswith("## "))]
+    bullets = [line for line in body if line.startswith("- ")]
+    assert len(bullets) == 5 and "<!-- BEGIN data:coverage -->" in body
+    # the headline table and its figure, the reproduce commands with their hours, the settings
+    # and the check against the authors' code, all within the first 150 lines
+    for needle in ("<!-- BEGIN data:headline -->", "<!-- END data:headline -->", "figures/data_headline.png",
+                   "## Reproduce", "<!-- END data:cost -->", "scripts/experiments/published.sh",
+                   "scripts/experiments/release.sh", "## The settings", "## The check against the authors' code"):
+        assert needle in first, needle
+
+
+def test_the_bottom_line_states_only_what_the_tables_hold() -> None:
+    results = _results_module()
+    doc = results.DOC.read_text()
+    bottom = doc[:doc.index("\n## ")]
+    claims = "\n".join(line for line in bottom.splitlines() if not line.startswith("- **Machine:**"))
+    generated = _generated_text(results)
+    missing = [n for n in _numbers(claims) if n not in generated]
+    assert _numbers(claims) and missing == []
+
+
+def test_readme_learning_sentences_come_from_the_headline_table() -> None:
+    results = _results_module()
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    sentence = next(s for s in re.split(r"(?<=\.) ", readme) if "headline table" in s)
+    headline = results.headline_table(results.all_rows(), results.read_rows(results.FLOORS))
+    numbers = _numbers(sentence)
+    assert len(numbers) >= 5 and [n for n in numbers if n not in headline] == []
+    assert "220 ± 17" not in readme  # the nstep-3 runs of 2026-12-17, superseded at v1
+
+
+def test_no_correction_paragraphs_and_every_log_file_is_indexed() -> None:
+    results = _results_module()
+    doc = results.DOC.read_text()
+    logs = sorted(results.LOG.glob("*.md"))
+    assert logs and all(re.fullmatch(r"\d{4}-\d{2}-\d{2}-[a-z0-9-]+\.md", p.name) for p in logs)
+    index = doc[doc.index("## The notebook"):]
+    assert [p.name for p in logs] == sorted(re.findall(r"\]\(log/([^)#]+)\)", index))
+    for path in results.docs():
+        assert "Correction" not in path.read_text(), path
+
+
+def test_every_link_and_figure_of_the_results_resolves_and_every_figure_is_shown() -> None:
+    results = _results_module()
+    def anchors(path: Path) -> set[str]:  # GitHub's heading anchors
+        return {re.sub(r"[^\w\- ]", "", line.lstrip("#").strip().lower()).replace(" ", "-")
+                for line in path.read_text().splitlines() if line.startswith("#")}
+
+    shown: set[str] = set()
+    for path in results.docs():
+        for target, anchor in re.findall(r"\]\(([^)#\s]*)(?:#([^)]*))?\)", path.read_text()):
+            if target.startswith("http"):
+                continue
+            linked = path.parent / target if target else path
+            assert linked.exists(), f"{path.name}: {target}"
+            assert not anchor or anchor in anchors(linked), f"{path.name}: {target}#{anchor}"
+            shown.add(linked.resolve().name)
+    figures = sorted(p.name for p in results.FIGURES.glob("*.png"))
+    assert [f for f in figures if f not in shown] == []
+
+
+def test_the_settings_table_is_what_cp3er_config_prints() -> None:
+    import subprocess
+    import tomllib
+
+    results = _results_module()
+    cp3er = ROOT / "target" / "release" / "cp3er"
+    if not cp3er.exists():
+        pytest.skip("target/release/cp3er is not built")
+    doc = results.DOC.read_text()
+    table = doc[doc.index("## The settings"):doc.index("## The check")]
+    rows = {line.split(" | ")[0].strip("| "): [c.strip() for c in line.strip("|").split("|")]
+            for line in table.splitlines() if line.startswith("| ") and not line.startswith("| setting")}
+
+    def config(preset: str) -> dict:
+        out = subprocess.run([str(cp3er), "config", "--task", "dmc/cheetah_run", "--preset", preset],
+                             capture_output=True, text=True, check=True).stdout
+        return tomllib.loads(out)
+
+    def number(x: float) -> str:  # as the table writes it: 0.1, 3e-4
+        return f"{x:g}" if x >= 0.01 else f"{x:.0e}".replace("e-0", "e-")
+
+    for column, preset in ((1, "dmc-cpu@1"), (2, "dmc-cpu"), (3, "dmc-medium")):
+        c = config(preset)
+        assert rows["image"][column] == f"{c['image_size']}x{c['image_size']}"
+        assert rows["lr"][column] == number(c["lr"])
+        sizes = rows["encoder channels, hidden width, batch"][column]
+        assert sizes.startswith(f"{c['encoder_channels']}, {c['hidden_dim']}, {c['batch_size']}")
+        assert rows["seed frames, uniform exploration"][column].startswith(f"{c['seed_frames']}, {c['exploration_frames']}")
+        scale = number(c["critic_init_scale"])
+        assert rows["MoG critic's initial scale"][column].endswith(f"{scale})" if column == 3 else scale)
+        assert (rows["frames"][column].startswith("fast")) == (c["render_quality"] == "fast")
