@@ -22,10 +22,11 @@ Generated tables sit between `<!-- BEGIN data:NAME -->` and `<!-- END data:NAME 
 docs/results.md and docs/log/*.md; NAME is a task (`dmc/walker_walk`) or one of OVERVIEWS:
 `headline` (per DMC task and preset version: both algorithms at the preset, the published DrQ-v2
 and the releases at equal frames, the floors), `coverage` (the bottom line's sentence of what ran),
-`cost` (the hours of the headline's runs), `metaworld`, `bandit` (docs/figures/bandit_results.json),
-`summary`, `frontier`, `budget` or `spread` (the early action spread of
-docs/data/action_spread.csv). Each DMC task's table sets our runs beside DrQ-v2's published curve (docs/data/drqv2_published.csv: Yarats et al. 2021,
-84x84 images, their release's settings) at the same frames; a Meta-World task's table shows the
+`cost` (the hours of the headline's and Meta-World's runs), `metaworld`, `bandit`
+(docs/figures/bandit_results.json), `frontier`, `budget` or `spread` (the early action spread of
+docs/data/action_spread.csv). Each DMC task's table sets our runs beside DrQ-v2's published curve
+(docs/data/drqv2_published.csv: Yarats et al. 2021, 84x84 images, their release's settings) at the
+same frames; a Meta-World task's table shows the
 eval success rate, beside the runs from states of docs/data/metaworld_states.csv. Means and
 standard deviations are over seeds, with the population std (ddof 0), as in the published summary.
 """
@@ -248,45 +249,6 @@ def floors(rows: list[dict[str, str]]) -> dict[str, dict[str, float]]:
         if have is None or int(r["episodes"]) > have[0]:
             out[r["task"]][r["policy"]] = (int(r["episodes"]), float(r["mean"]))
     return {t: {k: v for k, (_, v) in ps.items()} for t, ps in out.items()}
-
-
-def summary_table(rows: list[dict[str, str]], floor_rows: list[dict[str, str]]) -> str:
-    """At 100k frames, every task of the data: our runs at their preset (no deviation, from run
-    files), one row per preset version that has them, against the published mean, and the floors
-    of random and constant actions; `not run` where none reached 100k frames."""
-    pub, low = published(), floors(floor_rows)
-    out = ["| task | preset | CP3ER (ours) | DrQ-v2 (ours) | DrQ-v2, published (84x84) | CP3ER / published | "
-           "random actions | best constant action |\n", "|---|---|---:|---:|---:|---:|---:|---:|\n"]
-    for task in sorted({r["task"] for r in rows if r["task"].startswith("dmc/")}):
-        refs = {a: {(s.preset, s.preset_version): seeds for s, seeds in reference_settings(rows, task, a).items()}
-                for a in ("cp3er", "drqv2")}
-        presets = sorted(set(refs["cp3er"]) | set(refs["drqv2"]), key=lambda pv: (pv[1], pv[0])) or [None]
-        for pv in presets:
-            cp, dq = (refs[a].get(pv) if pv else None for a in ("cp3er", "drqv2"))
-            label = preset_label(*pv) if pv else "–"
-            out.append(summary_line(task, label, cp, dq, pub, low))
-    return "".join(out)
-
-
-def summary_line(task: str, label: str, cp: dict[int, dict[int, float]] | None,
-                 dq: dict[int, dict[int, float]] | None, pub: dict[tuple[str, int], tuple[int, float, float]],
-                 low: dict[str, dict[str, float]]) -> str:
-    """One row of the summary: a task's reference runs at one preset version (`label`)."""
-    p = pub.get((task.split("/", 1)[1], 100_000))
-    ratio = "–"
-    if cp is not None and p is not None:
-        finals = [v[100_000] for v in cp.values() if 100_000 in v]
-        if finals and p[1] > 0:
-            ratio = f"{statistics.fmean(finals) / p[1]:.2f}"
-    pub_text = f"{p[1]:.1f} ± {p[2]:.1f}" if p else "–"
-    at_100k = [cell(s, 100_000) if s else "–" for s in (cp, dq)]
-    mine = [c if c != "–" else "not run" for c in at_100k]
-    f = low.get(task, {})
-    rand = f"{f['random']:.1f}" if "random" in f else "–"
-    const = max(((v, k.removeprefix("constant ")) for k, v in f.items() if k.startswith("constant ")),
-                default=None)
-    const_text = f"{const[0]:.1f} ({const[1]})" if const else "–"
-    return f"| {task} | {label} | {mine[0]} | {mine[1]} | {pub_text} | {ratio} | {rand} | {const_text} |\n"
 
 
 #: What each version of a preset with versions is (the bottom line of docs/results.md names them).
@@ -616,7 +578,6 @@ OVERVIEWS = {
     "frontier": frontier_table,
     "budget": budget_table,
     "spread": lambda rows: spread_table(read_rows(SPREAD)),
-    "summary": lambda rows: summary_table(rows, read_rows(FLOORS)),
 }
 
 
