@@ -1,7 +1,9 @@
 //! Invariants of the pixel path that a silent bug would break, for CP3ER and DrQ-v2: the encoder
 //! trains on the critic's gradient only, obs and next_obs get independent shifts, the critic
 //! fits a fixed pixel batch, and the replay rebuilds exactly the stacks it was given.
-use cp3er_agent::{noise, Agent, Batch, Config, DrqV2, ObsRef, ObsSpec, Replay, Sampler};
+use cp3er_agent::{
+    noise, Agent, Batch, Config, DrqV2, ObsRef, ObsSpec, Replay, Sampler, Transition,
+};
 use tch::{Device, Kind, Tensor};
 
 fn tiny() -> Config {
@@ -271,15 +273,17 @@ fn replay_rebuilds_the_stacks_it_was_given_oldest_frame_first() {
             let act = [(ep as f32) * 0.1 + (t as f32) * 0.01];
             r.push(
                 0,
-                &act,
-                0.0,
-                1.0,
-                ObsRef {
-                    pixels: Some(&next),
-                    state: None,
+                Transition {
+                    action: &act,
+                    reward: 0.0,
+                    discount: 1.0,
+                    next_obs: ObsRef {
+                        pixels: Some(&next),
+                        state: None,
+                    },
+                    terminated: false,
+                    truncated: t == 9,
                 },
-                false,
-                t == 9,
             )
             .unwrap();
             served.push((act[0], stack(ep, t), next));
