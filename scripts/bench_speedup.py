@@ -6,8 +6,10 @@ examples, alternated round by round on the same cores, at one shape (default dmc
     python scripts/bench_speedup.py --base 9261dba [--rounds 5] [--updates 9] [--threads 1 2]
         [--write]
 
-The base commit's example is built in a git worktree under .cache/bench-base/<commit> with the
-workspace's target directory (its dependencies are shared; only the workspace crates compile).
+The base commit's example is built in a git worktree under .cache/bench-base/<commit>, with a
+target directory of its own (.cache/bench-base/target: cargo names a workspace crate's artifacts
+by its path inside the workspace, so two checkouts sharing one target directory overwrite each
+other's), about ten minutes the first time; `--base-binary` takes an `update_time` built before.
 Each round runs every setting once, in an order that alternates between rounds; a setting's
 figure is the median [min, max] over rounds of each process's median update. One thread: both
 pinned to the last CPU. `--write` replaces the `update-speedup` section of docs/benchmarks.md.
@@ -34,13 +36,14 @@ def build(commit: str | None) -> Path:
     """The `update_time` example of `commit` (None: the working tree), copied out of target/."""
     env = dict(os.environ)
     target = Path(env.get("CARGO_TARGET_DIR", ROOT / "target")).resolve()
-    env["CARGO_TARGET_DIR"] = str(target)
     src = ROOT
     if commit is not None:
+        target = ROOT / ".cache" / "bench-base" / "target"
         src = ROOT / ".cache" / "bench-base" / commit
         if not src.exists():
             subprocess.run(["git", "worktree", "add", "--detach", str(src), commit], cwd=ROOT,
                            check=True, capture_output=True)
+    env["CARGO_TARGET_DIR"] = str(target)
     subprocess.run(["cargo", "build", "--release", "-q", "-p", "cp3er-agent", "--example",
                     "update_time"], cwd=src, env=env, check=True)
     out = ROOT / ".cache" / "bench-base" / f"update_time-{commit or 'tree'}"
@@ -80,6 +83,8 @@ def machine() -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", required=True, help="the commit to compare with (e.g. 9261dba)")
+    ap.add_argument("--base-binary", type=Path,
+                    help="an update_time example built at --base (skips building it)")
     ap.add_argument("--shape", default="64,16,128,128", help="SIDE,CHANNELS,HIDDEN,BATCH")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--updates", type=int, default=9, help="timed updates per process")
@@ -94,7 +99,8 @@ def main() -> None:
                            capture_output=True, text=True).stdout.strip()
     tree = f"{head}{' + uncommitted changes' if dirty else ''}"
     print(f"building {base_commit} and the working tree ({tree}) ...", flush=True)
-    base, new = build(base_commit), build(None)
+    base = a.base_binary or build(base_commit)
+    new = build(None)
     settings = [("base", t, "fp32") for t in a.threads]
     settings += [("new", t, p) for t in a.threads for p in ("fp32", "bf16")]
     times: dict[tuple[str, int, str], list[float]] = {s: [] for s in settings}
@@ -110,8 +116,9 @@ def main() -> None:
     side, ch, hid, batch = a.shape.split(",")
     lines = [
         "## Update time against the commit before issue 39 (`scripts/bench_speedup.py`)\n",
-        f"Command: `python scripts/bench_speedup.py --base {a.base} --rounds {a.rounds} --updates "
-        f"{a.updates} --threads {' '.join(map(str, a.threads))} --write` "
+        f"Command: `python scripts/bench_speedup.py --base {a.base}"
+        f"{' --base-binary ' + str(a.base_binary) if a.base_binary else ''} --rounds {a.rounds} "
+        f"--updates {a.updates} --threads {' '.join(map(str, a.threads))} --write` "
         f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(started))}, "
         f"{(time.time() - started) / 60:.1f} min).",
         f"Machine: {machine()}; 1-min load average {load0:.2f} at the start, {load1:.2f} at the "

@@ -22,6 +22,30 @@ fn median(mut v: Vec<f64>) -> (f64, f64, f64) {
     (v[v.len() / 2], v[0], v[v.len() - 1])
 }
 
+/// The CPU, its core count, the kernel and the load, from /proc.
+fn machine() -> String {
+    let read = |p: &str| std::fs::read_to_string(p).unwrap_or_default();
+    let cpu = read("/proc/cpuinfo")
+        .lines()
+        .find(|l| l.starts_with("model name"))
+        .and_then(|l| l.split(':').nth(1))
+        .map_or("unknown CPU".into(), |s| s.trim().to_string());
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let kernel = read("/proc/sys/kernel/osrelease");
+    let load = read("/proc/loadavg");
+    format!(
+        "{cpu}, {cores} CPU(s) available to the process, Linux {}, bf16 {}; 1-min load average {} at the start (the cores \
+         are shared)",
+        kernel.trim(),
+        if cp3er_agent::encoder::native_bf16(Device::Cpu) {
+            "native"
+        } else {
+            "absent"
+        },
+        load.split_whitespace().next().unwrap_or("?")
+    )
+}
+
 /// Median seconds of `f` over `rounds` calls after two warm-ups.
 fn time(rounds: usize, mut f: impl FnMut()) -> f64 {
     f();
@@ -182,6 +206,18 @@ fn main() {
         out.push_str(&s);
         out.push('\n');
     };
+    w(
+        &mut out,
+        "## Where an update's time goes at 64x64 (`update_phases`)\n".into(),
+    );
+    w(
+        &mut out,
+        format!(
+            "Command: `OMP_NUM_THREADS=1 taskset -c 1 cargo run --release -p cp3er-agent --example \
+             update_phases -- --only {side},{ch},{hid},{b} --rounds {rounds} --write`.\nMachine: {}.\n",
+            machine()
+        ),
+    );
     w(
         &mut out,
         format!(
