@@ -16,7 +16,8 @@ pub struct ConfigFlags {
     /// replay, loop and env fleet). Default: the config's (cp3er).
     #[arg(long, value_enum)]
     pub algo: Option<AlgoChoice>,
-    /// Hyperparameter preset: dmc-medium, dmc-hard, metaworld, dmc-cpu or tiny. Default:
+    /// Hyperparameter preset: dmc-medium, dmc-hard, metaworld, dmc-cpu, dmc-states (the
+    /// paper's state-based table, at CPQL's widths) or tiny. Default:
     /// metaworld for metaworld/ tasks, dmc-hard for the DMC hard group (dog, humanoid), else
     /// dmc-medium; for pixels without a GPU, dmc-cpu v2 (the paper's method at CPU-sized
     /// networks and schedules, 64x64 images, fast frames: about 1.5 hours per 100k frames on one
@@ -78,11 +79,16 @@ impl ConfigFlags {
 pub fn render(a: &ConfigFlags) -> Result<String> {
     let r = a.resolve()?;
     let c = &r.config;
-    let preset = if cp3er_agent::Config::PRESETS.contains(&c.name.as_str()) {
+    let mut preset = if cp3er_agent::Config::PRESETS.contains(&c.name.as_str()) {
         format!("# preset {} v{}\n", c.name, c.preset_version)
     } else {
         String::new()
     };
+    if c.name == "dmc-states" {
+        for (field, source) in cp3er_agent::config::DMC_STATES_SOURCES {
+            preset.push_str(&format!("#   {field}: {source}\n"));
+        }
+    }
     Ok(format!(
         "# cp3er config --task {}: the config `cp3er train` runs with these options\n{preset}# {}\n{}",
         a.task,
@@ -116,6 +122,38 @@ mod tests {
 
     fn get<'a>(t: &'a toml::Table, k: &str) -> &'a toml::Value {
         t.get(k).unwrap_or_else(|| panic!("{k} missing"))
+    }
+
+    #[test]
+    fn dmc_states_prints_each_value_with_its_source() {
+        let args = [
+            "config",
+            "--task",
+            "dmc/hopper_hop",
+            "--preset",
+            "dmc-states",
+        ];
+        let text = render(&Cli::try_parse_from(args).unwrap().a).unwrap();
+        assert!(text.contains("# preset dmc-states v1"), "{text}");
+        assert!(
+            text.contains("#   batch_size = 256: CPQL main.py --batch_size"),
+            "{text}"
+        );
+        let t: toml::Table = toml::from_str(&text).unwrap();
+        for (k, v) in [
+            ("hidden_dim", 256),
+            ("batch_size", 256),
+            ("nstep", 1),
+            ("update_every_steps", 1),
+            ("action_repeat", 2),
+            ("seed_frames", 10_000),
+            ("num_train_frames", 500_000),
+        ] {
+            assert_eq!(get(&t, k).as_integer(), Some(v), "{k}");
+        }
+        // The pixel releases' per-task settings are not added to it (walker's batch 512).
+        let w = printed(&["--task", "dmc/walker_run", "--preset", "dmc-states"]).unwrap();
+        assert_eq!(get(&w, "batch_size").as_integer(), Some(256));
     }
 
     #[test]

@@ -335,8 +335,14 @@ impl Default for Config {
 
 impl Config {
     /// Names accepted by [`Config::preset`].
-    pub const PRESETS: [&'static str; 5] =
-        ["dmc-medium", "dmc-hard", "metaworld", "dmc-cpu", "tiny"];
+    pub const PRESETS: [&'static str; 6] = [
+        "dmc-medium",
+        "dmc-hard",
+        "metaworld",
+        "dmc-cpu",
+        "dmc-states",
+        "tiny",
+    ];
 
     /// The version [`Config::preset`] gives for a name without `@VERSION`: 2 for `dmc-cpu`, 1
     /// for the others.
@@ -349,7 +355,7 @@ impl Config {
     }
 
     /// A named preset: `dmc-medium`, `dmc-hard`, `metaworld` (the paper's table), `dmc-cpu`
-    /// (dmc-medium at CPU sizes), or `tiny` (small nets and buffer, for tests and smoke runs), at
+    /// (dmc-medium at CPU sizes), `dmc-states` (the paper's state-based table), or `tiny` (small nets and buffer, for tests and smoke runs), at
     /// its latest version; `NAME@VERSION` (`dmc-cpu@1`) gives an earlier version, as the runs
     /// recorded at it trained.
     pub fn preset(name: &str) -> Result<Config, Error> {
@@ -384,6 +390,7 @@ impl Config {
                 ..base
             },
             "dmc-cpu" => dmc_cpu(base, version),
+            "dmc-states" => dmc_states(base),
             "tiny" => Config {
                 name: name.into(),
                 batch_size: 8,
@@ -592,6 +599,45 @@ fn dmc_cpu(base: Config, version: u32) -> Config {
             image_size: 64,
             ..v1
         },
+    }
+}
+
+/// Where each of `dmc-states`' values comes from, as `cp3er config` prints it: (field, source).
+pub const DMC_STATES_SOURCES: &[(&str, &str)] = &[
+    ("method", "the paper's CP3ER column (Table of hyperparameters): MoG critic, consistency policy, PPE, eta, noise levels, tau, as dmc-medium"),
+    ("hidden_dim = 256", "CPQL's 3x256 MLPs (cccedric/cpql agents/model.py), which the paper's state-based table follows; our policy MLP has 3 hidden layers, the MoG critic its trunk and 2"),
+    ("batch_size = 256", "CPQL main.py --batch_size"),
+    ("lr = 3e-4", "CPQL main.py online_hyperparameters['dmc']"),
+    ("replay_capacity = 1000000", "CPQL main.py --memory_size"),
+    ("nstep = 1", "CPQL's one-step TD target (agents/ql_cm.py)"),
+    ("seed_frames = exploration_frames = 10000", "CPQL main.py --online_start_steps 10000: uniform actions and no update before them"),
+    ("update_every_steps = 1", "CPQL: one update per environment step; open in the paper, to be chosen by measurement (issue 41)"),
+    ("action_repeat = 2", "DreamerV3's DMC-proprio setting, whose 500K-step scores are the table's DreamerV3 column; open in the paper and CPQL, to be chosen by measurement (issue 41)"),
+    ("num_train_frames = 500000", "the table's budget: DreamerV3's DMC-proprio scores at 500K environment steps (frames) equal its DreamerV3 column"),
+    ("eval_every_frames = 10000, eval_episodes = 10", "the table's figure is the mean of the last 10 evaluations, 400K-490K frames"),
+];
+
+/// `dmc-states`: the paper's state-based DMC table (appendix, "Results on State-based Tasks"),
+/// which follows CPQL's setup: the paper's method at CPQL's widths and schedule. Each value and
+/// its source is in [`DMC_STATES_SOURCES`]; the update-to-data ratio and the action repeat are
+/// open in both and stand here until measured.
+fn dmc_states(base: Config) -> Config {
+    Config {
+        name: "dmc-states".into(),
+        hidden_dim: 256,
+        batch_size: 256,
+        lr: 3e-4,
+        replay_capacity: 1_000_000,
+        nstep: 1,
+        seed_frames: 10_000,
+        exploration_frames: 10_000,
+        update_every_steps: 1,
+        action_repeat: 2,
+        num_train_frames: 500_000,
+        eval_every_frames: 10_000,
+        eval_episodes: 10,
+        checkpoint_every_frames: 50_000,
+        ..base
     }
 }
 
