@@ -337,7 +337,7 @@ def coverage_line(rows: list[dict[str, str]]) -> str:
                 for algo, (_, seeds) in ours.items()}
         label = f"{preset_label(preset, version)} ({what})"
         if not runs:
-            parts.append(f"{label}: no runs in docs/data yet")
+            parts.append(f"{label}: no runs at the preset with no change yet")
             continue
         algos = [{"cp3er": "CP3ER", "drqv2": "our DrQ-v2"}[a] for a in OURS if any(k[1] == a for k in runs)]
         counts = sorted({len(s) for s in runs.values()})
