@@ -150,7 +150,7 @@ def test_headline_has_a_row_per_preset_version_and_the_coverage_names_each() -> 
     assert results.coverage_line(v1) == (
         "- **Runs:** `dmc-cpu` v1 (32x32 images): CP3ER and our DrQ-v2 at the preset with no change, 3 seeds "
         "each on 1 DMC task, to 100k frames; `dmc-cpu` v2 (64x64 images, the preset since 2026-12-24): no runs "
-        "in docs/data yet.\n")
+        "at the preset with no change yet.\n")
     assert "`dmc-cpu` v2 (64x64 images, the preset since 2026-12-24): our DrQ-v2 at the preset with no change, " \
            "1 seed on 1 DMC task, to 40k frames." in results.coverage_line(v1 + v2)
 
