@@ -2,7 +2,8 @@
 """Frames per second of whole training runs, ours against the authors' release, from the runs'
 own logs: ours' `metrics.jsonl` (the `wall_time` of the last train row at or before `--frames`)
 and the release's `train.csv` (its `total_time` there). Both clocks start before the first
-frame and include evaluations and the seed and exploration frames.
+frame and include evaluations and the seed and exploration frames. Given as many `--ours` as
+`--release` runs, the i-th of each ran side by side, and each pair's ratio is printed too.
 
     python scripts/whole_run_fps.py --ours runs/v2check/.../cp3er-fp32-s1 \\
         --release runs/release64/cartpole_balance/cp3er-s1 [--frames 20000] [--write]
@@ -80,6 +81,12 @@ def main() -> None:
     ]
     for kind, run, frame, sec, f in rows:
         lines.append(f"| {kind} | `{run}` | {frame} | {sec:.0f} | {f:.1f} |")
+    ours = [r for r in rows if r[0] == "ours"]
+    rel = [r for r in rows if r[0] == "release"]
+    if len(ours) == len(rel) and len(ours) > 1:
+        lines.append("\nPairs (the i-th `--ours` run beside the i-th `--release` run):\n")
+        for o, r in zip(ours, rel):
+            lines.append(f"- `{o[1].name}` / `{r[1].parent.name}/{r[1].name}`: **{o[4] / r[4]:.2f}x**")
     lines.append(f"\nOurs / the release, frames per second (medians): **{fps['ours'] / fps['release']:.2f}x**.\n")
     text = "\n".join(lines) + "\n"
     print(text)
