@@ -28,6 +28,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path[:0] = [str(ROOT / "scripts")]
+from jsonl_proc import write_doc_section  # noqa: E402
+
 DOC = ROOT / "docs" / "benchmarks.md"
 ROW = re.compile(r"\| cp3er \| (?P<med>[0-9.]+) \(")
 
@@ -141,14 +144,8 @@ def main() -> None:
     text = "\n".join(lines) + "\n"
     print(text)
     if a.write:
-        begin, end = "<!-- BEGIN update-speedup -->", "<!-- END update-speedup -->"
-        doc = DOC.read_text()
-        block = f"{begin}\n{text}{end}"
-        if begin in doc and end in doc:
-            doc = doc[:doc.index(begin)] + block + doc[doc.index(end) + len(end):]
-        else:
-            doc = doc.rstrip() + "\n\n" + block + "\n"
-        DOC.write_text(doc)
+        write_doc_section(DOC, "<!-- BEGIN update-speedup -->", "<!-- END update-speedup -->", text,
+                          "<!-- END update-vs-pytorch -->")
         print(f"wrote {DOC}")
 
 

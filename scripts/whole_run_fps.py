@@ -25,6 +25,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path[:0] = [str(ROOT / "scripts")]
+from jsonl_proc import write_doc_section  # noqa: E402
+
 DOC = ROOT / "docs" / "benchmarks.md"
 
 
@@ -91,14 +94,8 @@ def main() -> None:
     text = "\n".join(lines) + "\n"
     print(text)
     if a.write:
-        begin, end = "<!-- BEGIN whole-run -->", "<!-- END whole-run -->"
-        doc = DOC.read_text()
-        block = f"{begin}\n{text}{end}"
-        if begin in doc and end in doc:
-            doc = doc[:doc.index(begin)] + block + doc[doc.index(end) + len(end):]
-        else:
-            doc = doc.rstrip() + "\n\n" + block + "\n"
-        DOC.write_text(doc)
+        write_doc_section(DOC, "<!-- BEGIN whole-run -->", "<!-- END whole-run -->", text,
+                          "<!-- END fleet-pipelining -->")
         print(f"wrote {DOC}")
 
 
