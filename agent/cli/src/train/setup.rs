@@ -70,6 +70,12 @@ pub(crate) fn setup(a: &TrainArgs) -> Result<Setup> {
     let (info, cfg, out, resume) = open_run(a)?;
     let mut run_dir = RunDir::open(&out)?;
     let device = crate::device(a.flags.device.device)?;
+    // The precision the device runs (bf16 only where it has it, with a warning where it does
+    // not), so that config.toml records what ran.
+    let cfg = Config {
+        precision: cp3er_agent::encoder::effective_precision(cfg.precision, device),
+        ..cfg
+    };
     let (local, mut fleet) = connect_servers(a, &info, &cfg, &run_dir, resume)?;
     let addrs = fleet.initial_addrs();
     let k = info.envs_per_server as usize;
