@@ -5,7 +5,7 @@ the reward exp(-4 |p|^2) depends only on where the point is, so the encoder has 
 image. Everything of the pixel path runs: the server's rendering and frame stack, the replay's
 rebuilt stacks, the random shift, the conv encoder trained by the critic, the loop.
 
-Two learners on the same harness (docs/results.md, sections 6 and 7):
+Two learners on the same harness (docs/log/2026-12-14-pixel-path.md, docs/log/2026-12-17-dmc-pixels-first-runs.md):
 - CP3ER, the product's algorithm, at test sizes with the MoG critic's initial scale at 0.1 (the
   release's 1e-3 learns this task too, but later: at 20k frames two seeds ended at 78.6 and 65.8,
   and the third was at 25.7 at 12k; with 0.1 they ended at 63.5, 91.0, 90.0, and, with the
@@ -55,7 +55,7 @@ CASES = {
     # CP3ER: the critic's initial scale 0.1 (paper's release: 1e-3), 10 eval episodes every
     # 2500 frames, so that the run stops soon after it passes. With 20 episodes every 5000 frames
     # (2026-12-17, AMD EPYC) seeds 1 and 2 ended at 88.5 and 96.0 at 25000 frames, and seed 3 had
-    # 93.0 at 25000 frames of its 30000-frame run (docs/results.md, section 7). With this
+    # 93.0 at 25000 frames of its 30000-frame run (docs/log/2026-12-17-dmc-pixels-first-runs.md). With this
     # cadence (2026-12-20) seed 3 evaluated 2.9, 8.6, 62.6, 73.9, 78.4, 91.4 at 2500 ... 15000
     # frames (574 s on a loaded core, against 536 s for 25000 frames before). The cadence
     # changes the run (at 5000 frames: 8.6 here, 31.0 with the old cadence); the other seeds

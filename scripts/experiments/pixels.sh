@@ -4,7 +4,7 @@
 # final eval returns (mean ± std over seeds) per task.
 #
 #   scripts/experiments/pixels.sh          # synthetic/point_reach at 32x32, the settings of
-#                                          # tests/test_pixel_learning.py (docs/results.md, 6.)
+#                                          # tests/test_pixel_learning.py (docs/log/2026-12-14-pixel-path.md)
 #   TASKS="dmc/walker_walk" PRESET=dmc-cpu FRAMES=100000 SMALL=0 \
 #     scripts/experiments/pixels.sh        # a DMC task with the CPU preset (half an hour a run)
 #
@@ -17,7 +17,7 @@
 #   PARALLEL [2]    runs at once, one torch thread each   OUT [runs/pixels]   EXTRA [""]
 #   Without SMALL, a DMC task gets the release's per-task settings of its preset (`cp3er config
 #   --task T --preset P` prints them). On walker_walk at 100k frames the short schedule left one
-#   DrQ-v2 seed of three stuck (docs/results.md, 7). scripts/experiments/published.sh runs the
+#   DrQ-v2 seed of three stuck (docs/log/2026-12-17-dmc-pixels-first-runs.md). scripts/experiments/published.sh runs the
 #   published-record tables' runs (the preset as it is, data exported to docs/data/).
 set -uo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)

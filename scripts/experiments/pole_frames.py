@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""What cartpole_balance's frames show of the pole at small image sizes (docs/results.md, the
-cartpole_balance item): run with the project's venv, `.venv/bin/python scripts/experiments/pole_frames.py`.
+"""What cartpole_balance's frames show of the pole at small image sizes (docs/log/2026-12-21-dmc-pixels-v1.md,
+its cartpole_balance section): run with the project's venv, `.venv/bin/python scripts/experiments/pole_frames.py`.
 
 1. Angles: the pole set by hand from -0.2 to 0.2 rad in steps of 0.01 (cart at 0), rendered by
    the server's renderer at each size and quality: how many distinct frames, and the summed

@@ -16,7 +16,7 @@ box): the return of a policy collapsed onto one action, such as a corner (`--con
 
 `--csv` also records each task's figures in docs/data/random_returns.csv (replacing an earlier row
 of the same task, policy, episodes, seed and action repeat), from where `scripts/results.py build`
-puts them beside the pixel runs in docs/results.md's summary:
+puts them beside the pixel runs in docs/results.md's headline:
 
     .venv/bin/python scripts/experiments/random_returns.py dmc/cartpole_balance --episodes 100 --csv
 """

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The authors' code as a second reference (docs/results.md, "The releases beside ours"): the
+# The authors' code as a second reference (docs/results.md, "The check against the authors' code"; docs/log/2026-12-21-releases.md): the
 # DrQ-v2 release (facebookresearch/drqv2 at c0c650b) or the CP3ER release (jzndd/CP3ER at 1c63a42),
 # run on the CPU at `dmc-cpu`'s settings, each seed beside ours on the same task, seeds and frames.
 #

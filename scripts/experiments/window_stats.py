@@ -1,4 +1,4 @@
-"""Per-window figures of runs' train rows (docs/results.md, section 7 and its table of CP3ER's
+"""Per-window figures of runs' train rows (docs/log/2026-12-21-early-actions.md and its table of CP3ER's
 early actions): the median of `action_at_bound`, `action_std` and `critic_loss` over the rows in given
 frame windows, and the mean training-episode return per 4000-frame window. The windows and the
 figures are `scripts/results.py`'s; `scripts/results.py export-windows RUN...` commits the same

@@ -1,5 +1,5 @@
 //! Seconds per update of candidate CPU presets for pixels (both algorithms), the measurement
-//! behind the `dmc-cpu` preset (docs/results.md, 6 and 7). Each candidate: median, min and max of
+//! behind the `dmc-cpu` preset (docs/log/2026-12-14-pixel-path.md, docs/log/2026-12-22-frontier.md). Each candidate: median, min and max of
 //! `--rounds` timed updates after one warm-up, one torch thread unless OMP_NUM_THREADS says.
 //!
 //! cargo run --release -p cp3er-agent --example update_time -- [--rounds 5] [--heap kept|default]

@@ -550,7 +550,7 @@ impl Config {
 }
 
 /// `dmc-cpu` at `version` (1 or 2): the paper's DMC-medium method (`base`) at sizes a 2-core CPU
-/// trains, the settings measured to learn DMC tasks from pixels here (docs/results.md, 7). It
+/// trains, the settings measured to learn DMC tasks from pixels here (docs/log/2026-12-17-dmc-pixels-first-runs.md and docs/log/2026-12-21-dmc-pixels-v1.md). It
 /// takes the task's release settings otherwise ([`crate::task_settings`]: DrQ-v2's noise schedule
 /// by group, walker's nstep 1, ...), but not the hard group's lr. Each deviation from dmc-medium
 /// is a CPU-only one, chosen for what an update and a frame cost without a GPU:

@@ -2,7 +2,7 @@
 //! distribution: a two-mode mixture, used as the proxy of L_c, must come back out of one-step
 //! sampling with its mean, its spread and its heavier mode.
 //!
-//! It also measures how long that takes from a fresh network (docs/results.md, section 1):
+//! It also measures how long that takes from a fresh network (docs/log/2026-12-13-learning-test-and-gpu-check.md):
 //! `CT_STEPS=10001 CT_LR=3e-4 cargo test --release -p cp3er-agent --test consistency_learns -- --nocapture`
 //! prints the sampled distribution every 500 updates.
 use cp3er_agent::agent::soft_update;
