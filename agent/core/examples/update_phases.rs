@@ -162,11 +162,7 @@ fn profile(cfg: &Config, side: i64, rounds: usize) -> (Phases, (f64, f64, f64)) 
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let value = |name: &str| {
-        args.iter()
-            .position(|a| a == name)
-            .and_then(|i| args.get(i + 1))
-    };
+    let value = |name: &str| cp3er_agent::bench_doc::flag_value(&args, name);
     cp3er_agent::heap::keep_freed_memory();
     if std::env::var_os("OMP_NUM_THREADS").is_none() {
         tch::set_num_threads(1);

@@ -13,11 +13,7 @@ use tch::{Device, Kind, Tensor};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let value = |name: &str| {
-        args.iter()
-            .position(|a| a == name)
-            .and_then(|i| args.get(i + 1))
-    };
+    let value = |name: &str| cp3er_agent::bench_doc::flag_value(&args, name);
     match value("--heap").map(String::as_str) {
         None | Some("kept") => {
             cp3er_agent::heap::keep_freed_memory();

@@ -1,5 +1,6 @@
-//! The benchmark examples' sections of docs/benchmarks.md (feature `introspection`, which the
-//! examples turn on): each example rewrites only the text between its own markers.
+//! What the benchmark examples share (feature `introspection`, which the examples turn on):
+//! their sections of docs/benchmarks.md, each rewritten only between its own markers, and their
+//! `--flag value` arguments.
 use std::path::PathBuf;
 
 /// Replaces the text between `<!-- BEGIN {key} -->` and `<!-- END {key} -->` in
@@ -21,4 +22,11 @@ pub fn write_section(key: &str, text: &str) -> std::io::Result<PathBuf> {
     }
     std::fs::write(&path, new)?;
     Ok(path)
+}
+
+/// The value after `--name` in `args` (`--rounds 5` gives "5"), if given.
+pub fn flag_value<'a>(args: &'a [String], name: &str) -> Option<&'a String> {
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
 }
