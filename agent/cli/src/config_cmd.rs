@@ -53,14 +53,14 @@ pub struct ConfigFlags {
 }
 
 impl ConfigFlags {
-    /// The run's config ([`cp3er_agent::resolve`]): --config or the preset (by default the
+    /// The run's config ([`crate::resolve::resolve`]): --config or the preset (by default the
     /// task's paper preset, or the CPU preset for pixels on a machine where training would use
     /// the CPU), the task's release settings, then --set overrides, --algo, --frames,
     /// --image-size and --render-quality; with the line naming the task's settings.
-    pub fn resolve(&self) -> Result<cp3er_agent::Resolved> {
+    pub fn resolve(&self) -> Result<crate::resolve::Resolved> {
         let device = crate::device(self.device.device)?;
         let cpu_pixels = matches!(device, tch::Device::Cpu) && self.obs == ObsChoice::Pixels;
-        Ok(cp3er_agent::resolve(&cp3er_agent::ConfigRequest {
+        Ok(crate::resolve::resolve(&crate::resolve::ConfigRequest {
             task: &self.task,
             preset: self.preset.as_deref(),
             config_file: self.config.as_deref(),
@@ -68,7 +68,7 @@ impl ConfigFlags {
             algo: self.algo.map(Into::into),
             frames: self.frames,
             image_size: self.image_size,
-            render_quality: self.render_quality.map(Into::into),
+            render_quality: self.render_quality,
             cpu_pixels,
         })?)
     }
@@ -78,7 +78,7 @@ impl ConfigFlags {
 /// version (where the config's name is a preset's), and the per-task settings.
 pub fn render(a: &ConfigFlags) -> Result<String> {
     let r = a.resolve()?;
-    let c = &r.config;
+    let c = &r.config.agent;
     let mut preset = if cp3er_agent::Config::PRESETS.contains(&c.name.as_str()) {
         format!("# preset {} v{}\n", c.name, c.preset_version)
     } else {
@@ -93,7 +93,7 @@ pub fn render(a: &ConfigFlags) -> Result<String> {
         "# cp3er config --task {}: the config `cp3er train` runs with these options\n{preset}# {}\n{}",
         a.task,
         r.task_settings,
-        c.to_toml()
+        r.config.to_toml()
     ))
 }
 
@@ -229,10 +229,13 @@ mod tests {
         );
         let t: toml::Table = toml::from_str(&text).unwrap();
         let paper = cp3er_agent::Config::preset("dmc-medium").unwrap();
-        assert_eq!(get(&t, "nstep").as_integer(), Some(paper.nstep as i64));
+        assert_eq!(
+            get(&t, "nstep").as_integer(),
+            Some(paper.method.nstep as i64)
+        );
         assert_eq!(
             get(&t, "stddev_schedule").as_str(),
-            Some(paper.stddev_schedule.as_str())
+            Some(paper.drqv2.stddev_schedule.as_str())
         );
     }
 

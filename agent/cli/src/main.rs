@@ -7,6 +7,8 @@ mod config_cmd;
 mod eval;
 mod plot;
 mod progress;
+mod resolve;
+mod run_config;
 mod rundir;
 mod tensorboard;
 mod train;
@@ -117,24 +119,6 @@ impl From<RenderChoice> for cp3er_proto::RenderQuality {
         match r {
             RenderChoice::Suite => cp3er_proto::RenderQuality::Suite,
             RenderChoice::Fast => cp3er_proto::RenderQuality::Fast,
-        }
-    }
-}
-
-impl From<RenderChoice> for cp3er_agent::RenderQuality {
-    fn from(r: RenderChoice) -> Self {
-        match r {
-            RenderChoice::Suite => cp3er_agent::RenderQuality::Suite,
-            RenderChoice::Fast => cp3er_agent::RenderQuality::Fast,
-        }
-    }
-}
-
-impl From<cp3er_agent::RenderQuality> for RenderChoice {
-    fn from(r: cp3er_agent::RenderQuality) -> Self {
-        match r {
-            cp3er_agent::RenderQuality::Suite => RenderChoice::Suite,
-            cp3er_agent::RenderQuality::Fast => RenderChoice::Fast,
         }
     }
 }

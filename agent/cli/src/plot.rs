@@ -57,9 +57,10 @@ pub fn curve(run: &Path, kind: &str, key: &str) -> Result<Curve> {
             ))
         })
         .unwrap_or_else(|| run.display().to_string());
-    let method = cp3er_agent::Config::from_file(run.join("config.toml"))
+    let method = crate::run_config::RunConfig::from_file(&run.join("config.toml"))
+        .map(|r| r.agent)
         .map(|c| {
-            let algo = match (c.algo, c.proxy) {
+            let algo = match (c.algo, c.method.proxy) {
                 (cp3er_agent::Algo::Cp3er, cp3er_agent::Proxy::Ppe) => "cp3er".to_string(),
                 (cp3er_agent::Algo::Cp3er, p) => format!("cp3er proxy={p:?}"),
                 (a, _) => a.key().to_string(),

@@ -238,7 +238,15 @@ impl RunDir {
             &self.path.join("run.json"),
             serde_json::to_string_pretty(info)?.as_bytes(),
         )?;
-        write_atomic(&self.path.join("config.toml"), config.to_toml().as_bytes())
+        // config.toml: the agent's config and the render settings the sessions asked for.
+        let file = crate::run_config::RunConfig {
+            agent: config.clone(),
+            render: crate::run_config::Render {
+                image_size: info.image_size,
+                render_quality: info.render_quality,
+            },
+        };
+        write_atomic(&self.path.join("config.toml"), file.to_toml().as_bytes())
     }
 
     pub fn load_info(path: &Path) -> Result<(RunInfo, cp3er_agent::Config)> {
@@ -248,7 +256,7 @@ impl RunDir {
         })?;
         let info: RunInfo = serde_json::from_str(&text)
             .with_context(|| format!("reading {}", info_path.display()))?;
-        let config = cp3er_agent::Config::from_file(path.join("config.toml"))?;
+        let config = crate::run_config::RunConfig::from_file(&path.join("config.toml"))?.agent;
         Ok((info, config))
     }
 
@@ -465,16 +473,17 @@ mod tests {
         let dir = temp_dir("info");
         std::fs::create_dir_all(&dir).unwrap();
         let run = RunDir::open(&dir).unwrap();
-        let cfg = cp3er_agent::Config::preset("dmc-cpu").unwrap();
+        let run_cfg = crate::run_config::RunConfig::preset("dmc-cpu").unwrap();
+        let cfg = run_cfg.agent.clone();
         let info = RunInfo {
             task: "dmc/cartpole_balance".into(),
             seed: 1,
             obs: crate::ObsChoice::Pixels,
-            image_size: cfg.image_size,
+            image_size: run_cfg.render.image_size,
             envs_per_server: 1,
             servers: String::new(),
             save_replay: false,
-            render_quality: cfg.render_quality.into(),
+            render_quality: run_cfg.render.render_quality,
             preset: cfg.name.clone(),
             preset_version: cfg.preset_version,
             version: "test".into(),
@@ -487,6 +496,9 @@ mod tests {
         let (back, c) = RunDir::load_info(&dir).unwrap();
         assert_eq!((back.preset_version, back.image_size), (2, 64));
         assert_eq!(c, cfg);
+        // config.toml holds the render settings beside the agent's fields.
+        let file = crate::run_config::RunConfig::from_file(&dir.join("config.toml")).unwrap();
+        assert_eq!(file, run_cfg);
         // A run of v1 from before the fields: run.json and config.toml without them.
         std::fs::write(
             dir.join("run.json"),
@@ -501,7 +513,9 @@ mod tests {
         .unwrap();
         let (old, c) = RunDir::load_info(&dir).unwrap();
         assert_eq!((old.preset.as_str(), old.preset_version), ("", 1));
-        assert_eq!((c.preset_version, c.image_size), (1, 32));
+        assert_eq!(c.preset_version, 1);
+        let file = crate::run_config::RunConfig::from_file(&dir.join("config.toml")).unwrap();
+        assert_eq!(file.render.image_size, 32);
         drop(run);
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -108,7 +108,7 @@ impl Training {
     /// The loop's state from what `setup` built (its events, local server and run path taken
     /// out).
     fn start(s: Setup, server_timeout: Duration) -> Training {
-        let budget = s.learner.config().num_train_frames;
+        let budget = s.learner.config().schedule.num_train_frames;
         let (frame, best_eval) = (s.learner.counters().frame, s.learner.counters().best_eval);
         Training {
             progress: Progress::new(budget, frame),
@@ -268,7 +268,7 @@ impl Training {
         let (info, cfg) = (&self.info, self.l.config());
         let record = info.obs == ObsChoice::Pixels;
         let seed = info.seed.wrapping_add(1_000_000_007).wrapping_add(c.frame);
-        let opts = eval_session(info, cfg, cfg.eval_episodes, seed, record);
+        let opts = eval_session(info, cfg, cfg.schedule.eval_episodes, seed, record);
         let Some(r) = self
             .farm
             .evaluate(self.l.agent_mut(), &opts, record, c.frame)
@@ -306,7 +306,7 @@ impl Training {
             self.log_window(self.farm.wall())?;
         }
         self.l.set_wall_time(self.farm.wall());
-        let eval_episodes = self.l.config().eval_episodes;
+        let eval_episodes = self.l.config().schedule.eval_episodes;
         if budget_met && !self.l.evaluated_here() && eval_episodes > 0 {
             self.evaluate_and_record()?;
         }

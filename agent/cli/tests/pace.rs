@@ -78,8 +78,9 @@ fn a_slow_server_does_not_pace_the_fast_one() {
             .unwrap_or(0);
     let steps = train.last().and_then(|r| r["step"].as_u64()).unwrap_or(0);
     let cfg = cp3er_agent::Config::preset("tiny").unwrap();
-    let gate = cfg.seed_frames / cfg.action_repeat + 4 * cfg.nstep as u64 + 4;
-    let owed = steps.saturating_sub(gate) / cfg.update_every_steps;
+    let gate =
+        cfg.schedule.seed_frames / cfg.schedule.action_repeat + 4 * cfg.method.nstep as u64 + 4;
+    let owed = steps.saturating_sub(gate) / cfg.schedule.update_every_steps;
     assert!(
         done + 10 >= owed && done <= owed + 10,
         "{done} updates for {steps} agent steps: {owed} owed"

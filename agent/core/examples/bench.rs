@@ -110,12 +110,13 @@ fn serve(device: Device) -> Result<(), Box<dyn std::error::Error>> {
                     other => return Err(format!("target {other:?}: online or ema").into()),
                 };
                 let b = cmd["batch"].as_u64().ok_or("batch: a positive integer")? as i64;
-                let cfg = Config {
-                    actor_input,
-                    consistency_target,
-                    batch_size: b as usize,
-                    dormant_every: 0,
-                    ..Config::preset("dmc-medium")?
+                let cfg = {
+                    let mut c = Config::preset("dmc-medium")?;
+                    c.method.actor_input = actor_input;
+                    c.method.consistency_target = consistency_target;
+                    c.method.batch_size = b as usize;
+                    c.method.dormant_every = 0;
+                    c
                 };
                 let mut agent = Agent::new(&cfg, ObsSpec::pixels(9, 84, 84), 6, device, 0)?;
                 // Absent: the agent's default layout (channels-last on the CPU).
@@ -231,13 +232,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // Replay: fill from 4 interleaved streams with 500-step episodes.
     let rss0 = rss_bytes();
     let mut replay = Replay::new(
-        cfg.replay_capacity,
+        cfg.method.replay_capacity,
         spec,
-        cfg.frame_stack,
+        cfg.schedule.frame_stack,
         a,
-        cfg.nstep,
-        cfg.gamma,
-        cfg.sampler(),
+        cfg.method.nstep,
+        cfg.method.gamma,
+        cfg.method.sampler(),
     )?;
     let frame = 3 * h * w;
     let streams = 4;
@@ -257,7 +258,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let s = i % streams;
         let st = &mut stacks[s];
         st.copy_within(frame.., 0);
-        for p in st[(cfg.frame_stack - 1) * frame..].iter_mut() {
+        for p in st[(cfg.schedule.frame_stack - 1) * frame..].iter_mut() {
             x = x.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
             *p = (x >> 24) as u8;
         }
@@ -293,12 +294,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     drop(stacks);
 
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let _ = replay.sample(cfg.batch_size, &mut rng)?;
+    let _ = replay.sample(cfg.method.batch_size, &mut rng)?;
     let n_samples = if quick { 5 } else { 20 };
     let t = Instant::now();
     let mut batch = None;
     for _ in 0..n_samples {
-        batch = Some(replay.sample(cfg.batch_size, &mut rng)?);
+        batch = Some(replay.sample(cfg.method.batch_size, &mut rng)?);
     }
     let sample_s = t.elapsed().as_secs_f64() / n_samples as f64;
     let batch = batch.ok_or("no batch")?;

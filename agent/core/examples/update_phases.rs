@@ -85,14 +85,14 @@ fn lin(b: i64, i: i64, o: i64) -> f64 {
 /// FLOPs per phase, from the shapes (forward = 1x, backward = 2x where both the weight and the
 /// input gradient are formed).
 fn phase_flops(cfg: &Config, side: i64) -> BTreeMap<&'static str, f64> {
-    let b = cfg.batch_size as i64;
+    let b = cfg.method.batch_size as i64;
     let (f, h, k, m) = (
-        cfg.feature_dim as i64,
-        cfg.hidden_dim as i64,
-        cfg.num_mixtures as i64,
-        cfg.num_target_samples as i64,
+        cfg.method.feature_dim as i64,
+        cfg.method.hidden_dim as i64,
+        cfg.method.num_mixtures as i64,
+        cfg.method.num_target_samples as i64,
     );
-    let ch = cfg.encoder_channels as i64;
+    let ch = cfg.method.encoder_channels as i64;
     let convs = conv_flops(side, ch);
     let enc: f64 = convs.iter().map(|c| c.4).sum::<f64>() * b as f64;
     // The backward forms every weight gradient and the input gradients of convs 1-3 (the
@@ -100,7 +100,7 @@ fn phase_flops(cfg: &Config, side: i64) -> BTreeMap<&'static str, f64> {
     let enc_back = enc + convs[1..].iter().map(|c| c.4).sum::<f64>() * b as f64;
     let o = (side - 3) / 2 + 1 - 6;
     let repr = ch * o * o;
-    let td = cfg.time_embed_dim as i64;
+    let td = cfg.method.time_embed_dim as i64;
     let a = ACTION_DIM;
     let critic = lin(b, repr, f) + lin(b, f + a, h) + lin(b, h, h) + 3.0 * lin(b, h, k);
     let trunk = lin(b, repr, f);
@@ -124,7 +124,7 @@ type Phases = Vec<(&'static str, f64)>;
 /// Per-phase median seconds (in the update's order) and the updates' median, min and max, of
 /// `rounds` updates of an agent at `cfg` after two warm-ups.
 fn profile(cfg: &Config, side: i64, rounds: usize) -> (Phases, (f64, f64, f64)) {
-    let b = cfg.batch_size as i64;
+    let b = cfg.method.batch_size as i64;
     let spec = ObsSpec::pixels(9, side as usize, side as usize);
     let mut agent = Agent::new(cfg, spec, ACTION_DIM as usize, Device::Cpu, 0).expect("agent");
     let px = [b, 9, side, side];
@@ -180,13 +180,13 @@ fn main() {
     let [side, ch, hid, b] = shape[..] else {
         panic!("--only takes four integers: SIDE,CHANNELS,HIDDEN,BATCH")
     };
-    let cfg = |precision| Config {
-        encoder_channels: ch as usize,
-        hidden_dim: hid as usize,
-        batch_size: b as usize,
-        image_size: side as u32,
-        precision,
-        ..Config::preset("dmc-cpu").expect("preset")
+    let cfg = |precision| {
+        let mut c = Config::preset("dmc-cpu").expect("preset");
+        c.method.encoder_channels = ch as usize;
+        c.method.hidden_dim = hid as usize;
+        c.method.batch_size = b as usize;
+        c.method.precision = precision;
+        c
     };
     let bf16 = cp3er_agent::encoder::native_bf16(Device::Cpu);
     let (p32, t32) = profile(&cfg(Precision::Fp32), side, rounds);

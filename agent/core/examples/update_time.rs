@@ -60,13 +60,16 @@ fn main() {
     };
     for (side, ch, hid, b) in candidates {
         for algo in [Algo::Cp3er, Algo::Drqv2] {
-            let cfg = Config {
-                algo,
-                encoder_channels: ch,
-                hidden_dim: hid,
-                batch_size: b,
-                precision,
-                ..Config::default()
+            let cfg = {
+                let mut c = Config {
+                    algo,
+                    ..Config::default()
+                };
+                c.method.encoder_channels = ch;
+                c.method.hidden_dim = hid;
+                c.method.batch_size = b;
+                c.method.precision = precision;
+                c
             };
             let spec = ObsSpec::pixels(9, side, side);
             let mut agent = new_algorithm(&cfg, spec, 6, Device::Cpu, 0).expect("agent");

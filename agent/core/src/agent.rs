@@ -258,7 +258,7 @@ impl Agent {
         let (critic_target_vs, critic_target) =
             s.target(&critic_vs, |p| MogCritic::new(p, cfg, repr, a))?;
         let (actor_vs, actor) = s.network(|p| ConsistencyPolicy::new(p, cfg, repr, a));
-        let (actor_target_vs, actor_target) = match cfg.consistency_target {
+        let (actor_target_vs, actor_target) = match cfg.method.consistency_target {
             ConsistencyTarget::Ema => {
                 let (vs, p) = s.target(&actor_vs, |p| ConsistencyPolicy::new(p, cfg, repr, a))?;
                 (Some(vs), Some(p))
@@ -324,7 +324,8 @@ impl Agent {
     /// True when `Config::max_skipped_in_a_row` (if non-zero) has been reached: the loop should
     /// checkpoint and stop.
     pub fn should_stop(&self) -> bool {
-        self.cfg.max_skipped_in_a_row > 0 && self.skipped_in_a_row >= self.cfg.max_skipped_in_a_row
+        self.cfg.schedule.max_skipped_in_a_row > 0
+            && self.skipped_in_a_row >= self.cfg.schedule.max_skipped_in_a_row
     }
 
     /// Keeps `grads` (named `prefix.*` as the parameters of `which`) when recording.
@@ -440,10 +441,10 @@ impl Agent {
 
     /// Draws the randomness of one update for a batch of `b`.
     pub fn draw_noise(&mut self, b: usize) -> UpdateNoise {
-        let (a, m) = (self.action_dim, self.cfg.num_target_samples);
+        let (a, m) = (self.action_dim, self.cfg.method.num_target_samples);
         let (bi, ai, mi) = (b as i64, a as i64, m as i64);
         let rng = &mut self.rng;
-        let pad = self.cfg.shift_pad;
+        let pad = self.cfg.method.shift_pad;
         let shift = |rng: &mut AgentRng| {
             let v = noise::ints(rng, 2 * b, -pad, pad);
             Tensor::from_slice(&v).view([bi, 2])
@@ -458,9 +459,9 @@ impl Agent {
         let target_u = t(noise::uniforms(rng, b * m, 0.0, 1.0), mi);
         let target_eps = t(noise::normals(rng, b * m), mi);
         let actor_z = t(noise::normals(rng, b * a), ai);
-        let k = noise::ints(rng, b, 0, self.cfg.num_noise_levels as i64 - 2);
+        let k = noise::ints(rng, b, 0, self.cfg.method.num_noise_levels as i64 - 2);
         let consistency_z = t(noise::normals(rng, b * a), ai);
-        let proxy_action = (self.cfg.proxy == Proxy::UniformAction)
+        let proxy_action = (self.cfg.method.proxy == Proxy::UniformAction)
             .then(|| t(noise::uniforms(rng, b * a, -1.0, 1.0), ai));
         UpdateNoise {
             shift_obs,
@@ -498,7 +499,7 @@ impl Agent {
             let v: Vec<f64> = noise.k.iter().map(|&i| f(i as usize)).collect();
             self.dev(&Tensor::from_slice(&v).view([b, 1]))
         };
-        let proxy_action = match (&noise.proxy_action, self.cfg.proxy) {
+        let proxy_action = match (&noise.proxy_action, self.cfg.method.proxy) {
             (Some(p), Proxy::UniformAction) => Some(self.dev(p)),
             _ => None,
         };
@@ -576,7 +577,7 @@ impl Agent {
         let proxy = inp.proxy_action.as_ref().unwrap_or(&inp.action);
         let (s_k, s_k1, w) = (&inp.s_k, &inp.s_k1, &inp.w_k);
         let z = &inp.consistency_z;
-        let lc = |proj: &Projected| match (&self.actor_target, self.cfg.consistency_target) {
+        let lc = |proj: &Projected| match (&self.actor_target, self.cfg.method.consistency_target) {
             (Some(target), ConsistencyTarget::Ema) => {
                 let tp = tch::no_grad(|| target.project(&target.condition(h)));
                 consistency_loss_at((&self.actor, proj), (target, &tp), proxy, s_k, s_k1, w, z)
@@ -592,7 +593,7 @@ impl Agent {
                 z,
             ),
         };
-        let eta = self.cfg.effective_eta();
+        let eta = self.cfg.method.effective_eta();
         let (loss, lc) = if eta > 0.0 {
             let l = lc(&proj);
             (-&q + &l * eta, l)
@@ -698,13 +699,13 @@ impl Agent {
             ts.extend(t);
             os.extend(o);
         }
-        foreach_lerp_(&ts, &os, self.cfg.tau);
+        foreach_lerp_(&ts, &os, self.cfg.method.tau);
     }
 
     /// The update's one read-back: every metric, both skip flags and (on its updates) the
     /// dormant ratio together; then the optimizers commit or roll back their steps.
     fn read_back(&mut self, critic: &Step, actor: &Step) -> UpdateMetrics {
-        let every = self.cfg.dormant_every;
+        let every = self.cfg.method.dormant_every;
         let dormant = every > 0 && (self.updates + 1).is_multiple_of(every);
         let v = tch::no_grad(|| {
             let lc = actor
@@ -723,7 +724,9 @@ impl Agent {
             all.iter_mut()
                 .for_each(|t| *t = t.to_kind(Kind::Double).reshape([1]));
             if dormant {
-                all.push(dormant_ratio_on_device(&actor.acts, self.cfg.dormant_tau).reshape([1]));
+                all.push(
+                    dormant_ratio_on_device(&actor.acts, self.cfg.method.dormant_tau).reshape([1]),
+                );
             }
             Vec::<f64>::try_from(Tensor::cat(&all, 0).to_device(Device::Cpu))
         })
@@ -831,9 +834,10 @@ mod tests {
 
     #[test]
     fn an_update_reads_back_once_with_or_without_the_dormant_ratio() {
-        let cfg = Config {
-            dormant_every: 2,
-            ..Config::preset("tiny").unwrap()
+        let cfg = {
+            let mut c = Config::preset("tiny").unwrap();
+            c.method.dormant_every = 2;
+            c
         };
         let mut a = Agent::new(&cfg, ObsSpec::pixels(9, 16, 16), 2, Device::Cpu, 0).unwrap();
         let b = 4i64;
@@ -857,9 +861,10 @@ mod tests {
 
     #[test]
     fn an_invalid_config_is_refused_by_agent_new() {
-        let cfg = Config {
-            update_every_steps: 0,
-            ..Config::preset("tiny").unwrap()
+        let cfg = {
+            let mut c = Config::preset("tiny").unwrap();
+            c.schedule.update_every_steps = 0;
+            c
         };
         let e = Agent::new(&cfg, ObsSpec::state(3), 2, Device::Cpu, 0)
             .err()

@@ -52,17 +52,6 @@ pub enum ConsistencyTarget {
     Ema,
 }
 
-/// How the env servers draw MuJoCo frames (env.proto `RenderQuality`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum RenderQuality {
-    /// The model's own shadows and multisampling, as the suite renders them (the paper's frames).
-    #[default]
-    Suite,
-    /// No shadows and no multisampling: frames 8-18x cheaper on a machine without a GPU.
-    Fast,
-}
-
 /// The number format of the networks' forward and backward passes on the device.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
@@ -144,9 +133,13 @@ pub fn parse_schedule(s: &str) -> Result<(f64, f64, f64), String> {
     }
 }
 
-/// The whole configuration of an agent and its training loop. Defaults are `dmc-medium`.
+/// The whole configuration of an agent and its training loop, in sections. config.toml and
+/// `--set` see one flat table of keys (each section is `#[serde(flatten)]`), so a key names its
+/// field whatever section holds it. Defaults are `dmc-medium`. The env server's render settings
+/// (image size, render quality) are not here: the binary, which builds the server's options,
+/// holds them beside this config.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(default)]
 pub struct Config {
     /// Name of the preset this config started from (informational).
     pub name: String,
@@ -157,7 +150,35 @@ pub struct Config {
     pub preset_version: u32,
     /// The algorithm: `cp3er` (default) or `drqv2` (the baseline, same harness).
     pub algo: Algo,
+    /// The method: the paper's table of hyperparameters and the ablation switches.
+    #[serde(flatten)]
+    pub method: Method,
+    /// DrQ-v2's own settings (algo = drqv2 only).
+    #[serde(flatten)]
+    pub drqv2: Drqv2Settings,
+    /// The loop's schedule: frames, updates, evaluations, checkpoints.
+    #[serde(flatten)]
+    pub schedule: Schedule,
+}
 
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            name: "dmc-medium".into(),
+            preset_version: 1,
+            algo: Algo::Cp3er,
+            method: Method::default(),
+            drqv2: Drqv2Settings::default(),
+            schedule: Schedule::default(),
+        }
+    }
+}
+
+/// The method's settings: the paper's table (appendix, "Hyperparameters") and the switches of
+/// the variants section 6 ablates.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Method {
     // ---- Optimization (paper table) ----
     /// Adam learning rate for encoder, critic and actor (1e-4; 8e-5 on DMC hard).
     pub lr: f64,
@@ -215,13 +236,6 @@ pub struct Config {
     /// saturated actions; see docs/results.md on pixels).
     pub denoiser_clamp: DenoiserClamp,
 
-    // ---- DrQ-v2 (algo = drqv2 only) ----
-    /// DrQ-v2's exploration std over agent steps: `linear(1.0,0.1,500000)` on DMC medium
-    /// (its release's value), `linear(1.0,0.1,100000)` on its easy tasks.
-    pub stddev_schedule: String,
-    /// DrQ-v2's clip of the target-policy and actor-update noise.
-    pub stddev_clip: f64,
-
     // ---- Replay and returns ----
     /// Replay capacity |B| in transitions.
     pub replay_capacity: usize,
@@ -245,45 +259,11 @@ pub struct Config {
     pub dormant_tau: f64,
     /// Compute the policy's dormant ratio every this many updates (0 = never).
     pub dormant_every: u64,
-
-    // ---- Observations (read by the cp3er binary) ----
-    /// Rendered image side in pixels (84, the paper; 64 in `dmc-cpu` v2, 32 in v1).
-    /// `--image-size` wins.
-    pub image_size: u32,
-    /// How the env servers draw frames: `suite` (the paper's) or `fast` (no shadows, no
-    /// multisampling; `dmc-cpu`). `--render-quality` wins.
-    pub render_quality: RenderQuality,
-
-    // ---- Loop (read by the cp3er binary) ----
-    /// Environment frames collected before the first update.
-    pub seed_frames: u64,
-    /// Environment frames during which actions are uniform in the action box.
-    pub exploration_frames: u64,
-    /// One update every this many agent steps.
-    pub update_every_steps: u64,
-    /// Evaluate every this many environment frames.
-    pub eval_every_frames: u64,
-    /// Episodes per evaluation (0: no evaluation).
-    pub eval_episodes: u64,
-    /// Write a checkpoint every this many environment frames.
-    pub checkpoint_every_frames: u64,
-    /// Environment steps per agent step (rewards summed, discounts multiplied).
-    pub action_repeat: u64,
-    /// Number of stacked RGB frames of an observation.
-    pub frame_stack: usize,
-    /// Training budget in environment frames.
-    pub num_train_frames: u64,
-    /// Stop the run (with a checkpoint) after this many updates in a row were skipped for a
-    /// non-finite loss or gradient (0 = never stop).
-    pub max_skipped_in_a_row: u64,
 }
 
-impl Default for Config {
+impl Default for Method {
     fn default() -> Self {
-        Config {
-            name: "dmc-medium".into(),
-            preset_version: 1,
-            algo: Algo::Cp3er,
+        Method {
             lr: 1e-4,
             adam_beta1: 0.9,
             adam_beta2: 0.999,
@@ -307,18 +287,68 @@ impl Default for Config {
             proxy: Proxy::Ppe,
             consistency_target: ConsistencyTarget::Ema,
             denoiser_clamp: DenoiserClamp::Hard,
-            stddev_schedule: "linear(1.0,0.1,500000)".into(),
-            stddev_clip: 0.3,
             replay_capacity: 1_000_000,
             nstep: 3,
             gamma: 0.99,
             ppe_alpha: 2.0,
-            shift_pad: 4,
             precision: Precision::Fp32,
-            image_size: 84,
-            render_quality: RenderQuality::Suite,
+            shift_pad: 4,
             dormant_tau: 0.025,
             dormant_every: 1000,
+        }
+    }
+}
+
+/// DrQ-v2's settings, read only when `algo = drqv2`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Drqv2Settings {
+    /// DrQ-v2's exploration std over agent steps: `linear(1.0,0.1,500000)` on DMC medium
+    /// (its release's value), `linear(1.0,0.1,100000)` on its easy tasks.
+    pub stddev_schedule: String,
+    /// DrQ-v2's clip of the target-policy and actor-update noise.
+    pub stddev_clip: f64,
+}
+
+impl Default for Drqv2Settings {
+    fn default() -> Self {
+        Drqv2Settings {
+            stddev_schedule: "linear(1.0,0.1,500000)".into(),
+            stddev_clip: 0.3,
+        }
+    }
+}
+
+/// The training loop's schedule, read by the cp3er binary.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Schedule {
+    /// Environment frames collected before the first update.
+    pub seed_frames: u64,
+    /// Environment frames during which actions are uniform in the action box.
+    pub exploration_frames: u64,
+    /// One update every this many agent steps.
+    pub update_every_steps: u64,
+    /// Evaluate every this many environment frames.
+    pub eval_every_frames: u64,
+    /// Episodes per evaluation (0: no evaluation).
+    pub eval_episodes: u64,
+    /// Write a checkpoint every this many environment frames.
+    pub checkpoint_every_frames: u64,
+    /// Environment steps per agent step (rewards summed, discounts multiplied).
+    pub action_repeat: u64,
+    /// Number of stacked RGB frames of an observation.
+    pub frame_stack: usize,
+    /// Training budget in environment frames.
+    pub num_train_frames: u64,
+    /// Stop the run (with a checkpoint) after this many updates in a row were skipped for a
+    /// non-finite loss or gradient (0 = never stop).
+    pub max_skipped_in_a_row: u64,
+}
+
+impl Default for Schedule {
+    fn default() -> Self {
+        Schedule {
             seed_frames: 4000,
             exploration_frames: 10_000,
             update_every_steps: 2,
@@ -379,31 +409,46 @@ impl Config {
             "dmc-medium" => base,
             "dmc-hard" => Config {
                 name: name.into(),
-                lr: 8e-5,
-                feature_dim: 100,
-                num_train_frames: 5_000_000,
+                method: Method {
+                    lr: 8e-5,
+                    feature_dim: 100,
+                    ..base.method
+                },
+                schedule: Schedule {
+                    num_train_frames: 5_000_000,
+                    ..base.schedule
+                },
                 ..base
             },
             "metaworld" => Config {
                 name: name.into(),
-                num_train_frames: 2_000_000,
+                schedule: Schedule {
+                    num_train_frames: 2_000_000,
+                    ..base.schedule
+                },
                 ..base
             },
             "dmc-cpu" => dmc_cpu(base, version),
             "dmc-states" => dmc_states(base),
             "tiny" => Config {
                 name: name.into(),
-                batch_size: 8,
-                feature_dim: 8,
-                hidden_dim: 32,
-                encoder_channels: 4,
-                replay_capacity: 10_000,
-                seed_frames: 200,
-                exploration_frames: 400,
-                eval_every_frames: 1000,
-                eval_episodes: 1,
-                checkpoint_every_frames: 1000,
-                num_train_frames: 2000,
+                method: Method {
+                    batch_size: 8,
+                    feature_dim: 8,
+                    hidden_dim: 32,
+                    encoder_channels: 4,
+                    replay_capacity: 10_000,
+                    ..base.method
+                },
+                schedule: Schedule {
+                    seed_frames: 200,
+                    exploration_frames: 400,
+                    eval_every_frames: 1000,
+                    eval_episodes: 1,
+                    checkpoint_every_frames: 1000,
+                    num_train_frames: 2000,
+                    ..base.schedule
+                },
                 ..base
             },
             _ => return None,
@@ -418,25 +463,46 @@ impl Config {
         Config::from_toml(&text)
     }
 
-    /// Parses a TOML config; missing fields take the `dmc-medium` defaults, except
-    /// `image_size` and `render_quality` in a file from before they were fields, which take the
-    /// values of the preset it names at the version it names (as the CLI chose them then: 32
-    /// and fast for `dmc-cpu`, whose files from then have no `preset_version`: v1).
+    /// Parses a TOML config; missing fields take the `dmc-medium` defaults, an unknown key is
+    /// an error naming it and the known ones.
     pub fn from_toml(text: &str) -> Result<Config, Error> {
         let table: toml::Table = toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
-        let mut c: Config = toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
-        if !table.contains_key("image_size") || !table.contains_key("render_quality") {
-            if let Ok(p) = Config::preset(&format!("{}@{}", c.name, c.preset_version)) {
-                if !table.contains_key("image_size") {
-                    c.image_size = p.image_size;
-                }
-                if !table.contains_key("render_quality") {
-                    c.render_quality = p.render_quality;
-                }
-            }
+        Config::from_table(table, &[])
+    }
+
+    /// The config of a flat TOML table, validated. Keys in `others` (the binary's own fields,
+    /// kept in the same file) are skipped; any other key this config lacks is refused by name.
+    /// Serde's `deny_unknown_fields` does not work through `flatten`, so the check is here.
+    pub fn from_table(mut table: toml::Table, others: &[&str]) -> Result<Config, Error> {
+        table.retain(|k, _| !others.contains(&k));
+        let known = Config::keys();
+        if let Some(k) = table.keys().find(|k| !known.contains(k)) {
+            let all: Vec<&str> = known
+                .iter()
+                .map(String::as_str)
+                .chain(others.iter().copied())
+                .collect();
+            return Err(Error::Config(format!(
+                "unknown field `{k}`, expected one of {}",
+                all.join(", ")
+            )));
         }
+        let c: Config = table
+            .try_into()
+            .map_err(|e: toml::de::Error| Error::Config(e.to_string()))?;
         c.validate()?;
         Ok(c)
+    }
+
+    /// Every key of config.toml, in the order the file lists them.
+    pub fn keys() -> Vec<String> {
+        Config::default().to_table().keys().cloned().collect()
+    }
+
+    /// The config as a flat TOML table.
+    pub fn to_table(&self) -> toml::Table {
+        // Plain fields and unit enums always serialize.
+        toml::Table::try_from(self).unwrap_or_default()
     }
 
     /// The config as TOML text.
@@ -451,39 +517,28 @@ impl Config {
         std::fs::write(path, self.to_toml()).map_err(|e| Error::io(path, e))
     }
 
-    /// The effective weight of L_c in eq. 6: `eta`, or 0 for Consistency-AC.
-    pub fn effective_eta(&self) -> f64 {
-        if self.proxy == Proxy::None {
-            0.0
-        } else {
-            self.eta
-        }
-    }
-
-    /// The replay sampler this config trains with: PPE for `proxy = ppe`, else uniform.
-    pub fn sampler(&self) -> crate::replay::Sampler {
-        match self.proxy {
-            Proxy::Ppe => crate::replay::Sampler::Ppe {
-                alpha: self.ppe_alpha,
-            },
-            _ => crate::replay::Sampler::Uniform,
-        }
-    }
-
     /// Checks the range of every numeric field, so that a bad value is an error naming the
     /// field and its allowed range here rather than a panic deep inside the update or a
     /// training loop that never ends (`update_every_steps = 0` owes infinitely many updates,
     /// `action_repeat = 0` never advances a frame).
     pub fn validate(&self) -> Result<(), Error> {
+        at_least("preset_version", self.preset_version as u64, 1)?;
+        self.method.validate()?;
+        self.drqv2.validate()?;
+        self.schedule.validate()
+    }
+}
+
+impl Method {
+    /// Every range of the method's fields.
+    pub fn validate(&self) -> Result<(), Error> {
         self.validate_networks()?;
         self.validate_policy()?;
-        self.validate_replay()?;
-        self.validate_loop()
+        self.validate_replay()
     }
 
     /// Optimizer, network sizes and the MoG critic (eq. 9).
     fn validate_networks(&self) -> Result<(), Error> {
-        at_least("preset_version", self.preset_version as u64, 1)?;
         positive("lr", self.lr)?;
         unit_open("adam_beta1", self.adam_beta1)?;
         unit_open("adam_beta2", self.adam_beta2)?;
@@ -498,7 +553,7 @@ impl Config {
         positive("critic_init_scale", self.critic_init_scale)
     }
 
-    /// The consistency policy's noise levels and eq. 6's eta; DrQ-v2's exploration noise.
+    /// The consistency policy's noise levels and eq. 6's eta.
     fn validate_policy(&self) -> Result<(), Error> {
         at_least("num_noise_levels", self.num_noise_levels as u64, 2)?;
         positive("sigma_min", self.sigma_min)?;
@@ -514,11 +569,7 @@ impl Config {
         if self.time_embed_dim < 4 || !self.time_embed_dim.is_multiple_of(2) {
             return bad("time_embed_dim", "even and >= 4", self.time_embed_dim);
         }
-        non_negative("eta", self.eta)?;
-        if let Err(e) = parse_schedule(&self.stddev_schedule) {
-            return Err(Error::Config(format!("stddev_schedule: {e}")));
-        }
-        non_negative("stddev_clip", self.stddev_clip)
+        non_negative("eta", self.eta)
     }
 
     /// Replay, returns, PPE (eq. 8), augmentation and the dormant threshold.
@@ -534,18 +585,45 @@ impl Config {
         non_negative("dormant_tau", self.dormant_tau)
     }
 
-    /// The loop's counters and the image side (action repeat and frame stack are sent to the env
-    /// server as uint32).
-    fn validate_loop(&self) -> Result<(), Error> {
+    /// The effective weight of L_c in eq. 6: `eta`, or 0 for Consistency-AC.
+    pub fn effective_eta(&self) -> f64 {
+        if self.proxy == Proxy::None {
+            0.0
+        } else {
+            self.eta
+        }
+    }
+
+    /// The replay sampler this method trains with: PPE for `proxy = ppe`, else uniform.
+    pub fn sampler(&self) -> crate::replay::Sampler {
+        match self.proxy {
+            Proxy::Ppe => crate::replay::Sampler::Ppe {
+                alpha: self.ppe_alpha,
+            },
+            _ => crate::replay::Sampler::Uniform,
+        }
+    }
+}
+
+impl Drqv2Settings {
+    /// DrQ-v2's exploration noise: a schedule that parses and a clip >= 0.
+    pub fn validate(&self) -> Result<(), Error> {
+        if let Err(e) = parse_schedule(&self.stddev_schedule) {
+            return Err(Error::Config(format!("stddev_schedule: {e}")));
+        }
+        non_negative("stddev_clip", self.stddev_clip)
+    }
+}
+
+impl Schedule {
+    /// The loop's counters (action repeat and frame stack are sent to the env server as
+    /// uint32).
+    pub fn validate(&self) -> Result<(), Error> {
         at_least("update_every_steps", self.update_every_steps, 1)?;
         at_least("eval_every_frames", self.eval_every_frames, 1)?;
         at_least("checkpoint_every_frames", self.checkpoint_every_frames, 1)?;
         u32_at_least("action_repeat", self.action_repeat, 1)?;
-        u32_at_least("frame_stack", self.frame_stack as u64, 1)?;
-        if !(16..=512).contains(&self.image_size) {
-            return bad("image_size", "in [16, 512] pixels", self.image_size);
-        }
-        Ok(())
+        u32_at_least("frame_stack", self.frame_stack as u64, 1)
     }
 }
 
@@ -576,29 +654,27 @@ impl Config {
 /// - render_quality fast (suite): suite frames cost 2.2x per frame and returned no more within
 ///   the budget (the render-quality check at 32x32: 311.9 against 317.2 ± 24.2).
 fn dmc_cpu(base: Config, version: u32) -> Config {
-    let v1 = Config {
+    // v2's one change, 64x64 images, is a render setting: the binary's render preset gives it
+    // (agent/cli/src/render.rs); the method and schedule are v1's.
+    Config {
         name: "dmc-cpu".into(),
-        preset_version: 1,
-        lr: 3e-4,
-        batch_size: 128,
-        hidden_dim: 128,
-        encoder_channels: 16,
-        critic_init_scale: 0.1,
-        seed_frames: 1000,
-        exploration_frames: 2000,
-        num_train_frames: 100_000,
-        checkpoint_every_frames: 10_000,
-        image_size: 32,
-        render_quality: RenderQuality::Fast,
-        ..base
-    };
-    match version {
-        1 => v1,
-        _ => Config {
-            preset_version: 2,
-            image_size: 64,
-            ..v1
+        preset_version: version,
+        method: Method {
+            lr: 3e-4,
+            batch_size: 128,
+            hidden_dim: 128,
+            encoder_channels: 16,
+            critic_init_scale: 0.1,
+            ..base.method
         },
+        schedule: Schedule {
+            seed_frames: 1000,
+            exploration_frames: 2000,
+            num_train_frames: 100_000,
+            checkpoint_every_frames: 10_000,
+            ..base.schedule
+        },
+        ..base
     }
 }
 
@@ -624,19 +700,25 @@ pub const DMC_STATES_SOURCES: &[(&str, &str)] = &[
 fn dmc_states(base: Config) -> Config {
     Config {
         name: "dmc-states".into(),
-        hidden_dim: 256,
-        batch_size: 256,
-        lr: 3e-4,
-        replay_capacity: 1_000_000,
-        nstep: 1,
-        seed_frames: 10_000,
-        exploration_frames: 10_000,
-        update_every_steps: 1,
-        action_repeat: 2,
-        num_train_frames: 500_000,
-        eval_every_frames: 10_000,
-        eval_episodes: 10,
-        checkpoint_every_frames: 50_000,
+        method: Method {
+            hidden_dim: 256,
+            batch_size: 256,
+            lr: 3e-4,
+            replay_capacity: 1_000_000,
+            nstep: 1,
+            ..base.method
+        },
+        schedule: Schedule {
+            seed_frames: 10_000,
+            exploration_frames: 10_000,
+            update_every_steps: 1,
+            action_repeat: 2,
+            num_train_frames: 500_000,
+            eval_every_frames: 10_000,
+            eval_episodes: 10,
+            checkpoint_every_frames: 50_000,
+            ..base.schedule
+        },
         ..base
     }
 }

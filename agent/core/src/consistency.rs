@@ -63,10 +63,15 @@ pub struct Schedule {
 impl Schedule {
     pub fn new(cfg: &Config) -> Schedule {
         Schedule {
-            sigmas: karras_sigmas(cfg.num_noise_levels, cfg.sigma_min, cfg.sigma_max, cfg.rho),
-            sigma_min: cfg.sigma_min,
-            sigma_max: cfg.sigma_max,
-            sigma_data: cfg.sigma_data,
+            sigmas: karras_sigmas(
+                cfg.method.num_noise_levels,
+                cfg.method.sigma_min,
+                cfg.method.sigma_max,
+                cfg.method.rho,
+            ),
+            sigma_min: cfg.method.sigma_min,
+            sigma_max: cfg.method.sigma_max,
+            sigma_data: cfg.method.sigma_data,
         }
     }
 }
@@ -115,11 +120,11 @@ pub struct ConsistencyPolicy {
 impl ConsistencyPolicy {
     /// A policy on an encoder output (or state) of `repr_dim` for `action_dim` actions.
     pub fn new(p: &nn::Path, cfg: &Config, repr_dim: i64, action_dim: i64) -> ConsistencyPolicy {
-        let hid = cfg.hidden_dim as i64;
-        let td = cfg.time_embed_dim as i64;
-        let (trunk, cond_dim) = match cfg.actor_input {
+        let hid = cfg.method.hidden_dim as i64;
+        let td = cfg.method.time_embed_dim as i64;
+        let (trunk, cond_dim) = match cfg.method.actor_input {
             ActorInput::Trunk => {
-                let f = cfg.feature_dim as i64;
+                let f = cfg.method.feature_dim as i64;
                 let lin = ortho_linear(p / "trunk", repr_dim, f);
                 let ln = nn::layer_norm(p / "trunk_ln", vec![f], Default::default());
                 (Some((lin, ln)), f)
@@ -143,10 +148,10 @@ impl ConsistencyPolicy {
             out,
             time_dim: td,
             action_dim,
-            sigma_min: cfg.sigma_min,
-            sigma_max: cfg.sigma_max,
-            sigma_data: cfg.sigma_data,
-            clamp: cfg.denoiser_clamp,
+            sigma_min: cfg.method.sigma_min,
+            sigma_max: cfg.method.sigma_max,
+            sigma_data: cfg.method.sigma_data,
+            clamp: cfg.method.denoiser_clamp,
         }
     }
 

@@ -65,9 +65,9 @@ pub struct MogCritic {
 
 impl MogCritic {
     pub fn new(p: &nn::Path, cfg: &Config, repr_dim: i64, action_dim: i64) -> MogCritic {
-        let f = cfg.feature_dim as i64;
-        let h = cfg.hidden_dim as i64;
-        let k = cfg.num_mixtures as i64;
+        let f = cfg.method.feature_dim as i64;
+        let h = cfg.method.hidden_dim as i64;
+        let k = cfg.method.num_mixtures as i64;
         let ln = |name: &str, d: i64| nn::layer_norm(p / name, vec![d], Default::default());
         MogCritic {
             trunk: ortho_linear(p / "trunk", repr_dim, f),
@@ -79,7 +79,7 @@ impl MogCritic {
             mu: ortho_linear(p / "mu", h, k),
             scale: ortho_linear(p / "scale", h, k),
             logits: ortho_linear(p / "logits", h, k),
-            init_scale: cfg.critic_init_scale,
+            init_scale: cfg.method.critic_init_scale,
         }
     }
 

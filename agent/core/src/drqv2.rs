@@ -67,7 +67,7 @@ pub struct Actor {
 
 impl Actor {
     fn new(p: &nn::Path, cfg: &Config, repr: i64, a: i64) -> Actor {
-        let (f, h) = (cfg.feature_dim as i64, cfg.hidden_dim as i64);
+        let (f, h) = (cfg.method.feature_dim as i64, cfg.method.hidden_dim as i64);
         Actor {
             trunk: Trunk::new(p, repr, f),
             policy: Mlp::new(&(p / "policy"), f, h, a),
@@ -89,7 +89,7 @@ pub struct TwinCritic {
 
 impl TwinCritic {
     fn new(p: &nn::Path, cfg: &Config, repr: i64, a: i64) -> TwinCritic {
-        let (f, h) = (cfg.feature_dim as i64, cfg.hidden_dim as i64);
+        let (f, h) = (cfg.method.feature_dim as i64, cfg.method.hidden_dim as i64);
         TwinCritic {
             trunk: Trunk::new(p, repr, f),
             q1: Mlp::new(&(p / "q1"), f + a, h, 1),
@@ -175,7 +175,7 @@ impl DrqV2 {
         // Init order: encoder, actor, critic, target critic.
         let s = Setup::new(cfg, spec, action_dim, device, seed)?;
         // Validated by `Setup::new`: cannot fail here.
-        let schedule = parse_schedule(&cfg.stddev_schedule).map_err(Error::Config)?;
+        let schedule = parse_schedule(&cfg.drqv2.stddev_schedule).map_err(Error::Config)?;
         let (repr, a) = (s.repr_dim, action_dim as i64);
         let (actor_vs, actor) = s.network(|p| Actor::new(p, cfg, repr, a));
         let (critic_vs, critic) = s.network(|p| TwinCritic::new(p, cfg, repr, a));
@@ -228,7 +228,8 @@ impl DrqV2 {
     }
     /// True when `max_skipped_in_a_row` non-finite updates in a row happened.
     pub fn should_stop(&self) -> bool {
-        self.cfg.max_skipped_in_a_row > 0 && self.skipped_in_a_row >= self.cfg.max_skipped_in_a_row
+        self.cfg.schedule.max_skipped_in_a_row > 0
+            && self.skipped_in_a_row >= self.cfg.schedule.max_skipped_in_a_row
     }
 
     /// The exploration std at the current step: `linear(init, final, duration)`.
@@ -309,7 +310,7 @@ impl DrqV2 {
     /// Draws the randomness of one update for a batch of `b`.
     pub fn draw_noise(&mut self, b: usize) -> DrqNoise {
         let (bi, a) = (b as i64, self.action_dim);
-        let pad = self.cfg.shift_pad;
+        let pad = self.cfg.method.shift_pad;
         let rng = &mut self.rng;
         let mut shift = || Tensor::from_slice(&noise::ints(rng, 2 * b, -pad, pad)).view([bi, 2]);
         let (shift_obs, shift_next) = if self.encoder.is_some() {
@@ -343,7 +344,7 @@ impl DrqV2 {
         n: &DrqNoise,
     ) -> (Tensor, [f64; 2], bool, Vec<Tensor>) {
         let std = self.stddev();
-        let clip = Some(self.cfg.stddev_clip);
+        let clip = Some(self.cfg.drqv2.stddev_clip);
         let h = self.features(&batch.obs, n.shift_obs.as_ref());
         let target = tch::no_grad(|| {
             let next_h = self.features(&batch.next_obs, n.shift_next.as_ref());
@@ -374,7 +375,7 @@ impl DrqV2 {
         let h = h.detach();
         let mu = self.actor.mean(&h);
         let z = self.dev(&n.actor_z);
-        let a = truncated_sample(&mu, self.stddev(), &z, Some(self.cfg.stddev_clip));
+        let a = truncated_sample(&mu, self.stddev(), &z, Some(self.cfg.drqv2.stddev_clip));
         let (q1, q2) = self.critic.forward(&h, &a);
         let q = q1.minimum(&q2).mean(self.kind);
         let loss = -&q;
@@ -397,7 +398,7 @@ impl DrqV2 {
     fn update_steps(&mut self, batch: &Batch, noise: &DrqNoise) -> (UpdateMetrics, Vec<Tensor>) {
         let (h, [critic_loss, mean_q], critic_skipped, cg) = self.update_critic(batch, noise);
         let ([actor_loss, actor_q], actor_skipped, ag) = self.update_actor(&h, noise);
-        soft_update(&self.critic_target_vs, &self.critic_vs, self.cfg.tau);
+        soft_update(&self.critic_target_vs, &self.critic_vs, self.cfg.method.tau);
         self.updates += 1;
         if critic_skipped || actor_skipped {
             self.skipped_in_a_row += 1;

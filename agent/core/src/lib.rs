@@ -1,8 +1,8 @@
 //! CP3ER (NeurIPS 2024): a consistency policy for visual RL, regularized by prioritized
 //! proximal experience. One module per concept of the paper.
 //!
-//! - [`config`]: every hyperparameter, presets, ablation switches. [`task_settings`]: the
-//!   releases' per-task settings of the DMC tasks. [`resolve`]: the effective config of a run.
+//! - [`config`]: every hyperparameter in sections (method, DrQ-v2, schedule), presets,
+//!   ablation switches. [`task_settings`]: the releases' per-task settings of the DMC tasks.
 //! - [`encoder`]: the DrQ-v2 conv encoder. [`augment`]: random shift.
 //! - [`consistency`]: Karras noise levels, boundary scalings, denoiser, sampling, eq. 7.
 //! - [`critic`]: the mixture-of-Gaussians critic, eq. 9.
@@ -20,12 +20,12 @@
 //! let cfg = Config::preset("dmc-medium")?;
 //! let spec = ObsSpec::pixels(9, 84, 84);
 //! let mut agent = Agent::new(&cfg, spec, 6, tch::Device::cuda_if_available(), 1)?;
-//! let mut replay = Replay::new(cfg.replay_capacity, spec, cfg.frame_stack, 6, cfg.nstep, cfg.gamma, cfg.sampler())?;
+//! let mut replay = Replay::new(cfg.method.replay_capacity, spec, cfg.schedule.frame_stack, 6, cfg.method.nstep, cfg.method.gamma, cfg.method.sampler())?;
 //! let mut rng = cp3er_agent::noise::rng_from_seed(2);
 //! let first = vec![0u8; 9 * 84 * 84];
 //! replay.start_episode(0, ObsRef { pixels: Some(&first), state: None })?;
 //! // ... a = agent.act(&obs, false); step the env; replay.push(0, Transition { .. })?;
-//! let batch = replay.sample(cfg.batch_size, &mut rng)?;
+//! let batch = replay.sample(cfg.method.batch_size, &mut rng)?;
 //! let metrics = agent.update(&batch);
 //! agent.save("ckpt.safetensors", &serde_json::json!({"frames": 0}))?;
 //! # let _ = metrics; Ok(()) }
@@ -46,18 +46,17 @@ pub mod encoder;
 pub mod heap;
 pub mod noise;
 pub mod replay;
-pub mod resolve;
 mod setup;
 pub mod task_settings;
 
 pub use agent::{Agent, UpdateMetrics};
 pub use algo::{load_algorithm, new_algorithm, Algorithm};
 pub use config::{
-    ActorInput, Algo, Config, ConsistencyTarget, DenoiserClamp, Precision, Proxy, RenderQuality,
+    ActorInput, Algo, Config, ConsistencyTarget, DenoiserClamp, Drqv2Settings, Method, Precision,
+    Proxy, Schedule,
 };
 pub use drqv2::DrqV2;
 pub use replay::{Batch, ObsRef, Replay, Sampler, Transition};
-pub use resolve::{resolve, ConfigRequest, Resolved};
 pub use task_settings::TaskGroup;
 
 use std::path::{Path, PathBuf};

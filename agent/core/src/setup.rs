@@ -40,9 +40,9 @@ impl Setup {
         tch::manual_seed(seed as i64);
         let enc_vs = nn::VarStore::new(device);
         let (mut encoder, repr_dim) =
-            Encoder::for_spec(&enc_vs.root(), spec, cfg.encoder_channels, device)?;
+            Encoder::for_spec(&enc_vs.root(), spec, cfg.method.encoder_channels, device)?;
         if let Some(e) = encoder.as_mut() {
-            e.bf16 = effective_precision(cfg.precision, device) == Precision::Bf16;
+            e.bf16 = effective_precision(cfg.method.precision, device) == Precision::Bf16;
         }
         Ok(Setup {
             _init: init,
@@ -77,5 +77,11 @@ impl Setup {
 
 /// Adam over `vs` with the config's learning rate, betas and epsilon.
 pub(crate) fn adam(cfg: &Config, vs: &nn::VarStore) -> Adam {
-    Adam::new(vs, cfg.lr, cfg.adam_beta1, cfg.adam_beta2, cfg.adam_eps)
+    Adam::new(
+        vs,
+        cfg.method.lr,
+        cfg.method.adam_beta1,
+        cfg.method.adam_beta2,
+        cfg.method.adam_eps,
+    )
 }

@@ -278,24 +278,28 @@ pub fn apply(cfg: &mut Config, task: &str) -> Applied {
         return Applied::UnknownTask(task.to_string());
     };
     let mut changed = Vec::new();
-    if cfg.stddev_schedule != s.stddev_schedule {
-        cfg.stddev_schedule = s.stddev_schedule.to_string();
+    if cfg.drqv2.stddev_schedule != s.stddev_schedule {
+        cfg.drqv2.stddev_schedule = s.stddev_schedule.to_string();
         changed.push(format!("stddev_schedule = {:?}", s.stddev_schedule));
     }
-    changed.extend(swap("nstep", &mut cfg.nstep, s.nstep));
-    changed.extend(swap("feature_dim", &mut cfg.feature_dim, s.feature_dim));
+    changed.extend(swap("nstep", &mut cfg.method.nstep, s.nstep));
+    changed.extend(swap(
+        "feature_dim",
+        &mut cfg.method.feature_dim,
+        s.feature_dim,
+    ));
     changed.extend(swap(
         "replay_capacity",
-        &mut cfg.replay_capacity,
+        &mut cfg.method.replay_capacity,
         s.replay_capacity,
     ));
     let mut kept = Vec::new();
     if paper {
-        changed.extend(swap("batch_size", &mut cfg.batch_size, s.batch_size));
-        changed.extend(swap("lr", &mut cfg.lr, s.lr));
+        changed.extend(swap("batch_size", &mut cfg.method.batch_size, s.batch_size));
+        changed.extend(swap("lr", &mut cfg.method.lr, s.lr));
     } else {
-        kept.extend(keep("batch_size", cfg.batch_size, s.batch_size));
-        kept.extend(keep("lr", cfg.lr, s.lr));
+        kept.extend(keep("batch_size", cfg.method.batch_size, s.batch_size));
+        kept.extend(keep("lr", cfg.method.lr, s.lr));
     }
     Applied::Task {
         settings: s,
@@ -353,14 +357,14 @@ mod tests {
     fn the_cpu_preset_keeps_its_batch_and_lr() {
         let mut c = Config::preset("dmc-cpu").unwrap();
         let applied = apply(&mut c, "dmc/walker_walk").to_string();
-        assert_eq!((c.nstep, c.batch_size), (1, 128));
+        assert_eq!((c.method.nstep, c.method.batch_size), (1, 128));
         assert!(
             applied.contains("kept (CPU deviations): batch_size = 128 (release 512)"),
             "{applied}"
         );
         let mut c = Config::preset("dmc-cpu").unwrap();
         apply(&mut c, "dmc/dog_run");
-        assert_eq!((c.lr, c.feature_dim), (3e-4, 100));
+        assert_eq!((c.method.lr, c.method.feature_dim), (3e-4, 100));
         let mut t = Config::preset("tiny").unwrap();
         assert_eq!(
             apply(&mut t, "dmc/walker_walk"),
@@ -376,9 +380,9 @@ mod tests {
             ("dmc-hard", "dmc/dog_run"),
         ] {
             let mut c = Config::preset(preset).unwrap();
-            let frames = c.num_train_frames;
+            let frames = c.schedule.num_train_frames;
             apply(&mut c, task);
-            assert_eq!(c.num_train_frames, frames, "{preset} {task}");
+            assert_eq!(c.schedule.num_train_frames, frames, "{preset} {task}");
         }
     }
 }

@@ -4,13 +4,15 @@ use cp3er_agent::{Agent, Batch, Config, ObsSpec, Proxy};
 use tch::{Device, Kind, Tensor};
 
 fn tiny() -> Config {
-    Config {
-        dormant_every: 5,
-        ..Config::preset("tiny").unwrap()
-    }
+    let mut c = Config::preset("tiny").unwrap();
+    c.method.dormant_every = 5;
+    c
 }
 
 fn pixel_batch(b: i64, a: i64, reward: f64) -> Batch {
+    // Torch's generator is process-wide: the lock keeps another test's agent init (on another
+    // thread) from drawing between the seed and these draws.
+    let _init = cp3er_agent::init_lock();
     tch::manual_seed(3);
     let shape = [b, 9, 20, 20];
     Batch {
@@ -39,9 +41,13 @@ fn same(a: &[(String, Tensor)], b: &[(String, Tensor)]) -> bool {
 #[test]
 fn critic_loss_falls_and_actor_q_rises_on_a_fixed_batch() {
     // A larger step than the paper's 1e-4 so that 60 updates show the trend.
-    let cfg = Config { lr: 1e-3, ..tiny() };
+    let cfg = {
+        let mut c = tiny();
+        c.method.lr = 1e-3;
+        c
+    };
     let mut agent = Agent::new(&cfg, ObsSpec::pixels(9, 20, 20), 2, Device::Cpu, 0).unwrap();
-    let batch = pixel_batch(cfg.batch_size as i64, 2, 1.0);
+    let batch = pixel_batch(cfg.method.batch_size as i64, 2, 1.0);
     let first = agent.update(&batch);
     let mut last = first.clone();
     for _ in 0..60 {
@@ -70,7 +76,7 @@ fn critic_loss_falls_and_actor_q_rises_on_a_fixed_batch() {
 fn dormant_ratio_is_reported_every_n_updates() {
     let cfg = tiny();
     let mut agent = Agent::new(&cfg, ObsSpec::state(4), 2, Device::Cpu, 0).unwrap();
-    let b = cfg.batch_size as i64;
+    let b = cfg.method.batch_size as i64;
     let batch = Batch {
         obs: Tensor::randn([b, 4], (Kind::Float, Device::Cpu)),
         next_obs: Tensor::randn([b, 4], (Kind::Float, Device::Cpu)),
@@ -92,7 +98,7 @@ fn save_load_then_update_equals_update() {
     let cfg = tiny();
     let spec = ObsSpec::pixels(9, 20, 20);
     let mut a = Agent::new(&cfg, spec, 2, Device::Cpu, 42).unwrap();
-    let batch = pixel_batch(cfg.batch_size as i64, 2, 0.5);
+    let batch = pixel_batch(cfg.method.batch_size as i64, 2, 0.5);
     for _ in 0..3 {
         a.update(&batch);
     }
@@ -155,7 +161,7 @@ fn non_finite_losses_skip_the_step() {
     let cfg = tiny();
     let mut agent = Agent::new(&cfg, ObsSpec::pixels(9, 20, 20), 2, Device::Cpu, 0).unwrap();
     let before = weights(&agent);
-    let batch = pixel_batch(cfg.batch_size as i64, 2, f64::NAN);
+    let batch = pixel_batch(cfg.method.batch_size as i64, 2, f64::NAN);
     let m = agent.update(&batch);
     assert!(m.critic_skipped, "{m:?}");
     assert_eq!(agent.num_skipped(), 1);
@@ -174,9 +180,10 @@ fn non_finite_losses_skip_the_step() {
 
 #[test]
 fn act_gives_actions_in_the_box_for_pixels_and_states() {
-    let cfg = Config {
-        proxy: Proxy::UniformReplay,
-        ..tiny()
+    let cfg = {
+        let mut c = tiny();
+        c.method.proxy = Proxy::UniformReplay;
+        c
     };
     let mut p = Agent::new(&cfg, ObsSpec::pixels(9, 20, 20), 6, Device::Cpu, 0).unwrap();
     let obs = Tensor::randint(256, [3, 9, 20, 20], (Kind::Uint8, Device::Cpu));

@@ -63,7 +63,7 @@ fn denoiser_is_identity_at_sigma_min() {
     let pol = ConsistencyPolicy::new(&vs.root(), &cfg, 7, 3);
     let h = Tensor::randn([5, 7], (Kind::Float, Device::Cpu));
     let x = Tensor::randn([5, 3], (Kind::Float, Device::Cpu)) * 0.7;
-    let sigma = Tensor::full([5, 1], cfg.sigma_min, (Kind::Float, Device::Cpu));
+    let sigma = Tensor::full([5, 1], cfg.method.sigma_min, (Kind::Float, Device::Cpu));
     let d = pol.denoise(&pol.condition(&h), &x, &sigma);
     let diff = (d - x.clamp(-1.0, 1.0)).abs().max().double_value(&[]);
     assert!(diff < 1e-6, "{diff}");
@@ -164,24 +164,29 @@ fn presets_round_trip_through_toml() {
         assert_eq!(Config::from_toml(&c.to_toml()).unwrap(), c, "{name}");
     }
     let hard = Config::preset("dmc-hard").unwrap();
-    assert_eq!((hard.lr, hard.feature_dim), (8e-5, 100));
+    assert_eq!((hard.method.lr, hard.method.feature_dim), (8e-5, 100));
     let med = Config::preset("dmc-medium").unwrap();
     assert_eq!(
-        (med.lr, med.feature_dim, med.hidden_dim, med.batch_size),
+        (
+            med.method.lr,
+            med.method.feature_dim,
+            med.method.hidden_dim,
+            med.method.batch_size
+        ),
         (1e-4, 50, 1024, 256)
     );
     assert_eq!(
         (
-            med.num_target_samples,
-            med.num_mixtures,
-            med.eta,
-            med.ppe_alpha
+            med.method.num_target_samples,
+            med.method.num_mixtures,
+            med.method.eta,
+            med.method.ppe_alpha
         ),
         (20, 3, 0.05, 2.0)
     );
     assert!(Config::preset("nope").is_err());
     let partial = Config::from_toml("lr = 0.001\nproxy = \"uniform-action\"\n").unwrap();
-    assert_eq!(partial.lr, 0.001);
-    assert_eq!(partial.proxy, cp3er_agent::Proxy::UniformAction);
+    assert_eq!(partial.method.lr, 0.001);
+    assert_eq!(partial.method.proxy, cp3er_agent::Proxy::UniformAction);
     assert!(Config::from_toml("bogus = 1\n").is_err());
 }

@@ -66,10 +66,11 @@ fn consistency_loss_alone_learns_a_bimodal_distribution() {
     tch::manual_seed(0);
     let steps: usize = env_or("CT_STEPS", 5000);
     let lr: f64 = env_or("CT_LR", 1e-3);
-    let cfg = Config {
-        hidden_dim: 128,
-        actor_input: ActorInput::Raw,
-        ..Config::default()
+    let cfg = {
+        let mut c = Config::default();
+        c.method.hidden_dim = 128;
+        c.method.actor_input = ActorInput::Raw;
+        c
     };
     let b = 256i64;
     let vs = nn::VarStore::new(Device::Cpu);
@@ -86,13 +87,13 @@ fn consistency_loss_alone_learns_a_bimodal_distribution() {
     for step in 1..=steps {
         let a = draw(&mut rng, b);
         let k: Vec<i64> = (0..b)
-            .map(|_| rng.random_range(0..cfg.num_noise_levels as i64 - 1))
+            .map(|_| rng.random_range(0..cfg.method.num_noise_levels as i64 - 1))
             .collect();
         let z = Tensor::randn([b, 1], (Kind::Float, Device::Cpu));
         let loss = consistency_loss((&pi, &cond), (&target, &cond), &sched, &a, &k, &z);
         opt.backward_step(&loss);
         // The EMA target of Algorithm 3, rate tau.
-        soft_update(&tvs, &vs, cfg.tau);
+        soft_update(&tvs, &vs, cfg.method.tau);
         if step % 500 == 0 {
             let (m, sd, l, r, gap) = stats(&pi, 2000);
             eprintln!("step {step}: mean {m:.3} sd {sd:.3} near -0.5 {l:.3} near +0.5 {r:.3} near 0 {gap:.3}");

@@ -60,10 +60,10 @@ fn run_case(tag: &str, cfg: Config, spec: ObsSpec, action_dim: usize, step: u64)
     let mut agent = DrqV2::new(&cfg, spec, action_dim, Device::Cpu, 7).unwrap();
     agent.set_kind(Kind::Double);
     agent.set_step(step);
-    let b = cfg.batch_size as i64;
+    let b = cfg.method.batch_size as i64;
     let batch = batch(spec, b, action_dim as i64);
     let noises: Vec<_> = (0..UPDATES)
-        .map(|_| agent.draw_noise(cfg.batch_size))
+        .map(|_| agent.draw_noise(cfg.method.batch_size))
         .collect();
     let f64t = |t: &Tensor| t.to_kind(Kind::Double);
     let obs_t = |t: &Tensor| {
@@ -87,11 +87,11 @@ fn run_case(tag: &str, cfg: Config, spec: ObsSpec, action_dim: usize, step: u64)
         tensors.push((format!("noise.{i}.next_z"), f64t(&n.next_z)));
         tensors.push((format!("noise.{i}.actor_z"), f64t(&n.actor_z)));
     }
-    let (std, clip) = (agent.stddev(), cfg.stddev_clip);
+    let (std, clip) = (agent.stddev(), cfg.drqv2.stddev_clip);
     let settings = serde_json::json!({
-        "pixels": spec.pixels.is_some(), "updates": UPDATES, "pad": cfg.shift_pad,
-        "std": std, "clip": clip, "tau": cfg.tau,
-        "lr": cfg.lr, "beta1": cfg.adam_beta1, "beta2": cfg.adam_beta2, "eps": cfg.adam_eps,
+        "pixels": spec.pixels.is_some(), "updates": UPDATES, "pad": cfg.method.shift_pad,
+        "std": std, "clip": clip, "tau": cfg.method.tau,
+        "lr": cfg.method.lr, "beta1": cfg.method.adam_beta1, "beta2": cfg.method.adam_beta2, "eps": cfg.method.adam_eps,
     });
     let dir = std::env::temp_dir().join(format!("cp3er-drq-ref-{}-{tag}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -160,19 +160,19 @@ fn run_case(tag: &str, cfg: Config, spec: ObsSpec, action_dim: usize, step: u64)
 }
 
 fn tiny() -> Config {
-    Config {
-        batch_size: 6,
-        lr: 1e-3,
-        ..Config::preset("tiny").unwrap()
-    }
+    let mut c = Config::preset("tiny").unwrap();
+    c.method.batch_size = 6;
+    c.method.lr = 1e-3;
+    c
 }
 
 #[test]
 fn drqv2_reference_pixels() {
     // Step 300 of linear(1.0,0.1,1000): std 0.73, so the 0.3 clip binds for most samples.
-    let cfg = Config {
-        stddev_schedule: "linear(1.0,0.1,1000)".into(),
-        ..tiny()
+    let cfg = {
+        let mut c = tiny();
+        c.drqv2.stddev_schedule = "linear(1.0,0.1,1000)".into();
+        c
     };
     run_case("pixels", cfg, ObsSpec::pixels(9, 20, 20), 3, 300);
 }

@@ -64,11 +64,12 @@ fn an_update_reuses_the_pages_of_the_last_ones_tensors() {
     }
     tch::set_num_threads(1);
     // The pixel learning test's sizes: 16 conv channels, hidden 128, batch 128, 32x32 pixels.
-    let cfg = Config {
-        encoder_channels: 16,
-        hidden_dim: 128,
-        batch_size: 128,
-        ..Config::preset("dmc-medium").unwrap()
+    let cfg = {
+        let mut c = Config::preset("dmc-medium").unwrap();
+        c.method.encoder_channels = 16;
+        c.method.hidden_dim = 128;
+        c.method.batch_size = 128;
+        c
     };
     let mut agent = Agent::new(&cfg, ObsSpec::pixels(9, 32, 32), 2, Device::Cpu, 1).unwrap();
     let b = batch(128);

@@ -7,10 +7,9 @@ use cp3er_agent::{
 use tch::{Device, Kind, Tensor};
 
 fn tiny() -> Config {
-    Config {
-        batch_size: 16,
-        ..Config::preset("tiny").unwrap()
-    }
+    let mut c = Config::preset("tiny").unwrap();
+    c.method.batch_size = 16;
+    c
 }
 
 /// A random pixel batch from a seeded ChaCha stream (not torch's global generator, which tests
@@ -190,7 +189,11 @@ fn obs_and_next_obs_get_independent_shifts() {
 
 #[test]
 fn drqv2_critic_loss_falls_and_actor_q_rises_on_a_fixed_batch() {
-    let cfg = Config { lr: 1e-3, ..tiny() };
+    let cfg = {
+        let mut c = tiny();
+        c.method.lr = 1e-3;
+        c
+    };
     let mut agent = DrqV2::new(&cfg, ObsSpec::pixels(9, 20, 20), 2, Device::Cpu, 0).unwrap();
     let batch = pixel_batch(16, 2);
     let first = agent.update(&batch);
@@ -216,9 +219,10 @@ fn drqv2_critic_loss_falls_and_actor_q_rises_on_a_fixed_batch() {
 
 #[test]
 fn drqv2_noise_follows_its_schedule_and_eval_is_the_mean() {
-    let cfg = Config {
-        stddev_schedule: "linear(1.0,0.1,1000)".into(),
-        ..tiny()
+    let cfg = {
+        let mut c = tiny();
+        c.drqv2.stddev_schedule = "linear(1.0,0.1,1000)".into();
+        c
     };
     let mut agent = DrqV2::new(&cfg, ObsSpec::state(3), 2, Device::Cpu, 0).unwrap();
     for (step, want) in [(0u64, 1.0), (500, 0.55), (1000, 0.1), (5000, 0.1)] {
@@ -316,10 +320,11 @@ fn a_saturated_action_passes_gradient_only_with_the_straight_through_clamp() {
     let mut grads = Vec::new();
     let mut outs = Vec::new();
     for clamp in [DenoiserClamp::Hard, DenoiserClamp::StraightThrough] {
-        let cfg = Config {
-            denoiser_clamp: clamp,
-            actor_input: cp3er_agent::ActorInput::Raw,
-            ..tiny()
+        let cfg = {
+            let mut c = tiny();
+            c.method.denoiser_clamp = clamp;
+            c.method.actor_input = cp3er_agent::ActorInput::Raw;
+            c
         };
         let vs = tch::nn::VarStore::new(Device::Cpu);
         // Weight init draws from torch's global generator: not while another test seeds it.

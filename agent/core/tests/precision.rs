@@ -5,14 +5,16 @@ use cp3er_agent::{Agent, Batch, Config, ObsSpec, Precision};
 use tch::{Device, Kind, Tensor};
 
 fn cfg(precision: Precision) -> Config {
-    Config {
-        precision,
-        lr: 1e-3,
-        ..Config::preset("tiny").unwrap()
-    }
+    let mut c = Config::preset("tiny").unwrap();
+    c.method.precision = precision;
+    c.method.lr = 1e-3;
+    c
 }
 
 fn batch(b: i64) -> Batch {
+    // Torch's generator is process-wide: the lock keeps another test's agent init (on another
+    // thread) from drawing between the seed and these draws.
+    let _init = cp3er_agent::init_lock();
     tch::manual_seed(5);
     let shape = [b, 9, 24, 24];
     Batch {
@@ -31,7 +33,7 @@ fn agent(p: Precision) -> Agent {
 #[test]
 fn bf16_losses_are_fp32_losses_to_bf16s_rounding_or_fp32_where_the_cpu_has_none() {
     let (mut fp32, bf16) = (agent(Precision::Fp32), agent(Precision::Bf16));
-    let b = batch(cfg(Precision::Fp32).batch_size as i64);
+    let b = batch(cfg(Precision::Fp32).method.batch_size as i64);
     let noise = fp32.draw_noise(b.action.size()[0] as usize);
     let (l32, l16) = (fp32.losses(&b, &noise), bf16.losses(&b, &noise));
     let pairs = [
@@ -61,7 +63,7 @@ fn bf16_losses_are_fp32_losses_to_bf16s_rounding_or_fp32_where_the_cpu_has_none(
 #[test]
 fn a_bf16_agent_learns_a_fixed_batch_as_fp32_does() {
     let mut a = agent(Precision::Bf16);
-    let b = batch(cfg(Precision::Bf16).batch_size as i64);
+    let b = batch(cfg(Precision::Bf16).method.batch_size as i64);
     let first = a.update(&b);
     let mut last = first.clone();
     for _ in 0..60 {
@@ -84,8 +86,8 @@ fn a_bf16_agent_learns_a_fixed_batch_as_fp32_does() {
 #[test]
 fn precision_is_a_config_field_with_two_values() {
     let c = Config::from_toml("precision = \"bf16\"").unwrap();
-    assert_eq!(c.precision, Precision::Bf16);
-    assert_eq!(Config::default().precision, Precision::Fp32);
+    assert_eq!(c.method.precision, Precision::Bf16);
+    assert_eq!(Config::default().method.precision, Precision::Fp32);
     let e = Config::from_toml("precision = \"fp16\"")
         .unwrap_err()
         .to_string();

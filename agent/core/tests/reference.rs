@@ -74,8 +74,11 @@ fn compare_gradients(
 fn run_case(tag: &str, cfg: Config, spec: ObsSpec, action_dim: usize) {
     let mut agent = Agent::new(&cfg, spec, action_dim, Device::Cpu, 7).unwrap();
     agent.set_kind(Kind::Double);
+    // Torch's generator is process-wide: the lock keeps another test's agent init (on another
+    // thread) from drawing between the seed and the batch's draws.
+    let init = cp3er_agent::init_lock();
     tch::manual_seed(11);
-    let b = cfg.batch_size as i64;
+    let b = cfg.method.batch_size as i64;
     let a = action_dim as i64;
     let (obs, next_obs) = match spec.pixels {
         Some((c, h, w)) => {
@@ -100,8 +103,9 @@ fn run_case(tag: &str, cfg: Config, spec: ObsSpec, action_dim: usize) {
         reward: Tensor::rand([b, 1], (Kind::Float, Device::Cpu)),
         discount: Tensor::rand([b, 1], (Kind::Float, Device::Cpu)),
     };
+    drop(init);
     let noises: Vec<_> = (0..UPDATES)
-        .map(|_| agent.draw_noise(cfg.batch_size))
+        .map(|_| agent.draw_noise(cfg.method.batch_size))
         .collect();
 
     let mut tensors: Vec<(String, Tensor)> = agent.named_weights();
@@ -136,13 +140,13 @@ fn run_case(tag: &str, cfg: Config, spec: ObsSpec, action_dim: usize) {
     }
     let settings = serde_json::json!({
         "pixels": spec.pixels.is_some(),
-        "actor_input": match cfg.actor_input { ActorInput::Trunk => "trunk", ActorInput::Raw => "raw" },
-        "consistency_target": match cfg.consistency_target { ConsistencyTarget::Ema => "ema", ConsistencyTarget::Online => "online" },
-        "proxy": match cfg.proxy { Proxy::Ppe => "ppe", Proxy::UniformReplay => "uniform-replay", Proxy::UniformAction => "uniform-action", Proxy::None => "none" },
-        "sigma_min": cfg.sigma_min, "sigma_max": cfg.sigma_max, "sigma_data": cfg.sigma_data,
-        "rho": cfg.rho, "num_noise_levels": cfg.num_noise_levels, "time_embed_dim": cfg.time_embed_dim,
-        "critic_init_scale": cfg.critic_init_scale, "eta": cfg.eta, "tau": cfg.tau,
-        "lr": cfg.lr, "beta1": cfg.adam_beta1, "beta2": cfg.adam_beta2, "eps": cfg.adam_eps,
+        "actor_input": match cfg.method.actor_input { ActorInput::Trunk => "trunk", ActorInput::Raw => "raw" },
+        "consistency_target": match cfg.method.consistency_target { ConsistencyTarget::Ema => "ema", ConsistencyTarget::Online => "online" },
+        "proxy": match cfg.method.proxy { Proxy::Ppe => "ppe", Proxy::UniformReplay => "uniform-replay", Proxy::UniformAction => "uniform-action", Proxy::None => "none" },
+        "sigma_min": cfg.method.sigma_min, "sigma_max": cfg.method.sigma_max, "sigma_data": cfg.method.sigma_data,
+        "rho": cfg.method.rho, "num_noise_levels": cfg.method.num_noise_levels, "time_embed_dim": cfg.method.time_embed_dim,
+        "critic_init_scale": cfg.method.critic_init_scale, "eta": cfg.method.eta, "tau": cfg.method.tau,
+        "lr": cfg.method.lr, "beta1": cfg.method.adam_beta1, "beta2": cfg.method.adam_beta2, "eps": cfg.method.adam_eps,
         "updates": UPDATES,
     });
     let dir = std::env::temp_dir().join(format!("cp3er-ref-{}-{tag}", std::process::id()));
@@ -230,10 +234,9 @@ fn run_case(tag: &str, cfg: Config, spec: ObsSpec, action_dim: usize) {
 }
 
 fn tiny() -> Config {
-    Config {
-        batch_size: 6,
-        ..Config::preset("tiny").unwrap()
-    }
+    let mut c = Config::preset("tiny").unwrap();
+    c.method.batch_size = 6;
+    c
 }
 
 #[test]
@@ -243,11 +246,12 @@ fn reference_pixels_trunk_ema_ppe() {
 
 #[test]
 fn reference_pixels_raw_online_uniform_action() {
-    let cfg = Config {
-        actor_input: ActorInput::Raw,
-        consistency_target: ConsistencyTarget::Online,
-        proxy: Proxy::UniformAction,
-        ..tiny()
+    let cfg = {
+        let mut c = tiny();
+        c.method.actor_input = ActorInput::Raw;
+        c.method.consistency_target = ConsistencyTarget::Online;
+        c.method.proxy = Proxy::UniformAction;
+        c
     };
     run_case(
         "raw-online-uniform-action",
@@ -259,9 +263,10 @@ fn reference_pixels_raw_online_uniform_action() {
 
 #[test]
 fn reference_state_consistency_ac() {
-    let cfg = Config {
-        proxy: Proxy::None,
-        ..tiny()
+    let cfg = {
+        let mut c = tiny();
+        c.method.proxy = Proxy::None;
+        c
     };
     run_case("state-none", cfg, ObsSpec::state(5), 2);
 }

@@ -14,7 +14,7 @@
 //! so the critic's target is the reward itself. Replay is [`BanditReplay`] (see there why).
 use anyhow::Result;
 use cp3er_agent::replay::ppe_weight;
-use cp3er_agent::{Agent, Batch, Config, ObsSpec, Proxy};
+use cp3er_agent::{Agent, Batch, Config, ObsSpec, Proxy, Schedule};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -132,18 +132,25 @@ impl BanditConfig {
 
     /// The cp3er-agent config of a consistency method on this bandit.
     pub fn agent_config(&self, proxy: Proxy) -> Config {
+        let d = Config::default();
         Config {
             name: "bandit".into(),
-            lr: self.lr,
-            batch_size: self.batch_size,
-            hidden_dim: self.hidden_dim,
-            proxy,
-            eta: self.eta,
-            replay_capacity: self.warmup_steps + self.train_steps,
-            nstep: 1,
-            frame_stack: 1,
-            dormant_every: 0,
-            ..Config::default()
+            method: cp3er_agent::Method {
+                lr: self.lr,
+                batch_size: self.batch_size,
+                hidden_dim: self.hidden_dim,
+                proxy,
+                eta: self.eta,
+                replay_capacity: self.warmup_steps + self.train_steps,
+                nstep: 1,
+                dormant_every: 0,
+                ..d.method
+            },
+            schedule: Schedule {
+                frame_stack: 1,
+                ..d.schedule
+            },
+            ..d
         }
     }
 }
@@ -322,7 +329,7 @@ pub fn train(cfg: &BanditConfig, method: Method, seed: u64) -> Result<SeedRun> {
     let mut replay = BanditReplay::new(
         cfg.warmup_steps + cfg.train_steps,
         method == Method::Cp3er,
-        cfg.agent_config(Proxy::Ppe).ppe_alpha,
+        cfg.agent_config(Proxy::Ppe).method.ppe_alpha,
     );
     let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x2545_f491_4f6c_dd1d) ^ 0xba);
     for _ in 0..cfg.warmup_steps {

@@ -118,13 +118,13 @@ impl Learner {
         let spec = agent.obs_spec();
         let action_dim = agent.action_dim();
         let replay = Replay::new(
-            cfg.replay_capacity,
+            cfg.method.replay_capacity,
             spec,
-            cfg.frame_stack,
+            cfg.schedule.frame_stack,
             action_dim,
-            cfg.nstep,
-            cfg.gamma,
-            cfg.sampler(),
+            cfg.method.nstep,
+            cfg.method.gamma,
+            cfg.method.sampler(),
         )?;
         Ok(Learner {
             cfg: cfg.clone(),
@@ -134,7 +134,8 @@ impl Learner {
             rng,
             spec,
             action_dim,
-            min_replay: (cfg.seed_frames / cfg.action_repeat).max(cfg.batch_size as u64) as usize,
+            min_replay: (cfg.schedule.seed_frames / cfg.schedule.action_repeat)
+                .max(cfg.method.batch_size as u64) as usize,
             device,
             window: Window::default(),
             finished: Vec::new(),
@@ -162,7 +163,7 @@ impl Learner {
     /// first `exploration_frames` (from the loop's RNG), the algorithm's own after that.
     pub fn act(&mut self, obs: &[&Observation]) -> Result<Vec<f32>> {
         let n = obs.len() * self.action_dim;
-        if self.c.frame < self.cfg.exploration_frames {
+        if self.c.frame < self.cfg.schedule.exploration_frames {
             return Ok((0..n)
                 .map(|_| self.rng.random_range(-1.0f32..=1.0))
                 .collect());
@@ -221,8 +222,8 @@ impl Learner {
             },
         )?;
         self.c.step += 1;
-        self.c.frame += self.cfg.action_repeat;
-        self.c.owed += 1.0 / self.cfg.update_every_steps as f64;
+        self.c.frame += self.cfg.schedule.action_repeat;
+        self.c.owed += 1.0 / self.cfg.schedule.update_every_steps as f64;
         if t.step_type != StepType::Last as i32 {
             return Ok(false);
         }
@@ -257,7 +258,8 @@ impl Learner {
 
     /// Whether updates may run: past the seed frames, with enough sampleable transitions.
     pub fn may_update(&self) -> bool {
-        self.c.frame >= self.cfg.seed_frames && self.replay.num_sampleable() >= self.min_replay
+        self.c.frame >= self.cfg.schedule.seed_frames
+            && self.replay.num_sampleable() >= self.min_replay
     }
 
     /// Phase "update": the updates owed (one per `update_every_steps` stored transitions),
@@ -321,7 +323,9 @@ impl Learner {
             );
         }
         self.agent.set_step(self.c.step);
-        let batch = self.replay.sample(self.cfg.batch_size, &mut self.rng)?;
+        let batch = self
+            .replay
+            .sample(self.cfg.method.batch_size, &mut self.rng)?;
         let m = self.agent.update(&batch);
         self.c.updates += 1;
         if !(m.critic_skipped || m.actor_skipped) {
@@ -333,7 +337,7 @@ impl Learner {
             format!(
                 "{} updates in a row had a non-finite loss or gradient \
                  (max_skipped_in_a_row = {}); check the learning rate and rewards",
-                m.skipped_in_a_row, self.cfg.max_skipped_in_a_row
+                m.skipped_in_a_row, self.cfg.schedule.max_skipped_in_a_row
             )
         }))
     }
@@ -341,9 +345,9 @@ impl Learner {
     /// Whether an evaluation is due at this frame; if so the next one is scheduled and the
     /// counters take the run's wall time `wall`.
     pub fn eval_due(&mut self, wall: f64) -> bool {
-        let due = self.cfg.eval_episodes > 0 && self.c.frame >= self.c.next_eval_frame;
+        let due = self.cfg.schedule.eval_episodes > 0 && self.c.frame >= self.c.next_eval_frame;
         if due {
-            self.c.next_eval_frame += self.cfg.eval_every_frames;
+            self.c.next_eval_frame += self.cfg.schedule.eval_every_frames;
             self.c.wall_time = wall;
         }
         due
@@ -354,7 +358,7 @@ impl Learner {
     pub fn checkpoint_due(&mut self, wall: f64) -> bool {
         let due = self.c.frame >= self.c.next_checkpoint_frame;
         if due {
-            self.c.next_checkpoint_frame += self.cfg.checkpoint_every_frames;
+            self.c.next_checkpoint_frame += self.cfg.schedule.checkpoint_every_frames;
             self.c.wall_time = wall;
         }
         due
@@ -363,7 +367,7 @@ impl Learner {
     /// Whether the scheduled evaluation of this frame has run (its next one is scheduled).
     pub fn evaluated_here(&self) -> bool {
         self.c.next_eval_frame > self.c.frame
-            && self.c.next_eval_frame - self.cfg.eval_every_frames == self.c.frame
+            && self.c.next_eval_frame - self.cfg.schedule.eval_every_frames == self.c.frame
     }
 
     pub fn set_wall_time(&mut self, wall: f64) {

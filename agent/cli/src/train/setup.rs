@@ -2,6 +2,7 @@
 //! of their sessions, the first session's specs, and the learner (new, or a resumed run's).
 use super::farm::{Farm, FarmSpec};
 use super::learner::{Counters, Learner};
+use crate::run_config::RunConfig;
 use crate::rundir::{RunDir, RunInfo};
 use crate::{ObsChoice, RenderChoice, TrainArgs};
 use anyhow::{anyhow, bail, Context, Result};
@@ -16,7 +17,7 @@ use std::time::{Duration, Instant};
 use tch::Device;
 
 /// The preset a CPU-only pixel run gets when no --preset or --config is given.
-const CPU_PRESET: &str = cp3er_agent::resolve::CPU_PRESET;
+const CPU_PRESET: &str = crate::resolve::CPU_PRESET;
 
 fn default_out(task: &str) -> PathBuf {
     let secs = std::time::SystemTime::now()
@@ -72,10 +73,8 @@ pub(crate) fn setup(a: &TrainArgs) -> Result<Setup> {
     let device = crate::device(a.flags.device.device)?;
     // The precision the device runs (bf16 only where it has it, with a warning where it does
     // not), so that config.toml records what ran.
-    let cfg = Config {
-        precision: cp3er_agent::encoder::effective_precision(cfg.precision, device),
-        ..cfg
-    };
+    let mut cfg = cfg;
+    cfg.method.precision = cp3er_agent::encoder::effective_precision(cfg.method.precision, device);
     let (local, mut fleet) = connect_servers(a, &info, &cfg, &run_dir, resume)?;
     let addrs = fleet.initial_addrs();
     let k = info.envs_per_server as usize;
@@ -101,8 +100,8 @@ pub(crate) fn setup(a: &TrainArgs) -> Result<Setup> {
         action_dim,
         low: action_spec.minimum.clone(),
         high: action_spec.maximum.clone(),
-        action_repeat: cfg.action_repeat,
-        budget: cfg.num_train_frames,
+        action_repeat: cfg.schedule.action_repeat,
+        budget: cfg.schedule.num_train_frames,
         wall0: learner.counters().wall_time,
     });
     Ok(Setup {
@@ -123,7 +122,7 @@ fn open_run(a: &TrainArgs) -> Result<(RunInfo, Config, PathBuf, bool)> {
         Some(dir) => {
             let (info, mut cfg) = RunDir::load_info(dir)?;
             if let Some(f) = a.flags.frames {
-                cfg.num_train_frames = f; // extend (or shorten) the budget of a resumed run
+                cfg.schedule.num_train_frames = f; // extend (or shorten) the budget of a resumed run
             }
             Ok((info, cfg, dir.clone(), true))
         }
@@ -131,8 +130,8 @@ fn open_run(a: &TrainArgs) -> Result<(RunInfo, Config, PathBuf, bool)> {
             // The config `cp3er config` prints for the same options.
             let r = a.flags.resolve()?;
             tracing::info!("{}", r.task_settings);
-            let cfg = r.config;
-            let info = new_run_info(a, &cfg);
+            let info = new_run_info(a, &r.config);
+            let cfg = r.config.agent;
             let out = a.out.clone().unwrap_or_else(|| default_out(&a.flags.task));
             Ok((info, cfg, out, false))
         }
@@ -141,18 +140,18 @@ fn open_run(a: &TrainArgs) -> Result<(RunInfo, Config, PathBuf, bool)> {
 
 /// The run info of a new run: task, seed and what its sessions ask the servers for (the image
 /// size and render quality of the resolved config, where --image-size/--render-quality won).
-fn new_run_info(a: &TrainArgs, cfg: &Config) -> RunInfo {
+fn new_run_info(a: &TrainArgs, cfg: &RunConfig) -> RunInfo {
     RunInfo {
         task: a.flags.task.clone(),
         seed: a.seed,
         obs: a.flags.obs,
-        image_size: cfg.image_size,
+        image_size: cfg.render.image_size,
         envs_per_server: a.envs_per_server,
         servers: a.servers.servers.clone(),
         save_replay: a.save_replay,
-        render_quality: cfg.render_quality.into(),
-        preset: cfg.name.clone(),
-        preset_version: cfg.preset_version,
+        render_quality: cfg.render.render_quality,
+        preset: cfg.agent.name.clone(),
+        preset_version: cfg.agent.preset_version,
         version: env!("CARGO_PKG_VERSION").into(),
     }
 }
@@ -187,8 +186,8 @@ fn connect_servers(
         task: info.task.clone(),
         num_envs: info.envs_per_server,
         seed: info.seed,
-        frame_stack: cfg.frame_stack as u32,
-        action_repeat: cfg.action_repeat as u32,
+        frame_stack: cfg.schedule.frame_stack as u32,
+        action_repeat: cfg.schedule.action_repeat as u32,
         image_size: info.image_size,
         observations: crate::eval::observation_kind(info.obs, false),
         newest_frame_only: true,
@@ -292,8 +291,8 @@ fn new_learner(
     run_dir.save_info(info, cfg)?;
     let agent = new_algorithm(cfg, spec, action_dim, device, info.seed)?;
     let c = Counters {
-        next_eval_frame: cfg.eval_every_frames,
-        next_checkpoint_frame: cfg.checkpoint_every_frames,
+        next_eval_frame: cfg.schedule.eval_every_frames,
+        next_checkpoint_frame: cfg.schedule.checkpoint_every_frames,
         ..Counters::default()
     };
     Learner::new(
@@ -315,11 +314,13 @@ fn warn_cpu_pixels(
 ) -> Result<()> {
     if matches!(device, Device::Cpu) && spec.pixels.is_some() {
         let t = time_update(cfg, spec, action_dim)?;
-        let updates = cfg.num_train_frames / cfg.action_repeat / cfg.update_every_steps;
+        let updates = cfg.schedule.num_train_frames
+            / cfg.schedule.action_repeat
+            / cfg.schedule.update_every_steps;
         if cfg.name == CPU_PRESET {
             tracing::info!(
                 "no GPU: training with the {CPU_PRESET} preset v{} (image {}x{}, {:?} frames, see `cp3er train --help`) at {t:.3} s per update, about {:.1} h of updates for {} frames",
-                cfg.preset_version, info.image_size, info.image_size, info.render_quality, t * updates as f64 / 3600.0, cfg.num_train_frames
+                cfg.preset_version, info.image_size, info.image_size, info.render_quality, t * updates as f64 / 3600.0, cfg.schedule.num_train_frames
             );
         } else {
             let fast_hint = if info.render_quality == RenderChoice::Suite {
@@ -339,7 +340,7 @@ fn warn_cpu_pixels(
 /// Seconds per update of this config, measured on a throwaway agent and a zero batch.
 fn time_update(cfg: &Config, spec: ObsSpec, action_dim: usize) -> Result<f64> {
     let mut probe = new_algorithm(cfg, spec, action_dim, Device::Cpu, 0)?;
-    let b = cfg.batch_size as i64;
+    let b = cfg.method.batch_size as i64;
     let obs = match spec.pixels {
         Some((ch, h, w)) => tch::Tensor::zeros(
             [b, ch as i64, h as i64, w as i64],

@@ -10,6 +10,18 @@ fn refused(cfg: Config, field: &str, range: &str) {
     assert!(e.contains(field) && e.contains(range), "{field}: {e}");
 }
 
+/// `Config::default()` with each `(key, TOML value)` set in its flat table, not validated: a
+/// key reaches its field whatever section holds it.
+fn with(pairs: &[(&str, &str)]) -> Config {
+    let mut t = Config::default().to_table();
+    for (k, v) in pairs {
+        assert!(t.contains_key(*k), "{k} is no config key");
+        let one: toml::Table = toml::from_str(&format!("x = {v}")).unwrap();
+        t.insert(k.to_string(), one["x"].clone());
+    }
+    t.try_into().unwrap()
+}
+
 #[test]
 fn presets_and_defaults_are_valid() {
     for name in Config::PRESETS {
@@ -18,45 +30,57 @@ fn presets_and_defaults_are_valid() {
 }
 
 #[test]
-fn image_size_and_render_quality_are_preset_fields_old_files_keep_theirs() {
+fn files_read_back_unchanged_with_flat_keys_and_unknown_keys_refused() {
     let cpu = Config::preset("dmc-cpu").unwrap();
-    assert_eq!(
-        (cpu.image_size, cpu.render_quality, cpu.preset_version),
-        (64, RenderQuality::Fast, 2)
-    );
-    let paper = Config::preset("dmc-medium").unwrap();
-    assert_eq!(
-        (paper.image_size, paper.render_quality, paper.preset_version),
-        (84, RenderQuality::Suite, 1)
-    );
-    // A config.toml without the fields (written before they existed, and before v2): the
-    // values of the preset it names, at v1.
-    let old = Config::from_toml("name = \"dmc-cpu\"\nhidden_dim = 128").unwrap();
-    assert_eq!(
-        (old.image_size, old.render_quality, old.preset_version),
-        (32, RenderQuality::Fast, 1)
-    );
-    let old = Config::from_toml("name = \"dmc-cpu\"\nimage_size = 48").unwrap();
-    assert_eq!(
-        (old.image_size, old.render_quality),
-        (48, RenderQuality::Fast)
-    );
-    let other = Config::from_toml("name = \"mine\"").unwrap();
-    assert_eq!(
-        (other.image_size, other.render_quality),
-        (84, RenderQuality::Suite)
-    );
-    // Written and read back unchanged.
     assert_eq!(Config::from_toml(&cpu.to_toml()).unwrap(), cpu);
-    assert!(cpu.to_toml().contains("preset_version = 2\n"));
-    refused(
-        Config {
-            image_size: 8,
-            ..Config::default()
-        },
-        "image_size",
-        "in [16, 512]",
+    let text = cpu.to_toml();
+    // Each section's fields are top-level keys, as in the flat files written before sections.
+    for line in [
+        "preset_version = 2\n",
+        "hidden_dim = 128\n",
+        "stddev_clip = 0.3\n",
+        "seed_frames = 1000\n",
+    ] {
+        assert!(text.contains(line), "{line:?} not in {text}");
+    }
+    assert!(!text.contains('['), "no TOML tables: {text}");
+    // A flat file of the form every run directory holds, sections filled from its keys and
+    // the defaults.
+    let old =
+        Config::from_toml("name = \"dmc-cpu\"\nhidden_dim = 128\nnum_train_frames = 5\n").unwrap();
+    assert_eq!(
+        (
+            old.method.hidden_dim,
+            old.schedule.num_train_frames,
+            old.preset_version
+        ),
+        (128, 5, 1)
     );
+    assert_eq!(old.method.batch_size, Config::default().method.batch_size);
+    // An unknown key is refused by name, with the known ones; `others` lets the binary's own
+    // keys through.
+    let e = Config::from_toml("hidden_dimm = 3")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("unknown field `hidden_dimm`") && e.contains("hidden_dim,"),
+        "{e}"
+    );
+    let t: toml::Table = toml::from_str("image_size = 64\nhidden_dim = 64").unwrap();
+    assert!(Config::from_table(t.clone(), &[]).is_err());
+    assert_eq!(
+        Config::from_table(t, &["image_size"])
+            .unwrap()
+            .method
+            .hidden_dim,
+        64
+    );
+    // Every key appears once, whatever section holds it.
+    let keys = Config::keys();
+    let mut unique = keys.clone();
+    unique.sort();
+    unique.dedup();
+    assert_eq!(unique.len(), keys.len());
 }
 
 #[test]
@@ -67,33 +91,20 @@ fn dmc_cpu_v2_is_v1_at_64x64_and_v1_stays_reachable() {
     assert_eq!((v1.name.as_str(), v1.preset_version), ("dmc-cpu", 1));
     assert_eq!(
         (
-            v1.image_size,
-            v1.encoder_channels,
-            v1.hidden_dim,
-            v1.batch_size
+            v1.method.encoder_channels,
+            v1.method.hidden_dim,
+            v1.method.batch_size
         ),
-        (32, 16, 128, 128)
+        (16, 128, 128)
     );
-    // v2 is v1 with 64x64 images: every other field the same.
-    assert_eq!(
-        Config {
-            preset_version: 2,
-            image_size: 64,
-            ..v1.clone()
-        },
-        v2
-    );
+    // v2 changes only the image size, a render setting (the binary's): every field here the
+    // same but the version.
+    let mut v1_as_v2 = v1.clone();
+    v1_as_v2.preset_version = 2;
+    assert_eq!(v1_as_v2, v2);
     // A file of a v1 run reads back as v1, one of a v2 run as v2.
     assert_eq!(Config::from_toml(&v1.to_toml()).unwrap(), v1);
-    let no_size = |c: &Config| {
-        c.to_toml()
-            .lines()
-            .filter(|l| !l.starts_with("image_size"))
-            .collect::<Vec<_>>()
-            .join("\n")
-    };
-    assert_eq!(Config::from_toml(&no_size(&v2)).unwrap().image_size, 64);
-    assert_eq!(Config::from_toml(&no_size(&v1)).unwrap().image_size, 32);
+    assert_eq!(Config::from_toml(&v2.to_toml()).unwrap().preset_version, 2);
     // Other presets have one version; unknown versions and names are refused by name.
     assert_eq!(
         Config::preset("dmc-medium@1").unwrap(),
@@ -121,52 +132,33 @@ fn dmc_cpu_v2_is_v1_at_64x64_and_v1_stays_reachable() {
 
 #[test]
 fn loop_counters_that_would_hang_or_divide_by_zero_are_refused() {
-    let d = Config::default;
     refused(
-        Config {
-            update_every_steps: 0,
-            ..d()
-        },
+        with(&[("update_every_steps", "0")]),
         "update_every_steps",
         ">= 1",
     );
     refused(
-        Config {
-            action_repeat: 0,
-            ..d()
-        },
+        with(&[("action_repeat", "0")]),
         "action_repeat",
         "[1, 4294967295]",
     );
     refused(
-        Config {
-            action_repeat: 1 << 32,
-            ..d()
-        },
+        with(&[("action_repeat", "4294967296")]),
         "action_repeat",
         "[1, 4294967295]",
     );
     refused(
-        Config {
-            eval_every_frames: 0,
-            ..d()
-        },
+        with(&[("eval_every_frames", "0")]),
         "eval_every_frames",
         ">= 1",
     );
     refused(
-        Config {
-            checkpoint_every_frames: 0,
-            ..d()
-        },
+        with(&[("checkpoint_every_frames", "0")]),
         "checkpoint_every_frames",
         ">= 1",
     );
     refused(
-        Config {
-            frame_stack: 0,
-            ..d()
-        },
+        with(&[("frame_stack", "0")]),
         "frame_stack",
         "[1, 4294967295]",
     );
@@ -179,196 +171,74 @@ fn loop_counters_that_would_hang_or_divide_by_zero_are_refused() {
 
 #[test]
 fn sizes_and_counts_below_their_minimum_are_refused() {
-    let d = Config::default;
+    refused(with(&[("batch_size", "0")]), "batch_size", ">= 1");
+    refused(with(&[("feature_dim", "0")]), "feature_dim", ">= 1");
+    refused(with(&[("hidden_dim", "0")]), "hidden_dim", ">= 1");
     refused(
-        Config {
-            batch_size: 0,
-            ..d()
-        },
-        "batch_size",
-        ">= 1",
-    );
-    refused(
-        Config {
-            feature_dim: 0,
-            ..d()
-        },
-        "feature_dim",
-        ">= 1",
-    );
-    refused(
-        Config {
-            hidden_dim: 0,
-            ..d()
-        },
-        "hidden_dim",
-        ">= 1",
-    );
-    refused(
-        Config {
-            encoder_channels: 0,
-            ..d()
-        },
+        with(&[("encoder_channels", "0")]),
         "encoder_channels",
         ">= 1",
     );
+    refused(with(&[("num_mixtures", "0")]), "num_mixtures", ">= 1");
     refused(
-        Config {
-            num_mixtures: 0,
-            ..d()
-        },
-        "num_mixtures",
-        ">= 1",
-    );
-    refused(
-        Config {
-            num_target_samples: 0,
-            ..d()
-        },
+        with(&[("num_target_samples", "0")]),
         "num_target_samples",
         ">= 1",
     );
     refused(
-        Config {
-            num_noise_levels: 1,
-            ..d()
-        },
+        with(&[("num_noise_levels", "1")]),
         "num_noise_levels",
         ">= 2",
     );
+    refused(with(&[("replay_capacity", "0")]), "replay_capacity", ">= 1");
+    refused(with(&[("nstep", "0")]), "nstep", ">= 1");
     refused(
-        Config {
-            replay_capacity: 0,
-            ..d()
-        },
-        "replay_capacity",
-        ">= 1",
-    );
-    refused(Config { nstep: 0, ..d() }, "nstep", ">= 1");
-    refused(
-        Config {
-            time_embed_dim: 7,
-            ..d()
-        },
+        with(&[("time_embed_dim", "7")]),
         "time_embed_dim",
         "even and >= 4",
     );
     refused(
-        Config {
-            time_embed_dim: 2,
-            ..d()
-        },
+        with(&[("time_embed_dim", "2")]),
         "time_embed_dim",
         "even and >= 4",
     );
-    refused(
-        Config {
-            shift_pad: -1,
-            ..d()
-        },
-        "shift_pad",
-        ">= 0",
-    );
+    refused(with(&[("shift_pad", "-1")]), "shift_pad", ">= 0");
 }
 
 #[test]
 fn rates_and_scales_outside_their_interval_are_refused() {
-    let d = Config::default;
-    for lr in [0.0, -1e-4, f64::NAN, f64::INFINITY] {
-        refused(Config { lr, ..d() }, "lr", "a finite number > 0");
+    for lr in ["0.0", "-1e-4", "nan", "inf"] {
+        refused(with(&[("lr", lr)]), "lr", "a finite number > 0");
     }
+    refused(with(&[("adam_eps", "0.0")]), "adam_eps", "> 0");
+    refused(with(&[("adam_beta1", "1.0")]), "adam_beta1", "in [0, 1)");
+    refused(with(&[("adam_beta2", "-0.1")]), "adam_beta2", "in [0, 1)");
+    refused(with(&[("tau", "1.5")]), "tau", "in [0, 1]");
+    refused(with(&[("gamma", "nan")]), "gamma", "in [0, 1]");
     refused(
-        Config {
-            adam_eps: 0.0,
-            ..d()
-        },
-        "adam_eps",
-        "> 0",
-    );
-    refused(
-        Config {
-            adam_beta1: 1.0,
-            ..d()
-        },
-        "adam_beta1",
-        "in [0, 1)",
-    );
-    refused(
-        Config {
-            adam_beta2: -0.1,
-            ..d()
-        },
-        "adam_beta2",
-        "in [0, 1)",
-    );
-    refused(Config { tau: 1.5, ..d() }, "tau", "in [0, 1]");
-    refused(
-        Config {
-            gamma: f64::NAN,
-            ..d()
-        },
-        "gamma",
-        "in [0, 1]",
-    );
-    refused(
-        Config {
-            critic_init_scale: 0.0,
-            ..d()
-        },
+        with(&[("critic_init_scale", "0.0")]),
         "critic_init_scale",
         "> 0",
     );
+    refused(with(&[("sigma_min", "0.0")]), "sigma_min", "> 0");
     refused(
-        Config {
-            sigma_min: 0.0,
-            ..d()
-        },
-        "sigma_min",
-        "> 0",
-    );
-    refused(
-        Config {
-            sigma_max: 0.001,
-            ..d()
-        },
+        with(&[("sigma_max", "0.001")]),
         "sigma_max",
         "> sigma_min = 0.002",
     );
-    refused(Config { rho: -7.0, ..d() }, "rho", "> 0");
-    refused(
-        Config {
-            sigma_data: 0.0,
-            ..d()
-        },
-        "sigma_data",
-        "> 0",
-    );
-    refused(Config { eta: -0.05, ..d() }, "eta", ">= 0");
-    refused(
-        Config {
-            ppe_alpha: -2.0,
-            ..d()
-        },
-        "ppe_alpha",
-        ">= 0",
-    );
-    refused(
-        Config {
-            dormant_tau: -0.1,
-            ..d()
-        },
-        "dormant_tau",
-        ">= 0",
-    );
+    refused(with(&[("rho", "-7.0")]), "rho", "> 0");
+    refused(with(&[("sigma_data", "0.0")]), "sigma_data", "> 0");
+    refused(with(&[("eta", "-0.05")]), "eta", ">= 0");
+    refused(with(&[("ppe_alpha", "-2.0")]), "ppe_alpha", ">= 0");
+    refused(with(&[("dormant_tau", "-0.1")]), "dormant_tau", ">= 0");
     // The edges of the ranges are allowed.
-    Config {
-        tau: 1.0,
-        gamma: 0.0,
-        ppe_alpha: 0.0,
-        eta: 0.0,
-        adam_beta1: 0.0,
-        ..d()
-    }
+    with(&[
+        ("tau", "1.0"),
+        ("gamma", "0.0"),
+        ("ppe_alpha", "0.0"),
+        ("eta", "0.0"),
+        ("adam_beta1", "0.0"),
+    ])
     .validate()
     .unwrap();
 }

@@ -10,17 +10,16 @@ const LOW: [f64; 2] = [0.0, -5.0];
 const HIGH: [f64; 2] = [10.0, -3.0];
 
 fn cfg(algo: Algo) -> Config {
-    Config {
-        algo,
-        batch_size: 4,
-        seed_frames: 20,
-        exploration_frames: 40,
-        update_every_steps: 2,
-        action_repeat: 2,
-        nstep: 1,
-        replay_capacity: 1000,
-        ..Config::preset("tiny").unwrap()
-    }
+    let mut c = Config::preset("tiny").unwrap();
+    c.algo = algo;
+    c.method.batch_size = 4;
+    c.schedule.seed_frames = 20;
+    c.schedule.exploration_frames = 40;
+    c.schedule.update_every_steps = 2;
+    c.schedule.action_repeat = 2;
+    c.method.nstep = 1;
+    c.method.replay_capacity = 1000;
+    c
 }
 
 fn state(x: f32) -> Observation {
@@ -194,7 +193,7 @@ fn what_is_stored_between_updates_owes_its_updates_in_the_same_phase() {
         .unwrap()
         .is_none());
     let done = l.c.updates - before;
-    let owed = owed0 + 2.0 + envs.stored as f64 / cfg.update_every_steps as f64;
+    let owed = owed0 + 2.0 + envs.stored as f64 / cfg.schedule.update_every_steps as f64;
     assert_eq!(done, owed.floor() as u64, "{} stored", envs.stored);
     assert!(
         envs.stored >= 2 && l.c.owed < 1.0,
@@ -208,9 +207,10 @@ fn what_is_stored_between_updates_owes_its_updates_in_the_same_phase() {
 
 #[test]
 fn exploration_is_uniform_in_the_box_then_the_policy_acts() {
-    let cfg = Config {
-        exploration_frames: 4000,
-        ..cfg(Algo::Cp3er)
+    let cfg = {
+        let mut c = cfg(Algo::Cp3er);
+        c.schedule.exploration_frames = 4000;
+        c
     };
     let mut l = learner(&cfg);
     let obs = state(0.5);
@@ -228,7 +228,7 @@ fn exploration_is_uniform_in_the_box_then_the_policy_acts() {
         "mean {mean} var {var}"
     );
     // Past the exploration frames the loop's RNG is not drawn from: the algorithm acts.
-    l.c.frame = cfg.exploration_frames;
+    l.c.frame = cfg.schedule.exploration_frames;
     let before = rng_state(&l.rng);
     l.act(&[&obs]).unwrap();
     assert_eq!(rng_state(&l.rng), before);
@@ -267,9 +267,10 @@ fn the_replay_stores_policy_space_actions_and_the_env_gets_its_bounds() {
 #[test]
 fn a_resumed_learner_continues_exactly_as_the_uninterrupted_one() {
     for algo in [Algo::Cp3er, Algo::Drqv2] {
-        let cfg = Config {
-            stddev_schedule: "linear(1.0,0.1,100)".into(),
-            ..cfg(algo)
+        let cfg = {
+            let mut c = cfg(algo);
+            c.drqv2.stddev_schedule = "linear(1.0,0.1,100)".into();
+            c
         };
         let dir = std::env::temp_dir().join(format!(
             "cp3er-resume-{}-{}",

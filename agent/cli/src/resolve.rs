@@ -1,9 +1,9 @@
 //! The effective config of a run: what `cp3er train` runs, `cp3er config` prints and the run
 //! directory's `config.toml` records. One order of precedence, lowest first:
 //!
-//! 1. the preset: `--preset`, else the task's ([`crate::task_settings::default_preset`]), or
+//! 1. the preset: `--preset`, else the task's ([`task_settings::default_preset`]), or
 //!    `dmc-cpu` for pixels without a GPU (not for Meta-World tasks);
-//! 2. the task's release settings ([`crate::task_settings::apply`]);
+//! 2. the task's release settings ([`task_settings::apply`]);
 //! 3. `--set KEY=VALUE` overrides, in order;
 //! 4. `--algo`, `--frames`, `--image-size` and `--render-quality`.
 //!
@@ -11,8 +11,10 @@
 //! `dmc-medium` defaults, no per-task settings are added); steps 3 and 4 still apply.
 use std::path::Path;
 
-use crate::task_settings::{self, Applied};
-use crate::{Algo, Config, Error, RenderQuality, Result};
+use crate::run_config::RunConfig;
+use crate::RenderChoice;
+use cp3er_agent::task_settings::{self, Applied};
+use cp3er_agent::{Algo, Error, Result};
 
 /// The preset a CPU-only pixel run gets when neither `--preset` nor `--config` is given.
 pub const CPU_PRESET: &str = "dmc-cpu";
@@ -35,7 +37,7 @@ pub struct ConfigRequest<'a> {
     /// `--image-size`.
     pub image_size: Option<u32>,
     /// `--render-quality`.
-    pub render_quality: Option<RenderQuality>,
+    pub render_quality: Option<RenderChoice>,
     /// Pixels on a machine without a GPU (picks [`CPU_PRESET`] when no preset is named).
     pub cpu_pixels: bool,
 }
@@ -43,8 +45,8 @@ pub struct ConfigRequest<'a> {
 /// The effective config and what the per-task step did.
 #[derive(Clone, Debug)]
 pub struct Resolved {
-    /// The config the run trains with.
-    pub config: Config,
+    /// The config the run trains with, and its render settings.
+    pub config: RunConfig,
     /// The per-task settings applied, or why none were.
     pub task_settings: Applied,
 }
@@ -53,15 +55,17 @@ pub struct Resolved {
 pub fn resolve(req: &ConfigRequest) -> Result<Resolved> {
     let (mut config, task_settings) = match req.config_file {
         Some(f) => {
-            let c = Config::from_file(f)
+            let text = std::fs::read_to_string(f)
+                .map_err(|e| Error::Request(format!("--config {}: {e}", f.display())))?;
+            let c = RunConfig::from_toml(&text)
                 .map_err(|e| Error::Request(format!("--config {}: {e}", f.display())))?;
             (c, Applied::ConfigFile)
         }
         None => {
             let name = req.preset.unwrap_or_else(|| default_preset(req));
             let mut c =
-                Config::preset(name).map_err(|e| Error::Request(format!("--preset: {e}")))?;
-            let applied = task_settings::apply(&mut c, req.task);
+                RunConfig::preset(name).map_err(|e| Error::Request(format!("--preset: {e}")))?;
+            let applied = task_settings::apply(&mut c.agent, req.task);
             (c, applied)
         }
     };
@@ -69,16 +73,16 @@ pub fn resolve(req: &ConfigRequest) -> Result<Resolved> {
         config = apply_sets(&config, req.set)?;
     }
     if let Some(algo) = req.algo {
-        config.algo = algo;
+        config.agent.algo = algo;
     }
     if let Some(f) = req.frames {
-        config.num_train_frames = f;
+        config.agent.schedule.num_train_frames = f;
     }
     if let Some(s) = req.image_size {
-        config.image_size = s;
+        config.render.image_size = s;
     }
     if let Some(q) = req.render_quality {
-        config.render_quality = q;
+        config.render.render_quality = q;
     }
     config.validate()?;
     Ok(Resolved {
@@ -98,9 +102,8 @@ fn default_preset(req: &ConfigRequest) -> &'static str {
 
 /// `cfg` with `KEY=VALUE` overrides applied in order; an unknown key is an error naming it and
 /// listing the fields, a bad value one naming the field and its range.
-pub fn apply_sets(cfg: &Config, sets: &[String]) -> Result<Config> {
-    let mut table: toml::Table =
-        toml::from_str(&cfg.to_toml()).map_err(|e| Error::Config(e.to_string()))?;
+pub fn apply_sets(cfg: &RunConfig, sets: &[String]) -> Result<RunConfig> {
+    let mut table = cfg.to_table();
     for kv in sets {
         let Some((k, v)) = kv.split_once('=') else {
             return Err(Error::Request(format!(
@@ -121,8 +124,7 @@ pub fn apply_sets(cfg: &Config, sets: &[String]) -> Result<Config> {
             .unwrap_or_else(|| toml::Value::String(v.to_string()));
         table.insert(k.to_string(), value);
     }
-    let text = toml::to_string(&table).map_err(|e| Error::Config(e.to_string()))?;
-    Config::from_toml(&text).map_err(|e| Error::Request(format!("--set: {e}")))
+    RunConfig::from_table(table).map_err(|e| Error::Request(format!("--set: {e}")))
 }
 
 #[cfg(test)]
@@ -138,7 +140,7 @@ mod tests {
 
     #[test]
     fn the_group_picks_the_preset_and_the_cpu_picks_dmc_cpu() {
-        let name = |r: ConfigRequest| resolve(&r).unwrap().config.name;
+        let name = |r: ConfigRequest| resolve(&r).unwrap().config.agent.name;
         assert_eq!(name(req("dmc/dog_run")), "dmc-hard");
         assert_eq!(name(req("dmc/cheetah_run")), "dmc-medium");
         assert_eq!(name(req("metaworld/reach-v3")), "metaworld");
@@ -160,15 +162,63 @@ mod tests {
             ..req("dmc/walker_walk")
         })
         .unwrap();
-        let c = r.config;
-        assert_eq!((c.nstep, c.batch_size), (1, 64));
-        assert_eq!((c.algo, c.num_train_frames), (Algo::Cp3er, 5000));
+        let c = r.config.agent;
+        assert_eq!((c.method.nstep, c.method.batch_size), (1, 64));
+        assert_eq!((c.algo, c.schedule.num_train_frames), (Algo::Cp3er, 5000));
         assert!(matches!(r.task_settings, Applied::Task { .. }));
         assert!(
             r.task_settings.to_string().contains("nstep = 1"),
             "{}",
             r.task_settings
         );
+    }
+
+    #[test]
+    fn set_reaches_every_section_and_the_render_settings_by_their_flat_keys() {
+        let set = [
+            "image_size=48",
+            "stddev_clip=0.5",
+            "seed_frames=7",
+            "hidden_dim=64",
+        ]
+        .map(String::from);
+        let c = resolve(&ConfigRequest {
+            set: &set,
+            preset: Some("dmc-cpu"),
+            ..req("dmc/cartpole_balance")
+        })
+        .unwrap()
+        .config;
+        assert_eq!(
+            (
+                c.render.image_size,
+                c.agent.drqv2.stddev_clip,
+                c.agent.schedule.seed_frames,
+                c.agent.method.hidden_dim
+            ),
+            (48, 0.5, 7, 64)
+        );
+        assert_eq!(c.render.render_quality, RenderChoice::Fast);
+        let refused = |kv: &str| {
+            resolve(&ConfigRequest {
+                set: &[kv.to_string()],
+                ..req("dmc/cartpole_balance")
+            })
+            .unwrap_err()
+            .to_string()
+        };
+        let e = refused("image_sise=48");
+        assert!(
+            e.contains("unknown config field \"image_sise\"") && e.contains("\"image_size\""),
+            "{e}"
+        );
+        let e = refused("image_size=8");
+        assert!(
+            e.contains("image_size must be in [16, 512] pixels, got 8"),
+            "{e}"
+        );
+        let e = refused("render_quality=nice");
+        assert!(e.contains("render_quality must be"), "{e}");
     }
 
     #[test]
@@ -182,7 +232,13 @@ mod tests {
             ..req("dmc/walker_walk")
         })
         .unwrap();
-        assert_eq!((r.config.nstep, r.config.batch_size), (3, 256));
+        assert_eq!(
+            (
+                r.config.agent.method.nstep,
+                r.config.agent.method.batch_size
+            ),
+            (3, 256)
+        );
         assert_eq!(r.task_settings, Applied::ConfigFile);
         std::fs::remove_dir_all(&dir).unwrap();
     }
