@@ -36,6 +36,7 @@ import argparse
 import csv
 import datetime as dt
 import json
+import math
 import re
 import statistics
 import subprocess
@@ -104,10 +105,10 @@ class Setting:
     source: str
 
 
-def data_file(task: str) -> Path:
-    """The CSV file that holds a task's rows: one per suite."""
+def data_file(task: str, states: bool = False) -> Path:
+    """The CSV file that holds a task's rows: one per suite and observation kind."""
     suite = task.split("/", 1)[0]
-    return DATA / f"{suite}_pixels.csv"
+    return DATA / f"{suite}_{'states' if states else 'pixels'}.csv"
 
 
 def read_rows(path: Path) -> list[dict[str, str]]:
@@ -324,6 +325,65 @@ def headline_table(rows: list[dict[str, str]], floor_rows: list[dict[str, str]])
             cells += [f"{f['random']:.1f}" if "random" in f else "–", f"{const[0]:.1f} ({const[1]})" if const else "–"]
             frames = f"{frame // 1000}k" if frame else f"< {TABLE_FRAMES[0] // 1000}k"
             out.append(f"| {task} | {preset_label(*pv)}, {size}x{size} | {frames} | {seeds} | " + " | ".join(cells) + " |\n")
+    return "".join(out)
+
+
+def budget_only(deviations: str) -> bool:
+    """Whether a run's `deviations` change only its length (`num_train_frames`), so that its
+    evaluations up to that length are the preset's."""
+    return all(d.startswith("num_train_frames=") for d in deviations.split("; ") if d)
+
+
+def welch_ci(a: list[float], b: list[float], level: float = 0.95) -> tuple[float, float, float] | None:
+    """mean(a) - mean(b) and its `level` confidence interval by Welch's t (unequal variances;
+    sample variances, Welch-Satterthwaite degrees of freedom); None with fewer than 2 values on
+    a side or no spread at all."""
+    from scipy import stats
+    if len(a) < 2 or len(b) < 2:
+        return None
+    d = statistics.fmean(a) - statistics.fmean(b)
+    va, vb = statistics.variance(a) / len(a), statistics.variance(b) / len(b)
+    if va + vb == 0:
+        return None
+    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
+    h = stats.t.ppf(0.5 + level / 2, df) * math.sqrt(va + vb)
+    return d, d - h, d + h
+
+
+def release_check_table(rows: list[dict[str, str]]) -> str:
+    """Per DMC task, authors' release and preset version: ours (the same algorithm at the preset,
+    changed at most in length; of several runs of a seed, the longest) against the release run at the preset's sizes, on the seeds both
+    ran, at the last of TABLE_FRAMES that every one of those seeds reached in both; the
+    difference of the means with its 95% interval by Welch's t."""
+    out = ["| task | preset | algorithm | frames | seeds | ours | release | ours − release (95% CI, Welch) |\n",
+           "|---|---|---|---:|---|---:|---:|---:|\n"]
+    for task in dmc_tasks(rows):
+        settings = by_setting(rows, task, "eval_return")
+        for algo in OURS:
+            for pv, rel in release_settings(rows, task, algo).items():
+                ours: dict[int, dict[int, float]] = {}
+                for st, seeds in settings.items():
+                    if (st.algo, st.preset, st.preset_version, st.source) == (algo, *pv, "run") \
+                            and budget_only(st.deviations):
+                        # One run per seed: the longest (a shorter run of the same seed is another run).
+                        for k, v in seeds.items():
+                            if max(v) > max(ours.get(k, {0: 0})):
+                                ours[k] = v
+                both = sorted(set(ours) & set(rel))
+                frame = max((f for f in TABLE_FRAMES if all(f in ours[k] and f in rel[k] for k in both)),
+                            default=None) if both else None
+                if frame is None:
+                    continue
+                a, b = [ours[k][frame] for k in both], [rel[k][frame] for k in both]
+                ci = welch_ci(a, b)
+                diff = (f"{ci[0]:+.1f} [{ci[1]:+.1f}, {ci[2]:+.1f}]" if ci
+                        else f"{statistics.fmean(a) - statistics.fmean(b):+.1f} (one seed: no interval)")
+                size = next(int(r["image_size"]) for r in rows if r["task"] == task
+                            and r["algo"] == f"release-{algo}" and int(r["preset_version"]) == pv[1])
+                pick = lambda d: {k: d[k] for k in both}  # noqa: E731
+                out.append(f"| {task} | {preset_label(*pv)}, {size}x{size} | {ALGO_NAMES[algo].split(' (')[0]} | "
+                           f"{frame // 1000}k | {', '.join(map(str, both))} | {cell(pick(ours), frame)} | "
+                           f"{cell(pick(rel), frame)} | {diff} |\n")
     return "".join(out)
 
 
@@ -578,6 +638,7 @@ OVERVIEWS = {
     "frontier": frontier_table,
     "budget": budget_table,
     "spread": lambda rows: spread_table(read_rows(SPREAD)),
+    "release-check": release_check_table,
 }
 
 
@@ -771,15 +832,20 @@ def run_columns(run: Path, deviations: str, cp3er: Path, note: str) -> dict[str,
     """The columns every data row of a run folder shares: what ran (task, algo, seed, sizes,
     preset and its version: config.toml's `preset_version`, 1 where the file predates it), where
     it differs from its preset at that version (`deviations`: 'auto' asks `cp3er config`), and
-    the date of its last metrics row."""
+    the date of its last metrics row. A run from states has image_size 0, render_quality "-" and
+    `obs=state` first among its deviations, as the rows of dmc_states.csv."""
     info = json.loads((run / "run.json").read_text())
     cfg = tomllib.loads((run / "config.toml").read_text())
     task, algo, version = info["task"], cfg.get("algo", "cp3er"), int(cfg.get("preset_version", 1))
     dev = deviations if deviations != "auto" else deviations_of(run, task, cfg["name"], version, algo, cp3er)
+    states = info.get("obs") == "state"
+    if states:
+        dev = "; ".join(x for x in ("obs=state", dev) if x)
     when = dt.datetime.fromtimestamp((run / "metrics.jsonl").stat().st_mtime, dt.timezone.utc)
     return {"task": task, "algo": algo, "seed": str(int(info["seed"])),
-            "image_size": str(info["image_size"]), "preset": cfg["name"], "preset_version": str(version),
-            "render_quality": str(info.get("render_quality", "suite")),
+            "image_size": "0" if states else str(info["image_size"]), "preset": cfg["name"],
+            "preset_version": str(version),
+            "render_quality": "-" if states else str(info.get("render_quality", "suite")),
             "deviations": "; ".join(x for x in (dev, note) if x), "date": when.date().isoformat(),
             "source": "run"}
 
@@ -802,7 +868,7 @@ def export(runs: list[Path], deviations: str, cp3er: Path, note: str = "") -> No
         if task.startswith("metaworld/"):
             for r, e in zip(new, evals):
                 r["eval_success"] = "" if e.get("success_rate") is None else f"{e['success_rate']:.2f}"
-        path = data_file(task)
+        path = data_file(task, states=base["image_size"] == "0")
         write_rows(path, new, COLUMNS + (["eval_success"] if task.startswith("metaworld/") else []))
         print(f"{run}: {len(new)} eval rows -> {path.relative_to(ROOT)} (deviations: {base['deviations'] or 'none'})")
 
