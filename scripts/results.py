@@ -68,6 +68,13 @@ VERSIONED_PRESETS = {"dmc-cpu"}
 FLOORS = DATA / "random_returns.csv"
 FLOOR_COLUMNS = ["task", "policy", "episodes", "seed", "action_repeat", "mean", "std", "max", "date"]
 FLOOR_KEY = ("task", "policy", "episodes", "seed", "action_repeat")
+#: Runs from states (`cp3er train --obs state`; `export` writes them here).
+DMC_STATES = DATA / "dmc_states.csv"
+#: The paper's state-based table (CP3ER, CPQL, DreamerV3), transcribed.
+PAPER_STATES = DATA / "cp3er_paper_states.csv"
+#: The state table's convention: the mean of the evaluations at these frames (DreamerV3's last
+#: 10 logged points at its 500K budget), averaged over seeds.
+STATES_WINDOW = tuple(range(400_000, 500_000, 10_000))
 #: Early-window figures of runs' train rows (`export-windows`, scripts/experiments/window_stats.py).
 SPREAD = DATA / "action_spread.csv"
 #: train-row field -> the frame windows (lo, hi] whose median `export-windows` records.
@@ -387,6 +394,49 @@ def release_check_table(rows: list[dict[str, str]]) -> str:
     return "".join(out)
 
 
+def states_runs(rows: list[dict[str, str]], task: str) -> dict[int, dict[int, float]]:
+    """seed -> frame -> eval return of CP3ER's runs from states on `task` at `dmc-states`, changed
+    at most in length (of several runs of a seed, the longest)."""
+    ours: dict[int, dict[int, float]] = {}
+    for st, seeds in by_setting(rows, task, "eval_return").items():
+        if (st.algo, st.preset, st.source) == ("cp3er", "dmc-states", "run") and \
+                budget_only(st.deviations.removeprefix("obs=state").removeprefix("; ")):
+            for k, v in seeds.items():
+                if max(v) > max(ours.get(k, {0: 0})):
+                    ours[k] = v
+    return ours
+
+
+def states_table(rows: list[dict[str, str]], paper_rows: list[dict[str, str]],
+                 floor_rows: list[dict[str, str]]) -> str:
+    """The paper's state-based table beside ours: per task, CP3ER at `dmc-states` (no change but
+    its length, from run files; of several runs of a seed, the longest): the table's figure (per
+    seed the mean of the evaluations at STATES_WINDOW, then mean ± std over seeds) where every
+    seed reached them, its last evaluation, and the paper's CP3ER, CPQL and DreamerV3, with the
+    random-action floor."""
+    low = floors(floor_rows)
+    out = ["| task | seeds | frames | CP3ER (ours), 400K-490K | ours, last eval | CP3ER (paper) | CPQL | "
+           "DreamerV3 | random actions |\n", "|---|---|---:|---:|---:|---:|---:|---:|---:|\n"]
+    for p in paper_rows:
+        task = p["task"]
+        ours = states_runs(rows, task)
+        seeds = ", ".join(map(str, sorted(ours))) or "not run"
+        reached = min((max(v) for v in ours.values()), default=0)
+        window = [statistics.fmean(v[f] for f in STATES_WINDOW) for v in ours.values()
+                  if all(f in v for f in STATES_WINDOW)]
+        fig = mean_std(window) if ours and len(window) == len(ours) else "–"
+        last = mean_std([v[max(v)] for v in ours.values()]) if ours else "–"
+        if ours and len({max(v) for v in ours.values()}) > 1:
+            last += " (seeds at different frames)"
+        rnd = low.get(task, {}).get("random")
+        out.append(f"| {task} | {seeds} | {f'{reached // 1000}K' if ours else '–'} | {fig} | {last} | "
+                   f"{p['cp3er']} | {p['cpql']} | {p['dreamerv3']} | "
+                   f"{f'{rnd:.1f}' if rnd is not None else '–'} |\n")
+    mean = lambda k: statistics.fmean(float(p[k]) for p in paper_rows)  # noqa: E731
+    out.append(f"| mean | | | | | {mean('cp3er'):.1f} | {mean('cpql'):.1f} | {mean('dreamerv3'):.1f} | |\n")
+    return "".join(out)
+
+
 def coverage_line(rows: list[dict[str, str]]) -> str:
     """The bottom line's sentence of what ran at each version of PRESET_VERSIONS: which of our
     algorithms, how many seeds on how many DMC tasks, to how many frames (those all seeds reached)."""
@@ -639,6 +689,7 @@ OVERVIEWS = {
     "budget": budget_table,
     "spread": lambda rows: spread_table(read_rows(SPREAD)),
     "release-check": release_check_table,
+    "states": lambda rows: states_table(read_rows(DMC_STATES), read_rows(PAPER_STATES), read_rows(FLOORS)),
 }
 
 
@@ -673,8 +724,9 @@ def stale_docs(rows: list[dict[str, str]]) -> dict[Path, list[str]]:
 def figure_of(name: str) -> tuple[Path, object] | None:
     """The figure a marker's table has (its path, and a function of the rows that draws it
     there), or None: a task's curves, the headline's and Meta-World's panels, the frontier."""
-    if name in ("headline", "metaworld", "frontier"):
-        draw_it = {"headline": draw_headline, "metaworld": draw_metaworld, "frontier": draw_frontier}[name]
+    if name in ("headline", "metaworld", "frontier", "states"):
+        draw_it = {"headline": draw_headline, "metaworld": draw_metaworld, "frontier": draw_frontier,
+                   "states": draw_states}[name]
         return FIGURES / f"data_{name}.png", draw_it
     if name in OVERVIEWS:
         return None
@@ -692,10 +744,11 @@ def draw_published(ax, task: str) -> None:
         ax.plot(f, m, color="0.45", lw=1.2)
 
 
-def draw_setting(ax, seeds: dict[int, dict[int, float]], label: str, **style) -> None:
-    """One setting's curve on `ax`: the mean over seeds at each frame, and a band from the min to
-    the max."""
-    frames = sorted({f for v in seeds.values() for f in v if f <= TABLE_FRAMES[-1]})
+def draw_setting(ax, seeds: dict[int, dict[int, float]], label: str, until: int = TABLE_FRAMES[-1],
+                 **style) -> None:
+    """One setting's curve on `ax` up to frame `until`: the mean over seeds at each frame, and a
+    band from the min to the max."""
+    frames = sorted({f for v in seeds.values() for f in v if f <= until})
     vals = [[v[f] for v in seeds.values() if f in v] for f in frames]
     line, = ax.plot(frames, [statistics.fmean(v) for v in vals], lw=1.6, label=label, **style)
     ax.fill_between(frames, [min(v) for v in vals], [max(v) for v in vals], color=line.get_color(), alpha=0.15)
@@ -782,6 +835,37 @@ def draw_headline(rows: list[dict[str, str]], path: Path) -> None:
             ax.axhline(low[task]["random"], color="k", ls=":", lw=1.2, label="random actions")
         frames_axis(ax, "eval episode return")
         ax.set_title(f"{task} from pixels", fontsize=10)
+        ax.legend(fontsize=6, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def draw_states(rows: list[dict[str, str]], path: Path) -> None:
+    """The state table's figure, a panel per task of the paper's table: CP3ER at `dmc-states`
+    (mean over seeds, band min to max), the paper's CP3ER and CPQL figures (dashed, dotted), the
+    400K-490K window they are read over (shaded) and random actions' return (black dotted)."""
+    import matplotlib.pyplot as plt
+
+    paper = read_rows(PAPER_STATES)
+    states = read_rows(DMC_STATES)
+    low = floors(read_rows(FLOORS))
+    fig, axes = panels(len(paper))
+    for ax, p in zip(axes, paper):
+        task = p["task"]
+        ours = states_runs(states, task)
+        if ours:
+            draw_setting(ax, ours, f"CP3ER (ours), dmc-states, seeds {', '.join(map(str, sorted(ours)))}",
+                         until=500_000, color="tab:blue")
+        ax.axhline(float(p["cp3er"]), color="tab:blue", ls="--", lw=1, label=f"CP3ER (paper) {p['cp3er']}")
+        ax.axhline(float(p["cpql"]), color="tab:green", ls="--", lw=1, label=f"CPQL (paper) {p['cpql']}")
+        ax.axvspan(STATES_WINDOW[0], STATES_WINDOW[-1], color="0.9", zorder=0)
+        if "random" in low.get(task, {}):
+            ax.axhline(low[task]["random"], color="k", ls=":", lw=1.2, label="random actions")
+        ax.set_xlim(0, 500_000)
+        ax.set_ylim(0, 1000)
+        frames_axis(ax, "eval episode return")
+        ax.set_title(f"{task} from states", fontsize=10)
         ax.legend(fontsize=6, loc="upper left")
     fig.tight_layout()
     fig.savefig(path)

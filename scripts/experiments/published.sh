@@ -10,6 +10,8 @@
 #   TASKS ["dmc/cartpole_balance"]  ALGOS ["cp3er drqv2"]  SEEDS ["1 2 3"]  PRESET [dmc-cpu]
 #   FRAMES [100000]  PARALLEL [2] runs at once  NICE [0]  OUT [runs/published]  EXTRA [""]
 #   CP3ER [target/release/cp3er]  EXPORT [1]: export each finished run to docs/data/, then build
+#   OBS [pixels]: `state` runs from states (docs/data/dmc_states.csv), e.g. the paper's state table:
+#   OBS=state PRESET=dmc-states ALGOS=cp3er FRAMES=500000 TASKS="dmc/hopper_hop ..." scripts/experiments/published.sh
 # A run that finished earlier (OUT/.../.done) is skipped; EXTRA's --set overrides are recorded
 # as the run's deviations by the export.
 set -uo pipefail
@@ -26,6 +28,7 @@ PARALLEL=${PARALLEL:-2}
 NICE=${NICE:-0}
 OUT=${OUT:-runs/published}
 EXTRA=${EXTRA:-}
+OBS=${OBS:-pixels}
 EXPORT=${EXPORT:-1}
 CP3ER=${CP3ER:-target/release/cp3er}
 [ -x "$CP3ER" ] || cargo build --release -p cp3er || exit 1
@@ -33,7 +36,7 @@ CP3ER=${CP3ER:-target/release/cp3er}
 run_one() { # task algo seed
   local dir="$OUT/${1//\//_}/$2-s$3"
   # shellcheck disable=SC2086
-  train_in "$dir" --algo "$2" --task "$1" --obs pixels --preset "$PRESET" --seed "$3" \
+  train_in "$dir" --algo "$2" --task "$1" --obs "$OBS" --preset "$PRESET" --seed "$3" \
     --frames "$FRAMES" $EXTRA
   if [ "$EXPORT" = 1 ] && [ -f "$dir/.done" ]; then
     python scripts/results.py export "$dir" --cp3er "$CP3ER"
