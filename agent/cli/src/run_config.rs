@@ -135,9 +135,11 @@ impl RunConfig {
         toml::Table::try_from(self).unwrap_or_default()
     }
 
-    /// The config as config.toml's text.
+    /// The config as config.toml's text, in the fields' order (the agent's sections, then the
+    /// render settings).
     pub fn to_toml(&self) -> String {
-        toml::to_string(&self.to_table()).unwrap_or_default()
+        // Plain fields and unit enums always serialize.
+        toml::to_string(self).unwrap_or_default()
     }
 
     /// Both parts' ranges.
@@ -193,6 +195,14 @@ mod tests {
             assert_eq!(&RunConfig::from_toml(&c.to_toml()).unwrap(), c);
         }
         let text = cpu.to_toml();
+        assert!(
+            text.starts_with("name = \"dmc-cpu\"\npreset_version = 2\n"),
+            "{text}"
+        );
+        assert!(
+            text.trim_end().ends_with("render_quality = \"fast\""),
+            "{text}"
+        );
         for line in [
             "preset_version = 2\n",
             "image_size = 64\n",
