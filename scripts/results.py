@@ -211,8 +211,9 @@ def task_rows(rows: list[dict[str, str]], task: str) -> list[dict[str, str]]:
     return rows + (read_rows(MW_STATES) if task.startswith("metaworld/") else [])
 
 
-def task_table(rows: list[dict[str, str]], task: str) -> str:
-    """The published-record table of one task (on Meta-World: the eval success rate)."""
+def task_table(rows: list[dict[str, str]], task: str, with_published: bool = True) -> str:
+    """The published-record table of one task (on Meta-World: the eval success rate), with
+    DrQ-v2's published curve from pixels unless not `with_published`."""
     digits = 2 if metric(task) == "eval_success" else 1
     head = ("| runs | seeds | image | settings (beside the preset's, `cp3er config`) | "
             + " | ".join(f"{f // 1000}k" for f in TABLE_FRAMES) + " |\n")
@@ -222,7 +223,7 @@ def task_table(rows: list[dict[str, str]], task: str) -> str:
         seed_list = ", ".join(str(k) for k in sorted(seeds))
         lines.append(f"| {ALGO_NAMES.get(s.algo, s.algo)} | {seed_list} | {s.image_size or 'states'} | "
                      f"{settings_text(s)} | {cells} |\n")
-    pub = published()
+    pub = published() if with_published else {}
     name = task.split("/", 1)[1]
     if any((name, f) in pub for f in TABLE_FRAMES):
         n = max(pub[(name, f)][0] for f in TABLE_FRAMES if (name, f) in pub)
@@ -694,7 +695,10 @@ OVERVIEWS = {
 
 
 def generated(name: str, rows: list[dict[str, str]]) -> str:
-    """The text a marker named `name` holds."""
+    """The text a marker named `name` holds: an overview's, `states:TASK`'s (the task's runs from
+    states), or a task's table of pixel runs."""
+    if name.startswith("states:"):
+        return task_table(read_rows(DMC_STATES), name.removeprefix("states:"), with_published=False)
     return OVERVIEWS[name](rows) if name in OVERVIEWS else task_table(rows, name)
 
 
@@ -728,7 +732,7 @@ def figure_of(name: str) -> tuple[Path, object] | None:
         draw_it = {"headline": draw_headline, "metaworld": draw_metaworld, "frontier": draw_frontier,
                    "states": draw_states}[name]
         return FIGURES / f"data_{name}.png", draw_it
-    if name in OVERVIEWS:
+    if name in OVERVIEWS or name.startswith("states:"):
         return None
     return FIGURES / f"data_{name.replace('/', '_')}.png", lambda rows, path: draw(rows, name, path)
 

@@ -687,16 +687,17 @@ pub const DMC_STATES_SOURCES: &[(&str, &str)] = &[
     ("replay_capacity = 1000000", "CPQL main.py --memory_size"),
     ("nstep = 1", "CPQL's one-step TD target (agents/ql_cm.py)"),
     ("seed_frames = exploration_frames = 10000", "CPQL main.py --online_start_steps 10000: uniform actions and no update before them"),
-    ("update_every_steps = 1", "CPQL: one update per environment step; open in the paper, to be chosen by measurement (issue 41)"),
-    ("action_repeat = 2", "DreamerV3's DMC-proprio setting, whose 500K-step scores are the table's DreamerV3 column; open in the paper and CPQL, to be chosen by measurement (issue 41)"),
+    ("update_every_steps = 1", "CPQL: one update per environment step; open in the paper; measured on walker_run, 2 seeds to 100k frames: 274.7 and 355.8 against 147.7 and 133.8 at one update per 2 steps, at twice the cost (docs/log/2026-12-24-states-update-ratio.md)"),
+    ("action_repeat = 2", "DreamerV3's DMC-proprio setting, whose 500K-step scores are the table's DreamerV3 column; open in the paper and CPQL; not measured (action repeat 1 would double the updates per frame)"),
     ("num_train_frames = 500000", "the table's budget: DreamerV3's DMC-proprio scores at 500K environment steps (frames) equal its DreamerV3 column"),
     ("eval_every_frames = 10000, eval_episodes = 10", "the table's figure is the mean of the last 10 evaluations, 400K-490K frames"),
 ];
 
 /// `dmc-states`: the paper's state-based DMC table (appendix, "Results on State-based Tasks"),
 /// which follows CPQL's setup: the paper's method at CPQL's widths and schedule. Each value and
-/// its source is in [`DMC_STATES_SOURCES`]; the update-to-data ratio and the action repeat are
-/// open in both and stand here until measured.
+/// its source is in [`DMC_STATES_SOURCES`]; of the two values open in both, the update-to-data
+/// ratio was measured (one update per agent step: twice the return at 100k frames on walker_run,
+/// 2 seeds) and the action repeat was not.
 fn dmc_states(base: Config) -> Config {
     Config {
         name: "dmc-states".into(),
