@@ -813,6 +813,16 @@ def panels(n: int):
     return fig, list(axes.flat)
 
 
+def finish_panel(ax, title: str, random: float | None) -> None:
+    """A return panel's last touches: random actions' return (black dotted) where known, the
+    frames axis, `title` and the legend."""
+    if random is not None:
+        ax.axhline(random, color="k", ls=":", lw=1.2, label="random actions")
+    frames_axis(ax, "eval episode return")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=6, loc="upper left")
+
+
 def draw_headline(rows: list[dict[str, str]], path: Path) -> None:
     """The headline's figure, a panel per DMC task: CP3ER and our DrQ-v2 at the preset (each
     version; mean over seeds, band min to max), the authors' releases where they ran (dashed), the
@@ -835,11 +845,7 @@ def draw_headline(rows: list[dict[str, str]], path: Path) -> None:
             for (preset, version), seeds in release_settings(rows, task, algo).items():
                 draw_setting(ax, seeds, f"{ALGO_NAMES['release-' + algo]}, {preset_label(preset, version, code=False)} "
                              f"sizes, seeds {', '.join(map(str, sorted(seeds)))}", color=colours["release-" + algo], ls="--")
-        if "random" in low.get(task, {}):
-            ax.axhline(low[task]["random"], color="k", ls=":", lw=1.2, label="random actions")
-        frames_axis(ax, "eval episode return")
-        ax.set_title(f"{task} from pixels", fontsize=10)
-        ax.legend(fontsize=6, loc="upper left")
+        finish_panel(ax, f"{task} from pixels", low.get(task, {}).get("random"))
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -864,13 +870,9 @@ def draw_states(rows: list[dict[str, str]], path: Path) -> None:
         ax.axhline(float(p["cp3er"]), color="tab:blue", ls="--", lw=1, label=f"CP3ER (paper) {p['cp3er']}")
         ax.axhline(float(p["cpql"]), color="tab:green", ls="--", lw=1, label=f"CPQL (paper) {p['cpql']}")
         ax.axvspan(STATES_WINDOW[0], STATES_WINDOW[-1], color="0.9", zorder=0)
-        if "random" in low.get(task, {}):
-            ax.axhline(low[task]["random"], color="k", ls=":", lw=1.2, label="random actions")
         ax.set_xlim(0, 500_000)
         ax.set_ylim(0, 1000)
-        frames_axis(ax, "eval episode return")
-        ax.set_title(f"{task} from states", fontsize=10)
-        ax.legend(fontsize=6, loc="upper left")
+        finish_panel(ax, f"{task} from states", low.get(task, {}).get("random"))
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
