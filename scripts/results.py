@@ -57,7 +57,7 @@ PUBLISHED = DATA / "drqv2_published.csv"
 #: Meta-World runs from states (docs/log/2026-12-14-metaworld-states.md), shown beside the pixel runs of their task.
 MW_STATES = DATA / "metaworld_states.csv"
 COLUMNS = ["task", "algo", "seed", "frame", "eval_return", "image_size", "preset", "preset_version",
-           "render_quality", "deviations", "date", "source", "wall_s"]
+           "render_quality", "deviations", "date", "source", "wall_s", "commit"]
 #: The columns that name one run: a new export of a run replaces the rows with the same values.
 RUN_KEY = ("task", "algo", "seed", "image_size", "preset", "preset_version", "render_quality", "deviations",
            "source")
@@ -342,6 +342,19 @@ def budget_only(deviations: str) -> bool:
     return all(d.startswith("num_train_frames=") for d in deviations.split("; ") if d)
 
 
+def longest_per_seed(settings: dict[Setting, dict[int, dict[int, float]]],
+                     keep) -> dict[int, dict[int, float]]:
+    """seed -> frame -> value over the settings `keep` accepts, one run per seed: the longest (a
+    shorter run of the same seed is another run, not more of it)."""
+    out: dict[int, dict[int, float]] = {}
+    for st, seeds in settings.items():
+        if keep(st):
+            for k, v in seeds.items():
+                if max(v) > max(out.get(k, {0: 0})):
+                    out[k] = v
+    return out
+
+
 def welch_ci(a: list[float], b: list[float], level: float = 0.95) -> tuple[float, float, float] | None:
     """mean(a) - mean(b) and its `level` confidence interval by Welch's t (unequal variances;
     sample variances, Welch-Satterthwaite degrees of freedom); None with fewer than 2 values on
@@ -369,14 +382,8 @@ def release_check_table(rows: list[dict[str, str]]) -> str:
         settings = by_setting(rows, task, "eval_return")
         for algo in OURS:
             for pv, rel in release_settings(rows, task, algo).items():
-                ours: dict[int, dict[int, float]] = {}
-                for st, seeds in settings.items():
-                    if (st.algo, st.preset, st.preset_version, st.source) == (algo, *pv, "run") \
-                            and budget_only(st.deviations):
-                        # One run per seed: the longest (a shorter run of the same seed is another run).
-                        for k, v in seeds.items():
-                            if max(v) > max(ours.get(k, {0: 0})):
-                                ours[k] = v
+                ours = longest_per_seed(settings, lambda st: budget_only(st.deviations) and
+                                        (st.algo, st.preset, st.preset_version, st.source) == (algo, *pv, "run"))
                 both = sorted(set(ours) & set(rel))
                 frame = max((f for f in TABLE_FRAMES if all(f in ours[k] and f in rel[k] for k in both)),
                             default=None) if both else None
@@ -398,14 +405,9 @@ def release_check_table(rows: list[dict[str, str]]) -> str:
 def states_runs(rows: list[dict[str, str]], task: str) -> dict[int, dict[int, float]]:
     """seed -> frame -> eval return of CP3ER's runs from states on `task` at `dmc-states`, changed
     at most in length (of several runs of a seed, the longest)."""
-    ours: dict[int, dict[int, float]] = {}
-    for st, seeds in by_setting(rows, task, "eval_return").items():
-        if (st.algo, st.preset, st.source) == ("cp3er", "dmc-states", "run") and \
-                budget_only(st.deviations.removeprefix("obs=state").removeprefix("; ")):
-            for k, v in seeds.items():
-                if max(v) > max(ours.get(k, {0: 0})):
-                    ours[k] = v
-    return ours
+    return longest_per_seed(by_setting(rows, task, "eval_return"), lambda st: (
+        (st.algo, st.preset, st.source) == ("cp3er", "dmc-states", "run")
+        and budget_only(st.deviations.removeprefix("obs=state").removeprefix("; "))))
 
 
 def states_table(rows: list[dict[str, str]], paper_rows: list[dict[str, str]],
@@ -947,10 +949,18 @@ def metrics_rows(run: Path, kind: str) -> list[dict]:
     return [r for r in rows if r.get("kind") == kind]
 
 
-def export(runs: list[Path], deviations: str, cp3er: Path, note: str = "") -> None:
-    """Append the eval rows of `runs` to their data files, replacing earlier rows of the same runs."""
+def head_commit() -> str:
+    """The checkout's commit (short), the default `commit` of exported rows."""
+    out = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                         check=False)
+    return out.stdout.strip()
+
+
+def export(runs: list[Path], deviations: str, cp3er: Path, note: str = "", commit: str = "") -> None:
+    """Append the eval rows of `runs` to their data files, replacing earlier rows of the same runs;
+    `commit` is the commit the runs' binary was built from."""
     for run in runs:
-        base = run_columns(run, deviations, cp3er, note)
+        base = {**run_columns(run, deviations, cp3er, note), "commit": commit}
         task = base["task"]
         evals = metrics_rows(run, "eval")
         new = [{**base, "frame": str(e["frame"]), "eval_return": f"{e['episode_return']:.2f}",
@@ -1055,8 +1065,9 @@ def write_rows(path: Path, new: list[dict[str, str]], columns: list[str],
         w.writerows(old + new)
 
 
-def import_release(run: Path, release: str, task: str) -> None:
-    """Append the eval rows of a release run (its eval.csv, seed from its .hydra/config.yaml)."""
+def import_release(run: Path, release: str, task: str, commit: str = "") -> None:
+    """Append the eval rows of a release run (its eval.csv, seed from its .hydra/config.yaml);
+    `commit` is this repository's commit whose release.sh and patch ran it."""
     if not (run / ".hydra" / "config.yaml").is_file() or not (run / "eval.csv").is_file():
         sys.exit(f"{run}: no .hydra/config.yaml and eval.csv: not a run of the release's train.py")
     cfg = (run / ".hydra" / "config.yaml").read_text()
@@ -1078,7 +1089,7 @@ def import_release(run: Path, release: str, task: str) -> None:
             "render_quality": ours["render_quality"][1],
             "deviations": RELEASES[release],
             "date": when.date().isoformat(), "source": "run",
-            "wall_s": f"{float(r['total_time']):.0f}"}
+            "wall_s": f"{float(r['total_time']):.0f}", "commit": commit}
            for r in read_rows(run / "eval.csv") if int(r["frame"]) > 0]
     path = data_file(task)
     write_rows(path, new, COLUMNS)
@@ -1094,6 +1105,7 @@ def main() -> int:
                    help="'auto' (diff against `cp3er config`) or the text to record")
     e.add_argument("--cp3er", type=Path, default=ROOT / "target" / "release" / "cp3er")
     e.add_argument("--note", default="", help="appended to the deviations (e.g. 'stopped at 26564 frames')")
+    e.add_argument("--commit", default=None, help="the commit the runs' binary was built from (default: HEAD)")
     w = sub.add_parser("export-windows", help="append runs' early-window figures to docs/data/action_spread.csv")
     w.add_argument("runs", nargs="+", type=Path)
     w.add_argument("--cp3er", type=Path, default=ROOT / "target" / "release" / "cp3er")
@@ -1102,16 +1114,17 @@ def main() -> int:
     r.add_argument("run", type=Path)
     r.add_argument("--release", choices=sorted(RELEASES), required=True)
     r.add_argument("--task", required=True, help="e.g. dmc/cartpole_balance")
+    r.add_argument("--commit", default=None, help="the commit whose release.sh ran it (default: HEAD)")
     sub.add_parser("build", help="rewrite the generated tables and figures")
     sub.add_parser("check", help="exit 1 when a generated table differs from the data")
     a = p.parse_args()
     rows = all_rows()
     if a.cmd == "export":
-        export(a.runs, a.deviations, a.cp3er, a.note)
+        export(a.runs, a.deviations, a.cp3er, a.note, a.commit or head_commit())
     elif a.cmd == "export-windows":
         export_windows(a.runs, a.cp3er, a.note)
     elif a.cmd == "import-release":
-        import_release(a.run, a.release, a.task)
+        import_release(a.run, a.release, a.task, a.commit or head_commit())
     elif a.cmd == "build":
         drawn: set[Path] = set()
         for path in docs():
