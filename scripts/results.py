@@ -211,24 +211,25 @@ def task_rows(rows: list[dict[str, str]], task: str) -> list[dict[str, str]]:
     return rows + (read_rows(MW_STATES) if task.startswith("metaworld/") else [])
 
 
-def task_table(rows: list[dict[str, str]], task: str, with_published: bool = True) -> str:
-    """The published-record table of one task (on Meta-World: the eval success rate), with
-    DrQ-v2's published curve from pixels unless not `with_published`."""
+def task_table(rows: list[dict[str, str]], task: str, with_published: bool = True,
+               frames: list[int] = TABLE_FRAMES) -> str:
+    """The published-record table of one task (on Meta-World: the eval success rate) at `frames`,
+    with DrQ-v2's published curve from pixels unless not `with_published`."""
     digits = 2 if metric(task) == "eval_success" else 1
     head = ("| runs | seeds | image | settings (beside the preset's, `cp3er config`) | "
-            + " | ".join(f"{f // 1000}k" for f in TABLE_FRAMES) + " |\n")
-    lines = [head, "|---|---|---|---|" + "---:|" * len(TABLE_FRAMES) + "\n"]
+            + " | ".join(f"{f // 1000}k" for f in frames) + " |\n")
+    lines = [head, "|---|---|---|---|" + "---:|" * len(frames) + "\n"]
     for s, seeds in by_setting(task_rows(rows, task), task, metric(task)).items():
-        cells = " | ".join(cell(seeds, f, digits) for f in TABLE_FRAMES)
+        cells = " | ".join(cell(seeds, f, digits) for f in frames)
         seed_list = ", ".join(str(k) for k in sorted(seeds))
         lines.append(f"| {ALGO_NAMES.get(s.algo, s.algo)} | {seed_list} | {s.image_size or 'states'} | "
                      f"{settings_text(s)} | {cells} |\n")
     pub = published() if with_published else {}
     name = task.split("/", 1)[1]
-    if any((name, f) in pub for f in TABLE_FRAMES):
-        n = max(pub[(name, f)][0] for f in TABLE_FRAMES if (name, f) in pub)
+    if any((name, f) in pub for f in frames):
+        n = max(pub[(name, f)][0] for f in frames if (name, f) in pub)
         cells = " | ".join(f"{pub[(name, f)][1]:.1f} ± {pub[(name, f)][2]:.1f}"
-                           if (name, f) in pub else "–" for f in TABLE_FRAMES)
+                           if (name, f) in pub else "–" for f in frames)
         lines.append(f"| DrQ-v2, published | {n} seeds | 84 | its release's settings (paper sizes) | "
                      f"{cells} |\n")
     return "".join(lines)
@@ -698,9 +699,11 @@ OVERVIEWS = {
 
 def generated(name: str, rows: list[dict[str, str]]) -> str:
     """The text a marker named `name` holds: an overview's, `states:TASK`'s (the task's runs from
-    states), or a task's table of pixel runs."""
+    states; `states:TASK@10k,20k` at those frames), or a task's table of pixel runs."""
     if name.startswith("states:"):
-        return task_table(read_rows(DMC_STATES), name.removeprefix("states:"), with_published=False)
+        task, _, at = name.removeprefix("states:").partition("@")
+        frames = [int(f.removesuffix("k")) * 1000 for f in at.split(",")] if at else TABLE_FRAMES
+        return task_table(read_rows(DMC_STATES), task, with_published=False, frames=frames)
     return OVERVIEWS[name](rows) if name in OVERVIEWS else task_table(rows, name)
 
 

@@ -9,7 +9,7 @@ use crate::config::{Config, ConsistencyTarget, Proxy};
 use crate::consistency::{
     consistency_loss_at, loss_weight, ConsistencyPolicy, Projected, Schedule,
 };
-use crate::critic::MogCritic;
+use crate::critic::Critic;
 use crate::encoder::Encoder;
 use crate::noise::{self, AgentRng};
 use crate::replay::Batch;
@@ -82,9 +82,9 @@ pub struct Agent {
     pub(crate) enc_vs: nn::VarStore,
     encoder: Option<Encoder>,
     pub(crate) critic_vs: nn::VarStore,
-    critic: MogCritic,
+    critic: Critic,
     pub(crate) critic_target_vs: nn::VarStore,
-    critic_target: MogCritic,
+    critic_target: Critic,
     pub(crate) actor_vs: nn::VarStore,
     actor: ConsistencyPolicy,
     pub(crate) actor_target_vs: Option<nn::VarStore>,
@@ -254,9 +254,9 @@ impl Agent {
         // Init order: encoder, critic, target critic, policy, EMA policy.
         let s = Setup::new(cfg, spec, action_dim, device, seed)?;
         let (repr, a) = (s.repr_dim, action_dim as i64);
-        let (critic_vs, critic) = s.network(|p| MogCritic::new(p, cfg, repr, a));
+        let (critic_vs, critic) = s.network(|p| Critic::new(p, cfg, repr, a));
         let (critic_target_vs, critic_target) =
-            s.target(&critic_vs, |p| MogCritic::new(p, cfg, repr, a))?;
+            s.target(&critic_vs, |p| Critic::new(p, cfg, repr, a))?;
         let (actor_vs, actor) = s.network(|p| ConsistencyPolicy::new(p, cfg, repr, a));
         let (actor_target_vs, actor_target) = match cfg.method.consistency_target {
             ConsistencyTarget::Ema => {
@@ -549,22 +549,21 @@ impl Agent {
     }
 
     /// The M target samples y of eq. 9 (no gradient): one next action a' from the policy on
-    /// next_h, then the target critic's mixture sampled.
+    /// next_h, then the target critic's mixture sampled (twin Q: its one target).
     fn critic_targets(&self, inp: &Inputs, next_h: &Tensor) -> Tensor {
         tch::no_grad(|| {
             let proj = self.actor.project(&self.actor.condition(next_h));
             let next_a = self.actor.sample_projected(&proj, &inp.next_action_z).0;
-            let z = self.critic_target.forward(next_h, &next_a);
-            let samples = z.sample(&inp.target_u, &inp.target_eps);
-            (&inp.reward + &inp.discount * samples).detach()
+            let values =
+                self.critic_target
+                    .target_values(next_h, &next_a, &inp.target_u, &inp.target_eps);
+            (&inp.reward + &inp.discount * values).detach()
         })
     }
 
     /// Eq. 9 with encoder output `h` (with gradient) and targets y: returns (loss, mean Q).
     fn critic_objective(&self, inp: &Inputs, h: &Tensor, y: &Tensor) -> (Tensor, Tensor) {
-        let z = self.critic.forward(h, &inp.action);
-        let loss = -z.log_prob(y).mean(self.kind);
-        (loss, z.mean().mean(self.kind))
+        self.critic.loss(h, &inp.action, y, self.kind)
     }
 
     /// Eq. 6 on the detached encoder output `h`: returns (loss, mean Q of pi(h), L_c, hidden
@@ -573,7 +572,7 @@ impl Agent {
         // The state's share of the first layer, once for the Q term and L_c.
         let proj = self.actor.project(&self.actor.condition(h));
         let (a_hat, acts) = self.actor.sample_projected(&proj, &inp.actor_z);
-        let q = self.critic.forward(h, &a_hat).mean().mean(self.kind);
+        let q = self.critic.q(h, &a_hat).mean(self.kind);
         let proxy = inp.proxy_action.as_ref().unwrap_or(&inp.action);
         let (s_k, s_k1, w) = (&inp.s_k, &inp.s_k1, &inp.w_k);
         let z = &inp.consistency_z;

@@ -42,6 +42,19 @@ pub enum DenoiserClamp {
     StraightThrough,
 }
 
+/// CP3ER's critic: the paper's mixture of Gaussians, or DrQ-v2's twin Q as an ablation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum CriticKind {
+    /// The mixture-of-Gaussians critic of eq. 9 (the paper, the release): one network, no min.
+    #[default]
+    Mog,
+    /// DrQ-v2's clipped double Q: two scalar heads, TD targets r + discount min(Q1', Q2'), both
+    /// heads regressed with squared error, the actor maximizing min(Q1, Q2). Not in the paper: an
+    /// ablation that separates CP3ER's critic from its policy.
+    TwinQ,
+}
+
 /// The network that gives the stop-gradient target of L_c (eq. 7).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -235,6 +248,9 @@ pub struct Method {
     /// Denoiser output clamp: `hard` (default, the paper) or `straight-through` (gradient passes
     /// saturated actions; see docs/results.md on pixels).
     pub denoiser_clamp: DenoiserClamp,
+    /// CP3ER's critic: `mog` (default, eq. 9) or `twin-q` (DrQ-v2's clipped double Q, an
+    /// ablation; `num_mixtures`, `num_target_samples` and `critic_init_scale` then go unused).
+    pub critic: CriticKind,
 
     // ---- Replay and returns ----
     /// Replay capacity |B| in transitions.
@@ -287,6 +303,7 @@ impl Default for Method {
             proxy: Proxy::Ppe,
             consistency_target: ConsistencyTarget::Ema,
             denoiser_clamp: DenoiserClamp::Hard,
+            critic: CriticKind::Mog,
             replay_capacity: 1_000_000,
             nstep: 3,
             gamma: 0.99,

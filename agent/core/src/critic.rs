@@ -1,8 +1,9 @@
 //! The mixture-of-Gaussians critic Z_phi(s, a) and its loss, eq. 9 (one network, no twin Q).
 use tch::{nn, Kind, Tensor};
 
-use crate::config::Config;
+use crate::config::{Config, CriticKind};
 use crate::consistency::ortho_linear;
+use crate::drqv2::TwinCritic;
 use crate::encoder::trunk_linear;
 
 /// A batch of K-component Gaussian mixtures over the value: each of shape [B, K].
@@ -109,4 +110,64 @@ pub fn critic_loss(
 ) -> Tensor {
     let y = (reward + discount * target_samples).detach();
     -online.log_prob(&y).mean(y.kind())
+}
+
+/// CP3ER's critic, as the config's `critic` says: the MoG of eq. 9 (the method) or DrQ-v2's twin
+/// Q (an ablation, not in the paper).
+#[derive(Debug)]
+pub enum Critic {
+    /// Z_phi of eq. 9.
+    Mog(Box<MogCritic>),
+    /// DrQ-v2's clipped double Q.
+    TwinQ(Box<TwinCritic>),
+}
+
+impl Critic {
+    pub fn new(p: &nn::Path, cfg: &Config, repr_dim: i64, action_dim: i64) -> Critic {
+        match cfg.method.critic {
+            CriticKind::Mog => Critic::Mog(Box::new(MogCritic::new(p, cfg, repr_dim, action_dim))),
+            CriticKind::TwinQ => {
+                Critic::TwinQ(Box::new(TwinCritic::new(p, cfg, repr_dim, action_dim)))
+            }
+        }
+    }
+
+    /// Target values of (h', a') for the TD targets (no gradient): the MoG's M samples drawn with
+    /// `u` and `eps` ([B, M] each), or min(Q1', Q2') [B, 1] for twin Q.
+    pub fn target_values(&self, h: &Tensor, a: &Tensor, u: &Tensor, eps: &Tensor) -> Tensor {
+        match self {
+            Critic::Mog(c) => c.forward(h, a).sample(u, eps),
+            Critic::TwinQ(c) => {
+                let (q1, q2) = c.forward(h, a);
+                q1.minimum(&q2)
+            }
+        }
+    }
+
+    /// The critic loss on targets `y` and the mean Q of (h, a): eq. 9's -mean log Z(y | h, a),
+    /// or twin Q's mse(Q1, y) + mse(Q2, y) with Q1's mean, as DrQ-v2 logs it.
+    pub fn loss(&self, h: &Tensor, a: &Tensor, y: &Tensor, kind: Kind) -> (Tensor, Tensor) {
+        match self {
+            Critic::Mog(c) => {
+                let z = c.forward(h, a);
+                (-z.log_prob(y).mean(kind), z.mean().mean(kind))
+            }
+            Critic::TwinQ(c) => {
+                let (q1, q2) = c.forward(h, a);
+                let mse = |q: &Tensor| q.mse_loss(y, tch::Reduction::Mean);
+                (mse(&q1) + mse(&q2), q1.mean(kind))
+            }
+        }
+    }
+
+    /// The value the actor maximizes in eq. 6, [B, 1]: the mixture mean, or min(Q1, Q2).
+    pub fn q(&self, h: &Tensor, a: &Tensor) -> Tensor {
+        match self {
+            Critic::Mog(c) => c.forward(h, a).mean(),
+            Critic::TwinQ(c) => {
+                let (q1, q2) = c.forward(h, a);
+                q1.minimum(&q2)
+            }
+        }
+    }
 }

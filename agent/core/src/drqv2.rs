@@ -88,7 +88,7 @@ pub struct TwinCritic {
 }
 
 impl TwinCritic {
-    fn new(p: &nn::Path, cfg: &Config, repr: i64, a: i64) -> TwinCritic {
+    pub(crate) fn new(p: &nn::Path, cfg: &Config, repr: i64, a: i64) -> TwinCritic {
         let (f, h) = (cfg.method.feature_dim as i64, cfg.method.hidden_dim as i64);
         TwinCritic {
             trunk: Trunk::new(p, repr, f),

@@ -52,8 +52,8 @@ pub mod task_settings;
 pub use agent::{Agent, UpdateMetrics};
 pub use algo::{load_algorithm, new_algorithm, Algorithm};
 pub use config::{
-    ActorInput, Algo, Config, ConsistencyTarget, DenoiserClamp, Drqv2Settings, Method, Precision,
-    Proxy, Schedule,
+    ActorInput, Algo, Config, ConsistencyTarget, CriticKind, DenoiserClamp, Drqv2Settings, Method,
+    Precision, Proxy, Schedule,
 };
 pub use drqv2::DrqV2;
 pub use replay::{Batch, ObsRef, Replay, Sampler, Transition};

@@ -4,9 +4,9 @@ use cp3er_agent::augment::random_shift;
 use cp3er_agent::consistency::{
     c_in, c_out, c_skip, karras_sigmas, loss_weight, time_of, ConsistencyPolicy,
 };
-use cp3er_agent::critic::Mog;
+use cp3er_agent::critic::{Critic, Mog};
 use cp3er_agent::dormant::dormant_ratio;
-use cp3er_agent::{Agent, Config, ObsSpec};
+use cp3er_agent::{Agent, Config, CriticKind, ObsSpec};
 use tch::{nn, Device, Kind, Tensor};
 
 fn t2(v: &[f64], r: i64, c: i64) -> Tensor {
@@ -103,6 +103,48 @@ fn mog_density_mean_and_sampling_by_hand() {
     );
     let got = Vec::<f64>::try_from(s.flatten(0, -1)).unwrap();
     assert_eq!(got, vec![1.0, 2.0, 1.0, 0.5]);
+}
+
+#[test]
+fn twin_q_critic_takes_the_min_and_regresses_both_heads() {
+    let mut cfg = Config::preset("tiny").unwrap();
+    cfg.method.critic = CriticKind::TwinQ;
+    let vs = nn::VarStore::new(Device::Cpu);
+    let critic = Critic::new(&vs.root(), &cfg, 7, 2);
+    let h = Tensor::randn([6, 7], (Kind::Float, Device::Cpu));
+    let a = Tensor::rand([6, 2], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+    let y = Tensor::randn([6, 1], (Kind::Float, Device::Cpu));
+    let Critic::TwinQ(twin) = &critic else {
+        panic!("critic = twin-q built {critic:?}")
+    };
+    let (q1, q2) = twin.forward(&h, &a);
+    let v = |t: &Tensor| Vec::<f64>::try_from(t.to_kind(Kind::Double).flatten(0, -1)).unwrap();
+    let (q1, q2, y) = (v(&q1), v(&q2), v(&y));
+    assert!(q1 != q2, "the two heads must be initialized apart");
+    let min: Vec<f64> = q1.iter().zip(&q2).map(|(a, b)| a.min(*b)).collect();
+    let close = |got: &[f64], want: &[f64]| got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-6);
+    assert!(
+        close(&v(&critic.q(&h, &a)), &min),
+        "the actor's Q is min(Q1, Q2)"
+    );
+    let (u, eps) = (
+        Tensor::rand([6, 4], (Kind::Float, Device::Cpu)),
+        Tensor::randn([6, 4], (Kind::Float, Device::Cpu)),
+    );
+    assert!(
+        close(&v(&critic.target_values(&h, &a, &u, &eps)), &min),
+        "one target, no sampling"
+    );
+    // mse(Q1, y) + mse(Q2, y), by hand.
+    let mse = |q: &[f64]| q.iter().zip(&y).map(|(q, y)| (q - y).powi(2)).sum::<f64>() / 6.0;
+    let (loss, mean_q) = critic.loss(
+        &h,
+        &a,
+        &Tensor::from_slice(&y).view([6, 1]).to_kind(Kind::Float),
+        Kind::Float,
+    );
+    assert!((loss.double_value(&[]) - (mse(&q1) + mse(&q2))).abs() < 1e-5);
+    assert!((mean_q.double_value(&[]) - q1.iter().sum::<f64>() / 6.0).abs() < 1e-6);
 }
 
 #[test]

@@ -218,6 +218,50 @@ fn drqv2_critic_loss_falls_and_actor_q_rises_on_a_fixed_batch() {
 }
 
 #[test]
+fn cp3er_with_the_twin_q_critic_learns_a_fixed_batch_and_names_its_heads() {
+    let cfg = {
+        let mut c = tiny();
+        c.method.lr = 1e-3;
+        c.method.critic = cp3er_agent::CriticKind::TwinQ;
+        c
+    };
+    let mut agent = Agent::new(&cfg, ObsSpec::pixels(9, 20, 20), 2, Device::Cpu, 0).unwrap();
+    let names: Vec<String> = agent.named_weights().into_iter().map(|(n, _)| n).collect();
+    for head in ["critic.q1.", "critic.q2.", "critic_target.q1."] {
+        assert!(
+            names.iter().any(|n| n.starts_with(head)),
+            "no {head}* in {names:?}"
+        );
+    }
+    assert!(
+        !names.iter().any(|n| n.starts_with("critic.mu")),
+        "a MoG head in {names:?}"
+    );
+    let batch = pixel_batch(16, 2);
+    let first = agent.update(&batch);
+    let mut last = first.clone();
+    for _ in 0..60 {
+        last = agent.update(&batch);
+    }
+    assert!(
+        last.critic_loss < 0.5 * first.critic_loss,
+        "critic loss {} -> {}",
+        first.critic_loss,
+        last.critic_loss
+    );
+    assert!(
+        last.actor_q > first.actor_q,
+        "{} -> {}",
+        first.actor_q,
+        last.actor_q
+    );
+    assert!(
+        last.consistency_loss.is_finite(),
+        "L_c stays on with the twin critic"
+    );
+}
+
+#[test]
 fn drqv2_noise_follows_its_schedule_and_eval_is_the_mean() {
     let cfg = {
         let mut c = tiny();
