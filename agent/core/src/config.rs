@@ -53,6 +53,10 @@ pub enum CriticKind {
     /// heads regressed with squared error, the actor maximizing min(Q1, Q2). Not in the paper: an
     /// ablation that separates CP3ER's critic from its policy.
     TwinQ,
+    /// One scalar Q head regressed with squared error on r + discount Q'(h', a'), no min: the
+    /// twin critic's first head alone (its second is built and unused). Not in the paper: it
+    /// separates the MoG's loss from twin Q's pessimism.
+    SingleQ,
 }
 
 /// The network that gives the stop-gradient target of L_c (eq. 7).
@@ -248,8 +252,9 @@ pub struct Method {
     /// Denoiser output clamp: `hard` (default, the paper) or `straight-through` (gradient passes
     /// saturated actions; see docs/results.md on pixels).
     pub denoiser_clamp: DenoiserClamp,
-    /// CP3ER's critic: `mog` (default, eq. 9) or `twin-q` (DrQ-v2's clipped double Q, an
-    /// ablation; `num_mixtures`, `num_target_samples` and `critic_init_scale` then go unused).
+    /// CP3ER's critic: `mog` (default, eq. 9), `twin-q` (DrQ-v2's clipped double Q) or `single-q`
+    /// (its first head alone), the last two ablations, in which `num_mixtures`,
+    /// `num_target_samples` and `critic_init_scale` go unused.
     pub critic: CriticKind,
 
     // ---- Replay and returns ----

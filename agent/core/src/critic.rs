@@ -120,6 +120,8 @@ pub enum Critic {
     Mog(Box<MogCritic>),
     /// DrQ-v2's clipped double Q.
     TwinQ(Box<TwinCritic>),
+    /// The twin critic's first head alone.
+    SingleQ(Box<TwinCritic>),
 }
 
 impl Critic {
@@ -129,23 +131,23 @@ impl Critic {
             CriticKind::TwinQ => {
                 Critic::TwinQ(Box::new(TwinCritic::new(p, cfg, repr_dim, action_dim)))
             }
-        }
-    }
-
-    /// Target values of (h', a') for the TD targets (no gradient): the MoG's M samples drawn with
-    /// `u` and `eps` ([B, M] each), or min(Q1', Q2') [B, 1] for twin Q.
-    pub fn target_values(&self, h: &Tensor, a: &Tensor, u: &Tensor, eps: &Tensor) -> Tensor {
-        match self {
-            Critic::Mog(c) => c.forward(h, a).sample(u, eps),
-            Critic::TwinQ(c) => {
-                let (q1, q2) = c.forward(h, a);
-                q1.minimum(&q2)
+            CriticKind::SingleQ => {
+                Critic::SingleQ(Box::new(TwinCritic::new(p, cfg, repr_dim, action_dim)))
             }
         }
     }
 
+    /// Target values of (h', a') for the TD targets (no gradient): the MoG's M samples drawn with
+    /// `u` and `eps` ([B, M] each), or the scalar Q [B, 1] (`q`) for the others.
+    pub fn target_values(&self, h: &Tensor, a: &Tensor, u: &Tensor, eps: &Tensor) -> Tensor {
+        match self {
+            Critic::Mog(c) => c.forward(h, a).sample(u, eps),
+            _ => self.q(h, a),
+        }
+    }
+
     /// The critic loss on targets `y` and the mean Q of (h, a): eq. 9's -mean log Z(y | h, a),
-    /// or twin Q's mse(Q1, y) + mse(Q2, y) with Q1's mean, as DrQ-v2 logs it.
+    /// twin Q's mse(Q1, y) + mse(Q2, y) with Q1's mean (as DrQ-v2 logs it), or mse(Q1, y).
     pub fn loss(&self, h: &Tensor, a: &Tensor, y: &Tensor, kind: Kind) -> (Tensor, Tensor) {
         match self {
             Critic::Mog(c) => {
@@ -157,10 +159,14 @@ impl Critic {
                 let mse = |q: &Tensor| q.mse_loss(y, tch::Reduction::Mean);
                 (mse(&q1) + mse(&q2), q1.mean(kind))
             }
+            Critic::SingleQ(c) => {
+                let q1 = c.forward(h, a).0;
+                (q1.mse_loss(y, tch::Reduction::Mean), q1.mean(kind))
+            }
         }
     }
 
-    /// The value the actor maximizes in eq. 6, [B, 1]: the mixture mean, or min(Q1, Q2).
+    /// The value the actor maximizes in eq. 6, [B, 1]: the mixture mean, min(Q1, Q2), or Q1.
     pub fn q(&self, h: &Tensor, a: &Tensor) -> Tensor {
         match self {
             Critic::Mog(c) => c.forward(h, a).mean(),
@@ -168,6 +174,7 @@ impl Critic {
                 let (q1, q2) = c.forward(h, a);
                 q1.minimum(&q2)
             }
+            Critic::SingleQ(c) => c.forward(h, a).0,
         }
     }
 }

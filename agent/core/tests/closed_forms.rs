@@ -145,6 +145,19 @@ fn twin_q_critic_takes_the_min_and_regresses_both_heads() {
     );
     assert!((loss.double_value(&[]) - (mse(&q1) + mse(&q2))).abs() < 1e-5);
     assert!((mean_q.double_value(&[]) - q1.iter().sum::<f64>() / 6.0).abs() < 1e-6);
+    // single-q: the same first head alone, no min.
+    cfg.method.critic = CriticKind::SingleQ;
+    let vs1 = nn::VarStore::new(Device::Cpu);
+    let single = Critic::new(&vs1.root(), &cfg, 7, 2);
+    let mut copy = vs1;
+    copy.copy(&vs).unwrap();
+    assert!(
+        close(&v(&single.q(&h, &a)), &q1),
+        "single-q's Q is the first head"
+    );
+    let y_t = Tensor::from_slice(&y).view([6, 1]).to_kind(Kind::Float);
+    let (loss1, _) = single.loss(&h, &a, &y_t, Kind::Float);
+    assert!((loss1.double_value(&[]) - mse(&q1)).abs() < 1e-5);
 }
 
 #[test]
