@@ -228,6 +228,10 @@ pub struct Method {
     pub num_target_samples: usize,
     /// Initial scale of the mixture standard deviations.
     pub critic_init_scale: f64,
+    /// beta of beta-NLL (Seitzer et al. 2022) in eq. 9: each transition's log-likelihood weighted
+    /// by stopgrad(Var Z(s, a))^beta. 0 (default) is the paper's loss; 1 gives the mixture mean
+    /// the gradient of a squared error, whatever the fitted scales. An ablation, not in the paper.
+    pub critic_nll_beta: f64,
 
     // ---- Consistency policy (eq. 1, 7) ----
     /// Number of noise levels N.
@@ -298,6 +302,7 @@ impl Default for Method {
             num_mixtures: 3,
             num_target_samples: 20,
             critic_init_scale: 1e-3,
+            critic_nll_beta: 0.0,
             num_noise_levels: 40,
             sigma_min: 0.002,
             sigma_max: 80.0,
@@ -572,7 +577,8 @@ impl Method {
         at_least("encoder_channels", self.encoder_channels as u64, 1)?;
         at_least("num_mixtures", self.num_mixtures as u64, 1)?;
         at_least("num_target_samples", self.num_target_samples as u64, 1)?;
-        positive("critic_init_scale", self.critic_init_scale)
+        positive("critic_init_scale", self.critic_init_scale)?;
+        unit_closed("critic_nll_beta", self.critic_nll_beta)
     }
 
     /// The consistency policy's noise levels and eq. 6's eta.

@@ -23,6 +23,17 @@ impl Mog {
         (self.log_w.exp() * &self.mu).sum_dim_intlist(1, true, self.mu.kind())
     }
 
+    /// The mixture's variance sum_k w_k (sigma_k^2 + mu_k^2) - mean^2, [B, 1].
+    pub fn variance(&self) -> Tensor {
+        let w = self.log_w.exp();
+        let second = (&w * (self.sigma.square() + self.mu.square())).sum_dim_intlist(
+            1,
+            true,
+            self.mu.kind(),
+        );
+        second - self.mean().square()
+    }
+
     /// log p(y) = logsumexp_k (log w_k + log N(y; mu_k, sigma_k)) for `y` [B, M], giving [B, M].
     pub fn log_prob(&self, y: &Tensor) -> Tensor {
         let y = y.unsqueeze(2);
@@ -62,6 +73,8 @@ pub struct MogCritic {
     scale: nn::Linear,
     logits: nn::Linear,
     init_scale: f64,
+    /// beta of the loss's beta-NLL weighting (0: eq. 9 as the paper has it).
+    pub nll_beta: f64,
 }
 
 impl MogCritic {
@@ -81,6 +94,7 @@ impl MogCritic {
             scale: ortho_linear(p / "scale", h, k),
             logits: ortho_linear(p / "logits", h, k),
             init_scale: cfg.method.critic_init_scale,
+            nll_beta: 0.0,
         }
     }
 
@@ -127,7 +141,11 @@ pub enum Critic {
 impl Critic {
     pub fn new(p: &nn::Path, cfg: &Config, repr_dim: i64, action_dim: i64) -> Critic {
         match cfg.method.critic {
-            CriticKind::Mog => Critic::Mog(Box::new(MogCritic::new(p, cfg, repr_dim, action_dim))),
+            CriticKind::Mog => {
+                let mut c = MogCritic::new(p, cfg, repr_dim, action_dim);
+                c.nll_beta = cfg.method.critic_nll_beta;
+                Critic::Mog(Box::new(c))
+            }
             CriticKind::TwinQ => {
                 Critic::TwinQ(Box::new(TwinCritic::new(p, cfg, repr_dim, action_dim)))
             }
@@ -146,13 +164,24 @@ impl Critic {
         }
     }
 
-    /// The critic loss on targets `y` and the mean Q of (h, a): eq. 9's -mean log Z(y | h, a),
+    /// The critic loss on targets `y` and the mean Q of (h, a): eq. 9's -mean log Z(y | h, a)
+    /// (each transition's weighted by stopgrad(Var Z)^beta when `critic_nll_beta` > 0),
     /// twin Q's mse(Q1, y) + mse(Q2, y) with Q1's mean (as DrQ-v2 logs it), or mse(Q1, y).
     pub fn loss(&self, h: &Tensor, a: &Tensor, y: &Tensor, kind: Kind) -> (Tensor, Tensor) {
         match self {
             Critic::Mog(c) => {
                 let z = c.forward(h, a);
-                (-z.log_prob(y).mean(kind), z.mean().mean(kind))
+                let lp = z.log_prob(y);
+                let lp = if c.nll_beta > 0.0 {
+                    lp * z
+                        .variance()
+                        .detach()
+                        .clamp_min(0.0)
+                        .pow_tensor_scalar(c.nll_beta)
+                } else {
+                    lp
+                };
+                (-lp.mean(kind), z.mean().mean(kind))
             }
             Critic::TwinQ(c) => {
                 let (q1, q2) = c.forward(h, a);

@@ -84,6 +84,8 @@ fn mog_density_mean_and_sampling_by_hand() {
         log_w: t2(&[0.25f64.ln(), 0.75f64.ln()], 1, 2),
     };
     assert!((m.mean().double_value(&[0, 0]) - 1.5).abs() < 1e-12);
+    // Var = 0.25 (1 + 0) + 0.75 (0.25 + 4) - 1.5^2 = 3.4375 - 2.25.
+    assert!((m.variance().double_value(&[0, 0]) - 1.1875).abs() < 1e-12);
     // p(1) = 0.25 N(1; 0, 1) + 0.75 N(1; 2, 0.5)
     //      = 0.25 * 0.24197072452 + 0.75 * 0.79788456080 * e^-2 = 0.06049268113 + 0.08098644977.
     let lp = m.log_prob(&t2(&[1.0, 2.0], 1, 2));
@@ -158,6 +160,45 @@ fn twin_q_critic_takes_the_min_and_regresses_both_heads() {
     let y_t = Tensor::from_slice(&y).view([6, 1]).to_kind(Kind::Float);
     let (loss1, _) = single.loss(&h, &a, &y_t, Kind::Float);
     assert!((loss1.double_value(&[]) - mse(&q1)).abs() < 1e-5);
+}
+
+#[test]
+fn beta_nll_weights_each_transition_by_its_mixture_variance() {
+    let mut cfg = Config::preset("tiny").unwrap();
+    let vs = nn::VarStore::new(Device::Cpu);
+    let h = Tensor::randn([5, 7], (Kind::Float, Device::Cpu));
+    let a = Tensor::rand([5, 2], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+    let y = Tensor::randn([5, 4], (Kind::Float, Device::Cpu)) * 0.1;
+    let mut critic = Critic::new(&vs.root(), &cfg, 7, 2);
+    let Critic::Mog(mog) = &critic else {
+        panic!("critic = mog built {critic:?}")
+    };
+    let z = mog.forward(&h, &a);
+    let (lp, var) = (z.log_prob(&y), z.variance());
+    let loss = |c: &Critic| c.loss(&h, &a, &y, Kind::Float).0.double_value(&[]);
+    let want0 = -lp.mean(Kind::Float).double_value(&[]);
+    assert!((loss(&critic) - want0).abs() < 1e-6, "beta 0 is eq. 9");
+    if let Critic::Mog(m) = &mut critic {
+        m.nll_beta = 0.5;
+    }
+    let want = -(lp * var.sqrt()).mean(Kind::Float).double_value(&[]);
+    assert!(
+        (loss(&critic) - want).abs() < 1e-6,
+        "{} against {want}",
+        loss(&critic)
+    );
+    assert!(
+        (want - want0).abs() > 1e-3,
+        "the weights must change the loss"
+    );
+    cfg.method.critic_nll_beta = 0.5;
+    let vs2 = nn::VarStore::new(Device::Cpu);
+    let Critic::Mog(m) = Critic::new(&vs2.root(), &cfg, 7, 2) else {
+        unreachable!("critic = mog")
+    };
+    assert_eq!(m.nll_beta, 0.5, "critic_nll_beta reaches the critic");
+    cfg.method.critic_nll_beta = 1.5;
+    assert!(cfg.validate().is_err(), "beta above 1 is refused");
 }
 
 #[test]
