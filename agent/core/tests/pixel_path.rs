@@ -2,7 +2,7 @@
 //! trains on the critic's gradient only, obs and next_obs get independent shifts, the critic
 //! fits a fixed pixel batch, and the replay rebuilds exactly the stacks it was given.
 use cp3er_agent::{
-    noise, Agent, Batch, Config, DrqV2, ObsRef, ObsSpec, Replay, Sampler, Transition,
+    noise, Agent, Batch, Config, DrqV2, ObsRef, ObsSpec, Replay, Sampler, Transition, UpdateMetrics,
 };
 use tch::{Device, Kind, Tensor};
 
@@ -187,19 +187,14 @@ fn obs_and_next_obs_get_independent_shifts() {
     check_independent(&p2);
 }
 
-#[test]
-fn drqv2_critic_loss_falls_and_actor_q_rises_on_a_fixed_batch() {
-    let cfg = {
-        let mut c = tiny();
-        c.method.lr = 1e-3;
-        c
-    };
-    let mut agent = DrqV2::new(&cfg, ObsSpec::pixels(9, 20, 20), 2, Device::Cpu, 0).unwrap();
+/// 61 updates on one pixel batch: the critic loss at least halves and the actor's Q rises;
+/// returns the last update's metrics.
+fn fits_a_fixed_batch(mut update: impl FnMut(&Batch) -> UpdateMetrics) -> UpdateMetrics {
     let batch = pixel_batch(16, 2);
-    let first = agent.update(&batch);
+    let first = update(&batch);
     let mut last = first.clone();
     for _ in 0..60 {
-        last = agent.update(&batch);
+        last = update(&batch);
     }
     assert!(
         last.critic_loss < 0.5 * first.critic_loss,
@@ -213,6 +208,18 @@ fn drqv2_critic_loss_falls_and_actor_q_rises_on_a_fixed_batch() {
         first.actor_q,
         last.actor_q
     );
+    last
+}
+
+#[test]
+fn drqv2_critic_loss_falls_and_actor_q_rises_on_a_fixed_batch() {
+    let cfg = {
+        let mut c = tiny();
+        c.method.lr = 1e-3;
+        c
+    };
+    let mut agent = DrqV2::new(&cfg, ObsSpec::pixels(9, 20, 20), 2, Device::Cpu, 0).unwrap();
+    let last = fits_a_fixed_batch(|b| agent.update(b));
     assert!(last.consistency_loss.is_nan(), "DrQ-v2 has no L_c");
     assert_eq!(agent.num_updates(), 61);
 }
@@ -237,24 +244,7 @@ fn cp3er_with_the_twin_q_critic_learns_a_fixed_batch_and_names_its_heads() {
         !names.iter().any(|n| n.starts_with("critic.mu")),
         "a MoG head in {names:?}"
     );
-    let batch = pixel_batch(16, 2);
-    let first = agent.update(&batch);
-    let mut last = first.clone();
-    for _ in 0..60 {
-        last = agent.update(&batch);
-    }
-    assert!(
-        last.critic_loss < 0.5 * first.critic_loss,
-        "critic loss {} -> {}",
-        first.critic_loss,
-        last.critic_loss
-    );
-    assert!(
-        last.actor_q > first.actor_q,
-        "{} -> {}",
-        first.actor_q,
-        last.actor_q
-    );
+    let last = fits_a_fixed_batch(|b| agent.update(b));
     assert!(
         last.consistency_loss.is_finite(),
         "L_c stays on with the twin critic"
