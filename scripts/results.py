@@ -415,8 +415,8 @@ def states_table(rows: list[dict[str, str]], paper_rows: list[dict[str, str]],
                  floor_rows: list[dict[str, str]]) -> str:
     """The paper's state-based table beside ours: per task, CP3ER at `dmc-states` (no change but
     its length, from run files; of several runs of a seed, the longest): the table's figure (per
-    seed the mean of the evaluations at STATES_WINDOW, then mean ± std over seeds) where every
-    seed reached them, its last evaluation, and the paper's CP3ER, CPQL and DreamerV3, with the
+    seed the mean of the evaluations at STATES_WINDOW, then mean ± std over the seeds that reached
+    them, with their count where not all did), its last evaluation, and the paper's CP3ER, CPQL and DreamerV3, with the
     random-action floor."""
     low = floors(floor_rows)
     out = ["| task | seeds | frames | CP3ER (ours), 400K-490K | ours, last eval | CP3ER (paper) | CPQL | "
@@ -428,7 +428,9 @@ def states_table(rows: list[dict[str, str]], paper_rows: list[dict[str, str]],
         reached = min((max(v) for v in ours.values()), default=0)
         window = [statistics.fmean(v[f] for f in STATES_WINDOW) for v in ours.values()
                   if all(f in v for f in STATES_WINDOW)]
-        fig = mean_std(window) if ours and len(window) == len(ours) else "–"
+        fig = mean_std(window) if window else "–"
+        if window and len(window) < len(ours):
+            fig += f" [{len(window)} of {len(ours)} seeds]"
         last = mean_std([v[max(v)] for v in ours.values()]) if ours else "–"
         if ours and len({max(v) for v in ours.values()}) > 1:
             last += " (seeds at different frames)"
