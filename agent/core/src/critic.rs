@@ -189,7 +189,7 @@ impl Critic {
                 (mse(&q1) + mse(&q2), q1.mean(kind))
             }
             Critic::SingleQ(c) => {
-                let q1 = c.forward(h, a).0;
+                let q1 = c.first(h, a);
                 (q1.mse_loss(y, tch::Reduction::Mean), q1.mean(kind))
             }
         }
@@ -203,7 +203,7 @@ impl Critic {
                 let (q1, q2) = c.forward(h, a);
                 q1.minimum(&q2)
             }
-            Critic::SingleQ(c) => c.forward(h, a).0,
+            Critic::SingleQ(c) => c.first(h, a),
         }
     }
 }

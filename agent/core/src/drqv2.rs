@@ -101,6 +101,11 @@ impl TwinCritic {
         let x = Tensor::cat(&[self.trunk.forward(h), a.shallow_clone()], 1);
         (self.q1.forward(&x), self.q2.forward(&x))
     }
+    /// Q1 alone, [B, 1] (the second head not computed).
+    pub fn first(&self, h: &Tensor, a: &Tensor) -> Tensor {
+        self.q1
+            .forward(&Tensor::cat(&[self.trunk.forward(h), a.shallow_clone()], 1))
+    }
 }
 
 /// A sample of DrQ-v2's TruncatedNormal(mu, std): mu + std * z with the noise clipped to
