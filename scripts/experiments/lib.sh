@@ -2,14 +2,20 @@
 # several at once.
 
 # run_in DIR LOG CMD...: runs CMD (stdout and stderr to LOG) in a fresh DIR, unless DIR/.done
-# says an earlier call finished it; marks DIR/.done when CMD exits 0.
+# says an earlier call finished it; marks DIR/.done when CMD exits 0. With RUN_KEEP=1 it keeps
+# DIR and appends to LOG (a resumed run).
 run_in() {
   local dir=$1 log=$2
   shift 2
   if [ -f "$dir/.done" ]; then echo "skip $dir (done)"; return 0; fi
-  rm -rf "$dir"; mkdir -p "$dir"
-  echo "$(date -u +%H:%M:%S) start $dir"
-  "$@" > "$log" 2>&1
+  if [ "${RUN_KEEP:-0}" = 1 ]; then
+    echo "$(date -u +%H:%M:%S) resume $dir"
+    "$@" >> "$log" 2>&1
+  else
+    rm -rf "$dir"; mkdir -p "$dir"
+    echo "$(date -u +%H:%M:%S) start $dir"
+    "$@" > "$log" 2>&1
+  fi
   local rc=$?
   [ $rc = 0 ] && touch "$dir/.done"
   echo "$(date -u +%H:%M:%S) done  $dir (rc $rc)"
@@ -21,12 +27,19 @@ wait_slot() {
 }
 
 # train_in DIR ARGS...: `$CP3ER train ARGS --out DIR --log warn` through run_in (log DIR.log),
-# one torch thread, at niceness ${NICE:-0}.
+# one torch thread, at niceness ${NICE:-0}. A run that was stopped before it finished (no
+# DIR/.done, a checkpoint in DIR) goes on from its latest checkpoint with `train --resume`, its
+# own config and its saved replay where it has one; RESUME=0 starts it afresh instead.
 train_in() {
   local dir=$1
   shift
-  run_in "$dir" "$dir.log" nice -n "${NICE:-0}" env OMP_NUM_THREADS=1 "$CP3ER" train "$@" \
-    --out "$dir" --log warn
+  if [ "${RESUME:-1}" = 1 ] && [ ! -f "$dir/.done" ] && [ -f "$dir/checkpoints/latest.safetensors" ]; then
+    RUN_KEEP=1 run_in "$dir" "$dir.log" nice -n "${NICE:-0}" env OMP_NUM_THREADS=1 "$CP3ER" train \
+      --resume "$dir" --log warn
+  else
+    run_in "$dir" "$dir.log" nice -n "${NICE:-0}" env OMP_NUM_THREADS=1 "$CP3ER" train "$@" \
+      --out "$dir" --log warn
+  fi
 }
 
 # for_each_run FN: `FN task algo seed` for each of $SEEDS x $TASKS x $ALGOS, $PARALLEL at once;

@@ -12,8 +12,10 @@
 #   CP3ER [target/release/cp3er]  EXPORT [1]: export each finished run to docs/data/, then build
 #   OBS [pixels]: `state` runs from states (docs/data/dmc_states.csv), e.g. the paper's state table:
 #   OBS=state PRESET=dmc-states ALGOS=cp3er FRAMES=500000 TASKS="dmc/hopper_hop ..." scripts/experiments/published.sh
-# A run that finished earlier (OUT/.../.done) is skipped; EXTRA's --set overrides are recorded
-# as the run's deviations by the export.
+# A run that finished earlier (OUT/.../.done) is skipped; one that was stopped after a checkpoint
+# (a crash, a machine's end of session) goes on from it with `train --resume` (RESUME=0: afresh;
+# EXTRA="--save-replay" keeps its replay too); EXTRA's --set overrides are recorded as the run's
+# deviations by the export.
 set -uo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 cd "$ROOT"
