@@ -170,11 +170,17 @@ impl Encoder {
                 w = w.to_kind(Kind::BFloat16);
                 b = b.map(|b| b.to_kind(Kind::BFloat16));
             }
+            x = x.conv2d(&w, b.as_ref(), [stride, stride], [0, 0], [1, 1], 1);
+            // The flatten below orders the output as [C, H, W] (the trunks' columns), a copy of
+            // a channels-last map. Made before the last ReLU, it hands that ReLU's backward an
+            // output in the layout of its gradient: with the two layouts mixed, ReLU's backward
+            // took about 4x as long (docs/benchmarks.md). relu(copy(x)) = copy(relu(x)).
+            if i == STRIDES.len() - 1 && self.channels_last {
+                x = x.contiguous();
+            }
             // In place: a conv's backward needs its input, not its output, and ReLU's backward
             // needs only its output.
-            x = x
-                .conv2d(&w, b.as_ref(), [stride, stride], [0, 0], [1, 1], 1)
-                .relu_();
+            x = x.relu_();
         }
         x.flatten(1, -1)
     }
