@@ -142,12 +142,16 @@ def test_kill9_then_resume_continues_counters(cp3er: Path, tmp_path: Path) -> No
     while time.time() < deadline and not (ckpt.exists() and any(x["frame"] >= 1200 for x in rows(out))):
         time.sleep(0.2)
     children = psutil.Process(proc.pid).children(recursive=True)
+    live = run([str(cp3er), "status", str(out)])
+    assert live.returncode == 0 and f"training (pid {proc.pid})" in live.stdout, live.stdout + live.stderr
     proc.send_signal(signal.SIGKILL)
     proc.wait(30)
     # The embedded server dies with its parent (PR_SET_PDEATHSIG).
     gone, alive = psutil.wait_procs(children, timeout=30)
     assert not alive, alive
     killed_at = max(x["frame"] for x in rows(out))
+    stopped = run([str(cp3er), "status", str(tmp_path)])
+    assert "stopped; `train --resume` goes on from" in stopped.stdout, stopped.stdout + stopped.stderr
     p = run([str(cp3er), "train", "--resume", str(out)])
     assert p.returncode == 0, p.stderr[-3000:]
     assert "resumed" in p.stderr
@@ -159,6 +163,7 @@ def test_kill9_then_resume_continues_counters(cp3er: Path, tmp_path: Path) -> No
     evals = [x["frame"] for x in r if x["kind"] == "eval"]
     assert evals == sorted(set(evals)), evals  # no evaluation repeated or lost
     assert evals[-1] == 2500
+    assert "2.5K / 2.5K" in (done := run([str(cp3er), "status", str(out)]).stdout) and "finished" in done
 
 
 def test_saved_replay_is_restored_on_resume(cp3er: Path, tmp_path: Path) -> None:

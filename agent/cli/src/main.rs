@@ -10,6 +10,7 @@ mod progress;
 mod resolve;
 mod run_config;
 mod rundir;
+mod status;
 mod tensorboard;
 mod train;
 mod video;
@@ -40,6 +41,10 @@ enum Command {
     Plot(PlotArgs),
     /// Print the version, the libtorch in use and the device training would use.
     Info(DeviceArg),
+    /// Where each run directory at or below PATHS stands: frames of its budget, last
+    /// evaluation, frames per second, time left, and training, finished or stopped (with the
+    /// checkpoint `train --resume` goes on from).
+    Status(StatusArgs),
 }
 
 /// Where tensors live.
@@ -217,6 +222,14 @@ pub struct PlotArgs {
     pub success: bool,
 }
 
+#[derive(clap::Args, Debug)]
+pub struct StatusArgs {
+    /// Run directories, or folders searched for them (`cp3er train` writes to runs/ by
+    /// default).
+    #[arg(default_value = "runs")]
+    pub paths: Vec<PathBuf>,
+}
+
 impl ServerArgs {
     /// Deadlines, token and TLS of every connection.
     pub fn client_options(&self) -> Result<cp3er_fleet::ClientOptions> {
@@ -301,6 +314,7 @@ fn main() {
         Command::Eval(a) => eval::run_cmd(a),
         Command::Plot(a) => plot::run_cmd(a),
         Command::Info(a) => info(a),
+        Command::Status(a) => status::run_cmd(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
