@@ -31,6 +31,9 @@ pub struct UpdateMetrics {
     pub consistency_loss: f64,
     /// Actor loss of eq. 6: -actor_q + eta * consistency_loss.
     pub actor_loss: f64,
+    /// Mean standard deviation sqrt(Var Z(s, a)) of the MoG critic at the replay actions,
+    /// before the step (NaN for a critic without a distribution).
+    pub critic_std: f64,
     /// Dormant ratio of the policy MLP's hidden layers, every `dormant_every` updates.
     pub dormant_ratio: Option<f64>,
     /// The critic step was skipped: non-finite loss or gradient.
@@ -561,9 +564,15 @@ impl Agent {
         })
     }
 
-    /// Eq. 9 with encoder output `h` (with gradient) and targets y: returns (loss, mean Q).
-    fn critic_objective(&self, inp: &Inputs, h: &Tensor, y: &Tensor) -> (Tensor, Tensor) {
-        self.critic.loss(h, &inp.action, y, self.kind)
+    /// Eq. 9 with encoder output `h` (with gradient) and targets y: returns (loss, mean Q,
+    /// the MoG's mean std).
+    fn critic_objective(
+        &self,
+        inp: &Inputs,
+        h: &Tensor,
+        y: &Tensor,
+    ) -> (Tensor, Tensor, Option<Tensor>) {
+        self.critic.loss_with_std(h, &inp.action, y, self.kind)
     }
 
     /// Eq. 6 on the detached encoder output `h`: returns (loss, mean Q of pi(h), L_c, hidden
@@ -646,7 +655,7 @@ impl Agent {
     ) -> Step {
         let y = self.critic_targets(inp, next_h);
         clock.mark("critic_target");
-        let (loss, mean_q) = self.critic_objective(inp, h, &y);
+        let (loss, mean_q, std) = self.critic_objective(inp, h, &y);
         clock.mark("critic_forward");
         let n_enc = self.enc_opt.params.len();
         let mut params = self.enc_opt.tensors();
@@ -668,6 +677,7 @@ impl Agent {
             lc: None,
             inf,
             acts: Vec::new(),
+            std,
         }
     }
 
@@ -687,6 +697,7 @@ impl Agent {
             lc: Some(lc),
             inf,
             acts,
+            std: None,
         }
     }
 
@@ -719,6 +730,10 @@ impl Agent {
                 actor.q.detach(),
                 lc,
                 actor.inf.to_kind(self.kind),
+                critic
+                    .std
+                    .as_ref()
+                    .map_or_else(|| critic.loss.full_like(f64::NAN), Tensor::detach),
             ];
             all.iter_mut()
                 .for_each(|t| *t = t.to_kind(Kind::Double).reshape([1]));
@@ -729,7 +744,18 @@ impl Agent {
             }
             Vec::<f64>::try_from(Tensor::cat(&all, 0).to_device(Device::Cpu))
         })
-        .unwrap_or_else(|_| vec![f64::NAN, f64::NAN, 1.0, f64::NAN, f64::NAN, f64::NAN, 1.0]);
+        .unwrap_or_else(|_| {
+            vec![
+                f64::NAN,
+                f64::NAN,
+                1.0,
+                f64::NAN,
+                f64::NAN,
+                f64::NAN,
+                1.0,
+                f64::NAN,
+            ]
+        });
         self.hooks.host_syncs += 1;
         let (critic_skipped, actor_skipped) = (v[2] != 0.0, v[6] != 0.0);
         self.enc_opt.commit(!critic_skipped);
@@ -743,7 +769,8 @@ impl Agent {
             actor_q: v[4],
             consistency_loss: v[5],
             actor_skipped,
-            dormant_ratio: if dormant { v.get(7).copied() } else { None },
+            critic_std: v[7],
+            dormant_ratio: if dormant { v.get(8).copied() } else { None },
             ..Default::default()
         }
     }
@@ -778,6 +805,8 @@ struct Step {
     lc: Option<Tensor>,
     inf: Tensor,
     acts: Vec<Tensor>,
+    /// The critic's mean std (the MoG's), read back with the metrics.
+    std: Option<Tensor>,
 }
 
 #[cfg(test)]

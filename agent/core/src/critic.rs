@@ -168,29 +168,40 @@ impl Critic {
     /// (each transition's weighted by stopgrad(Var Z)^beta when `critic_nll_beta` > 0),
     /// twin Q's mse(Q1, y) + mse(Q2, y) with Q1's mean (as DrQ-v2 logs it), or mse(Q1, y).
     pub fn loss(&self, h: &Tensor, a: &Tensor, y: &Tensor, kind: Kind) -> (Tensor, Tensor) {
+        let (loss, q, _) = self.loss_with_std(h, a, y, kind);
+        (loss, q)
+    }
+
+    /// [`Critic::loss`], and for the MoG the mean over the batch of its standard deviation
+    /// sqrt(Var Z(h, a)) (no gradient), the scale its likelihood divides the mean's error by.
+    pub fn loss_with_std(
+        &self,
+        h: &Tensor,
+        a: &Tensor,
+        y: &Tensor,
+        kind: Kind,
+    ) -> (Tensor, Tensor, Option<Tensor>) {
         match self {
             Critic::Mog(c) => {
                 let z = c.forward(h, a);
+                let var = z.variance().detach().clamp_min(0.0);
                 let lp = z.log_prob(y);
                 let lp = if c.nll_beta > 0.0 {
-                    lp * z
-                        .variance()
-                        .detach()
-                        .clamp_min(0.0)
-                        .pow_tensor_scalar(c.nll_beta)
+                    lp * var.pow_tensor_scalar(c.nll_beta)
                 } else {
                     lp
                 };
-                (-lp.mean(kind), z.mean().mean(kind))
+                let std = var.sqrt().mean(kind);
+                (-lp.mean(kind), z.mean().mean(kind), Some(std))
             }
             Critic::TwinQ(c) => {
                 let (q1, q2) = c.forward(h, a);
                 let mse = |q: &Tensor| q.mse_loss(y, tch::Reduction::Mean);
-                (mse(&q1) + mse(&q2), q1.mean(kind))
+                (mse(&q1) + mse(&q2), q1.mean(kind), None)
             }
             Critic::SingleQ(c) => {
                 let q1 = c.first(h, a);
-                (q1.mse_loss(y, tch::Reduction::Mean), q1.mean(kind))
+                (q1.mse_loss(y, tch::Reduction::Mean), q1.mean(kind), None)
             }
         }
     }

@@ -421,6 +421,7 @@ impl DrqV2 {
             actor_q,
             consistency_loss: f64::NAN,
             actor_loss,
+            critic_std: f64::NAN,
             dormant_ratio: None,
             critic_skipped,
             actor_skipped,

@@ -67,6 +67,11 @@ fn critic_loss_falls_and_actor_q_rises_on_a_fixed_batch() {
         last.actor_q
     );
     assert!(last.consistency_loss.is_finite() && last.consistency_loss >= 0.0);
+    assert!(
+        last.critic_std.is_finite() && last.critic_std > 0.0,
+        "{}",
+        last.critic_std
+    );
     assert!(!last.critic_skipped && !last.actor_skipped);
     assert_eq!(last.update, 61);
     assert_eq!(agent.num_updates(), 61);

@@ -163,6 +163,54 @@ fn twin_q_critic_takes_the_min_and_regresses_both_heads() {
 }
 
 #[test]
+fn the_critic_std_metric_is_the_mean_of_the_mixture_std() {
+    let mut cfg = Config::preset("tiny").unwrap();
+    let vs = nn::VarStore::new(Device::Cpu);
+    let h = Tensor::randn([5, 7], (Kind::Float, Device::Cpu));
+    let a = Tensor::rand([5, 2], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+    let y = Tensor::randn([5, 4], (Kind::Float, Device::Cpu)) * 0.1;
+    let critic = Critic::new(&vs.root(), &cfg, 7, 2);
+    let Critic::Mog(mog) = &critic else {
+        panic!("critic = mog built {critic:?}")
+    };
+    // sqrt(sum_k w_k (sigma_k^2 + mu_k^2) - mean^2) per transition, in float64 on the host.
+    let z = mog.forward(&h, &a);
+    let rows = |t: &Tensor| -> Vec<Vec<f64>> {
+        let t = t.to_kind(Kind::Double);
+        (0..5)
+            .map(|i| Vec::<f64>::try_from(t.get(i)).unwrap())
+            .collect()
+    };
+    let (w, mu, sigma) = (rows(&z.log_w.exp()), rows(&z.mu), rows(&z.sigma));
+    let want = (0..5)
+        .map(|i| {
+            let mean: f64 = (0..3).map(|k| w[i][k] * mu[i][k]).sum();
+            let second: f64 = (0..3)
+                .map(|k| w[i][k] * (sigma[i][k].powi(2) + mu[i][k].powi(2)))
+                .sum();
+            (second - mean * mean).sqrt()
+        })
+        .sum::<f64>()
+        / 5.0;
+    let (loss, q, std) = critic.loss_with_std(&h, &a, &y, Kind::Float);
+    let got = std.expect("the MoG has a std").double_value(&[]);
+    assert!(
+        (got - want).abs() < 1e-6 * want.max(1.0),
+        "{got} against {want}"
+    );
+    let (l2, q2) = critic.loss(&h, &a, &y, Kind::Float);
+    assert_eq!(loss.double_value(&[]), l2.double_value(&[]));
+    assert_eq!(q.double_value(&[]), q2.double_value(&[]));
+    cfg.method.critic = CriticKind::TwinQ;
+    let twin = Critic::new(&nn::VarStore::new(Device::Cpu).root(), &cfg, 7, 2);
+    let y1 = y.narrow(1, 0, 1);
+    assert!(
+        twin.loss_with_std(&h, &a, &y1, Kind::Float).2.is_none(),
+        "no distribution, no std"
+    );
+}
+
+#[test]
 fn beta_nll_weights_each_transition_by_its_mixture_variance() {
     let mut cfg = Config::preset("tiny").unwrap();
     let vs = nn::VarStore::new(Device::Cpu);

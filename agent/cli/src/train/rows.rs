@@ -63,6 +63,7 @@ impl Window {
             ("actor_q", m.actor_q),
             ("consistency_loss", m.consistency_loss),
             ("actor_loss", m.actor_loss),
+            ("critic_std", m.critic_std),
         ];
         for (k, v) in scalars {
             if v.is_finite() {

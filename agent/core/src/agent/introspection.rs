@@ -26,7 +26,7 @@ impl Agent {
             let (obs, next_obs) = self.augment(&inp);
             let (h, next_h) = self.encode(&obs, &next_obs);
             let y = self.critic_targets(&inp, &next_h);
-            let (cl, mq) = self.critic_objective(&inp, &h, &y);
+            let (cl, mq, _) = self.critic_objective(&inp, &h, &y);
             let (al, aq, lc, _) = self.actor_objective(&inp, &h);
             let v = Vec::<f64>::try_from(
                 Tensor::stack(&[cl, mq, aq, lc, al], 0)
