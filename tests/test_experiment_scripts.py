@@ -77,3 +77,34 @@ def test_a_run_without_a_checkpoint_or_with_resume_0_starts_afresh(tmp_path: Pat
     (run / "marker").touch()
     fresh = run_published(tmp_path, CHECKPOINT="1", RESUME="0")
     assert len(fresh) == 1 and "--resume" not in fresh[0] and not (run / "marker").exists()
+
+
+def test_critic_std_averages_the_train_rows_of_each_window(tmp_path: Path) -> None:
+    import csv
+    import json
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text(json.dumps({"task": "dmc/cartpole_balance", "seed": 4}))
+    rows = [
+        {"kind": "train", "frame": 500, "critic_std": 9.0, "mean_q": 9.0, "critic_loss": 9.0},
+        {"kind": "train", "frame": 1500, "critic_std": 0.2, "mean_q": 1.0, "critic_loss": 3.0},
+        {"kind": "train", "frame": 2000, "critic_std": 0.4, "mean_q": 2.0, "critic_loss": 1.0},
+        {"kind": "eval", "frame": 2000, "episode_return": 321.0},
+    ]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    out = tmp_path / "std.csv"
+    p = subprocess.run(
+        ["python3", "scripts/experiments/critic_std.py", "--label", "mog", str(run), "--at", "2000",
+         "--window", "1000", "--csv", str(out)],
+        cwd=REPO, capture_output=True, text=True, timeout=60,
+    )
+    assert p.returncode == 0, p.stderr
+    lines = [line for line in out.read_text().splitlines() if not line.startswith("#")]
+    (got,) = list(csv.DictReader(lines))
+    # The rows at 1500 and 2000 (in (1000, 2000]); the one at 500 is outside the window.
+    assert (float(got["critic_std"]), float(got["mean_q"]), float(got["critic_loss"])) == (0.3, 1.5, 2.0)
+    assert (got["seed"], float(got["eval_return"])) == ("4", 321.0)
+    bad = subprocess.run(["python3", "scripts/experiments/critic_std.py", "--label", "mog", str(tmp_path)],
+                         cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "not a run directory" in bad.stderr
