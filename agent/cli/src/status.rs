@@ -335,28 +335,17 @@ mod tests {
 
     #[test]
     fn the_rate_restarts_at_a_resume_and_keeps_to_its_window() {
-        let resumed = [
-            r#"{"frame": 1000, "wall_time": 100.0}"#,
-            r#"{"frame": 2000, "wall_time": 200.0}"#,
-            r#"{"frame": 2500, "wall_time": 5.0}"#,
-            r#"{"frame": 3500, "wall_time": 15.0}"#,
-        ];
-        let rows: Vec<Value> = resumed
-            .iter()
-            .map(|r| serde_json::from_str(r).unwrap())
-            .collect();
-        assert_eq!(recent_rate(&rows, 600.0), Some(100.0));
-        // Only the rows within the window of the last one: (3500 - 2500) / (15 - 5).
-        let long = [
-            r#"{"frame": 0, "wall_time": 0.0}"#,
-            r#"{"frame": 1000, "wall_time": 900.0}"#,
-            r#"{"frame": 2000, "wall_time": 1000.0}"#,
-        ];
-        let rows: Vec<Value> = long
-            .iter()
-            .map(|r| serde_json::from_str(r).unwrap())
-            .collect();
-        assert_eq!(recent_rate(&rows, 600.0), Some(10.0));
+        let rows = |r: &[(u64, f64)]| -> Vec<Value> {
+            r.iter()
+                .map(|(f, t)| serde_json::json!({"frame": f, "wall_time": t}))
+                .collect()
+        };
+        // The clock starts again at the resume (2500 frames): (3500 - 2500) / (15 - 5).
+        let resumed = rows(&[(1000, 100.0), (2000, 200.0), (2500, 5.0), (3500, 15.0)]);
+        assert_eq!(recent_rate(&resumed, 600.0), Some(100.0));
+        // Only the rows within 600 s of the last one: (2000 - 1000) / (1000 - 900).
+        let long = rows(&[(0, 0.0), (1000, 900.0), (2000, 1000.0)]);
+        assert_eq!(recent_rate(&long, 600.0), Some(10.0));
     }
 
     #[test]
