@@ -26,6 +26,8 @@ done
 mkdir -p "$out/checkpoints"
 [ -n "$CHECKPOINT" ] && touch "$out/checkpoints/latest.safetensors"
 [ -f "$FAIL" ] && exit 1
+# As `cp3er train` does after SIGTERM: a checkpoint, exit 0.
+[ -f "$INTERRUPT" ] && echo "interrupted, checkpoint written: 10 frames" && exit 0
 exit 0
 """
 
@@ -39,6 +41,7 @@ def run_published(tmp: Path, **env: str) -> list[str]:
     calls.unlink(missing_ok=True)
     full = dict(
         os.environ, CP3ER=str(fake), CALLS=str(calls), FAIL=str(tmp / "fail"),
+        INTERRUPT=str(tmp / "interrupt"),
         TASKS="dmc/cartpole_balance", ALGOS="cp3er", SEEDS="1", FRAMES="1000", EXPORT="0",
         PARALLEL="1", OUT=str(tmp / "runs"), **env,
     )
@@ -62,6 +65,17 @@ def test_a_run_cut_off_after_a_checkpoint_resumes_and_a_finished_one_is_skipped(
     assert (run / "marker").exists() and (run / ".done").exists()
 
     assert run_published(tmp_path, CHECKPOINT="1") == []  # done: skipped
+
+
+@pytest.mark.timeout(120)
+def test_a_run_stopped_by_sigterm_exits_0_but_is_not_done(tmp_path: Path) -> None:
+    run = tmp_path / "runs" / "dmc_cartpole_balance" / "cp3er-s1"
+    (tmp_path / "interrupt").touch()
+    run_published(tmp_path, CHECKPOINT="1")
+    assert not (run / ".done").exists()
+    (tmp_path / "interrupt").unlink()
+    assert run_published(tmp_path, CHECKPOINT="1") == [f"train --resume {run} --log warn"]
+    assert (run / ".done").exists()
 
 
 @pytest.mark.timeout(120)

@@ -2,14 +2,17 @@
 # several at once.
 
 # run_in DIR LOG CMD...: runs CMD (stdout and stderr to LOG) in a fresh DIR, unless DIR/.done
-# says an earlier call finished it; marks DIR/.done when CMD exits 0. With RUN_KEEP=1 it keeps
+# says an earlier call finished it; marks DIR/.done when CMD exits 0 without saying that it was
+# interrupted (`cp3er train` after SIGTERM: a checkpoint, exit 0). With RUN_KEEP=1 it keeps
 # DIR and appends to LOG (a resumed run).
 run_in() {
   local dir=$1 log=$2
   shift 2
   if [ -f "$dir/.done" ]; then echo "skip $dir (done)"; return 0; fi
+  local start=0
   if [ "${RUN_KEEP:-0}" = 1 ]; then
     echo "$(date -u +%H:%M:%S) resume $dir"
+    [ -f "$log" ] && start=$(wc -c < "$log")
     "$@" >> "$log" 2>&1
   else
     rm -rf "$dir"; mkdir -p "$dir"
@@ -17,6 +20,11 @@ run_in() {
     "$@" > "$log" 2>&1
   fi
   local rc=$?
+  # `cp3er train` stopped by SIGTERM or Ctrl-C exits 0 after its checkpoint: not done.
+  if [ $rc = 0 ] && tail -c +$((start + 1)) "$log" | tail -n 3 | grep -q "^interrupted, checkpoint written"; then
+    echo "$(date -u +%H:%M:%S) stopped $dir (interrupted; the same command resumes it)"
+    return 0
+  fi
   [ $rc = 0 ] && touch "$dir/.done"
   echo "$(date -u +%H:%M:%S) done  $dir (rc $rc)"
 }
