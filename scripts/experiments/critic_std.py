@@ -4,8 +4,8 @@ the replay actions, logged since 42a13f2) and `mean_q`, averaged over the train 
 `--window` frames before each `--at` frame, to a CSV, and a markdown table of the mean ± std over
 each label's seeds.
 
-    python scripts/experiments/critic_std.py --label mog runs/lagstd/mog/dmc_cartpole_balance/cp3er-s* \\
-        --label beta1 runs/lagstd/beta1/dmc_cartpole_balance/cp3er-s* --at 5000 10000 20000 30000 40000 \\
+    python scripts/experiments/critic_std.py --label mog runs/lagstd/mog/dmc_cartpole_balance/cp3er-s[123] \\
+        --label beta1 runs/lagstd/beta1/dmc_cartpole_balance/cp3er-s[123] --at 5000 10000 20000 30000 40000 \\
         --csv docs/data/critic_std.csv
 
 Each `--label NAME` names the run directories that follow it.
