@@ -6,7 +6,7 @@ each label's seeds.
 
     python scripts/experiments/critic_std.py --label mog runs/lagstd/mog/dmc_cartpole_balance/cp3er-s[123] \\
         --label beta1 runs/lagstd/beta1/dmc_cartpole_balance/cp3er-s[123] --at 5000 10000 20000 30000 40000 \\
-        --csv docs/data/critic_std.csv
+        --csv docs/data/critic_std.csv --commit 42a13f2
 
 Each `--label NAME` names the run directories that follow it.
 """
@@ -46,6 +46,7 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[tuple[str, Path]]]:
     ap.add_argument("--at", type=int, nargs="+", default=[5000, 10000, 20000, 30000, 40000])
     ap.add_argument("--window", type=int, default=2000, help="frames of train rows before each --at")
     ap.add_argument("--csv", type=Path, help="write the per-run values here")
+    ap.add_argument("--commit", default="", help="the commit the runs' binary was built from")
     args = ap.parse_args(argv)
     runs: list[tuple[str, Path]] = []
     for name, *dirs in args.label:
@@ -64,9 +65,12 @@ def main(argv: list[str]) -> None:
     for label, run in runs:
         info = json.loads((run / "run.json").read_text())
         for f, cell in windows(run, args.at, args.window).items():
-            per_run.append({"label": label, "task": info["task"], "seed": info["seed"], "frame": f, **cell})
+            per_run.append({"label": label, "task": info["task"], "seed": info["seed"], "frame": f,
+                            "preset": info.get("preset", ""), "preset_version": info.get("preset_version", 1),
+                            "commit": args.commit, **cell})
     if args.csv:
-        cols = ["label", "task", "seed", "frame", "critic_std", "mean_q", "critic_loss", "eval_return"]
+        cols = ["label", "task", "seed", "preset", "preset_version", "frame", "critic_std", "mean_q",
+                "critic_loss", "eval_return", "commit"]
         with args.csv.open("w", newline="") as fh:
             fh.write("# The MoG critic's mean std and mean Q over the train rows of the "
                      f"{args.window} frames before each frame (scripts/experiments/critic_std.py)\n")
