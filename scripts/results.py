@@ -339,8 +339,9 @@ def headline_table(rows: list[dict[str, str]], floor_rows: list[dict[str, str]])
 
 def budget_only(deviations: str) -> bool:
     """Whether a run's `deviations` change only its length (`num_train_frames`), so that its
-    evaluations up to that length are the preset's."""
-    return all(d.startswith("num_train_frames=") for d in deviations.split("; ") if d)
+    evaluations up to that length are the preset's; free-text notes (a pause, a resume) are not
+    changes of a setting."""
+    return all(d.startswith("num_train_frames=") for d in deviations.split("; ") if "=" in d and " " not in d)
 
 
 def longest_per_seed(settings: dict[Setting, dict[int, dict[int, float]]],

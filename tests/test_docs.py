@@ -414,3 +414,22 @@ def test_the_settings_table_is_what_cp3er_config_prints() -> None:
         scale = number(c["critic_init_scale"])
         assert rows["MoG critic's initial scale"][column].endswith(f"{scale})" if column == 3 else scale)
         assert (rows["frames"][column].startswith("fast")) == (c["render_quality"] == "fast")
+
+
+def test_states_table_counts_noted_runs_and_leaves_out_changed_settings() -> None:
+    """A pause or a resume written as a note keeps a run in the paper's table; a changed setting
+    takes it out. The figure is per seed the mean of the evaluations at 400K-490K frames."""
+    results = _results_module()
+
+    def run(seed: int, base: float, deviations: str) -> list[dict[str, str]]:
+        return [{"task": "dmc/hopper_hop", "algo": "cp3er", "seed": str(seed), "frame": str(f),
+                 "eval_return": str(base + f / 10_000), "image_size": "0", "preset": "dmc-states",
+                 "preset_version": "1", "render_quality": "-", "deviations": deviations,
+                 "date": "2026-12-24", "source": "run", "wall_s": "1"} for f in range(10_000, 500_001, 10_000)]
+
+    rows = (run(1, 100.0, "obs=state; paused by SIGSTOP for 106 s; resumed from checkpoint at about 270K frames")
+            + run(2, 300.0, "obs=state") + run(3, 900.0, "obs=state; critic_nll_beta=1.0"))
+    paper = [{"task": "dmc/hopper_hop", "cp3er": "299.3", "cpql": "130.1", "dreamerv3": "111.0"}]
+    line = results.states_table(rows, paper, []).splitlines()[2]
+    # seed 1: 100 + mean(40..49) = 144.5; seed 2: 344.5; seed 3 is left out (a setting changed)
+    assert line == "| dmc/hopper_hop | 1, 2 | 500K | 244.5 ± 100.0 | 250.0 ± 100.0 | 299.3 | 130.1 | 111.0 | – |"
