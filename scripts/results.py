@@ -63,7 +63,7 @@ RUN_KEY = ("task", "algo", "seed", "image_size", "preset", "preset_version", "re
            "source")
 #: Presets with more than one version (agent/core/src/config.rs, `Config::latest_preset_version`):
 #: the tables name the version of their rows.
-VERSIONED_PRESETS = {"dmc-cpu"}
+VERSIONED_PRESETS = {"dmc-cpu", "dmc-states"}
 #: Returns of uniformly random and constant actions (scripts/experiments/random_returns.py --csv).
 FLOORS = DATA / "random_returns.csv"
 FLOOR_COLUMNS = ["task", "policy", "episodes", "seed", "action_repeat", "mean", "std", "max", "date"]
@@ -251,10 +251,11 @@ def reference_setting(rows: list[dict[str, str]], task: str, algo: str,
     return next(iter(reference_settings(rows, task, algo, column).values()), None)
 
 
-def floors(rows: list[dict[str, str]]) -> dict[str, dict[str, float]]:
-    """task -> policy -> mean return per episode (FLOORS), from the most episodes recorded."""
+def floors(rows: list[dict[str, str]], action_repeat: int = 2) -> dict[str, dict[str, float]]:
+    """task -> policy -> mean return per episode (FLOORS) at `action_repeat` (the pixel presets'
+    2 unless told), from the most episodes recorded."""
     out: dict[str, dict[str, tuple[int, float]]] = {}
-    for r in rows:
+    for r in (r for r in rows if int(r["action_repeat"]) == action_repeat):
         have = out.setdefault(r["task"], {}).get(r["policy"])
         if have is None or int(r["episodes"]) > have[0]:
             out[r["task"]][r["policy"]] = (int(r["episodes"]), float(r["mean"]))
@@ -404,43 +405,65 @@ def release_check_table(rows: list[dict[str, str]]) -> str:
     return "".join(out)
 
 
-def states_runs(rows: list[dict[str, str]], task: str) -> dict[int, dict[int, float]]:
-    """seed -> frame -> eval return of CP3ER's runs from states on `task` at `dmc-states`, changed
-    at most in length (of several runs of a seed, the longest)."""
+#: `dmc-states`' versions, newest first: (version, its action repeat, what it is), as in
+#: agent/core/src/config.rs (`dmc_states`).
+STATES_VERSIONS = ((2, 1, "action repeat 1, the preset since 2026-12-24"), (1, 2, "action repeat 2"))
+
+
+def states_runs(rows: list[dict[str, str]], task: str, version: int = STATES_VERSIONS[0][0]) -> dict[int, dict[int, float]]:
+    """seed -> frame -> eval return of CP3ER's runs from states on `task` at `dmc-states` v`version`,
+    changed at most in length (of several runs of a seed, the longest)."""
     return longest_per_seed(by_setting(rows, task, "eval_return"), lambda st: (
-        (st.algo, st.preset, st.source) == ("cp3er", "dmc-states", "run")
+        (st.algo, st.preset, st.preset_version, st.source) == ("cp3er", "dmc-states", version, "run")
         and budget_only(st.deviations.removeprefix("obs=state").removeprefix("; "))))
+
+
+def states_figure(ours: dict[int, dict[int, float]]) -> float | None:
+    """The table's figure of one task's seeds: per seed the mean of the evaluations at
+    STATES_WINDOW, then the mean over the seeds that reached them (None where none did)."""
+    window = [statistics.fmean(v[f] for f in STATES_WINDOW) for v in ours.values() if all(f in v for f in STATES_WINDOW)]
+    return statistics.fmean(window) if window else None
 
 
 def states_table(rows: list[dict[str, str]], paper_rows: list[dict[str, str]],
                  floor_rows: list[dict[str, str]]) -> str:
-    """The paper's state-based table beside ours: per task, CP3ER at `dmc-states` (no change but
-    its length, from run files; of several runs of a seed, the longest): the table's figure (per
-    seed the mean of the evaluations at STATES_WINDOW, then mean ± std over the seeds that reached
-    them, with their count where not all did), its last evaluation, and the paper's CP3ER, CPQL and DreamerV3, with the
-    random-action floor."""
-    low = floors(floor_rows)
-    out = ["| task | seeds | frames | CP3ER (ours), 400K-490K | ours, last eval | CP3ER (paper) | CPQL | "
-           "DreamerV3 | random actions |\n", "|---|---|---:|---:|---:|---:|---:|---:|---:|\n"]
+    """The paper's state-based table beside ours: per task and version of `dmc-states` (the
+    newest always, an older one where it has runs), CP3ER at the preset (no change but its
+    length, from run files; of several runs of a seed, the longest): the table's figure (per seed
+    the mean of the evaluations at STATES_WINDOW, then mean ± std over the seeds that reached
+    them, with their count where not all did), its last evaluation, and the paper's CP3ER, CPQL
+    and DreamerV3, with the random-action floor at the version's action repeat. The mean row
+    gives ours where every task has its figure."""
+    out = ["| task | preset | seeds | frames | CP3ER (ours), 400K-490K | ours, last eval | CP3ER (paper) | CPQL | "
+           "DreamerV3 | random actions |\n", "|---|---|---|---:|---:|---:|---:|---:|---:|---:|\n"]
+    figures: dict[int, list[float | None]] = {}
     for p in paper_rows:
         task = p["task"]
-        ours = states_runs(rows, task)
-        seeds = ", ".join(map(str, sorted(ours))) or "not run"
-        reached = min((max(v) for v in ours.values()), default=0)
-        window = [statistics.fmean(v[f] for f in STATES_WINDOW) for v in ours.values()
-                  if all(f in v for f in STATES_WINDOW)]
-        fig = mean_std(window) if window else "–"
-        if window and len(window) < len(ours):
-            fig += f" [{len(window)} of {len(ours)} seeds]"
-        last = mean_std([v[max(v)] for v in ours.values()]) if ours else "–"
-        if ours and len({max(v) for v in ours.values()}) > 1:
-            last += " (seeds at different frames)"
-        rnd = low.get(task, {}).get("random")
-        out.append(f"| {task} | {seeds} | {f'{reached // 1000}K' if ours else '–'} | {fig} | {last} | "
-                   f"{p['cp3er']} | {p['cpql']} | {p['dreamerv3']} | "
-                   f"{f'{rnd:.1f}' if rnd is not None else '–'} |\n")
+        for version, repeat, _ in STATES_VERSIONS:
+            ours = states_runs(rows, task, version)
+            if not ours and version != STATES_VERSIONS[0][0]:
+                continue
+            seeds = ", ".join(map(str, sorted(ours))) or "not run"
+            reached = min((max(v) for v in ours.values()), default=0)
+            window = [statistics.fmean(v[f] for f in STATES_WINDOW) for v in ours.values()
+                      if all(f in v for f in STATES_WINDOW)]
+            figures.setdefault(version, []).append(states_figure(ours))
+            fig = mean_std(window) if window else "–"
+            if window and len(window) < len(ours):
+                fig += f" [{len(window)} of {len(ours)} seeds]"
+            last = mean_std([v[max(v)] for v in ours.values()]) if ours else "–"
+            if ours and len({max(v) for v in ours.values()}) > 1:
+                last += " (seeds at different frames)"
+            rnd = floors(floor_rows, repeat).get(task, {}).get("random")
+            out.append(f"| {task} | `dmc-states` v{version} | {seeds} | {f'{reached // 1000}K' if ours else '–'} | "
+                       f"{fig} | {last} | {p['cp3er']} | {p['cpql']} | {p['dreamerv3']} | "
+                       f"{f'{rnd:.1f}' if rnd is not None else '–'} |\n")
     mean = lambda k: statistics.fmean(float(p[k]) for p in paper_rows)  # noqa: E731
-    out.append(f"| mean | | | | | {mean('cp3er'):.1f} | {mean('cpql'):.1f} | {mean('dreamerv3'):.1f} | |\n")
+    v = STATES_VERSIONS[0][0]
+    have = figures.get(v, [])
+    ours_mean = f"{statistics.fmean(have):.1f}" if have and all(x is not None for x in have) else "–"
+    out.append(f"| mean | `dmc-states` v{v} | | | {ours_mean} | | {mean('cp3er'):.1f} | {mean('cpql'):.1f} | "
+               f"{mean('dreamerv3'):.1f} | |\n")
     return "".join(out)
 
 
@@ -860,21 +883,24 @@ def draw_headline(rows: list[dict[str, str]], path: Path) -> None:
 
 
 def draw_states(rows: list[dict[str, str]], path: Path) -> None:
-    """The state table's figure, a panel per task of the paper's table: CP3ER at `dmc-states`
-    (mean over seeds, band min to max), the paper's CP3ER and CPQL figures (dashed, dotted), the
-    400K-490K window they are read over (shaded) and random actions' return (black dotted)."""
+    """The state table's figure, a panel per task of the paper's table: CP3ER at each version of
+    `dmc-states` that has runs (mean over seeds, band min to max), the paper's CP3ER and CPQL
+    figures (dashed), the 400K-490K window they are read over (shaded) and random actions' return
+    at the newest version's action repeat (black dotted)."""
     import matplotlib.pyplot as plt
 
     paper = read_rows(PAPER_STATES)
     states = read_rows(DMC_STATES)
-    low = floors(read_rows(FLOORS))
+    low = floors(read_rows(FLOORS), STATES_VERSIONS[0][1])
     fig, axes = panels(len(paper))
     for ax, p in zip(axes, paper):
         task = p["task"]
-        ours = states_runs(states, task)
-        if ours:
-            draw_setting(ax, ours, f"CP3ER (ours), dmc-states, seeds {', '.join(map(str, sorted(ours)))}",
-                         until=500_000, color="tab:blue")
+        for (version, repeat, _), colour in zip(STATES_VERSIONS, ("tab:blue", "tab:orange")):
+            ours = states_runs(states, task, version)
+            if ours:
+                draw_setting(ax, ours, f"CP3ER (ours), dmc-states v{version} (action repeat {repeat}), "
+                             f"seed{'s' if len(ours) > 1 else ''} {', '.join(map(str, sorted(ours)))}",
+                             until=500_000, color=colour)
         ax.axhline(float(p["cp3er"]), color="tab:blue", ls="--", lw=1, label=f"CP3ER (paper) {p['cp3er']}")
         ax.axhline(float(p["cpql"]), color="tab:green", ls="--", lw=1, label=f"CPQL (paper) {p['cpql']}")
         ax.axvspan(STATES_WINDOW[0], STATES_WINDOW[-1], color="0.9", zorder=0)

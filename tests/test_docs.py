@@ -110,11 +110,13 @@ def test_budget_table_gives_each_setting_the_preset_runs_median_wall_clock() -> 
 
 def test_summary_shows_random_and_the_best_constant_action_beside_the_runs() -> None:
     results = _results_module()
-    floor = [{"task": "dmc/cartpole_balance", "policy": p, "episodes": n, "mean": m}
-             for p, n, m in (("random", "20", "100.0"), ("random", "100", "322.4"),
-                             ("constant 1", "100", "15.8"), ("constant -1", "100", "16.8"))]
+    floor = [{"task": "dmc/cartpole_balance", "policy": p, "episodes": n, "mean": m, "action_repeat": a}
+             for p, n, m, a in (("random", "20", "100.0", "2"), ("random", "100", "322.4", "2"),
+                                ("random", "200", "999.0", "1"),
+                                ("constant 1", "100", "15.8", "2"), ("constant -1", "100", "16.8", "2"))]
     line = results.headline_table([_row(1, 100_000, 300.0, "1800")], floor).splitlines()[2]
-    # random from the 100-episode row, not the 20-episode one; the larger constant, named
+    # random from the 100-episode row at the pixel runs' action repeat 2, not the 20-episode one
+    # nor the one at action repeat 1; the larger constant, named
     assert line.endswith("| not run | 300.0 | 987.4 ± 12.4 | – | – | 322.4 | 16.8 (-1) |")
     assert results.headline_table([_row(1, 100_000, 300.0, "1800")], []).splitlines()[2].endswith("| – | – |")
 
@@ -418,18 +420,30 @@ def test_the_settings_table_is_what_cp3er_config_prints() -> None:
 
 def test_states_table_counts_noted_runs_and_leaves_out_changed_settings() -> None:
     """A pause or a resume written as a note keeps a run in the paper's table; a changed setting
-    takes it out. The figure is per seed the mean of the evaluations at 400K-490K frames."""
+    takes it out. The figure is per seed the mean of the evaluations at 400K-490K frames; each
+    version of the preset has its row, its random floor at its action repeat, and the mean row
+    gives ours once every task has its figure."""
     results = _results_module()
 
-    def run(seed: int, base: float, deviations: str) -> list[dict[str, str]]:
+    def run(seed: int, base: float, deviations: str, version: str = "2") -> list[dict[str, str]]:
         return [{"task": "dmc/hopper_hop", "algo": "cp3er", "seed": str(seed), "frame": str(f),
                  "eval_return": str(base + f / 10_000), "image_size": "0", "preset": "dmc-states",
-                 "preset_version": "1", "render_quality": "-", "deviations": deviations,
+                 "preset_version": version, "render_quality": "-", "deviations": deviations,
                  "date": "2026-12-24", "source": "run", "wall_s": "1"} for f in range(10_000, 500_001, 10_000)]
 
     rows = (run(1, 100.0, "obs=state; paused by SIGSTOP for 106 s; resumed from checkpoint at about 270K frames")
-            + run(2, 300.0, "obs=state") + run(3, 900.0, "obs=state; critic_nll_beta=1.0"))
+            + run(2, 300.0, "obs=state") + run(3, 900.0, "obs=state; critic_nll_beta=1.0")
+            + run(1, 0.0, "obs=state", version="1"))
     paper = [{"task": "dmc/hopper_hop", "cp3er": "299.3", "cpql": "130.1", "dreamerv3": "111.0"}]
-    line = results.states_table(rows, paper, []).splitlines()[2]
-    # seed 1: 100 + mean(40..49) = 144.5; seed 2: 344.5; seed 3 is left out (a setting changed)
-    assert line == "| dmc/hopper_hop | 1, 2 | 500K | 244.5 ± 100.0 | 250.0 ± 100.0 | 299.3 | 130.1 | 111.0 | – |"
+    floor = [{"task": "dmc/hopper_hop", "policy": "random", "episodes": "100", "seed": "0", "action_repeat": a,
+              "mean": m, "std": "0", "max": "0", "date": "2026-12-24"} for a, m in (("1", "0.5"), ("2", "7.0"))]
+    lines = results.states_table(rows, paper, floor).splitlines()
+    # v2: seed 1: 100 + mean(40..49) = 144.5; seed 2: 344.5; seed 3 is left out (a setting changed)
+    assert lines[2] == ("| dmc/hopper_hop | `dmc-states` v2 | 1, 2 | 500K | 244.5 ± 100.0 | 250.0 ± 100.0 | "
+                        "299.3 | 130.1 | 111.0 | 0.5 |")
+    assert lines[3] == "| dmc/hopper_hop | `dmc-states` v1 | 1 | 500K | 44.5 | 50.0 | 299.3 | 130.1 | 111.0 | 7.0 |"
+    assert lines[4] == "| mean | `dmc-states` v2 | | | 244.5 | | 299.3 | 130.1 | 111.0 | |"
+    # No v2 run: its row says so, and the mean has no figure of ours.
+    lines = results.states_table(run(1, 0.0, "obs=state", version="1"), paper, floor).splitlines()
+    assert lines[2].startswith("| dmc/hopper_hop | `dmc-states` v2 | not run | – | – | – |")
+    assert lines[4].startswith("| mean | `dmc-states` v2 | | | – |")

@@ -17,7 +17,8 @@ pub struct ConfigFlags {
     #[arg(long, value_enum)]
     pub algo: Option<AlgoChoice>,
     /// Hyperparameter preset: dmc-medium, dmc-hard, metaworld, dmc-cpu, dmc-states (the
-    /// paper's state-based table, at CPQL's widths) or tiny. Default:
+    /// paper's state-based table, at CPQL's widths; v2, action repeat 1; dmc-states@1 is v1, at
+    /// action repeat 2) or tiny. Default:
     /// metaworld for metaworld/ tasks, dmc-hard for the DMC hard group (dog, humanoid), else
     /// dmc-medium; for pixels without a GPU, dmc-cpu v2 (the paper's method at CPU-sized
     /// networks and schedules, 64x64 images, fast frames: about 1.5 hours per 100k frames on one
@@ -85,7 +86,7 @@ pub fn render(a: &ConfigFlags) -> Result<String> {
         String::new()
     };
     if c.name == "dmc-states" {
-        for (field, source) in cp3er_agent::config::DMC_STATES_SOURCES {
+        for (field, source) in cp3er_agent::config::dmc_states_sources(c.preset_version) {
             preset.push_str(&format!("#   {field}: {source}\n"));
         }
     }
@@ -134,7 +135,7 @@ mod tests {
             "dmc-states",
         ];
         let text = render(&Cli::try_parse_from(args).unwrap().a).unwrap();
-        assert!(text.contains("# preset dmc-states v1"), "{text}");
+        assert!(text.contains("# preset dmc-states v2"), "{text}");
         assert!(
             text.contains("#   batch_size = 256: CPQL main.py --batch_size"),
             "{text}"
@@ -145,12 +146,18 @@ mod tests {
             ("batch_size", 256),
             ("nstep", 1),
             ("update_every_steps", 1),
-            ("action_repeat", 2),
+            ("action_repeat", 1),
             ("seed_frames", 10_000),
             ("num_train_frames", 500_000),
         ] {
             assert_eq!(get(&t, k).as_integer(), Some(v), "{k}");
         }
+        assert!(text.contains("#   action_repeat = 1: "), "{text}");
+        // v1, the first state runs' preset, is v2 at action repeat 2.
+        let v1 = printed(&["--task", "dmc/hopper_hop", "--preset", "dmc-states@1"]).unwrap();
+        assert_eq!(get(&v1, "preset_version").as_integer(), Some(1));
+        assert_eq!(get(&v1, "action_repeat").as_integer(), Some(2));
+        assert_eq!(get(&v1, "update_every_steps").as_integer(), Some(1));
         // The pixel releases' per-task settings are not added to it (walker's batch 512).
         let w = printed(&["--task", "dmc/walker_run", "--preset", "dmc-states"]).unwrap();
         assert_eq!(get(&w, "batch_size").as_integer(), Some(256));

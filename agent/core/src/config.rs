@@ -401,10 +401,10 @@ impl Config {
         "tiny",
     ];
 
-    /// The version [`Config::preset`] gives for a name without `@VERSION`: 2 for `dmc-cpu`, 1
-    /// for the others.
+    /// The version [`Config::preset`] gives for a name without `@VERSION`: 2 for `dmc-cpu` and
+    /// `dmc-states`, 1 for the others.
     pub fn latest_preset_version(name: &str) -> u32 {
-        if name == "dmc-cpu" {
+        if name == "dmc-cpu" || name == "dmc-states" {
             2
         } else {
             1
@@ -456,7 +456,7 @@ impl Config {
                 ..base
             },
             "dmc-cpu" => dmc_cpu(base, version),
-            "dmc-states" => dmc_states(base),
+            "dmc-states" => dmc_states(base, version),
             "tiny" => Config {
                 name: name.into(),
                 method: Method {
@@ -706,8 +706,9 @@ fn dmc_cpu(base: Config, version: u32) -> Config {
     }
 }
 
-/// Where each of `dmc-states`' values comes from, as `cp3er config` prints it: (field, source).
-pub const DMC_STATES_SOURCES: &[(&str, &str)] = &[
+/// Where each of `dmc-states`' values comes from, as `cp3er config` prints it: (field, source);
+/// the schedule's two measured values are in [`dmc_states_sources`].
+const DMC_STATES_COMMON: &[(&str, &str)] = &[
     ("method", "the paper's CP3ER column (Table of hyperparameters): MoG critic, consistency policy, PPE, eta, noise levels, tau, as dmc-medium"),
     ("hidden_dim = 256", "CPQL's 3x256 MLPs (cccedric/cpql agents/model.py), which the paper's state-based table follows; our policy MLP has 3 hidden layers, the MoG critic its trunk and 2"),
     ("batch_size = 256", "CPQL main.py --batch_size"),
@@ -715,20 +716,43 @@ pub const DMC_STATES_SOURCES: &[(&str, &str)] = &[
     ("replay_capacity = 1000000", "CPQL main.py --memory_size"),
     ("nstep = 1", "CPQL's one-step TD target (agents/ql_cm.py)"),
     ("seed_frames = exploration_frames = 10000", "CPQL main.py --online_start_steps 10000: uniform actions and no update before them"),
-    ("update_every_steps = 1", "CPQL: one update per environment step; open in the paper; measured on walker_run, 2 seeds to 100k frames: 274.7 and 355.8 against 147.7 and 133.8 at one update per 2 steps, at twice the cost (docs/log/2026-12-24-states-update-ratio.md)"),
-    ("action_repeat = 2", "DreamerV3's DMC-proprio setting, whose 500K-step scores are the table's DreamerV3 column; open in the paper and CPQL; not measured (action repeat 1 would double the updates per frame)"),
+];
+
+/// The table's budget and evaluation, the same at every version.
+const DMC_STATES_BUDGET: &[(&str, &str)] = &[
     ("num_train_frames = 500000", "the table's budget: DreamerV3's DMC-proprio scores at 500K environment steps (frames) equal its DreamerV3 column"),
     ("eval_every_frames = 10000, eval_episodes = 10", "the table's figure is the mean of the last 10 evaluations, 400K-490K frames"),
 ];
 
+/// Every value of `dmc-states` at `version` with its source: the update-to-data ratio and the
+/// action repeat, open in the paper and CPQL, as measured on walker_run (2 seeds, 100k frames;
+/// docs/log/2026-12-24-states-update-ratio.md).
+pub fn dmc_states_sources(version: u32) -> Vec<(&'static str, &'static str)> {
+    let schedule: &[(&str, &str)] = if version >= 2 {
+        &[
+            ("update_every_steps = 1", "CPQL: one update per environment step; open in the paper; measured on walker_run, 2 seeds to 100k frames: at action repeat 1, 476.8 and 566.8 against 374.5 and 441.5 at one update per 2 steps, at twice the cost; at action repeat 2 (v1), 274.7 and 355.8 against 147.7 and 133.8"),
+            ("action_repeat = 1", "CPQL's public online loop (main.py) steps its environment once per action, with no repeat; open in the paper; measured on walker_run, 2 seeds to 100k frames: 476.8 and 566.8 against 274.7 and 355.8 at action repeat 2 (v1), at twice the cost; at the same updates per frame (one per 2 steps), 374.5 and 441.5 against 274.7 and 355.8 (docs/log/2026-12-24-states-update-ratio.md)"),
+        ]
+    } else {
+        &[
+            ("update_every_steps = 1", "CPQL: one update per environment step; open in the paper; measured on walker_run, 2 seeds to 100k frames: 274.7 and 355.8 against 147.7 and 133.8 at one update per 2 steps, at twice the cost (docs/log/2026-12-24-states-update-ratio.md)"),
+            ("action_repeat = 2", "DreamerV3's DMC-proprio setting, whose 500K-step scores are the table's DreamerV3 column; open in the paper and CPQL; v2 measured it against 1"),
+        ]
+    };
+    [DMC_STATES_COMMON, schedule, DMC_STATES_BUDGET].concat()
+}
+
 /// `dmc-states`: the paper's state-based DMC table (appendix, "Results on State-based Tasks"),
 /// which follows CPQL's setup: the paper's method at CPQL's widths and schedule. Each value and
-/// its source is in [`DMC_STATES_SOURCES`]; of the two values open in both, the update-to-data
-/// ratio was measured (one update per agent step: twice the return at 100k frames on walker_run,
-/// 2 seeds) and the action repeat was not.
-fn dmc_states(base: Config) -> Config {
+/// its source is in [`dmc_states_sources`]. Of the two values open in both, v1 measured the
+/// update-to-data ratio (one update per agent step) and kept DreamerV3's action repeat 2; v2's
+/// one change is action repeat 1, CPQL's, measured against 2 on walker_run (2 seeds, 100k
+/// frames): ahead at the same updates per frame, and further ahead at one update per agent step,
+/// which doubles the updates per frame and so the cost.
+fn dmc_states(base: Config, version: u32) -> Config {
     Config {
         name: "dmc-states".into(),
+        preset_version: version,
         method: Method {
             hidden_dim: 256,
             batch_size: 256,
@@ -741,7 +765,7 @@ fn dmc_states(base: Config) -> Config {
             seed_frames: 10_000,
             exploration_frames: 10_000,
             update_every_steps: 1,
-            action_repeat: 2,
+            action_repeat: if version >= 2 { 1 } else { 2 },
             num_train_frames: 500_000,
             eval_every_frames: 10_000,
             eval_episodes: 10,

@@ -92,7 +92,7 @@ impl ObsSpec {
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     #[error(
-        "unknown preset {0:?} (known: dmc-medium, dmc-hard, metaworld, dmc-cpu (v2; dmc-cpu@1 for v1), dmc-states, tiny)"
+        "unknown preset {0:?} (known: dmc-medium, dmc-hard, metaworld, dmc-cpu (v2; dmc-cpu@1 for v1), dmc-states (v2; dmc-states@1 for v1), tiny)"
     )]
     UnknownPreset(String),
     #[error("invalid config: {0}")]
