@@ -418,13 +418,6 @@ def states_runs(rows: list[dict[str, str]], task: str, version: int = STATES_VER
         and budget_only(st.deviations.removeprefix("obs=state").removeprefix("; "))))
 
 
-def states_figure(ours: dict[int, dict[int, float]]) -> float | None:
-    """The table's figure of one task's seeds: per seed the mean of the evaluations at
-    STATES_WINDOW, then the mean over the seeds that reached them (None where none did)."""
-    window = [statistics.fmean(v[f] for f in STATES_WINDOW) for v in ours.values() if all(f in v for f in STATES_WINDOW)]
-    return statistics.fmean(window) if window else None
-
-
 def states_table(rows: list[dict[str, str]], paper_rows: list[dict[str, str]],
                  floor_rows: list[dict[str, str]]) -> str:
     """The paper's state-based table beside ours: per task and version of `dmc-states` (the
@@ -447,7 +440,7 @@ def states_table(rows: list[dict[str, str]], paper_rows: list[dict[str, str]],
             reached = min((max(v) for v in ours.values()), default=0)
             window = [statistics.fmean(v[f] for f in STATES_WINDOW) for v in ours.values()
                       if all(f in v for f in STATES_WINDOW)]
-            figures.setdefault(version, []).append(states_figure(ours))
+            figures.setdefault(version, []).append(statistics.fmean(window) if window else None)
             fig = mean_std(window) if window else "–"
             if window and len(window) < len(ours):
                 fig += f" [{len(window)} of {len(ours)} seeds]"
