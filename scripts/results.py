@@ -75,6 +75,8 @@ PAPER_STATES = DATA / "cp3er_paper_states.csv"
 #: The state table's convention: the mean of the evaluations at these frames (DreamerV3's last
 #: 10 logged points at its 500K budget), averaged over seeds.
 STATES_WINDOW = tuple(range(400_000, 500_000, 10_000))
+#: The 100K frames before it: the table's figure less this one's tells whether a curve still climbs.
+STATES_BEFORE = tuple(range(300_000, 400_000, 10_000))
 #: Early-window figures of runs' train rows (`export-windows`, scripts/experiments/window_stats.py).
 SPREAD = DATA / "action_spread.csv"
 #: train-row field -> the frame windows (lo, hi] whose median `export-windows` records.
@@ -342,7 +344,12 @@ def budget_only(deviations: str) -> bool:
     """Whether a run's `deviations` change only its length (`num_train_frames`), so that its
     evaluations up to that length are the preset's; free-text notes (a pause, a resume) are not
     changes of a setting."""
-    return all(d.startswith("num_train_frames=") for d in deviations.split("; ") if "=" in d and " " not in d)
+    return all(d.startswith("num_train_frames=") for d in settings_of(deviations))
+
+
+def settings_of(deviations: str) -> list[str]:
+    """The `field=value` entries of a `deviations` text, without its free-text notes."""
+    return [d for d in deviations.split("; ") if "=" in d and " " not in d]
 
 
 def longest_per_seed(settings: dict[Setting, dict[int, dict[int, float]]],
@@ -405,9 +412,9 @@ def release_check_table(rows: list[dict[str, str]]) -> str:
     return "".join(out)
 
 
-#: `dmc-states`' versions, newest first: (version, its action repeat, what it is), as in
+#: `dmc-states`' versions, newest first: (version, its action repeat), as in
 #: agent/core/src/config.rs (`dmc_states`).
-STATES_VERSIONS = ((2, 1, "action repeat 1, the preset since 2026-12-24"), (1, 2, "action repeat 2"))
+STATES_VERSIONS = ((2, 1), (1, 2))
 
 
 def states_runs(rows: list[dict[str, str]], task: str, version: int = STATES_VERSIONS[0][0]) -> dict[int, dict[int, float]]:
@@ -425,14 +432,15 @@ def states_table(rows: list[dict[str, str]], paper_rows: list[dict[str, str]],
     length, from run files; of several runs of a seed, the longest): the table's figure (per seed
     the mean of the evaluations at STATES_WINDOW, then mean ± std over the seeds that reached
     them, with their count where not all did), its last evaluation, and the paper's CP3ER, CPQL
-    and DreamerV3, with the random-action floor at the version's action repeat. The mean row
+    and DreamerV3, with the random-action floor at the version's action repeat; the climb is per
+    seed the figure less the mean of STATES_BEFORE, then the mean over seeds. The mean row
     gives ours where every task has its figure."""
-    out = ["| task | preset | seeds | frames | CP3ER (ours), 400K-490K | ours, last eval | CP3ER (paper) | CPQL | "
-           "DreamerV3 | random actions |\n", "|---|---|---|---:|---:|---:|---:|---:|---:|---:|\n"]
+    out = ["| task | preset | seeds | frames | CP3ER (ours), 400K-490K | ours, last eval | climb over the last 100K | "
+           "CP3ER (paper) | CPQL | DreamerV3 | random actions |\n", "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"]
     figures: dict[int, list[float | None]] = {}
     for p in paper_rows:
         task = p["task"]
-        for version, repeat, _ in STATES_VERSIONS:
+        for version, repeat in STATES_VERSIONS:
             ours = states_runs(rows, task, version)
             if not ours and version != STATES_VERSIONS[0][0]:
                 continue
@@ -447,15 +455,19 @@ def states_table(rows: list[dict[str, str]], paper_rows: list[dict[str, str]],
             last = mean_std([v[max(v)] for v in ours.values()]) if ours else "–"
             if ours and len({max(v) for v in ours.values()}) > 1:
                 last += " (seeds at different frames)"
+            # per seed the figure less the mean of the 100K frames before it, then the mean
+            climb = [statistics.fmean(v[f] for f in STATES_WINDOW) - statistics.fmean(v[f] for f in STATES_BEFORE)
+                     for v in ours.values() if all(f in v for f in STATES_WINDOW + STATES_BEFORE)]
+            rise = f"{statistics.fmean(climb):+.1f}" if climb else "–"
             rnd = floors(floor_rows, repeat).get(task, {}).get("random")
             out.append(f"| {task} | `dmc-states` v{version} | {seeds} | {f'{reached // 1000}K' if ours else '–'} | "
-                       f"{fig} | {last} | {p['cp3er']} | {p['cpql']} | {p['dreamerv3']} | "
+                       f"{fig} | {last} | {rise} | {p['cp3er']} | {p['cpql']} | {p['dreamerv3']} | "
                        f"{f'{rnd:.1f}' if rnd is not None else '–'} |\n")
     mean = lambda k: statistics.fmean(float(p[k]) for p in paper_rows)  # noqa: E731
     v = STATES_VERSIONS[0][0]
     have = figures.get(v, [])
     ours_mean = f"{statistics.fmean(have):.1f}" if have and all(x is not None for x in have) else "–"
-    out.append(f"| mean | `dmc-states` v{v} | | | {ours_mean} | | {mean('cp3er'):.1f} | {mean('cpql'):.1f} | "
+    out.append(f"| mean | `dmc-states` v{v} | | | {ours_mean} | | | {mean('cp3er'):.1f} | {mean('cpql'):.1f} | "
                f"{mean('dreamerv3'):.1f} | |\n")
     return "".join(out)
 
@@ -698,7 +710,7 @@ def changed_fields(deviations: str) -> list[str]:
     """The config fields of a `deviations` text that alter what is learned (not a run's length or
     evaluation schedule, nor its image, which the tables show apart, nor the free-text notes)."""
     skip = ("num_train_frames=", "eval_every_frames=", "eval_episodes=", "image_size=", "render_quality=")
-    return [d for d in deviations.split("; ") if "=" in d and " " not in d and not d.startswith(skip)]
+    return [d for d in settings_of(deviations) if not d.startswith(skip)]
 
 
 #: The markers that are not a task's name -> their table; a task's marker gets `task_table`.
@@ -888,7 +900,7 @@ def draw_states(rows: list[dict[str, str]], path: Path) -> None:
     fig, axes = panels(len(paper))
     for ax, p in zip(axes, paper):
         task = p["task"]
-        for (version, repeat, _), colour in zip(STATES_VERSIONS, ("tab:blue", "tab:orange")):
+        for (version, repeat), colour in zip(STATES_VERSIONS, ("tab:blue", "tab:orange")):
             ours = states_runs(states, task, version)
             if ours:
                 draw_setting(ax, ours, f"CP3ER (ours), dmc-states v{version} (action repeat {repeat}), "

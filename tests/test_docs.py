@@ -439,11 +439,12 @@ def test_states_table_counts_noted_runs_and_leaves_out_changed_settings() -> Non
               "mean": m, "std": "0", "max": "0", "date": "2026-12-24"} for a, m in (("1", "0.5"), ("2", "7.0"))]
     lines = results.states_table(rows, paper, floor).splitlines()
     # v2: seed 1: 100 + mean(40..49) = 144.5; seed 2: 344.5; seed 3 is left out (a setting changed)
-    assert lines[2] == ("| dmc/hopper_hop | `dmc-states` v2 | 1, 2 | 500K | 244.5 ± 100.0 | 250.0 ± 100.0 | "
+    # the climb: mean(40..49) - mean(30..39) = +10.0 per seed
+    assert lines[2] == ("| dmc/hopper_hop | `dmc-states` v2 | 1, 2 | 500K | 244.5 ± 100.0 | 250.0 ± 100.0 | +10.0 | "
                         "299.3 | 130.1 | 111.0 | 0.5 |")
-    assert lines[3] == "| dmc/hopper_hop | `dmc-states` v1 | 1 | 500K | 44.5 | 50.0 | 299.3 | 130.1 | 111.0 | 7.0 |"
-    assert lines[4] == "| mean | `dmc-states` v2 | | | 244.5 | | 299.3 | 130.1 | 111.0 | |"
+    assert lines[3] == "| dmc/hopper_hop | `dmc-states` v1 | 1 | 500K | 44.5 | 50.0 | +10.0 | 299.3 | 130.1 | 111.0 | 7.0 |"
+    assert lines[4] == "| mean | `dmc-states` v2 | | | 244.5 | | | 299.3 | 130.1 | 111.0 | |"
     # No v2 run: its row says so, and the mean has no figure of ours.
     lines = results.states_table(run(1, 0.0, "obs=state", version="1"), paper, floor).splitlines()
-    assert lines[2].startswith("| dmc/hopper_hop | `dmc-states` v2 | not run | – | – | – |")
+    assert lines[2].startswith("| dmc/hopper_hop | `dmc-states` v2 | not run | – | – | – | – |")
     assert lines[4].startswith("| mean | `dmc-states` v2 | | | – |")
