@@ -4,7 +4,10 @@ examples, alternated round by round on the same cores, at one shape (default dmc
 16 channels, hidden 128, batch 128), for each thread count and precision.
 
     python scripts/bench_speedup.py --base 9261dba [--rounds 5] [--updates 9] [--threads 1 2]
-        [--write]
+        [--states DIM] [--write]
+
+`--states DIM` times the `dmc-states` preset's update on DIM-dimensional states instead (fp32
+only: bf16 reaches no layer of it that matters), into a section of its own.
 
 The base commit's example is built in a git worktree under .cache/bench-base/<commit>, with a
 target directory of its own (.cache/bench-base/target: cargo names a workspace crate's artifacts
@@ -55,9 +58,9 @@ def build(commit: str | None) -> Path:
     return out
 
 
-def run(binary: Path, shape: str, threads: int, precision: str, updates: int) -> float:
-    """Median seconds per update of one process."""
-    cmd = [str(binary), "--only", shape, "--rounds", str(updates)]
+def run(binary: Path, case: list[str], threads: int, precision: str, updates: int) -> float:
+    """Median seconds per update of one process; `case` is `--only SHAPE` or `--states DIM`."""
+    cmd = [str(binary), *case, "--rounds", str(updates)]
     if precision != "fp32":
         cmd += ["--precision", precision]
     env = dict(os.environ, OMP_NUM_THREADS=str(threads))
@@ -92,6 +95,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--updates", type=int, default=9, help="timed updates per process")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--states", type=int, metavar="DIM",
+                    help="time dmc-states on DIM-dimensional states instead of --shape")
     ap.add_argument("--write", action="store_true", help="rewrite docs/benchmarks.md's section")
     a = ap.parse_args()
     base_commit = subprocess.run(["git", "rev-parse", "--short", a.base], cwd=ROOT, check=True,
@@ -105,30 +110,44 @@ def main() -> None:
     base = a.base_binary or build(base_commit)
     new = build(None)
     settings = [("base", t, "fp32") for t in a.threads]
-    settings += [("new", t, p) for t in a.threads for p in ("fp32", "bf16")]
+    precisions = ("fp32",) if a.states else ("fp32", "bf16")
+    settings += [("new", t, p) for t in a.threads for p in precisions]
+    case = ["--states", str(a.states)] if a.states else ["--only", a.shape]
     times: dict[tuple[str, int, str], list[float]] = {s: [] for s in settings}
     started, load0 = time.time(), os.getloadavg()[0]
     for r in range(a.rounds):
         order = settings if r % 2 == 0 else list(reversed(settings))
         for s in order:
-            times[s].append(run(base if s[0] == "base" else new, a.shape, s[1], s[2], a.updates))
+            times[s].append(run(base if s[0] == "base" else new, case, s[1], s[2], a.updates))
         print(f"round {r + 1}/{a.rounds}: " + ", ".join(
             f"{w} {t}t {p} {times[(w, t, p)][-1] * 1e3:.1f} ms" for w, t, p in settings), flush=True)
     load1 = os.getloadavg()[0]
     ref = statistics.median(times[("base", min(a.threads), "fp32")])
     side, ch, hid, batch = a.shape.split(",")
+    if a.states:
+        title = "## The `dmc-states` update against an earlier commit (`scripts/bench_speedup.py`)"
+        what = (f"`update_time --states {a.states}`: the `dmc-states` preset's update (hidden "
+                f"256, batch 256) on {a.states}-dimensional states, action dim 6, CP3ER")
+        marks = ("<!-- BEGIN update-speedup-states -->", "<!-- END update-speedup-states -->",
+                 "<!-- END update-speedup -->")
+    else:
+        title = "## Update time against the commit before issue 39 (`scripts/bench_speedup.py`)"
+        what = (f"`update_time --only {a.shape}`: {side}x{side} pixels, {ch} conv channels, "
+                f"hidden {hid}, batch {batch}, action dim 6, CP3ER")
+        marks = ("<!-- BEGIN update-speedup -->", "<!-- END update-speedup -->",
+                 "<!-- END update-vs-pytorch -->")
     lines = [
-        "## Update time against the commit before issue 39 (`scripts/bench_speedup.py`)\n",
+        title + "\n",
         f"Command: `python scripts/bench_speedup.py --base {a.base}"
         f"{' --base-binary ' + str(a.base_binary) if a.base_binary else ''} --rounds {a.rounds} "
-        f"--updates {a.updates} --threads {' '.join(map(str, a.threads))} --write` "
+        f"--updates {a.updates} --threads {' '.join(map(str, a.threads))}"
+        f"{f' --states {a.states}' if a.states else ''} --write` "
         f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(started))}, "
         f"{(time.time() - started) / 60:.1f} min).",
         f"Machine: {machine()}; 1-min load average {load0:.2f} at the start, {load1:.2f} at the "
         "end (the cores are shared with other work). One thread: pinned to the last CPU; two: "
         "unpinned.\n",
-        f"`update_time --only {a.shape}`: {side}x{side} pixels, {ch} conv channels, hidden {hid}, "
-        f"batch {batch}, action dim 6, CP3ER. Base: {base_commit}; new: {tree}. Each figure: the "
+        f"{what}. Base: {base_commit}; new: {tree}. Each figure: the "
         f"median [min, max] over {a.rounds} rounds of one process's median of {a.updates} "
         "updates; the settings alternate within each round.\n",
         f"| code | threads | precision | ms per update | / base at {min(a.threads)} thread, fp32 "
@@ -144,8 +163,7 @@ def main() -> None:
     text = "\n".join(lines) + "\n"
     print(text)
     if a.write:
-        write_doc_section(DOC, "<!-- BEGIN update-speedup -->", "<!-- END update-speedup -->", text,
-                          "<!-- END update-vs-pytorch -->")
+        write_doc_section(DOC, *marks[:2], text, marks[2])
         print(f"wrote {DOC}")
 
 

@@ -3,10 +3,11 @@
 //! `--rounds` timed updates after one warm-up, one torch thread unless OMP_NUM_THREADS says.
 //!
 //! cargo run --release -p cp3er-agent --example update_time -- [--rounds 5] [--heap kept|default]
-//!     [--only SIDE,CHANNELS,HIDDEN,BATCH] [--precision fp32|bf16]
+//!     [--only SIDE,CHANNELS,HIDDEN,BATCH | --states DIM] [--precision fp32|bf16]
 //!
 //! `--heap default` leaves glibc's malloc thresholds as they are (`scripts/bench_heap.py` runs
-//! both); `--only` times one candidate, e.g. the pixel test's `32,16,128,128`.
+//! both); `--only` times one candidate, e.g. the pixel test's `32,16,128,128`; `--states DIM`
+//! times instead the `dmc-states` preset's update on DIM-dimensional states (hopper: 15).
 use cp3er_agent::{new_algorithm, Algo, Batch, Config, ObsSpec, Precision};
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
@@ -38,6 +39,12 @@ fn main() {
         .unwrap_or_default();
     if std::env::var_os("OMP_NUM_THREADS").is_none() {
         tch::set_num_threads(1);
+    }
+    if let Some(dim) = value("--states") {
+        let dim = dim
+            .parse()
+            .unwrap_or_else(|_| panic!("--states DIM: an integer, got {dim}"));
+        return states(dim, rounds, precision);
     }
     // (image side, encoder channels, hidden, batch): the paper's config first, then smaller.
     let candidates = [
@@ -100,5 +107,46 @@ fn main() {
                 med * 25_000.0 / 3600.0
             );
         }
+    }
+}
+
+/// Seconds per update of the `dmc-states` preset (its latest version) on `dim`-dimensional
+/// states, both algorithms, in the pixel table's format.
+fn states(dim: usize, rounds: usize, precision: Precision) {
+    println!("| states | hidden | batch | algo | s/update median (min-max) | h per 100k frames |");
+    println!("|---:|---:|---:|---|---|---:|");
+    for algo in [Algo::Cp3er, Algo::Drqv2] {
+        let mut cfg = Config::preset("dmc-states").expect("the dmc-states preset");
+        cfg.algo = algo;
+        cfg.method.precision = precision;
+        let (b, d) = (cfg.method.batch_size as i64, dim as i64);
+        let mut agent = new_algorithm(&cfg, ObsSpec::state(dim), 6, Device::Cpu, 0).expect("agent");
+        let batch = Batch {
+            obs: Tensor::randn([b, d], (Kind::Float, Device::Cpu)),
+            next_obs: Tensor::randn([b, d], (Kind::Float, Device::Cpu)),
+            action: Tensor::rand([b, 6], (Kind::Float, Device::Cpu)) * 2.0 - 1.0,
+            reward: Tensor::rand([b, 1], (Kind::Float, Device::Cpu)),
+            discount: Tensor::full([b, 1], 0.99, (Kind::Float, Device::Cpu)),
+        };
+        agent.update(&batch);
+        let mut t: Vec<f64> = (0..rounds)
+            .map(|_| {
+                let s = Instant::now();
+                agent.update(&batch);
+                s.elapsed().as_secs_f64()
+            })
+            .collect();
+        t.sort_by(f64::total_cmp);
+        let med = t[t.len() / 2];
+        // Frames per update: action repeat times agent steps per update.
+        let frames = (cfg.schedule.action_repeat * cfg.schedule.update_every_steps) as f64;
+        println!(
+            "| {dim} | {} | {b} | {} | {med:.4} ({:.4}-{:.4}) | {:.1} |",
+            cfg.method.hidden_dim,
+            algo.key(),
+            t[0],
+            t[t.len() - 1],
+            med * 100_000.0 / frames / 3600.0
+        );
     }
 }
