@@ -39,6 +39,33 @@ pub fn time_of(s: f64) -> f64 {
     250.0 * (s + 1e-44).ln()
 }
 
+/// Mish, x tanh(softplus(x)), from one exp: with u = e^x and s = u(u + 2) = (1 + u)^2 - 1,
+/// tanh(ln(1 + u)) = s / (s + 2). Where `x` requires a gradient, the derivative
+/// th + x (1 - th^2) sigmoid(x), 1 - th^2 = 4 (s + 1) / (s + 2)^2, is formed in the same pass and
+/// attached as y + (x - sg(x)) d, which leaves the value as it is. On a CPU this is about twice
+/// as fast as libtorch's mish kernels (its tanh and log1p are the costly part), forward and
+/// backward, and equal to them within float rounding (`tests/closed_forms.rs`).
+pub fn mish(x: &Tensor) -> Tensor {
+    let grad = x.requires_grad();
+    let (y, d) = tch::no_grad(|| {
+        // e^20 (1 + e^20) / ... rounds th to 1 in float32, so the clamp changes nothing but
+        // keeps u^2 finite.
+        let xc = x.clamp_max(20.0);
+        let u = xc.exp();
+        let s = &u * (&u + 2.0);
+        let r = (&s + 2.0).reciprocal();
+        let th = &s * &r;
+        let y = x * &th;
+        // Past the clamp the second term is below 1e-15, and xc keeps it there.
+        let d = grad.then(|| (&u * (s + 1.0)) * r.square() * 4.0 / (u + 1.0) * xc + th);
+        (y, d)
+    });
+    match d {
+        Some(d) => y + (x - x.detach()) * d,
+        None => y,
+    }
+}
+
 /// A Linear layer with DrQ-v2's init.
 pub(crate) fn ortho_linear(p: nn::Path, i: i64, o: i64) -> nn::Linear {
     // DrQ-v2's weight_init: orthogonal weights, zero biases.
@@ -209,22 +236,18 @@ impl ConsistencyPolicy {
         let c_out = &s_rel * self.sigma_data * (sigma.square() + sd2).rsqrt();
         let c_in = (sigma.square() + sd2).rsqrt();
         let t = (sigma + 1e-44).log() * 250.0;
-        let temb = self
-            .time_embedding(&t)
-            .apply(&self.time1)
-            .mish()
-            .apply(&self.time2);
+        let temb = mish(&self.time_embedding(&t).apply(&self.time1)).apply(&self.time2);
         // hidden0([c_in x, t_emb, cond]) = [c_in x, t_emb] W_xt^T + cond W_c^T + b.
         let first = &self.hidden[0];
         let mut y = Tensor::cat(&[x * &c_in, temb], 1).matmul(&proj.w_xt.tr()) + &proj.proj;
         if let Some(bias) = &first.bs {
             y += bias;
         }
-        let mut y = y.mish();
+        let mut y = mish(&y);
         let mut acts = Vec::with_capacity(self.hidden.len());
         acts.push(y.shallow_clone());
         for l in &self.hidden[1..] {
-            y = y.apply(l).mish();
+            y = mish(&y.apply(l));
             acts.push(y.shallow_clone());
         }
         let d = c_out * y.apply(&self.out) + c_skip * x;

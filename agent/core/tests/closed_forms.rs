@@ -2,7 +2,7 @@
 //! hand-computed values.
 use cp3er_agent::augment::random_shift;
 use cp3er_agent::consistency::{
-    c_in, c_out, c_skip, karras_sigmas, loss_weight, time_of, ConsistencyPolicy,
+    c_in, c_out, c_skip, karras_sigmas, loss_weight, mish, time_of, ConsistencyPolicy,
 };
 use cp3er_agent::critic::{Critic, Mog};
 use cp3er_agent::dormant::dormant_ratio;
@@ -11,6 +11,68 @@ use tch::{nn, Device, Kind, Tensor};
 
 fn t2(v: &[f64], r: i64, c: i64) -> Tensor {
     Tensor::from_slice(v).view([r, c])
+}
+
+/// The one-exp mish and its attached gradient against x tanh(ln(1 + e^x)) and its derivative in
+/// f64, and against libtorch's own mish kernels in f32.
+#[test]
+fn mish_matches_closed_form_and_libtorch() {
+    let xs: Vec<f64> = (-400..=400)
+        .map(|i| i as f64 * 0.075)
+        .chain([
+            -200.0, -90.0, -1e-3, 0.0, 1e-3, 19.99, 20.0, 20.01, 45.0, 1e4,
+        ])
+        .collect();
+    let sp = |x: f64| if x > 30.0 { x } else { x.exp().ln_1p() };
+    let sig = |x: f64| 1.0 / (1.0 + (-x).exp());
+    let want: Vec<f64> = xs.iter().map(|&x| x * sp(x).tanh()).collect();
+    let dwant: Vec<f64> = xs
+        .iter()
+        .map(|&x| sp(x).tanh() + x * (1.0 - sp(x).tanh().powi(2)) * sig(x))
+        .collect();
+    let x = Tensor::from_slice(&xs).set_requires_grad(true);
+    let y = mish(&x);
+    y.sum(Kind::Double).backward();
+    let (got, dgot) = (
+        Vec::<f64>::try_from(y.detach()).expect("values"),
+        Vec::<f64>::try_from(x.grad()).expect("grads"),
+    );
+    for i in 0..xs.len() {
+        assert!(
+            (got[i] - want[i]).abs() <= 1e-12 * want[i].abs().max(1.0),
+            "mish({}) = {} against {}",
+            xs[i],
+            got[i],
+            want[i]
+        );
+        assert!(
+            (dgot[i] - dwant[i]).abs() <= 1e-12,
+            "mish'({}) = {} against {}",
+            xs[i],
+            dgot[i],
+            dwant[i]
+        );
+    }
+    // No gradient asked: the value alone, the same as with one.
+    let plain = tch::no_grad(|| mish(&Tensor::from_slice(&xs)));
+    assert_eq!(Vec::<f64>::try_from(plain).expect("values"), got);
+    // f32, against libtorch's kernels: within a few ulps of their value and gradient.
+    let mut x32 = Tensor::from_slice(&xs)
+        .to_kind(Kind::Float)
+        .set_requires_grad(true);
+    let ours = mish(&x32);
+    ours.sum(Kind::Float).backward();
+    let g_ours = x32.grad().copy();
+    x32.zero_grad();
+    let theirs = x32.mish();
+    theirs.sum(Kind::Float).backward();
+    let close = |a: &Tensor, b: &Tensor, what: &str| {
+        let err = (a - b).abs() - b.abs() * 1e-6;
+        let worst = err.max().double_value(&[]);
+        assert!(worst <= 1e-6, "{what}: off by {worst} beyond 1e-6 relative");
+    };
+    close(&ours.detach(), &theirs.detach(), "f32 value");
+    close(&g_ours, &x32.grad(), "f32 gradient");
 }
 
 #[test]
