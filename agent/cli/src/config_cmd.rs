@@ -21,8 +21,8 @@ pub struct ConfigFlags {
     /// action repeat 2) or tiny. Default:
     /// metaworld for metaworld/ tasks, dmc-hard for the DMC hard group (dog, humanoid), else
     /// dmc-medium; for pixels without a GPU, dmc-cpu v2 (the paper's method at CPU-sized
-    /// networks and schedules, 64x64 images, fast frames: about 1.5 hours per 100k frames on one
-    /// core); dmc-cpu@1 is v1, the same at 32x32 (about half an hour). The DMC presets add the
+    /// networks and schedules, 64x64 images, fast frames: 0.6-1.0 hours per 100k frames on one
+    /// core beside another run); dmc-cpu@1 is v1, the same at 32x32. The DMC presets add the
     /// task's release settings (walker: nstep 1, batch 512; DrQ-v2's noise schedule by task
     /// group); `cp3er config` prints the result.
     #[arg(long)]
