@@ -8,7 +8,7 @@
 //! `--heap default` leaves glibc's malloc thresholds as they are (`scripts/bench_heap.py` runs
 //! both); `--only` times one candidate, e.g. the pixel test's `32,16,128,128`; `--states DIM`
 //! times instead the `dmc-states` preset's update on DIM-dimensional states (hopper: 15).
-use cp3er_agent::{new_algorithm, Algo, Batch, Config, ObsSpec, Precision};
+use cp3er_agent::{new_algorithm, Algo, Algorithm, Batch, Config, ObsSpec, Precision};
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
 
@@ -81,29 +81,18 @@ fn main() {
             let spec = ObsSpec::pixels(9, side, side);
             let mut agent = new_algorithm(&cfg, spec, 6, Device::Cpu, 0).expect("agent");
             let shape = [b as i64, 9, side as i64, side as i64];
-            let batch = Batch {
-                obs: Tensor::randint(256, shape, (Kind::Uint8, Device::Cpu)),
-                next_obs: Tensor::randint(256, shape, (Kind::Uint8, Device::Cpu)),
-                action: Tensor::rand([b as i64, 6], (Kind::Float, Device::Cpu)) * 2.0 - 1.0,
-                reward: Tensor::rand([b as i64, 1], (Kind::Float, Device::Cpu)),
-                discount: Tensor::full([b as i64, 1], 0.99, (Kind::Float, Device::Cpu)),
-            };
-            agent.update(&batch);
-            let mut t: Vec<f64> = (0..rounds)
-                .map(|_| {
-                    let s = Instant::now();
-                    agent.update(&batch);
-                    s.elapsed().as_secs_f64()
-                })
-                .collect();
-            t.sort_by(f64::total_cmp);
-            let med = t[t.len() / 2];
+            let (med, lo, hi) = time_updates(
+                agent.as_mut(),
+                &batch(
+                    Tensor::randint(256, shape, (Kind::Uint8, Device::Cpu)),
+                    Tensor::randint(256, shape, (Kind::Uint8, Device::Cpu)),
+                ),
+                rounds,
+            );
             // 100k frames = 50k agent steps = 25k updates (action repeat 2, one per 2 steps).
             println!(
-                "| {side} | {ch} | {hid} | {b} | {} | {med:.3} ({:.3}-{:.3}) | {:.1} |",
+                "| {side} | {ch} | {hid} | {b} | {} | {med:.3} ({lo:.3}-{hi:.3}) | {:.1} |",
                 algo.key(),
-                t[0],
-                t[t.len() - 1],
                 med * 25_000.0 / 3600.0
             );
         }
@@ -121,32 +110,48 @@ fn states(dim: usize, rounds: usize, precision: Precision) {
         cfg.method.precision = precision;
         let (b, d) = (cfg.method.batch_size as i64, dim as i64);
         let mut agent = new_algorithm(&cfg, ObsSpec::state(dim), 6, Device::Cpu, 0).expect("agent");
-        let batch = Batch {
-            obs: Tensor::randn([b, d], (Kind::Float, Device::Cpu)),
-            next_obs: Tensor::randn([b, d], (Kind::Float, Device::Cpu)),
-            action: Tensor::rand([b, 6], (Kind::Float, Device::Cpu)) * 2.0 - 1.0,
-            reward: Tensor::rand([b, 1], (Kind::Float, Device::Cpu)),
-            discount: Tensor::full([b, 1], 0.99, (Kind::Float, Device::Cpu)),
-        };
-        agent.update(&batch);
-        let mut t: Vec<f64> = (0..rounds)
-            .map(|_| {
-                let s = Instant::now();
-                agent.update(&batch);
-                s.elapsed().as_secs_f64()
-            })
-            .collect();
-        t.sort_by(f64::total_cmp);
-        let med = t[t.len() / 2];
+        let (med, lo, hi) = time_updates(
+            agent.as_mut(),
+            &batch(
+                Tensor::randn([b, d], (Kind::Float, Device::Cpu)),
+                Tensor::randn([b, d], (Kind::Float, Device::Cpu)),
+            ),
+            rounds,
+        );
         // Frames per update: action repeat times agent steps per update.
         let frames = (cfg.schedule.action_repeat * cfg.schedule.update_every_steps) as f64;
         println!(
-            "| {dim} | {} | {b} | {} | {med:.4} ({:.4}-{:.4}) | {:.1} |",
+            "| {dim} | {} | {b} | {} | {med:.4} ({lo:.4}-{hi:.4}) | {:.1} |",
             cfg.method.hidden_dim,
             algo.key(),
-            t[0],
-            t[t.len() - 1],
             med * 100_000.0 / frames / 3600.0
         );
     }
+}
+
+/// A batch of random transitions on `obs` and `next_obs` (their first dimension is the batch's),
+/// action dim 6.
+fn batch(obs: Tensor, next_obs: Tensor) -> Batch {
+    let b = obs.size()[0];
+    Batch {
+        obs,
+        next_obs,
+        action: Tensor::rand([b, 6], (Kind::Float, Device::Cpu)) * 2.0 - 1.0,
+        reward: Tensor::rand([b, 1], (Kind::Float, Device::Cpu)),
+        discount: Tensor::full([b, 1], 0.99, (Kind::Float, Device::Cpu)),
+    }
+}
+
+/// Median, min and max seconds of `rounds` updates on `batch` after one warm-up.
+fn time_updates(agent: &mut dyn Algorithm, batch: &Batch, rounds: usize) -> (f64, f64, f64) {
+    agent.update(batch);
+    let mut t: Vec<f64> = (0..rounds)
+        .map(|_| {
+            let s = Instant::now();
+            agent.update(batch);
+            s.elapsed().as_secs_f64()
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    (t[t.len() / 2], t[0], t[t.len() - 1])
 }
