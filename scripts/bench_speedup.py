@@ -81,9 +81,9 @@ def machine() -> str:
             cpu = line.split(":", 1)[1].strip()
         if line.startswith("flags") and not flags:
             flags = line
-    bf16 = "avx512_bf16" in flags or "amx_bf16" in flags
-    return (f"{cpu}, {os.cpu_count()} CPUs, Linux {platform.release()}, "
-            f"{'with' if bf16 else 'without'} avx512_bf16/amx_bf16")
+    have = [f for f in ("avx512_bf16", "amx_bf16") if f in flags.split()]
+    bf16 = f"with {' and '.join(have)}" if have else "without avx512_bf16 or amx_bf16"
+    return f"{cpu}, {os.cpu_count()} CPUs, Linux {platform.release()}, {bf16}"
 
 
 def main() -> None:

@@ -308,6 +308,11 @@ fn main() {
     // Before any tensor: an update's freed tensors keep their pages (agent/core/src/heap.rs).
     let heap = cp3er_agent::heap::keep_freed_memory();
     tracing::debug!(?heap, "C heap thresholds");
+    // The float32 products on oneDNN where it keeps float32's accuracy (agent/core/src/matmul.rs).
+    if matches!(cli.command, Command::Train(_) | Command::Eval(_)) {
+        let kernels = cp3er_agent::matmul::onednn_fp32_matmul();
+        tracing::debug!(?kernels, "float32 matmul kernels");
+    }
     let result = match &cli.command {
         Command::Train(a) => train::run(a),
         Command::Config(a) => config_cmd::run_cmd(a),

@@ -1,8 +1,10 @@
 // Multi-tensor kernels of ATen that tch 0.24 does not bind (it skips ops that return nothing or
 // take tensor lists in place): the fused Adam step of torch.optim.Adam(fused=True), foreach lerp
-// for the soft updates, and a channels-last copy. A tch::Tensor wraps an `at::Tensor*`, which is
+// for the soft updates, and a channels-last copy; and the switch of ATen's float32 products to
+// oneDNN (agent/core/src/matmul.rs). A tch::Tensor wraps an `at::Tensor*`, which is
 // what these functions take. Errors are caught and returned as a message (NULL on success).
 #include <ATen/ATen.h>
+#include <ATen/Context.h>
 
 #include <optional>
 #include <string>
@@ -66,4 +68,18 @@ const char* cp3er_channels_last(at::Tensor* x, at::Tensor** out) {
 int cp3er_is_channels_last(at::Tensor* x) {
   return x->is_contiguous(at::MemoryFormat::ChannelsLast) ? 1 : 0;
 }
+
+// ATen's float32 precision for oneDNN's matmul, as PyTorch's
+// torch.backends.mkldnn.matmul.fp32_precision sets it: "none" (the default: float32 products go
+// to MKL's sgemm) or "bf16" (they go to oneDNN's matmul, which may compute them in bfloat16 where
+// the CPU has a kernel for that).
+const char* cp3er_set_onednn_matmul_precision(const char* precision) {
+  return guarded([&] {
+    at::globalContext().setFloat32Precision(at::Float32Backend::MKLDNN, at::Float32Op::MATMUL,
+                                            at::str2precision(precision));
+  });
+}
+
+// 1 when this libtorch was built with oneDNN (MKLDNN), else 0.
+int cp3er_has_onednn() { return at::hasMKLDNN() ? 1 : 0; }
 }

@@ -192,6 +192,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         return Ok(());
     }
     cp3er_agent::heap::keep_freed_memory();
+    eprintln!(
+        "float32 matmul: {:?}",
+        cp3er_agent::matmul::onednn_fp32_matmul()
+    );
     if args.iter().any(|a| a == "--serve") {
         let arg = |name: &str| {
             args.iter()

@@ -164,6 +164,10 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let value = |name: &str| cp3er_agent::bench_doc::flag_value(&args, name);
     cp3er_agent::heap::keep_freed_memory();
+    eprintln!(
+        "float32 matmul: {:?}",
+        cp3er_agent::matmul::onednn_fp32_matmul()
+    );
     if std::env::var_os("OMP_NUM_THREADS").is_none() {
         tch::set_num_threads(1);
     }

@@ -22,6 +22,10 @@ fn main() {
         Some("default") => {}
         Some(other) => panic!("--heap {other}: expected kept or default"),
     }
+    eprintln!(
+        "float32 matmul: {:?}",
+        cp3er_agent::matmul::onednn_fp32_matmul()
+    );
     let rounds: usize = value("--rounds").and_then(|v| v.parse().ok()).unwrap_or(5);
     let only: Option<Vec<usize>> = value("--only").map(|v| {
         v.split(',')

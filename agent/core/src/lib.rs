@@ -12,6 +12,7 @@
 //! - [`checkpoint`]: exact, atomic, checksummed checkpoints. [`adam`]: Adam with saveable state.
 //! - [`noise`]: the seeded ChaCha stream all of the agent's randomness comes from.
 //! - [`heap`]: the C heap's settings a CPU training binary sets (freed tensor memory kept).
+//!   [`matmul`]: the float32 products' kernels it sets (oneDNN where it keeps float32's accuracy).
 //!
 //! A training loop, in the order of Algorithm 1:
 //! ```no_run
@@ -44,6 +45,7 @@ pub mod dormant;
 pub mod drqv2;
 pub mod encoder;
 pub mod heap;
+pub mod matmul;
 pub mod noise;
 pub mod replay;
 mod setup;
