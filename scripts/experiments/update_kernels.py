@@ -5,6 +5,8 @@ what the tables say, and what was tried"), timed in PyTorch on the libtorch the 
 a 16x25x25 encoder output):
 
 - the trunk's 10000->50 product in fp32 and bf16, and a 2048^2 product in fp32 (MKL's sgemm);
+- a 256^3 float32 product on MKL and on oneDNN (`torch.backends.mkldnn.matmul.fp32_precision`
+  "ieee" against "bf16", what `cp3er_agent::matmul` sets), with each one's error against float64;
 - the same product as a 25x25 convolution over the encoder's map, forward and backward;
 - ReLU's backward on a conv output, fp32 and bf16;
 - the random shift as one gather, against replicate padding by index_select plus per-sample
@@ -48,6 +50,15 @@ def main() -> None:
         print(f"trunk 10000->50 {dt}: {t:.2f} ms, {2 * b * 10000 * 50 / t / 1e6:.0f} GFLOP/s")
     a = torch.randn(2048, 2048)
     print(f"2048^2 fp32 product: {2 * 2048 ** 3 / ms(lambda: a @ a, 5) / 1e6:.0f} GFLOP/s")
+    p, q = torch.randn(256, 256), torch.randn(256, 256)
+    ref = p.double() @ q.double()
+    for name, prec in (("MKL", "ieee"), ("oneDNN", "bf16")):
+        torch.backends.mkldnn.matmul.fp32_precision = prec
+        err = ((p @ q).double() - ref).abs().max() / ref.abs().max()
+        t = ms(lambda: p @ q, 200)
+        print(f"256^3 fp32 product on {name}: {t:.3f} ms, {2 * 256 ** 3 / t / 1e6:.0f} GFLOP/s, "
+              f"error {err:.1e} of the result's scale")
+    torch.backends.mkldnn.matmul.fp32_precision = "ieee"
 
     h = torch.randn(b, c, o, o).contiguous(memory_format=cl).requires_grad_()
     wt = torch.randn(50, c * o * o, requires_grad=True)

@@ -110,9 +110,9 @@ pub fn onednn_fp32_matmul() -> MatmulKernels {
         Ok("mkl") => return MatmulKernels::Default(format!("{ENV}=mkl")),
         Ok("") | Ok("auto") | Err(_) => {}
         Ok(other) => {
-            return MatmulKernels::Default(format!(
-                "{ENV}={other:?} is not one of auto, mkl: libtorch's default kept"
-            ))
+            let why = format!("{ENV}={other:?} is not one of auto, mkl: libtorch's default kept");
+            tracing::warn!("{why}");
+            return MatmulKernels::Default(why);
         }
     }
     // SAFETY: reads a constant of the linked libtorch.

@@ -49,9 +49,6 @@ fn products_keep_float32_accuracy_and_an_update_its_numbers_on_either_kernel() {
     let default = updates(&mut on_default, &batch, 3);
     let kernels = onednn_fp32_matmul();
     eprintln!("kernels: {kernels:?}");
-    if let MatmulKernels::OneDnn { error, mkl_error } = &kernels {
-        assert!(fp32_accurate(*error, *mkl_error), "{kernels:?}");
-    }
     // Whichever kernels were chosen, the products are float32's: 1e-5 of the result's scale.
     let err = cp3er_agent::matmul::product_error();
     assert!(
@@ -77,6 +74,21 @@ fn products_keep_float32_accuracy_and_an_update_its_numbers_on_either_kernel() {
             (a - c).abs() <= tol,
             "{name} after 3 updates: {a} on MKL, {c} on {kernels:?}"
         );
+    }
+    // The switch took effect where it was made, and nothing switched where it was not: oneDNN's
+    // rounding differs from MKL's somewhere in three updates, the default's is MKL's to the bit.
+    let same = [
+        default.critic_loss == chosen.critic_loss,
+        default.mean_q == chosen.mean_q,
+        default.actor_q == chosen.actor_q,
+        default.consistency_loss == chosen.consistency_loss,
+    ];
+    match &kernels {
+        MatmulKernels::OneDnn { .. } => assert!(
+            same.contains(&false),
+            "on oneDNN the updates gave MKL's numbers to the bit: the products did not move"
+        ),
+        MatmulKernels::Default(_) => assert!(!same.contains(&false), "{kernels:?}: {same:?}"),
     }
     // The user's override keeps libtorch's default.
     std::env::set_var(cp3er_agent::matmul::ENV, "mkl");
