@@ -14,6 +14,14 @@ box): the return of a policy collapsed onto one action, such as a corner (`--con
 
     .venv/bin/python scripts/experiments/random_returns.py dmc/acrobot_swingup --constant -1 --episodes 20
 
+`--gaussian S` acts with N(0, S^2) in every component, clipped to the box: a policy whose actions
+spread as narrowly as a collapsed CP3ER's early ones (`action_std` about 0.1 in a run's train rows),
+or as widely as DrQ-v2's clipped noise at S = 1. Each report also gives the share of episodes with a
+nonzero return, the chance that an episode of a sparse-reward task (finger_spin) shows the reward
+at all.
+
+    .venv/bin/python scripts/experiments/random_returns.py dmc/finger_spin --gaussian 0.1 --episodes 100
+
 `--csv` also records each task's figures in docs/data/random_returns.csv (replacing an earlier row
 of the same task, policy, episodes, seed and action repeat), from where `scripts/results.py build`
 puts them beside the pixel runs in docs/results.md's headline:
@@ -44,9 +52,16 @@ def main() -> None:
     p.add_argument("--group", type=int, default=0, help="also report means of this many episodes")
     p.add_argument("--constant", type=float, default=None,
                    help="act with this value in every component instead of uniform actions")
+    p.add_argument("--gaussian", type=float, default=None, metavar="STD",
+                   help="act with N(0, STD^2) in every component (clipped to the box) instead")
     p.add_argument("--csv", action="store_true", help=f"record the figures in {results.FLOORS.name}")
     a = p.parse_args()
-    kind = "random" if a.constant is None else f"constant {a.constant:g}"
+    if a.constant is not None and a.gaussian is not None:
+        p.error("--constant and --gaussian are two policies: give at most one")
+    if a.gaussian is not None and not a.gaussian > 0:
+        p.error(f"--gaussian: the std must be > 0, not {a.gaussian}")
+    kind = ("random" if a.constant is None and a.gaussian is None
+            else f"constant {a.constant:g}" if a.constant is not None else f"gaussian {a.gaussian:g}")
     for task in a.tasks:
         rng = np.random.default_rng(a.seed)  # per task: its figures do not depend on the others
         if task.startswith("synthetic/"):
@@ -122,7 +137,10 @@ def metaworld_returns(
 
 def action(a: argparse.Namespace, rng: np.random.Generator, low: np.ndarray,
            high: np.ndarray) -> np.ndarray:
-    """A uniform action in the box [low, high], or `--constant` in every component, clipped to it."""
+    """A uniform action in the box [low, high], or `--constant` in every component, or N(0,
+    `--gaussian`^2) per component, clipped to the box."""
+    if a.gaussian is not None:
+        return np.clip(rng.normal(0.0, a.gaussian, np.shape(low)), low, high)
     if a.constant is None:
         return rng.uniform(low, high)
     return np.clip(np.full(np.shape(low), a.constant), low, high)
@@ -135,7 +153,8 @@ def report(task: str, returns: list[float], a: argparse.Namespace, kind: str) ->
     q = np.percentile(r, [50, 90, 99])
     print(
         f"{task}: {len(r)} {kind} episodes: mean {r.mean():.1f} ± {r.std():.1f}, "
-        f"median {q[0]:.1f}, p90 {q[1]:.1f}, p99 {q[2]:.1f}, max {r.max():.1f}"
+        f"median {q[0]:.1f}, p90 {q[1]:.1f}, p99 {q[2]:.1f}, max {r.max():.1f}, "
+        f"nonzero in {np.mean(r != 0):.2f} of episodes"
     )
     if a.group > 0 and len(r) >= a.group:
         g = r[: len(r) // a.group * a.group].reshape(-1, a.group).mean(axis=1)
