@@ -50,18 +50,17 @@ def main() -> None:
     p.add_argument("--action-repeat", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--group", type=int, default=0, help="also report means of this many episodes")
-    p.add_argument("--constant", type=float, default=None,
-                   help="act with this value in every component instead of uniform actions")
-    p.add_argument("--gaussian", type=float, default=None, metavar="STD",
-                   help="act with N(0, STD^2) in every component (clipped to the box) instead")
+    policy = p.add_mutually_exclusive_group()
+    policy.add_argument("--constant", type=float, default=None,
+                        help="act with this value in every component instead of uniform actions")
+    policy.add_argument("--gaussian", type=float, default=None, metavar="STD",
+                        help="act with N(0, STD^2) in every component (clipped to the box) instead")
     p.add_argument("--csv", action="store_true", help=f"record the figures in {results.FLOORS.name}")
     a = p.parse_args()
-    if a.constant is not None and a.gaussian is not None:
-        p.error("--constant and --gaussian are two policies: give at most one")
     if a.gaussian is not None and not a.gaussian > 0:
         p.error(f"--gaussian: the std must be > 0, not {a.gaussian}")
-    kind = ("random" if a.constant is None and a.gaussian is None
-            else f"constant {a.constant:g}" if a.constant is not None else f"gaussian {a.gaussian:g}")
+    kind = (f"constant {a.constant:g}" if a.constant is not None
+            else f"gaussian {a.gaussian:g}" if a.gaussian is not None else "random")
     for task in a.tasks:
         rng = np.random.default_rng(a.seed)  # per task: its figures do not depend on the others
         if task.startswith("synthetic/"):
