@@ -16,6 +16,16 @@ BINARY = ROOT / "target" / "release" / "cp3er"
 SERVER = ROOT / ".venv" / "bin" / "cp3er-env-server"
 
 
+def exit_text(rc: int) -> str:
+    """A subprocess's return code as a reader wants it: "exit 1", or "killed by SIGABRT"."""
+    if rc < 0:
+        try:
+            return f"killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"killed by signal {-rc}"
+    return f"exit {rc}"
+
+
 class Server(LocalServer):
     """A cp3er-env-server subprocess on a free loopback port (the server package's launcher),
     logging to `tmp/<name>.log`, with FAST frames unless a test chooses."""
@@ -87,5 +97,5 @@ def train_evals(cmd: list[str], config: dict[str, str], out: Path, timeout: floa
                 proc.kill()
                 proc.wait()
     wall = time.time() - started
-    assert proc.returncode == 0, log.read_text()[-3000:]
+    assert proc.returncode == 0, f"{exit_text(proc.returncode)}; log tail:\n{log.read_text()[-3000:]}"
     return _evals(out), wall

@@ -187,6 +187,13 @@ def test_ctrl_c_leaves_no_child_process(cp3er: Path, tmp_path: Path) -> None:
     time.sleep(1.0)
     children = psutil.Process(proc.pid).children(recursive=True)
     assert children, "the embedded env server should be a child"
+    # cp3er blocks SIGINT and SIGTERM in its threads (agent/core/src/signals.rs); the server must
+    # not inherit that mask, or it would not stop on our SIGTERM until SIGKILL 10 s later.
+    for c in children:
+        blocked = int(next(ln for ln in Path(f"/proc/{c.pid}/status").read_text().splitlines()
+                           if ln.startswith("SigBlk:")).split()[1], 16)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            assert not blocked & (1 << (sig - 1)), f"{c.cmdline()[:2]} has {sig.name} blocked"
     proc.send_signal(signal.SIGINT)
     stdout, _ = proc.communicate(timeout=120)
     assert proc.returncode == 0

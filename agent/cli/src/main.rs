@@ -295,6 +295,12 @@ fn info(d: &DeviceArg) -> Result<()> {
 }
 
 fn main() {
+    // First, before any thread: SIGINT and SIGTERM go to one thread of their own, never to one
+    // inside oneDNN's kernels (agent/core/src/signals.rs).
+    if let Err(e) = cp3er_agent::signals::route_stop_signals() {
+        eprintln!("error: routing SIGINT and SIGTERM to a thread of their own: {e}");
+        std::process::exit(1);
+    }
     let cli = Cli::parse();
     let filter = tracing_subscriber::EnvFilter::try_new(&cli.log)
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));

@@ -43,15 +43,13 @@ use farm::Farm;
 use learner::{Arrival, Counters, Learner};
 use setup::{setup, Setup};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// `cp3er train`: set up, then Algorithm 1's loop until the frame budget (or a signal, or a
 /// reason to stop), then the final evaluation and checkpoint.
 pub fn run(a: &TrainArgs) -> Result<()> {
-    let stop = Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
-    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+    // SIGINT and SIGTERM set it, from the thread that main routed them to (signals.rs says why).
+    let stop = cp3er_agent::signals::stop_flag()?;
     let mut s = setup(a)?;
     let (events, local, out) = (std::mem::take(&mut s.events), s.local.take(), s.out.clone());
     let mut t = Training::start(s, Duration::from_secs_f64(a.server_timeout));
@@ -59,7 +57,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         let arrived = t.farm.take(e)?;
         t.receive(arrived)?;
     }
-    let stop_reason = t.train(&stop)?;
+    let stop_reason = t.train(stop)?;
     let (c, last_eval) = t.finish(stop_reason.is_none())?;
     drop(local);
     let summary = format!(

@@ -60,7 +60,7 @@ impl Video {
 
     fn save_mp4(&self, path: &Path, fps: u32) -> Result<()> {
         let size = format!("{0}x{0}", self.side);
-        let mut child = Command::new("ffmpeg")
+        let mut child = cp3er_agent::signals::unblocked_in_child(&mut Command::new("ffmpeg"))
             .args([
                 "-y",
                 "-loglevel",

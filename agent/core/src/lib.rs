@@ -49,6 +49,7 @@ pub mod matmul;
 pub mod noise;
 pub mod replay;
 mod setup;
+pub mod signals;
 pub mod task_settings;
 
 pub use agent::{Agent, UpdateMetrics};

@@ -63,6 +63,12 @@ impl LocalServer {
                 libc::setpgid(0, 0);
                 // If we die, even by SIGKILL, the kernel sends the server SIGTERM.
                 libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                // No signal blocked: the child inherits the mask, and `cp3er` blocks SIGINT and
+                // SIGTERM in every thread (agent/core/src/signals.rs), which would leave the
+                // server deaf to our SIGTERM.
+                let mut none: libc::sigset_t = std::mem::zeroed();
+                libc::sigemptyset(&mut none);
+                libc::pthread_sigmask(libc::SIG_SETMASK, &none, std::ptr::null_mut());
                 Ok(())
             });
         }
