@@ -15,8 +15,9 @@
 
 Every row names the preset its run started from and the preset's version (`preset`,
 `preset_version`: `cp3er config` prints both; config.toml records them, and a config.toml without
-`preset_version` is version 1): `dmc-cpu` v1 is 32x32, v2 64x64, and the tables label its rows
-"`dmc-cpu` v1" or "v2", as a row's deviations are from the preset at that version.
+`preset_version` is version 1): `dmc-cpu` v1 is 32x32, v2 64x64, v3 v2 with the paper's 10000
+exploration frames, and the tables label its rows "`dmc-cpu` v1", "v2" or "v3", as a row's
+deviations are from the preset at that version.
 
 Generated tables sit between `<!-- BEGIN data:NAME -->` and `<!-- END data:NAME -->` in
 docs/results.md and docs/log/*.md; NAME is a task (`dmc/walker_walk`) or one of OVERVIEWS:
@@ -953,19 +954,29 @@ def deviations_of(run: Path, task: str, preset: str, version: int, algo: str, cp
     want = tomllib.loads(out.stdout)
     have = tomllib.loads((run / "config.toml").read_text())
     skip = BOOKKEEPING | UNREAD.get(algo, set())
+    # A budget that `train --resume --frames N` raised to the preset's is the preset's: the
+    # budget only says where a run stops, and config.toml keeps the first one.
+    last = max((e["frame"] for e in metrics_rows(run, "eval")), default=0)
+    if have.get("num_train_frames", 0) < want.get("num_train_frames", 0) <= last:
+        skip = skip | {"num_train_frames"}
     diff = [f"{k}={have[k]}" for k in sorted(have) if k not in skip and have[k] != want.get(k)]
     return "; ".join(d.replace(" ", "") for d in diff)
 
 
-def run_columns(run: Path, deviations: str, cp3er: Path, note: str) -> dict[str, str]:
+def run_columns(run: Path, deviations: str, cp3er: Path, note: str, as_version: int | None = None) -> dict[str, str]:
     """The columns every data row of a run folder shares: what ran (task, algo, seed, sizes,
-    preset and its version: config.toml's `preset_version`, 1 where the file predates it), where
-    it differs from its preset at that version (`deviations`: 'auto' asks `cp3er config`), and
-    the date of its last metrics row. A run from states has image_size 0, render_quality "-" and
-    `obs=state` first among its deviations, as the rows of dmc_states.csv."""
+    preset and its version: config.toml's `preset_version`, 1 where the file predates it, or
+    `as_version`), where it differs from its preset at that version (`deviations`: 'auto' asks
+    `cp3er config`), and the date of its last metrics row. A run from states has image_size 0,
+    render_quality "-" and `obs=state` first among its deviations, as the rows of
+    dmc_states.csv."""
     info = json.loads((run / "run.json").read_text())
     cfg = tomllib.loads((run / "config.toml").read_text())
     task, algo, version = info["task"], cfg.get("algo", "cp3er"), int(cfg.get("preset_version", 1))
+    if as_version is not None:
+        # A run started at an earlier version with the `--set` overrides that a later version
+        # made its defaults: its deviations are counted from that later version.
+        version = as_version
     dev = deviations if deviations != "auto" else deviations_of(run, task, cfg["name"], version, algo, cp3er)
     states = info.get("obs") == "state"
     if states:
@@ -993,11 +1004,12 @@ def head_commit() -> str:
     return out.stdout.strip()
 
 
-def export(runs: list[Path], deviations: str, cp3er: Path, note: str = "", commit: str = "") -> None:
+def export(runs: list[Path], deviations: str, cp3er: Path, note: str = "", commit: str = "",
+           as_version: int | None = None) -> None:
     """Append the eval rows of `runs` to their data files, replacing earlier rows of the same runs;
-    `commit` is the commit the runs' binary was built from."""
+    `commit` is the commit the runs' binary was built from; `as_version`: see `run_columns`."""
     for run in runs:
-        base = {**run_columns(run, deviations, cp3er, note), "commit": commit}
+        base = {**run_columns(run, deviations, cp3er, note, as_version), "commit": commit}
         task = base["task"]
         evals = metrics_rows(run, "eval")
         new = [{**base, "frame": str(e["frame"]), "eval_return": f"{e['episode_return']:.2f}",
@@ -1143,6 +1155,9 @@ def main() -> int:
     e.add_argument("--cp3er", type=Path, default=ROOT / "target" / "release" / "cp3er")
     e.add_argument("--note", default="", help="appended to the deviations (e.g. 'stopped at 26564 frames')")
     e.add_argument("--commit", default=None, help="the commit the runs' binary was built from (default: HEAD)")
+    e.add_argument("--as-version", type=int, default=None,
+                   help="count deviations from this version of the run's preset (a run started at an earlier "
+                        "version with the overrides that this one made defaults)")
     w = sub.add_parser("export-windows", help="append runs' early-window figures to docs/data/action_spread.csv")
     w.add_argument("runs", nargs="+", type=Path)
     w.add_argument("--cp3er", type=Path, default=ROOT / "target" / "release" / "cp3er")
@@ -1157,7 +1172,7 @@ def main() -> int:
     a = p.parse_args()
     rows = all_rows()
     if a.cmd == "export":
-        export(a.runs, a.deviations, a.cp3er, a.note, a.commit or head_commit())
+        export(a.runs, a.deviations, a.cp3er, a.note, a.commit or head_commit(), a.as_version)
     elif a.cmd == "export-windows":
         export_windows(a.runs, a.cp3er, a.note)
     elif a.cmd == "import-release":

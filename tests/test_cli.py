@@ -61,23 +61,23 @@ def test_pixel_run_leaves_every_file(cp3er: Path, tmp_path: Path) -> None:
 
 
 def test_the_cpu_preset_draws_fast_frames(cp3er: Path, tmp_path: Path) -> None:
-    """Pixels without a GPU and without --preset: the CPU preset at its version 2, 64x64 FAST
+    """Pixels without a GPU and without --preset: the CPU preset at its version 3, 64x64 FAST
     frames (no shadows, no multisampling), said in the log and kept in run.json."""
     out = tmp_path / "run"
     p = run([str(cp3er), "train", "--task", "dmc/cartpole_balance", "--frames", "200",
              "--out", str(out), "--set", "seed_frames=1000", "--set", "eval_every_frames=200",
              "--set", "eval_episodes=1"])
     assert p.returncode == 0, p.stderr[-3000:]
-    assert "no GPU: training with the dmc-cpu preset v2 (image 64x64, Fast frames" in p.stderr, \
+    assert "no GPU: training with the dmc-cpu preset v3 (image 64x64, Fast frames" in p.stderr, \
         p.stderr[-3000:]
     info = json.loads((out / "run.json").read_text())
     assert (info["image_size"], info["render_quality"]) == (64, "fast")
-    assert (info["preset"], info["preset_version"]) == ("dmc-cpu", 2)
+    assert (info["preset"], info["preset_version"]) == ("dmc-cpu", 3)
     # The settings of the pixel runs in docs/results.md, section 7 (scripts/experiments/pixels.sh),
-    # at v2's 64x64 images.
+    # at v3: v2's 64x64 images and the paper's 10000 exploration frames.
     cfg = tomllib.loads((out / "config.toml").read_text())
-    want = {"name": "dmc-cpu", "preset_version": 2, "image_size": 64, "encoder_channels": 16,
-            "hidden_dim": 128, "batch_size": 128, "lr": 3e-4, "critic_init_scale": 0.1, "exploration_frames": 2000,
+    want = {"name": "dmc-cpu", "preset_version": 3, "image_size": 64, "encoder_channels": 16,
+            "hidden_dim": 128, "batch_size": 128, "lr": 3e-4, "critic_init_scale": 0.1, "exploration_frames": 10000,
             "stddev_schedule": "linear(1.0,0.1,100000)", "feature_dim": 50}
     # (cartpole_balance is in the releases' easy group: DrQ-v2's linear(1.0,0.1,100000))
     assert {k: cfg[k] for k in want} == want

@@ -36,10 +36,12 @@ from cli_support import train_evals
 TASK = "synthetic/point_reach"
 RANDOM_MAX = 34.3  # the best mean of 10 random episodes of 2000
 THRESHOLD = 50.0
-# Both on the dmc-cpu preset (agent/core/src/config.rs: 16 conv channels, hidden 128, batch 128,
-# lr 3e-4, 1000 seed frames and 2000 uniform-exploration frames, the MoG critic's initial scale
-# 0.1), whose sizes these runs chose; only the evaluation's cadence is the test's own.
-PRESET = "dmc-cpu"
+# Both on the dmc-cpu preset at v2 (agent/core/src/config.rs: 16 conv channels, hidden 128, batch
+# 128, lr 3e-4, 1000 seed frames and 2000 uniform-exploration frames, the MoG critic's initial
+# scale 0.1), whose sizes these runs chose; only the evaluation's cadence is the test's own. v3
+# differs only in its 10000 exploration frames, for 100k-frame DMC runs: it would spend 40% of
+# this test's budget on uniform actions, and the timings below are v2's.
+PRESET = "dmc-cpu@2"
 
 
 @dataclass(frozen=True)

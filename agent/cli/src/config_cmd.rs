@@ -280,10 +280,11 @@ mod tests {
             "dmc-cpu",
         ];
         let text = render(&Cli::try_parse_from(args).unwrap().a).unwrap();
-        assert!(text.contains("\n# preset dmc-cpu v2\n"), "{text}");
+        assert!(text.contains("\n# preset dmc-cpu v3\n"), "{text}");
         let t: toml::Table = toml::from_str(&text).unwrap();
         assert_eq!(get(&t, "name").as_str(), Some("dmc-cpu"));
-        assert_eq!(get(&t, "preset_version").as_integer(), Some(2));
+        assert_eq!(get(&t, "preset_version").as_integer(), Some(3));
+        assert_eq!(get(&t, "exploration_frames").as_integer(), Some(10_000));
         assert_eq!(get(&t, "image_size").as_integer(), Some(64));
         for (k, v) in [
             ("encoder_channels", 16),
@@ -292,9 +293,14 @@ mod tests {
         ] {
             assert_eq!(get(&t, k).as_integer(), Some(v), "{k}");
         }
-        // Without a GPU and without --preset, pixels get v2 as well.
+        // Without a GPU and without --preset, pixels get v3 as well.
         let t = printed(&["--task", "dmc/cartpole_balance", "--device", "cpu"]).unwrap();
+        assert_eq!(get(&t, "preset_version").as_integer(), Some(3));
+        // v2 on request: the preset's 2000 exploration frames.
+        let t = printed(&["--task", "dmc/cartpole_balance", "--preset", "dmc-cpu@2"]).unwrap();
         assert_eq!(get(&t, "preset_version").as_integer(), Some(2));
+        assert_eq!(get(&t, "exploration_frames").as_integer(), Some(2000));
+        assert_eq!(get(&t, "image_size").as_integer(), Some(64));
         // v1 on request.
         let t = printed(&["--task", "dmc/cartpole_balance", "--preset", "dmc-cpu@1"]).unwrap();
         assert_eq!(get(&t, "preset_version").as_integer(), Some(1));

@@ -13,7 +13,7 @@ use crate::RenderChoice;
 /// `render_quality`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 pub struct Render {
-    /// Rendered image side in pixels (84, the paper; 64 in `dmc-cpu` v2, 32 in v1).
+    /// Rendered image side in pixels (84, the paper; 64 in `dmc-cpu` from v2, 32 in v1).
     /// `--image-size` wins.
     pub image_size: u32,
     /// How the env servers draw frames: `suite` (the paper's) or `fast` (no shadows, no
@@ -26,7 +26,7 @@ impl Render {
     pub const KEYS: [&'static str; 2] = ["image_size", "render_quality"];
 
     /// The render settings of preset `name` at `version` (see [`Config::preset`]): `dmc-cpu`
-    /// v2 draws 64x64 fast frames (its one change from v1, at 32x32; the reasons are in
+    /// from v2 draws 64x64 fast frames (v2's one change from v1, at 32x32; the reasons are in
     /// `dmc_cpu`'s doc comment in agent/core/src/config.rs); every other preset, and a name that
     /// is no preset's, the paper's 84x84 suite frames.
     pub fn preset(name: &str, version: u32) -> Render {
@@ -158,8 +158,9 @@ mod tests {
         let cpu = RunConfig::preset("dmc-cpu").unwrap();
         assert_eq!(
             (cpu.render, cpu.agent.preset_version),
-            (Render::preset("dmc-cpu", 2), 2)
+            (Render::preset("dmc-cpu", 3), 3)
         );
+        assert_eq!(Render::preset("dmc-cpu", 2), cpu.render);
         assert_eq!(
             (cpu.render.image_size, cpu.render.render_quality),
             (64, RenderChoice::Fast)
@@ -167,9 +168,11 @@ mod tests {
         let v1 = RunConfig::preset("dmc-cpu@1").unwrap();
         assert_eq!(v1.render.image_size, 32);
         // v2 is v1 with 64x64 images: every agent field but the version the same.
+        let v2 = RunConfig::preset("dmc-cpu@2").unwrap();
         let mut v1_agent = v1.agent.clone();
         v1_agent.preset_version = 2;
-        assert_eq!(v1_agent, cpu.agent);
+        assert_eq!(v1_agent, v2.agent);
+        assert_eq!(v2.render, cpu.render);
         let paper = RunConfig::preset("dmc-medium").unwrap();
         assert_eq!(
             (paper.render.image_size, paper.render.render_quality),
@@ -196,7 +199,7 @@ mod tests {
         }
         let text = cpu.to_toml();
         assert!(
-            text.starts_with("name = \"dmc-cpu\"\npreset_version = 2\n"),
+            text.starts_with("name = \"dmc-cpu\"\npreset_version = 3\n"),
             "{text}"
         );
         assert!(
@@ -204,7 +207,8 @@ mod tests {
             "{text}"
         );
         for line in [
-            "preset_version = 2\n",
+            "preset_version = 3\n",
+            "exploration_frames = 10000\n",
             "image_size = 64\n",
             "render_quality = \"fast\"\n",
             "hidden_dim = 128\n",

@@ -492,9 +492,9 @@ mod tests {
         let json: Value =
             serde_json::from_str(&std::fs::read_to_string(dir.join("run.json")).unwrap()).unwrap();
         assert_eq!(json["preset"], "dmc-cpu");
-        assert_eq!(json["preset_version"], 2);
+        assert_eq!(json["preset_version"], 3);
         let (back, c) = RunDir::load_info(&dir).unwrap();
-        assert_eq!((back.preset_version, back.image_size), (2, 64));
+        assert_eq!((back.preset_version, back.image_size), (3, 64));
         assert_eq!(c, cfg);
         // config.toml holds the render settings beside the agent's fields.
         let file = crate::run_config::RunConfig::from_file(&dir.join("config.toml")).unwrap();

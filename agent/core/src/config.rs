@@ -401,13 +401,13 @@ impl Config {
         "tiny",
     ];
 
-    /// The version [`Config::preset`] gives for a name without `@VERSION`: 2 for `dmc-cpu` and
-    /// `dmc-states`, 1 for the others.
+    /// The version [`Config::preset`] gives for a name without `@VERSION`: 3 for `dmc-cpu`, 2
+    /// for `dmc-states`, 1 for the others.
     pub fn latest_preset_version(name: &str) -> u32 {
-        if name == "dmc-cpu" || name == "dmc-states" {
-            2
-        } else {
-            1
+        match name {
+            "dmc-cpu" => 3,
+            "dmc-states" => 2,
+            _ => 1,
         }
     }
 
@@ -655,35 +655,42 @@ impl Schedule {
     }
 }
 
-/// `dmc-cpu` at `version` (1 or 2): the paper's DMC-medium method (`base`) at sizes a 2-core CPU
-/// trains, the settings measured to learn DMC tasks from pixels here (docs/log/2026-12-17-dmc-pixels-first-runs.md and docs/log/2026-12-21-dmc-pixels-v1.md). It
-/// takes the task's release settings otherwise ([`crate::task_settings`]: DrQ-v2's noise schedule
-/// by group, walker's nstep 1, ...), but not the hard group's lr. Each deviation from dmc-medium
-/// is a CPU-only one, chosen for what an update and a frame cost without a GPU:
-/// - image_size 64 (paper 84; v1: 32), v2's one change: on docs/results.md's CPU frontier
-///   (2026-12-22), within the wall clock of v1's 100k-frame runs (the budget), 64x64 returned
-///   more than 32x32 wherever a 64x64 run got far enough to tell (DrQ-v2 on cartpole_balance,
-///   both algorithms on finger_spin and cheetah_run, CP3ER on walker_walk; one seed each, to
-///   20k-40k frames; not shown: DrQ-v2 on walker_walk, CP3ER's finger_spin seeds 2 and 3,
-///   reacher_hard, acrobot_swingup), at about 4.6x v1's update cost (1.34-1.75 h per 100k frames
-///   beside one other run, against medians of 0.44-0.74 h at 32x32);
+/// `dmc-cpu` at `version` (1, 2 or 3): the paper's DMC-medium method (`base`) at sizes a 2-core
+/// CPU trains, the settings measured to learn DMC tasks from pixels here
+/// (docs/log/2026-12-17-dmc-pixels-first-runs.md, docs/log/2026-12-21-dmc-pixels-v1.md and
+/// docs/log/2026-12-25-finger-spin-exploration.md). It takes the task's release settings
+/// otherwise ([`crate::task_settings`]: DrQ-v2's noise schedule by group, walker's nstep 1, ...),
+/// but not the hard group's lr. Each deviation from dmc-medium is a CPU-only one, chosen for what
+/// an update and a frame cost without a GPU:
+/// - image_size 64 (paper 84; v1: 32), v2's change: on the CPU frontier
+///   (docs/log/2026-12-22-frontier.md), within the wall clock of v1's 100k-frame runs (the
+///   budget), 64x64 returned more than 32x32 wherever a 64x64 run got far enough to tell (DrQ-v2
+///   on cartpole_balance, both algorithms on finger_spin and cheetah_run, CP3ER on walker_walk;
+///   one seed each, to 20k-40k frames; not shown: DrQ-v2 on walker_walk, CP3ER's finger_spin
+///   seeds 2 and 3, reacher_hard, acrobot_swingup), at about 4.6x v1's update cost (1.34-1.75 h
+///   per 100k frames beside one other run, against medians of 0.44-0.74 h at 32x32);
 /// - encoder_channels 16 (32): the frontier's one wider encoder (32 channels at 32x32, DrQ-v2 on
 ///   cartpole_balance) cost 1.6x per frame and returned no more within the budget (282.9 against
 ///   317.2 ± 24.2), and at 64x64 each channel costs 4x what it did at 32x32;
 /// - hidden_dim 128 (1024) and batch_size 128 (256; walker's release 512, which it does not take:
 ///   4x the CPU cost of an update): the frontier's one point at the paper's sizes (at 32x32,
 ///   DrQ-v2 on cartpole_balance) cost 4.9x and returned less within the budget (276.7 against
-///   317.2 ± 24.2), and no point changes either alone, so v2 keeps v1's;
-/// - lr 3e-4 (1e-4) and critic_init_scale 0.1 (1e-3), as measured at v1's sizes (docs/results.md,
-///   7); no frontier point changes them;
-/// - seed_frames 1000 (4000) and exploration_frames 2000 (10000): 10000 uniform frames did not
-///   help at v1 (CP3ER on finger_spin, the exploration check); num_train_frames 100k (2M) and
-///   checkpoint_every_frames 10k (100k);
+///   317.2 ± 24.2), and no point changes either alone, so v2 and v3 keep v1's;
+/// - lr 3e-4 (1e-4) and critic_init_scale 0.1 (1e-3), as measured at v1's sizes
+///   (docs/log/2026-12-21-dmc-pixels-v1.md); no frontier point changes them;
+/// - seed_frames 1000 (4000): fewer frames before the first update, in a 100k-frame budget;
+///   num_train_frames 100k (2M) and checkpoint_every_frames 10k (100k);
+/// - exploration_frames: the paper's 10000 from v3 (v1 and v2: 2000), v3's one change, for both
+///   algorithms (DrQ-v2's own is 4000 frames; one schedule keeps the comparison on equal terms).
+///   At 64x64, CP3ER with 10000 on finger_spin gave 402.7 ± 101.3 at 100k frames (3 seeds; all
+///   three learn), against 287.1 ± 287.1 at 2000 (seeds 1-2; seed 3 at 0.0 at 60k), and on
+///   cartpole_balance 986.8 ± 8.7 (seeds 1-2), against 987.3 for seed 2 at 2000
+///   (docs/log/2026-12-25-finger-spin-exploration.md); at v1's 32x32 it had not helped;
 /// - render_quality fast (suite): suite frames cost 2.2x per frame and returned no more within
 ///   the budget (the render-quality check at 32x32: 311.9 against 317.2 ± 24.2).
 fn dmc_cpu(base: Config, version: u32) -> Config {
-    // v2's one change, 64x64 images, is a render setting: the binary's render preset gives it
-    // (agent/cli/src/render.rs); the method and schedule are v1's.
+    // v2's change, 64x64 images, is a render setting: the binary's render preset gives it
+    // (agent/cli/src/run_config.rs); v3's is the exploration frames.
     Config {
         name: "dmc-cpu".into(),
         preset_version: version,
@@ -697,7 +704,7 @@ fn dmc_cpu(base: Config, version: u32) -> Config {
         },
         schedule: Schedule {
             seed_frames: 1000,
-            exploration_frames: 2000,
+            exploration_frames: if version >= 3 { 10_000 } else { 2000 },
             num_train_frames: 100_000,
             checkpoint_every_frames: 10_000,
             ..base.schedule

@@ -95,7 +95,7 @@ impl ObsSpec {
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     #[error(
-        "unknown preset {0:?} (known: dmc-medium, dmc-hard, metaworld, dmc-cpu (v2; dmc-cpu@1 for v1), dmc-states (v2; dmc-states@1 for v1), tiny)"
+        "unknown preset {0:?} (known: dmc-medium, dmc-hard, metaworld, dmc-cpu (v3; dmc-cpu@1 and @2 for v1 and v2), dmc-states (v2; dmc-states@1 for v1), tiny)"
     )]
     UnknownPreset(String),
     #[error("invalid config: {0}")]

@@ -36,7 +36,7 @@ fn files_read_back_unchanged_with_flat_keys_and_unknown_keys_refused() {
     let text = cpu.to_toml();
     // Each section's fields are top-level keys, as in the flat files written before sections.
     for line in [
-        "preset_version = 2\n",
+        "preset_version = 3\n",
         "hidden_dim = 128\n",
         "stddev_clip = 0.3\n",
         "seed_frames = 1000\n",
@@ -84,10 +84,11 @@ fn files_read_back_unchanged_with_flat_keys_and_unknown_keys_refused() {
 }
 
 #[test]
-fn dmc_cpu_v2_is_v1_at_64x64_and_v1_stays_reachable() {
-    let v2 = Config::preset("dmc-cpu").unwrap();
+fn dmc_cpu_versions_differ_where_their_doc_says_and_earlier_ones_stay_reachable() {
+    let v3 = Config::preset("dmc-cpu").unwrap();
+    let v2 = Config::preset("dmc-cpu@2").unwrap();
     let v1 = Config::preset("dmc-cpu@1").unwrap();
-    assert_eq!(Config::preset("dmc-cpu@2").unwrap(), v2);
+    assert_eq!(Config::preset("dmc-cpu@3").unwrap(), v3);
     assert_eq!((v1.name.as_str(), v1.preset_version), ("dmc-cpu", 1));
     assert_eq!(
         (
@@ -102,16 +103,30 @@ fn dmc_cpu_v2_is_v1_at_64x64_and_v1_stays_reachable() {
     let mut v1_as_v2 = v1.clone();
     v1_as_v2.preset_version = 2;
     assert_eq!(v1_as_v2, v2);
-    // A file of a v1 run reads back as v1, one of a v2 run as v2.
-    assert_eq!(Config::from_toml(&v1.to_toml()).unwrap(), v1);
-    assert_eq!(Config::from_toml(&v2.to_toml()).unwrap().preset_version, 2);
+    // v3 changes only the exploration frames, to the paper's 10000.
+    assert_eq!(
+        (v2.schedule.exploration_frames, v3.schedule.exploration_frames),
+        (2000, 10_000)
+    );
+    assert_eq!(
+        v3.schedule.exploration_frames,
+        Config::preset("dmc-medium").unwrap().schedule.exploration_frames
+    );
+    let mut v2_as_v3 = v2.clone();
+    v2_as_v3.preset_version = 3;
+    v2_as_v3.schedule.exploration_frames = 10_000;
+    assert_eq!(v2_as_v3, v3);
+    // A file of each version reads back as that version.
+    for c in [&v1, &v2, &v3] {
+        assert_eq!(&Config::from_toml(&c.to_toml()).unwrap(), c);
+    }
     // Other presets have one version; unknown versions and names are refused by name.
     assert_eq!(
         Config::preset("dmc-medium@1").unwrap(),
         Config::preset("dmc-medium").unwrap()
     );
     for bad in [
-        "dmc-cpu@3",
+        "dmc-cpu@4",
         "dmc-cpu@0",
         "dmc-cpu@x",
         "dmc-medium@2",
