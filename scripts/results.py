@@ -266,7 +266,8 @@ def floors(rows: list[dict[str, str]], action_repeat: int = 2) -> dict[str, dict
 
 
 #: What each version of a preset with versions is (the bottom line of docs/results.md names them).
-PRESET_VERSIONS = {("dmc-cpu", 1): "32x32 images", ("dmc-cpu", 2): "64x64 images, the preset since 2026-12-24"}
+PRESET_VERSIONS = {("dmc-cpu", 1): "32x32 images", ("dmc-cpu", 2): "64x64 images, 2026-12-24",
+                   ("dmc-cpu", 3): "v2 with the paper's 10000 exploration frames, the preset since 2026-12-25"}
 #: The algorithms of our runs, as the headline names them.
 OURS = ("cp3er", "drqv2")
 
@@ -1055,12 +1056,12 @@ SPREAD_COLUMNS = ["task", "algo", "seed", "image_size", "preset", "preset_versio
                   "deviations", "date", "source", "frames", *SPREAD_FIGURES, "train_returns"]
 
 
-def export_windows(runs: list[Path], cp3er: Path, note: str = "") -> None:
+def export_windows(runs: list[Path], cp3er: Path, note: str = "", as_version: int | None = None) -> None:
     """Append (or replace) one row per run in SPREAD: its early-window medians and its
-    training-episode window means."""
+    training-episode window means (`as_version`: see `run_columns`)."""
     for run in runs:
         train = metrics_rows(run, "train")
-        row = run_columns(run, "auto", cp3er, note)
+        row = run_columns(run, "auto", cp3er, note, as_version)
         row["frames"] = str(max((r["frame"] for r in train), default=0))
         for k, v in window_medians(train).items():
             row[k] = "" if v is None else f"{v:.3f}"
@@ -1162,6 +1163,7 @@ def main() -> int:
     w.add_argument("runs", nargs="+", type=Path)
     w.add_argument("--cp3er", type=Path, default=ROOT / "target" / "release" / "cp3er")
     w.add_argument("--note", default="", help="appended to the deviations")
+    w.add_argument("--as-version", type=int, default=None, help="as for export")
     r = sub.add_parser("import-release", help="append a release run's eval rows to docs/data/")
     r.add_argument("run", type=Path)
     r.add_argument("--release", choices=sorted(RELEASES), required=True)
@@ -1174,7 +1176,7 @@ def main() -> int:
     if a.cmd == "export":
         export(a.runs, a.deviations, a.cp3er, a.note, a.commit or head_commit(), a.as_version)
     elif a.cmd == "export-windows":
-        export_windows(a.runs, a.cp3er, a.note)
+        export_windows(a.runs, a.cp3er, a.note, a.as_version)
     elif a.cmd == "import-release":
         import_release(a.run, a.release, a.task, a.commit or head_commit())
     elif a.cmd == "build":

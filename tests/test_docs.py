@@ -151,10 +151,11 @@ def test_headline_has_a_row_per_preset_version_and_the_coverage_names_each() -> 
     assert "| not run | 800.0 | 834.9 ± 192.5 |" in rows[1]
     assert results.coverage_line(v1) == (
         "- **Runs:** `dmc-cpu` v1 (32x32 images): CP3ER and our DrQ-v2 at the preset with no change, 3 seeds "
-        "each on 1 DMC task, to 100k frames; `dmc-cpu` v2 (64x64 images, the preset since 2026-12-24): no runs "
-        "at the preset with no change yet.\n")
-    assert "`dmc-cpu` v2 (64x64 images, the preset since 2026-12-24): our DrQ-v2 at the preset with no change, " \
-           "1 seed on 1 DMC task, to 40k frames." in results.coverage_line(v1 + v2)
+        "each on 1 DMC task, to 100k frames; `dmc-cpu` v2 (64x64 images, 2026-12-24): no runs "
+        "at the preset with no change yet; `dmc-cpu` v3 (v2 with the paper's 10000 exploration frames, the preset "
+        "since 2026-12-25): no runs at the preset with no change yet.\n")
+    assert "`dmc-cpu` v2 (64x64 images, 2026-12-24): our DrQ-v2 at the preset with no change, " \
+           "1 seed on 1 DMC task, to 40k frames;" in results.coverage_line(v1 + v2)
 
 
 def test_cost_table_sums_each_runs_wall_clock_at_its_last_evaluation() -> None:
@@ -406,7 +407,7 @@ def test_the_settings_table_is_what_cp3er_config_prints() -> None:
     def number(x: float) -> str:  # as the table writes it: 0.1, 3e-4
         return f"{x:g}" if x >= 0.01 else f"{x:.0e}".replace("e-0", "e-")
 
-    for column, preset in ((1, "dmc-cpu@1"), (2, "dmc-cpu"), (3, "dmc-medium")):
+    for column, preset in ((1, "dmc-cpu@1"), (2, "dmc-cpu@2"), (3, "dmc-cpu"), (4, "dmc-medium")):
         c = config(preset)
         assert rows["image"][column] == f"{c['image_size']}x{c['image_size']}"
         assert rows["lr"][column] == number(c["lr"])
@@ -414,7 +415,7 @@ def test_the_settings_table_is_what_cp3er_config_prints() -> None:
         assert sizes.startswith(f"{c['encoder_channels']}, {c['hidden_dim']}, {c['batch_size']}")
         assert rows["seed frames, uniform exploration"][column].startswith(f"{c['seed_frames']}, {c['exploration_frames']}")
         scale = number(c["critic_init_scale"])
-        assert rows["MoG critic's initial scale"][column].endswith(f"{scale})" if column == 3 else scale)
+        assert rows["MoG critic's initial scale"][column].endswith(f"{scale})" if column == 4 else scale)
         assert (rows["frames"][column].startswith("fast")) == (c["render_quality"] == "fast")
 
 
