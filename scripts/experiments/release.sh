@@ -18,14 +18,18 @@
 #     which the release's replay asserts against), an int seed for Python 3.11's random.seed,
 #     and the imports of torchvision, cv2 and wandb, which the runs do not use.
 # Everything else is a Hydra override on the command line below: dmc-cpu's lr 3e-4, batch 128,
-# hidden 1024 -> 128, 1000 seed frames, 2000 frames (1000 agent steps) of uniform exploration
-# (`agent.num_expl_steps=2000`: the release's train.py compares it with `global_frame`, so it
-# counts frames, not agent steps), one replay worker, CPU, one torch thread.
+# hidden 1024 -> 128, 1000 seed frames, the preset version's uniform exploration (v3: 10000
+# frames; v1 and v2: 2000), one replay worker, CPU, one torch thread. `agent.num_expl_steps`
+# counts frames in the CP3ER release (its train.py compares it with `global_frame`) and agent
+# steps in the DrQ-v2 release (drqv2.py's `act` compares it with `global_step`), so the DrQ-v2
+# release gets half the frames. (Before 2026-12-25 both got 2000: the DrQ-v2 release's v1 runs
+# took 4000 uniform frames, against our 2000.)
 #
 # Environment knobs (defaults in brackets): RELEASE [drqv2]  SRC (required)  TASK [cartpole_balance]
 #   SEEDS ["1 2"]  FRAMES [100000]  PARALLEL [2]  OUT [runs/release]  EXPORT [1]: import each
 #   finished run's eval rows into docs/data/ as algo release-$RELEASE.  IMAGE_SIZE [64, dmc-cpu
-#   v2's; 32 for v1's runs].
+#   v2's and v3's; 32 for v1's runs].  PRESET_VERSION [3 at 64x64, 1 at 32x32; 2 for v2's
+#   2000 exploration frames].
 set -uo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 cd "$ROOT"
@@ -72,8 +76,10 @@ fi
 # .hydra/config.yaml (the `+cp3er_*` keys, which the release does not read), from where
 # `results.py import-release` labels the rows.
 IMAGE_SIZE=${IMAGE_SIZE:-64}
-# The dmc-cpu version whose sizes these are: v2 at 64x64, v1 at 32x32.
-PRESET_VERSION=$([ "$IMAGE_SIZE" = 32 ] && echo 1 || echo 2)
+# The dmc-cpu version whose settings these are: v3 (or v2) at 64x64, v1 at 32x32.
+PRESET_VERSION=${PRESET_VERSION:-$([ "$IMAGE_SIZE" = 32 ] && echo 1 || echo 3)}
+EXPL_FRAMES=$([ "$PRESET_VERSION" -ge 3 ] && echo 10000 || echo 2000)
+NUM_EXPL_STEPS=$([ "$RELEASE" = drqv2 ] && echo $((EXPL_FRAMES / 2)) || echo "$EXPL_FRAMES")
 RENDER_QUALITY=fast
 FAST_RENDER=$([ "$RENDER_QUALITY" = fast ] && echo 1 || echo 0)
 run_release() { # task algo seed (algo unused: one release per call)
@@ -82,7 +88,7 @@ run_release() { # task algo seed (algo unused: one release per call)
   run_in "$dir" "$dir.log" env -C "$WORK" OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MUJOCO_GL=egl \
     REL_IMAGE_SIZE=$IMAGE_SIZE REL_ENCODER_CHANNELS=16 REL_FAST_RENDER=$FAST_RENDER REL_INIT_SCALE=0.1 \
     "$(cd "$VENV" && pwd)/bin/python" train.py "${TASK_ARGS[@]}" "seed=$3" device=cpu lr=3e-4 \
-    batch_size=128 agent.hidden_dim=128 num_seed_frames=1000 agent.num_expl_steps=2000 \
+    batch_size=128 agent.hidden_dim=128 num_seed_frames=1000 "agent.num_expl_steps=$NUM_EXPL_STEPS" \
     "num_train_frames=$((FRAMES + 10))" save_video=false use_tb=false replay_buffer_num_workers=1 \
     "+cp3er_image_size=$IMAGE_SIZE" +cp3er_preset=dmc-cpu "+cp3er_preset_version=$PRESET_VERSION" "+cp3er_render_quality=$RENDER_QUALITY" \
     "hydra.run.dir=$dir"
