@@ -105,12 +105,18 @@ fn dmc_cpu_versions_differ_where_their_doc_says_and_earlier_ones_stay_reachable(
     assert_eq!(v1_as_v2, v2);
     // v3 changes only the exploration frames, to the paper's 10000.
     assert_eq!(
-        (v2.schedule.exploration_frames, v3.schedule.exploration_frames),
+        (
+            v2.schedule.exploration_frames,
+            v3.schedule.exploration_frames
+        ),
         (2000, 10_000)
     );
     assert_eq!(
         v3.schedule.exploration_frames,
-        Config::preset("dmc-medium").unwrap().schedule.exploration_frames
+        Config::preset("dmc-medium")
+            .unwrap()
+            .schedule
+            .exploration_frames
     );
     let mut v2_as_v3 = v2.clone();
     v2_as_v3.preset_version = 3;
