@@ -29,7 +29,7 @@
 #   SEEDS ["1 2"]  FRAMES [100000]  PARALLEL [2]  OUT [runs/release]  EXPORT [1]: import each
 #   finished run's eval rows into docs/data/ as algo release-$RELEASE.  IMAGE_SIZE [64, dmc-cpu
 #   v2's and v3's; 32 for v1's runs].  PRESET_VERSION [3 at 64x64, 1 at 32x32; 2 for v2's
-#   2000 exploration frames].
+#   2000 exploration frames].  CP3ER [target/release/cp3er]: gives the version's exploration frames.
 set -uo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 cd "$ROOT"
@@ -78,7 +78,11 @@ fi
 IMAGE_SIZE=${IMAGE_SIZE:-64}
 # The dmc-cpu version whose settings these are: v3 (or v2) at 64x64, v1 at 32x32.
 PRESET_VERSION=${PRESET_VERSION:-$([ "$IMAGE_SIZE" = 32 ] && echo 1 || echo 3)}
-EXPL_FRAMES=$([ "$PRESET_VERSION" -ge 3 ] && echo 10000 || echo 2000)
+# The uniform frames of that version, as `cp3er config` prints them (not a copy of the preset).
+CP3ER=${CP3ER:-target/release/cp3er}
+[ -x "$CP3ER" ] || cargo build --release -p cp3er || exit 1
+EXPL_FRAMES=$("$CP3ER" config --task "dmc/$TASK" --preset "dmc-cpu@$PRESET_VERSION" | sed -n 's/^exploration_frames = //p')
+[ -n "$EXPL_FRAMES" ] || { echo "cp3er config printed no exploration_frames for dmc-cpu@$PRESET_VERSION" >&2; exit 1; }
 NUM_EXPL_STEPS=$([ "$RELEASE" = drqv2 ] && echo $((EXPL_FRAMES / 2)) || echo "$EXPL_FRAMES")
 RENDER_QUALITY=fast
 FAST_RENDER=$([ "$RENDER_QUALITY" = fast ] && echo 1 || echo 0)

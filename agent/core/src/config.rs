@@ -684,7 +684,8 @@ impl Schedule {
 ///   algorithms (DrQ-v2's own is 4000 frames; one schedule keeps the comparison on equal terms).
 ///   At 64x64, CP3ER with 10000 on finger_spin gave 402.7 ± 101.3 at 100k frames (3 seeds; all
 ///   three learn), against 287.1 ± 287.1 at 2000 (seeds 1-2; seed 3 at 0.0 at 60k), and on
-///   cartpole_balance 986.8 ± 8.7 (seeds 1-2), against 987.3 for seed 2 at 2000
+///   cartpole_balance 980.0 ± 12.0 (3 seeds), against 987.3 for seed 2 at 2000; our DrQ-v2's
+///   one v3 seed on cartpole_balance stayed at the constant action's return (135.9)
 ///   (docs/log/2026-12-25-finger-spin-exploration.md); at v1's 32x32 it had not helped;
 /// - render_quality fast (suite): suite frames cost 2.2x per frame and returned no more within
 ///   the budget (the render-quality check at 32x32: 311.9 against 317.2 ± 24.2).
